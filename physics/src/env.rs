@@ -1,0 +1,135 @@
+//! The environment interface every simulator implements, and that the env-server wraps.
+
+use serde::{Deserialize, Serialize};
+
+use crate::constraint::BandConstraint;
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum EnvError {
+    #[error("{what}: expected {expected} values, got {got}")]
+    WrongLength {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("{what}[{index}] is not finite ({value})")]
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        value: f64,
+    },
+    #[error("step before reset")]
+    NotReset,
+    #[error("objective {objective} is not defined for problem {problem}")]
+    BadObjective { objective: String, problem: String },
+    #[error("{what}[{index}] = {value} is outside [{low}, {high}]")]
+    OutOfRange {
+        what: &'static str,
+        index: usize,
+        value: f64,
+        low: f64,
+        high: f64,
+    },
+    #[error("problem {problem} has {expected} cavities, the table has {got}")]
+    TableSize {
+        problem: String,
+        expected: usize,
+        got: usize,
+    },
+}
+
+/// What the agent optimises. `Vector` returns one reward per objective (heat, trip).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Objective {
+    Heat,
+    Trip,
+    Multi,
+    Vector,
+    /// The environment's own reward (Pendulum).
+    Reward,
+}
+
+impl Objective {
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::Heat => "heat",
+            Objective::Trip => "trip",
+            Objective::Multi => "multi",
+            Objective::Vector => "vector",
+            Objective::Reward => "reward",
+        }
+    }
+}
+
+/// Static description of an environment: what an env-server publishes in its handshake.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvSpec {
+    pub problem: String,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    /// Names of the observables returned with every step (`[E, H, T]` for CEBAF).
+    pub observable_names: Vec<String>,
+    /// One name per reward component (one for scalar objectives, two for `vector`).
+    pub objective_names: Vec<String>,
+    pub action_low: Vec<f64>,
+    pub action_high: Vec<f64>,
+    /// Steps per episode (1 for CEBAF; 200 for Pendulum, ended by truncation).
+    pub episode_len: usize,
+    pub constraint: BandConstraint,
+    /// Hash of the physics parameters (cavity table), so actor and learner can check they
+    /// train against the same machine.
+    pub table_hash: u64,
+}
+
+/// The outcome of one step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Step {
+    pub next_obs: Vec<f64>,
+    /// Objective reward(s) without the constraint penalty; `len == objective_names.len()`.
+    pub reward: Vec<f64>,
+    /// `C(o)` of this step's observables (≤ 0). TD3 adds it to its reward; LC agents don't.
+    pub constraint: f64,
+    /// Terminal: the value of the next state is zero (every CEBAF step).
+    pub terminated: bool,
+    /// Episode cut by its time limit: not terminal for bootstrapping (Pendulum).
+    pub truncated: bool,
+    pub observables: Vec<f64>,
+}
+
+impl Step {
+    pub fn done(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+/// A simulator (or a machine) that can be reset and stepped.
+pub trait Env: Send {
+    fn spec(&self) -> &EnvSpec;
+
+    /// Start an episode. `Some(seed)` reseeds the environment's generator first, as
+    /// Gymnasium's `reset(seed=...)` does. Returns the first observation.
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f64>;
+
+    /// Start an episode from a given state (CEBAF: normalised gradients; Pendulum: `[θ, θ̇]`).
+    fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError>;
+
+    /// Apply an action. Out-of-range components are clipped; non-finite ones are an error
+    /// (machine protection refuses them before they get here).
+    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError>;
+}
+
+/// Check a vector's length and finiteness: shared by every `Env` implementation.
+pub fn check_vector(what: &'static str, v: &[f64], expected: usize) -> Result<(), EnvError> {
+    if v.len() != expected {
+        return Err(EnvError::WrongLength {
+            what,
+            expected,
+            got: v.len(),
+        });
+    }
+    if let Some((index, &value)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        return Err(EnvError::NonFinite { what, index, value });
+    }
+    Ok(())
+}

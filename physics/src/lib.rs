@@ -1,0 +1,24 @@
+//! Physics of the lcrl environments: the CEBAF linac model (cavity tables, heat, trip and
+//! energy), the Pendulum-v1 benchmark, the energy constraint, and the reference optimiser
+//! that every agent result is measured against.
+//!
+//! Everything here is `f64` and free of I/O except the table loader; the env-server process
+//! wraps it behind the protocol, and the learner's serial mode steps it directly.
+
+pub mod cavity;
+pub mod cebaf;
+pub mod constraint;
+pub mod env;
+pub mod optimum;
+pub mod pendulum;
+pub mod problem;
+pub mod table;
+pub mod tablegen;
+
+pub use cavity::{Cavity, CavityType, Linac};
+pub use cebaf::{CebafEnv, Measurement};
+pub use constraint::BandConstraint;
+pub use env::{Env, EnvError, EnvSpec, Objective, Step};
+pub use pendulum::PendulumEnv;
+pub use problem::{PROBLEMS, Problem, UnknownProblem};
+pub use table::{TableError, parse_table, read_table, table_hash, write_table};
