@@ -1,0 +1,269 @@
+//! The actor role (Acme's vocabulary): it holds a copy of the policy, adds exploration
+//! noise, steps an environment, and hands every transition `(s, a, r, s', d, o)` to an
+//! [`Adder`]. It does not know whether the environment is in-process (serial mode) or an
+//! env-server across iceoryx2, nor whether the adder writes the replay buffer directly or
+//! publishes to a learner process.
+
+use lcrl_nn::Mlp;
+use lcrl_physics::{Env, EnvError};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+/// One transition, borrowed. Actions are in the policy's normalised units `[−1, 1]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Transition<'a> {
+    pub obs: &'a [f32],
+    pub action: &'a [f32],
+    pub reward: &'a [f32],
+    pub next_obs: &'a [f32],
+    /// 1.0 when the next state is terminal (no bootstrapping from it), else 0.0.
+    pub done: f32,
+    pub observables: &'a [f32],
+    /// Preference weights of the episode (empty for single-objective agents).
+    pub alpha: &'a [f32],
+}
+
+/// Where an actor's transitions go.
+pub trait Adder {
+    type Error: std::error::Error + Send + Sync + 'static;
+    fn add(&mut self, transition: &Transition<'_>) -> Result<(), Self::Error>;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError<E: std::error::Error + 'static> {
+    #[error("environment: {0}")]
+    Env(#[from] EnvError),
+    #[error("policy: {0}")]
+    Policy(#[from] lcrl_nn::NnError),
+    #[error("adder: {0}")]
+    Adder(#[source] E),
+}
+
+/// Exploration schedule: uniform random actions for the first `warmup` steps, then
+/// Gaussian noise σ on the policy's action, decayed ×`decay` every `decay_every` actions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Exploration {
+    pub warmup: u64,
+    pub sigma: f32,
+    pub decay: f32,
+    pub decay_every: u64,
+}
+
+impl Exploration {
+    /// Noise σ after `steps` actions.
+    pub fn sigma_at(&self, steps: u64) -> f32 {
+        let decays = steps.checked_div(self.decay_every).unwrap_or(0);
+        self.sigma * self.decay.powi(decays.min(i32::MAX as u64) as i32)
+    }
+}
+
+/// Map a normalised action in `[−1, 1]` to the environment's bounds.
+pub fn to_env_units(action: &[f32], low: &[f64], high: &[f64], out: &mut Vec<f64>) {
+    out.clear();
+    out.extend(
+        action
+            .iter()
+            .zip(low.iter().zip(high))
+            .map(|(&a, (&lo, &hi))| lo + (f64::from(a) + 1.0) / 2.0 * (hi - lo)),
+    );
+}
+
+/// What one step produced, for the caller's bookkeeping.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutcome {
+    pub reward: Vec<f64>,
+    pub constraint: f64,
+    pub observables: Vec<f64>,
+    pub episode_done: bool,
+}
+
+pub struct Actor {
+    policy: Mlp,
+    exploration: Exploration,
+    rng: ChaCha8Rng,
+    steps: u64,
+    /// Observation of the episode in progress; `None` before the first reset and after an
+    /// episode ends.
+    obs: Option<Vec<f32>>,
+    alpha: Vec<f32>,
+    // Reused buffers: one step allocates nothing once warm.
+    action: Vec<f32>,
+    env_action: Vec<f64>,
+}
+
+impl Actor {
+    pub fn new(policy: Mlp, exploration: Exploration, seed: u64) -> Self {
+        let action_dim = policy.layout().output_dim();
+        Self {
+            policy,
+            exploration,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            steps: 0,
+            obs: None,
+            alpha: Vec::new(),
+            action: vec![0.0; action_dim],
+            env_action: Vec::with_capacity(action_dim),
+        }
+    }
+
+    pub fn policy(&self) -> &Mlp {
+        &self.policy
+    }
+
+    /// Swap in new policy weights (same layout).
+    pub fn load_policy(&mut self, params: &[f32]) -> Result<(), lcrl_nn::NnError> {
+        self.policy.load_params(params)
+    }
+
+    /// Actions taken so far.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Set the preference weights appended to observations for the episodes that follow.
+    pub fn set_alpha(&mut self, alpha: &[f32]) {
+        self.alpha.clear();
+        self.alpha.extend_from_slice(alpha);
+    }
+
+    /// Deterministic policy action for `obs` (with α appended when set), in `[−1, 1]`.
+    pub fn greedy(&self, obs: &[f32], out: &mut [f32]) -> Result<(), lcrl_nn::NnError> {
+        if self.alpha.is_empty() {
+            self.policy.act(obs, out)
+        } else {
+            let input: Vec<f32> = obs.iter().chain(&self.alpha).copied().collect();
+            self.policy.act(&input, out)
+        }
+    }
+
+    /// Choose an exploratory action, step the environment, hand the transition to `adder`.
+    pub fn step<A: Adder>(
+        &mut self,
+        env: &mut dyn Env,
+        adder: &mut A,
+    ) -> Result<StepOutcome, ActorError<A::Error>> {
+        let obs = match self.obs.take() {
+            Some(obs) => obs,
+            None => to_f32(&env.reset(None)),
+        };
+        if self.steps < self.exploration.warmup {
+            for a in &mut self.action {
+                *a = self.rng.random_range(-1.0..=1.0);
+            }
+        } else {
+            let mut action = std::mem::take(&mut self.action);
+            self.greedy(&obs, &mut action)?;
+            let sigma = self.exploration.sigma_at(self.steps);
+            if sigma > 0.0 {
+                let noise = Normal::new(0.0, sigma).map_err(|_| {
+                    lcrl_nn::NnError::Layout(format!("exploration sigma {sigma} is not valid"))
+                })?;
+                for a in &mut action {
+                    *a = (*a + noise.sample(&mut self.rng)).clamp(-1.0, 1.0);
+                }
+            }
+            self.action = action;
+        }
+        let spec = env.spec();
+        to_env_units(&self.action, &spec.action_low, &spec.action_high, &mut self.env_action);
+        let step = env.step(&self.env_action)?;
+        self.steps += 1;
+        let next_obs = to_f32(&step.next_obs);
+        adder
+            .add(&Transition {
+                obs: &obs,
+                action: &self.action,
+                reward: &to_f32(&step.reward),
+                next_obs: &next_obs,
+                done: if step.terminated { 1.0 } else { 0.0 },
+                observables: &to_f32(&step.observables),
+                alpha: &self.alpha,
+            })
+            .map_err(ActorError::Adder)?;
+        let episode_done = step.done();
+        if !episode_done {
+            self.obs = Some(next_obs);
+        }
+        Ok(StepOutcome {
+            reward: step.reward,
+            constraint: step.constraint,
+            observables: step.observables,
+            episode_done,
+        })
+    }
+}
+
+fn to_f32(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lcrl_nn::{Activation, Layout};
+    use lcrl_physics::{Objective, PendulumEnv};
+
+    #[derive(Default)]
+    struct Collect(Vec<(Vec<f32>, Vec<f32>, Vec<f32>, f32)>);
+
+    impl Adder for Collect {
+        type Error = std::convert::Infallible;
+        fn add(&mut self, t: &Transition<'_>) -> Result<(), Self::Error> {
+            self.0.push((t.obs.to_vec(), t.action.to_vec(), t.next_obs.to_vec(), t.done));
+            Ok(())
+        }
+    }
+
+    fn pendulum_actor(exploration: Exploration) -> Actor {
+        let layout = Layout::mlp(3, &[8], 1, Activation::Tanh).expect("valid layout");
+        Actor::new(Mlp::new(layout, 3), exploration, 9)
+    }
+
+    #[test]
+    fn transitions_chain_within_an_episode_and_actions_stay_normalised() {
+        let mut env = PendulumEnv::new(Objective::Reward, 2.0, 1).expect("pendulum");
+        let exploration = Exploration { warmup: 5, sigma: 0.5, decay: 1.0, decay_every: 1000 };
+        let mut actor = pendulum_actor(exploration);
+        let mut adder = Collect::default();
+        for _ in 0..450 {
+            actor.step(&mut env, &mut adder).expect("step");
+        }
+        let t = &adder.0;
+        for (i, pair) in t.windows(2).enumerate() {
+            // Truncation (200 steps) is not terminal: done stays 0 for Pendulum.
+            assert_eq!(pair[0].3, 0.0);
+            if (i + 1) % 200 != 0 {
+                assert_eq!(pair[0].2, pair[1].0, "next_obs must be the next transition's obs");
+            } else {
+                assert_ne!(pair[0].2, pair[1].0, "a new episode starts from a reset");
+            }
+        }
+        assert!(t.iter().all(|x| x.1.iter().all(|a| (-1.0..=1.0).contains(a))));
+    }
+
+    #[test]
+    fn exploration_decays_and_actions_map_to_env_bounds() {
+        let e = Exploration { warmup: 0, sigma: 0.01, decay: 0.95, decay_every: 1000 };
+        assert_eq!(e.sigma_at(999), 0.01);
+        assert!((e.sigma_at(2500) - 0.01 * 0.95 * 0.95).abs() < 1e-9);
+        let mut out = Vec::new();
+        to_env_units(&[-1.0, 0.0, 1.0], &[-2.0, -2.0, -2.0], &[2.0, 2.0, 2.0], &mut out);
+        assert_eq!(out, vec![-2.0, 0.0, 2.0]);
+    }
+
+    #[test]
+    fn same_seed_gives_the_same_transitions() {
+        let run = || {
+            let mut env = PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum");
+            let e = Exploration { warmup: 10, sigma: 0.2, decay: 1.0, decay_every: 1000 };
+            let mut actor = pendulum_actor(e);
+            let mut adder = Collect::default();
+            for _ in 0..50 {
+                actor.step(&mut env, &mut adder).expect("step");
+            }
+            adder.0
+        };
+        assert_eq!(run(), run());
+    }
+}
