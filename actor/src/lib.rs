@@ -166,7 +166,12 @@ impl Actor {
             self.action = action;
         }
         let spec = env.spec();
-        to_env_units(&self.action, &spec.action_low, &spec.action_high, &mut self.env_action);
+        to_env_units(
+            &self.action,
+            &spec.action_low,
+            &spec.action_high,
+            &mut self.env_action,
+        );
         let step = env.step(&self.env_action)?;
         self.steps += 1;
         let next_obs = to_f32(&step.next_obs);
@@ -204,13 +209,21 @@ mod tests {
     use lcrl_nn::{Activation, Layout};
     use lcrl_physics::{Objective, PendulumEnv};
 
+    /// (obs, action, next_obs, done) of each transition.
+    type Record = (Vec<f32>, Vec<f32>, Vec<f32>, f32);
+
     #[derive(Default)]
-    struct Collect(Vec<(Vec<f32>, Vec<f32>, Vec<f32>, f32)>);
+    struct Collect(Vec<Record>);
 
     impl Adder for Collect {
         type Error = std::convert::Infallible;
         fn add(&mut self, t: &Transition<'_>) -> Result<(), Self::Error> {
-            self.0.push((t.obs.to_vec(), t.action.to_vec(), t.next_obs.to_vec(), t.done));
+            self.0.push((
+                t.obs.to_vec(),
+                t.action.to_vec(),
+                t.next_obs.to_vec(),
+                t.done,
+            ));
             Ok(())
         }
     }
@@ -223,7 +236,12 @@ mod tests {
     #[test]
     fn transitions_chain_within_an_episode_and_actions_stay_normalised() {
         let mut env = PendulumEnv::new(Objective::Reward, 2.0, 1).expect("pendulum");
-        let exploration = Exploration { warmup: 5, sigma: 0.5, decay: 1.0, decay_every: 1000 };
+        let exploration = Exploration {
+            warmup: 5,
+            sigma: 0.5,
+            decay: 1.0,
+            decay_every: 1000,
+        };
         let mut actor = pendulum_actor(exploration);
         let mut adder = Collect::default();
         for _ in 0..450 {
@@ -234,21 +252,37 @@ mod tests {
             // Truncation (200 steps) is not terminal: done stays 0 for Pendulum.
             assert_eq!(pair[0].3, 0.0);
             if (i + 1) % 200 != 0 {
-                assert_eq!(pair[0].2, pair[1].0, "next_obs must be the next transition's obs");
+                assert_eq!(
+                    pair[0].2, pair[1].0,
+                    "next_obs must be the next transition's obs"
+                );
             } else {
                 assert_ne!(pair[0].2, pair[1].0, "a new episode starts from a reset");
             }
         }
-        assert!(t.iter().all(|x| x.1.iter().all(|a| (-1.0..=1.0).contains(a))));
+        assert!(
+            t.iter()
+                .all(|x| x.1.iter().all(|a| (-1.0..=1.0).contains(a)))
+        );
     }
 
     #[test]
     fn exploration_decays_and_actions_map_to_env_bounds() {
-        let e = Exploration { warmup: 0, sigma: 0.01, decay: 0.95, decay_every: 1000 };
+        let e = Exploration {
+            warmup: 0,
+            sigma: 0.01,
+            decay: 0.95,
+            decay_every: 1000,
+        };
         assert_eq!(e.sigma_at(999), 0.01);
         assert!((e.sigma_at(2500) - 0.01 * 0.95 * 0.95).abs() < 1e-9);
         let mut out = Vec::new();
-        to_env_units(&[-1.0, 0.0, 1.0], &[-2.0, -2.0, -2.0], &[2.0, 2.0, 2.0], &mut out);
+        to_env_units(
+            &[-1.0, 0.0, 1.0],
+            &[-2.0, -2.0, -2.0],
+            &[2.0, 2.0, 2.0],
+            &mut out,
+        );
         assert_eq!(out, vec![-2.0, 0.0, 2.0]);
     }
 
@@ -256,7 +290,12 @@ mod tests {
     fn same_seed_gives_the_same_transitions() {
         let run = || {
             let mut env = PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum");
-            let e = Exploration { warmup: 10, sigma: 0.2, decay: 1.0, decay_every: 1000 };
+            let e = Exploration {
+                warmup: 10,
+                sigma: 0.2,
+                decay: 1.0,
+                decay_every: 1000,
+            };
             let mut actor = pendulum_actor(e);
             let mut adder = Collect::default();
             for _ in 0..50 {

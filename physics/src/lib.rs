@@ -12,6 +12,7 @@ pub mod env;
 pub mod optimum;
 pub mod pendulum;
 pub mod problem;
+pub mod registry;
 pub mod table;
 pub mod tablegen;
 

@@ -1,0 +1,169 @@
+//! The paper's three agents. They share TD3's machinery ([`td3`]) and differ only where the
+//! paper's algorithms differ: TD3 puts the constraint into the reward; LC-TD3 and
+//! Sparse-LC-TD3 fit a surrogate of the constrained observable every update and put
+//! `β · C(surrogate(s, π(s)))` into the actor's objective.
+
+pub mod lc_td3;
+pub mod sparse_lc_td3;
+pub mod td3;
+
+#[cfg(test)]
+mod tests;
+
+pub use lc_td3::LcTd3;
+pub use sparse_lc_td3::SparseLcTd3;
+pub use td3::{ConstraintTerm, Td3, Td3Core};
+
+use lcrl_nn::Mlp;
+use lcrl_physics::BandConstraint;
+
+use crate::config::{AgentKind, TrainConfig};
+use crate::equation::EquationReport;
+use crate::replay::{Batch, ReplayBuffer};
+use crate::surrogate::Surrogate;
+
+/// Sizes and the constraint an agent is built for (from the env spec).
+#[derive(Debug, Clone)]
+pub struct AgentShape {
+    pub state_dim: usize,
+    pub action_dim: usize,
+    /// Reward components (critic outputs): 1, or 2 for heat/trip vectors.
+    pub reward_dim: usize,
+    pub observable_dim: usize,
+    /// The constraint used in training (already narrowed by the training margin).
+    pub constraint: BandConstraint,
+}
+
+/// Losses of one update, for the metrics.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct UpdateStats {
+    pub critic_loss: f32,
+    /// Present on updates where the (delayed) actor step ran.
+    pub actor_loss: Option<f32>,
+    /// Surrogate MSE on the batch (LC agents).
+    pub surrogate_loss: Option<f32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    Nn(#[from] lcrl_nn::NnError),
+    #[error(transparent)]
+    Library(#[from] crate::library::LibraryError),
+    #[error(transparent)]
+    Stlsq(#[from] crate::stlsq::StlsqError),
+    #[error("{0}")]
+    Config(String),
+}
+
+/// What the training loop (serial or distributed) needs of an agent.
+pub trait Agent: Send {
+    fn kind(&self) -> AgentKind;
+    /// The deterministic policy π(s) (outputs in [−1, 1]); its parameters are what actors run.
+    fn policy(&self) -> &Mlp;
+    /// One TD3 update (plus the surrogate fit for LC agents) on a batch. `replay` gives
+    /// whole-buffer access for fits that use it (STLSQ).
+    fn update(&mut self, batch: &Batch, replay: &ReplayBuffer) -> Result<UpdateStats, AgentError>;
+    /// The surrogate's prediction of the constrained observable for `rows` (state, action)
+    /// pairs; `None` for TD3, which has no surrogate.
+    fn predict_observable(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Option<Vec<f32>>;
+    /// Critic Q1's value of (state, action) rows, for the local-accuracy study.
+    fn critic_value(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Result<Vec<f32>, AgentError>;
+    /// Sparse agents: the learned equation against exact coefficients, if these are known.
+    fn equation(&self, exact: Option<(f64, &[f64])>) -> Option<EquationReport>;
+    /// Sparse agents: the learned equation alone (`lhs = ...`, terms with `|w| > tau`), for
+    /// problems without a known exact model (Pendulum).
+    fn learned_equation(&self, lhs: &str, tau: f64) -> Option<String> {
+        let _ = (lhs, tau);
+        None
+    }
+    /// Every learnable tensor by name (`actor.layers.0.weight`, `critic1...`, `surrogate...`,
+    /// `library.weights`), with its shape, for safetensors checkpoints.
+    fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)>;
+    /// Updates done so far.
+    fn updates(&self) -> u64;
+}
+
+/// Build the agent a configuration asks for.
+///
+/// The networks are seeded from `cfg.seed` (one derived stream per network and one for the
+/// target-policy noise), so the same configuration gives the same agent.
+pub fn build(cfg: &TrainConfig, shape: &AgentShape) -> Result<Box<dyn Agent>, AgentError> {
+    if shape.reward_dim != 1 {
+        // TODO(issue 6): the conditional multi-objective agents (α in the actor's input,
+        // α · Q1 in its objective). The critics already output `reward_dim` values.
+        return Err(AgentError::Config(format!(
+            "{} reward components: the multi-objective agents are issue 6's",
+            shape.reward_dim
+        )));
+    }
+    Ok(match cfg.agent {
+        AgentKind::Td3 => Box::new(Td3::new(&cfg.td3, shape, cfg.seed)?),
+        AgentKind::LcTd3 => Box::new(LcTd3::new(&cfg.td3, &cfg.constraint, shape, cfg.seed)?),
+        AgentKind::SparseLcTd3 => Box::new(SparseLcTd3::new(
+            &cfg.td3,
+            &cfg.constraint,
+            shape,
+            cfg.seed,
+        )?),
+    })
+}
+
+/// The constrained observable must be one of the observables.
+fn check_constraint(shape: &AgentShape) -> Result<(), AgentError> {
+    let k = shape.constraint.observable;
+    if k >= shape.observable_dim {
+        return Err(AgentError::Config(format!(
+            "the constraint reads observable {k}, the environment has {}",
+            shape.observable_dim
+        )));
+    }
+    Ok(())
+}
+
+/// A network's tensors under `prefix.` (`actor.layers.0.weight`, ...).
+fn named_tensors(prefix: &str, net: &Mlp) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    let params = net.params();
+    net.tensors()
+        .into_iter()
+        .map(|t| {
+            let values = params[t.offset..t.offset + t.len()].to_vec();
+            (format!("{prefix}.{}", t.name), t.shape, values)
+        })
+        .collect()
+}
+
+/// A surrogate's predictions for any number of rows, `chunk` rows at a time (its
+/// workspace's size); `None` when the shapes do not fit.
+fn predict_in_chunks(
+    surrogate: &mut dyn Surrogate,
+    states: &[f32],
+    actions: &[f32],
+    rows: usize,
+    chunk: usize,
+) -> Option<Vec<f32>> {
+    if rows == 0 || !states.len().is_multiple_of(rows) || !actions.len().is_multiple_of(rows) {
+        return None;
+    }
+    let (sd, ad) = (states.len() / rows, actions.len() / rows);
+    let mut out = Vec::with_capacity(rows);
+    let mut start = 0;
+    while start < rows {
+        let n = chunk.max(1).min(rows - start);
+        let s = &states[start * sd..(start + n) * sd];
+        let a = &actions[start * ad..(start + n) * ad];
+        out.extend_from_slice(surrogate.predict(s, a, n).ok()?);
+        start += n;
+    }
+    Some(out)
+}

@@ -1,0 +1,197 @@
+//! Sparse-LC-TD3 (the paper's Algorithm S2): LC-TD3 with the surrogate network replaced by
+//! a library of candidate terms, `Ô = L(s, a) w`, whose weights can be read as an equation.
+//!
+//! `w` is fitted every update by one gradient step on the batch MSE (the paper's; Adam at
+//! `library_lr`), or, with `library_fit = stlsq` **(ours)**, refitted every `stlsq_every`
+//! updates by thresholded least squares on the whole replay buffer, with no gradient steps
+//! in between.
+
+use lcrl_nn::Mlp;
+use lcrl_physics::BandConstraint;
+
+use super::td3::{ConstraintTerm, Td3Core};
+use super::{Agent, AgentError, AgentShape, UpdateStats, check_constraint};
+use crate::config::{AgentKind, ConstraintConfig, LibraryFit, Td3Config};
+use crate::equation::{DEFAULT_TAU, EquationReport, compare_with_exact, format_equation_for};
+use crate::replay::{Batch, ReplayBuffer};
+use crate::stlsq::StlsqConfig;
+use crate::surrogate::{LibrarySurrogate, observable_column};
+
+pub struct SparseLcTd3 {
+    core: Td3Core,
+    surrogate: LibrarySurrogate,
+    fit: LibraryFit,
+    stlsq: StlsqConfig,
+    stlsq_every: u64,
+    constraint: BandConstraint,
+    beta: f32,
+    observable_dim: usize,
+    observed: Vec<f32>,
+    y: Vec<f32>,
+}
+
+impl SparseLcTd3 {
+    pub fn new(
+        td3: &Td3Config,
+        constraint: &ConstraintConfig,
+        shape: &AgentShape,
+        seed: u64,
+    ) -> Result<Self, AgentError> {
+        check_constraint(shape)?;
+        if constraint.library_fit == LibraryFit::Stlsq && constraint.stlsq_every == 0 {
+            return Err(AgentError::Config(
+                "constraint.stlsq_every must be at least 1".into(),
+            ));
+        }
+        Ok(Self {
+            core: Td3Core::new(td3, shape, seed)?,
+            surrogate: LibrarySurrogate::new(
+                constraint.library,
+                shape.state_dim,
+                shape.action_dim,
+                f64::from(constraint.library_lr),
+            )?,
+            fit: constraint.library_fit,
+            stlsq: StlsqConfig {
+                threshold: f64::from(constraint.stlsq_threshold),
+                ..StlsqConfig::default()
+            },
+            stlsq_every: constraint.stlsq_every,
+            constraint: shape.constraint,
+            beta: constraint.beta,
+            observable_dim: shape.observable_dim,
+            observed: Vec::with_capacity(td3.batch_size),
+            y: Vec::with_capacity(td3.batch_size * shape.reward_dim),
+        })
+    }
+
+    pub fn core(&self) -> &Td3Core {
+        &self.core
+    }
+
+    pub fn core_mut(&mut self) -> &mut Td3Core {
+        &mut self.core
+    }
+
+    pub fn surrogate(&self) -> &LibrarySurrogate {
+        &self.surrogate
+    }
+
+    /// `w ← argmin mean (L(s, a) w − o)²`, by the configured fit; returns the batch MSE.
+    fn fit_weights(&mut self, batch: &Batch, replay: &ReplayBuffer) -> Result<f32, AgentError> {
+        let (s, a, o, rows) = (&batch.obs, &batch.action, &self.observed, batch.size);
+        match self.fit {
+            LibraryFit::GradientDescent => self.surrogate.fit_gradient_step(s, a, o, rows),
+            LibraryFit::Stlsq => {
+                if self.core.updates().is_multiple_of(self.stlsq_every) {
+                    self.surrogate
+                        .refit_stlsq(replay, self.constraint.observable, &self.stlsq)?;
+                }
+                self.surrogate.mse(s, a, o, rows)
+            }
+        }
+    }
+}
+
+impl Agent for SparseLcTd3 {
+    fn kind(&self) -> AgentKind {
+        AgentKind::SparseLcTd3
+    }
+
+    fn policy(&self) -> &Mlp {
+        self.core.actor()
+    }
+
+    fn update(&mut self, batch: &Batch, replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
+        self.core.decay_learning_rates();
+        // y ← r + γ (1 − d) min_i Q'_i(s', a'), r without penalty
+        self.core
+            .critic_targets(batch, &batch.reward, &mut self.y)?;
+        // w ← argmin mean (L(s, a) w − o)²
+        observable_column(
+            &batch.observables,
+            self.observable_dim,
+            self.constraint.observable,
+            &mut self.observed,
+        )?;
+        let surrogate_loss = self.fit_weights(batch, replay)?;
+        // Q_i ← argmin mean (Q_i(s, a) − y)²
+        let critic_loss = self.core.update_critics(batch, &self.y)?;
+        // every policy_delay updates: π ← argmax mean [Q1(s, π(s)) + β C(L(s, π(s)) w)];
+        // soft target update
+        let mut actor_loss = None;
+        if self.core.policy_update_due() {
+            let term = ConstraintTerm {
+                beta: self.beta,
+                constraint: &self.constraint,
+                surrogate: &mut self.surrogate,
+            };
+            actor_loss = Some(self.core.update_actor(batch, Some(term))?);
+            self.core.update_targets()?;
+        }
+        self.core.count_update();
+        Ok(UpdateStats {
+            critic_loss,
+            actor_loss,
+            surrogate_loss: Some(surrogate_loss),
+        })
+    }
+
+    fn predict_observable(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Option<Vec<f32>> {
+        super::predict_in_chunks(
+            &mut self.surrogate,
+            states,
+            actions,
+            rows,
+            self.core.batch_capacity(),
+        )
+    }
+
+    fn critic_value(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Result<Vec<f32>, AgentError> {
+        self.core.critic_value(states, actions, rows)
+    }
+
+    fn equation(&self, exact: Option<(f64, &[f64])>) -> Option<EquationReport> {
+        let (intercept, coefs) = exact?;
+        let names = self.surrogate.library().term_names();
+        compare_with_exact(
+            &names,
+            self.surrogate.weights(),
+            intercept,
+            coefs,
+            DEFAULT_TAU,
+        )
+        .ok()
+    }
+
+    fn learned_equation(&self, lhs: &str, tau: f64) -> Option<String> {
+        let names = self.surrogate.library().term_names();
+        Some(format_equation_for(
+            lhs,
+            &names,
+            self.surrogate.weights(),
+            tau,
+        ))
+    }
+
+    fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        let mut out = self.core.tensors();
+        let w = self.surrogate.weights();
+        out.push(("library.weights".to_string(), vec![w.len()], w.to_vec()));
+        out
+    }
+
+    fn updates(&self) -> u64 {
+        self.core.updates()
+    }
+}

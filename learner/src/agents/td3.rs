@@ -1,0 +1,630 @@
+//! TD3 (Fujimoto et al. 2018; the paper's Algorithm 3) and the machinery all three agents
+//! share: [`Td3Core`] holds the actor π, the twin critics Q1, Q2, their targets and
+//! optimisers, and has one method per line of the pseudocode:
+//!
+//! ```text
+//! a' ← clip(π'(s') + clip(N(0, σ), −c, c), −1, 1)
+//! y  ← r + γ (1 − d) min_i Q'_i(s', a')                 critic_targets
+//! θ_i ← θ_i − λ ∇ mean (Q_i(s, a) − y)²                 update_critics
+//! every policy_delay updates:
+//!   φ ← φ + λ ∇ mean [Q1(s, π(s)) (+ β C(Ô(s, π(s))))]  update_actor
+//!   θ'_i ← τ θ_i + (1 − τ) θ'_i, φ' ← τ φ + (1 − τ) φ   update_targets
+//! ```
+//!
+//! Actions are in the normalised units `[−1, 1]` of the actor's tanh output.
+
+use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace, polyak};
+use lcrl_physics::BandConstraint;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use super::{Agent, AgentError, AgentShape, UpdateStats, named_tensors};
+use crate::config::{AgentKind, Td3Config};
+use crate::equation::EquationReport;
+use crate::replay::{Batch, ReplayBuffer};
+use crate::surrogate::{Surrogate, stage_pairs};
+
+/// Seeds of the networks and the target-noise stream, derived from the run's seed:
+/// SplitMix64 of (SplitMix64 of `seed`) + k. Hashing the seed first keeps these streams
+/// apart from other roles' streams derived from the same seed by a one-level mix.
+pub(crate) fn derive_seed(seed: u64, k: u64) -> u64 {
+    fn splitmix64(x: u64) -> u64 {
+        let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    splitmix64(splitmix64(seed).wrapping_add(k))
+}
+
+/// The LC agents' term in the actor objective, `β · C(Ô(s, π(s)))`: the surrogate gives `Ô`
+/// and `∂Ô/∂a`, the band constraint gives `C` and `C'`.
+pub struct ConstraintTerm<'a> {
+    pub beta: f32,
+    pub constraint: &'a BandConstraint,
+    pub surrogate: &'a mut dyn Surrogate,
+}
+
+/// TD3's networks, optimisers and buffers, preallocated for one batch size.
+pub struct Td3Core {
+    state_dim: usize,
+    action_dim: usize,
+    reward_dim: usize,
+    batch_size: usize,
+    cfg: Td3Config,
+
+    actor: Mlp,
+    actor_target: Mlp,
+    critic1: Mlp,
+    critic2: Mlp,
+    critic1_target: Mlp,
+    critic2_target: Mlp,
+    actor_adam: Adam,
+    critic1_adam: Adam,
+    critic2_adam: Adam,
+
+    actor_ws: Workspace,
+    critic1_ws: Workspace,
+    critic2_ws: Workspace,
+
+    /// Base of the target-policy noise: update k draws from stream k of this generator,
+    /// from its start (see [`Td3Core::critic_targets`]).
+    noise_rng: ChaCha8Rng,
+    /// False forces the target networks to run even on all-terminal batches (tests,
+    /// benchmarks).
+    skip_terminal_targets: bool,
+    /// Batches whose critic target ran the target networks.
+    target_passes: u64,
+    updates: u64,
+
+    /// a' = π'(s') + noise, then π(s) for the actor step; and dL/da.
+    actions: Vec<f32>,
+    d_actions: Vec<f32>,
+    /// min_i Q'_i(s', a'), dL/dQ, dL/dÔ.
+    q_min: Vec<f32>,
+    d_q: Vec<f32>,
+    d_o: Vec<f32>,
+}
+
+impl Td3Core {
+    pub fn new(cfg: &Td3Config, shape: &AgentShape, seed: u64) -> Result<Self, AgentError> {
+        let (sd, ad, rd) = (shape.state_dim, shape.action_dim, shape.reward_dim);
+        if sd == 0 || ad == 0 || rd == 0 {
+            return Err(AgentError::Config(format!(
+                "state, action and reward dimensions must be positive (got {sd}, {ad}, {rd})"
+            )));
+        }
+        if cfg.batch_size == 0 || cfg.policy_delay == 0 {
+            return Err(AgentError::Config(
+                "td3.batch_size and td3.policy_delay must be at least 1".into(),
+            ));
+        }
+        let b = cfg.batch_size;
+        let actor = Mlp::new(
+            Layout::mlp(sd, &cfg.hidden, ad, Activation::Tanh)?,
+            derive_seed(seed, 1),
+        );
+        let critic = |k| -> Result<Mlp, AgentError> {
+            Ok(Mlp::new(
+                Layout::mlp(sd + ad, &cfg.hidden, rd, Activation::Identity)?,
+                derive_seed(seed, k),
+            ))
+        };
+        let (critic1, critic2) = (critic(2)?, critic(3)?);
+        Ok(Self {
+            state_dim: sd,
+            action_dim: ad,
+            reward_dim: rd,
+            batch_size: b,
+            cfg: cfg.clone(),
+            actor_adam: Adam::new(actor.params().len(), f64::from(cfg.actor_lr)),
+            critic1_adam: Adam::new(critic1.params().len(), f64::from(cfg.critic_lr)),
+            critic2_adam: Adam::new(critic2.params().len(), f64::from(cfg.critic_lr)),
+            actor_ws: actor.workspace(b),
+            critic1_ws: critic1.workspace(b),
+            critic2_ws: critic2.workspace(b),
+            // θ' ← θ, φ' ← φ.
+            actor_target: actor.clone(),
+            critic1_target: critic1.clone(),
+            critic2_target: critic2.clone(),
+            actor,
+            critic1,
+            critic2,
+            noise_rng: ChaCha8Rng::seed_from_u64(derive_seed(seed, 4)),
+            skip_terminal_targets: true,
+            target_passes: 0,
+            updates: 0,
+            actions: Vec::with_capacity(b * ad),
+            d_actions: Vec::with_capacity(b * ad),
+            q_min: Vec::with_capacity(b * rd),
+            d_q: Vec::with_capacity(b * rd),
+            d_o: Vec::with_capacity(b),
+        })
+    }
+
+    pub fn actor(&self) -> &Mlp {
+        &self.actor
+    }
+
+    pub fn critic1(&self) -> &Mlp {
+        &self.critic1
+    }
+
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// Most rows one batch may have (the workspaces' size).
+    pub fn batch_capacity(&self) -> usize {
+        self.batch_size
+    }
+
+    /// Learning rates in use (actor, critics).
+    pub fn learning_rates(&self) -> (f64, f64) {
+        (self.actor_adam.lr(), self.critic1_adam.lr())
+    }
+
+    /// `false` runs the target networks on every batch, terminal or not (for the
+    /// equivalence test and benchmarks); the default `true` skips them when `d = 1` for the
+    /// whole batch.
+    pub fn set_skip_terminal_targets(&mut self, skip: bool) {
+        self.skip_terminal_targets = skip;
+    }
+
+    /// Batches on which the target networks ran.
+    pub fn target_passes(&self) -> u64 {
+        self.target_passes
+    }
+
+    fn check_batch(&self, batch: &Batch) -> Result<(), AgentError> {
+        let b = batch.size;
+        let shapes = [
+            ("batch.obs", batch.obs.len(), b * self.state_dim),
+            ("batch.action", batch.action.len(), b * self.action_dim),
+            ("batch.reward", batch.reward.len(), b * self.reward_dim),
+            ("batch.next_obs", batch.next_obs.len(), b * self.state_dim),
+            ("batch.done", batch.done.len(), b),
+        ];
+        for (what, got, expected) in shapes {
+            if got != expected {
+                return Err(AgentError::Config(format!(
+                    "{what}: expected {expected} values, got {got}"
+                )));
+            }
+        }
+        if b == 0 || b > self.batch_size {
+            return Err(AgentError::Config(format!(
+                "batch of {b} rows outside 1..={}",
+                self.batch_size
+            )));
+        }
+        Ok(())
+    }
+
+    /// lr ← lr₀ · decay^⌊k / every⌋ before update k (0-based): the rates change after every
+    /// `lr_decay_every` updates. Computed from k rather than multiplied in place, so it does
+    /// not drift and survives a checkpoint restore of the update count.
+    pub fn decay_learning_rates(&mut self) {
+        let every = self.cfg.lr_decay_every;
+        let steps = self.updates.checked_div(every).unwrap_or(0);
+        let factor = f64::from(self.cfg.lr_decay).powi(steps.min(i32::MAX as u64) as i32);
+        self.actor_adam
+            .set_lr(f64::from(self.cfg.actor_lr) * factor);
+        let critic_lr = f64::from(self.cfg.critic_lr) * factor;
+        self.critic1_adam.set_lr(critic_lr);
+        self.critic2_adam.set_lr(critic_lr);
+    }
+
+    /// `y = r + γ (1 − d) min_i Q'_i(s', a')`, `a' = clip(π'(s') + clip(N(0, σ), −c, c), −1, 1)`,
+    /// per reward component, into `y` (`batch × reward_dim`).
+    ///
+    /// When every transition is terminal (`d = 1`; every CEBAF batch) `y = r` exactly and the
+    /// target networks are skipped. The full path gives the same bits: `(1 − 1) · q = ±0` and
+    /// `r ± 0 = r` for finite `q`. The noise of update k is drawn from stream k of the noise
+    /// generator, from its start, so skipping the draws does not shift the noise of later
+    /// updates: skipped or not, every later update sees the same `a'`.
+    pub fn critic_targets(
+        &mut self,
+        batch: &Batch,
+        rewards: &[f32],
+        y: &mut Vec<f32>,
+    ) -> Result<(), AgentError> {
+        self.check_batch(batch)?;
+        let (b, rd) = (batch.size, self.reward_dim);
+        if rewards.len() != b * rd {
+            return Err(AgentError::Config(format!(
+                "rewards: expected {} values, got {}",
+                b * rd,
+                rewards.len()
+            )));
+        }
+        y.clear();
+        if self.skip_terminal_targets && batch.all_terminal() {
+            y.extend_from_slice(rewards);
+            return Ok(());
+        }
+        self.target_passes += 1;
+
+        // a' = clip(π'(s') + clip(N(0, σ), −c, c), −1, 1)
+        let mut rng = self.noise_rng.clone();
+        rng.set_stream(self.updates);
+        let (sigma, c) = (self.cfg.target_noise, self.cfg.target_noise_clip);
+        let next = self
+            .actor_target
+            .forward(&mut self.actor_ws, &batch.next_obs, b)?;
+        self.actions.clear();
+        self.actions.extend(next.iter().map(|&a| {
+            let eps: f32 = rng.sample::<f32, _>(StandardNormal) * sigma;
+            (a + eps.clamp(-c, c)).clamp(-1.0, 1.0)
+        }));
+
+        // min_i Q'_i(s', a')
+        let (sd, ad) = (self.state_dim, self.action_dim);
+        stage_pairs(
+            &mut self.critic1_ws,
+            &batch.next_obs,
+            &self.actions,
+            b,
+            sd,
+            ad,
+        )?;
+        stage_pairs(
+            &mut self.critic2_ws,
+            &batch.next_obs,
+            &self.actions,
+            b,
+            sd,
+            ad,
+        )?;
+        let q1 = self.critic1_target.forward_in_place(&mut self.critic1_ws)?;
+        self.q_min.clear();
+        self.q_min.extend_from_slice(q1);
+        let q2 = self.critic2_target.forward_in_place(&mut self.critic2_ws)?;
+        for (m, &q) in self.q_min.iter_mut().zip(q2) {
+            *m = m.min(q);
+        }
+
+        // y = r + γ (1 − d) min_i Q'_i
+        let gamma = self.cfg.gamma;
+        for ((r_row, q_row), &d) in rewards
+            .chunks_exact(rd)
+            .zip(self.q_min.chunks_exact(rd))
+            .zip(&batch.done)
+        {
+            y.extend(
+                r_row
+                    .iter()
+                    .zip(q_row)
+                    .map(|(&r, &q)| r + gamma * (1.0 - d) * q),
+            );
+        }
+        Ok(())
+    }
+
+    /// One Adam step of each critic on `mean (Q_i(s, a) − y)²` (mean over rows and reward
+    /// components); returns the sum of the two losses, as PyTorch's `mse(q1) + mse(q2)`.
+    pub fn update_critics(&mut self, batch: &Batch, y: &[f32]) -> Result<f32, AgentError> {
+        self.check_batch(batch)?;
+        let b = batch.size;
+        let n = (b * self.reward_dim) as f32;
+        if y.len() != b * self.reward_dim {
+            return Err(AgentError::Config(format!(
+                "critic targets: expected {} values, got {}",
+                b * self.reward_dim,
+                y.len()
+            )));
+        }
+        let (sd, ad) = (self.state_dim, self.action_dim);
+        let mut loss = 0.0f32;
+        for (critic, adam, ws) in [
+            (
+                &mut self.critic1,
+                &mut self.critic1_adam,
+                &mut self.critic1_ws,
+            ),
+            (
+                &mut self.critic2,
+                &mut self.critic2_adam,
+                &mut self.critic2_ws,
+            ),
+        ] {
+            stage_pairs(ws, &batch.obs, &batch.action, b, sd, ad)?;
+            let q = critic.forward_in_place(ws)?;
+            self.d_q.clear();
+            let mut sse = 0.0f64;
+            for (&q, &y) in q.iter().zip(y) {
+                let r = q - y;
+                sse += f64::from(r) * f64::from(r);
+                self.d_q.push(2.0 * r / n);
+            }
+            loss += (sse / f64::from(n)) as f32;
+            critic.zero_grad();
+            critic.backward(ws, &self.d_q)?;
+            let (params, grads) = critic.params_and_grads_mut();
+            adam.step(params, grads)?;
+        }
+        Ok(loss)
+    }
+
+    /// The actor's objective `J(a) = mean_b [Q1(s_b, a_b) + β C(Ô(s_b, a_b))]` at the given
+    /// actions (the constraint part only with `constraint`), and the gradient of the loss
+    /// `−J` with respect to the actions, `batch × action_dim`.
+    ///
+    /// Reward components: for `reward_dim = 1` the objective is Q1 itself. TODO(issue 6):
+    /// the multi-objective agents maximise `α · Q1(s, π(s | α))` with the α of each row;
+    /// this is where the weights enter (`d_q` per component), together with the actor's
+    /// α-conditioned input.
+    pub fn actor_objective_gradient(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        rows: usize,
+        constraint: Option<ConstraintTerm<'_>>,
+    ) -> Result<(f32, &[f32]), AgentError> {
+        if self.reward_dim != 1 {
+            return Err(AgentError::Config(format!(
+                "the actor objective for {} reward components (α · Q) is issue 6's",
+                self.reward_dim
+            )));
+        }
+        let (sd, ad) = (self.state_dim, self.action_dim);
+        // mean Q1(s, a) and d(−mean Q1)/da through Q1's action columns.
+        stage_pairs(&mut self.critic1_ws, states, actions, rows, sd, ad)?;
+        let q = self.critic1.forward_in_place(&mut self.critic1_ws)?;
+        let mut objective = q.iter().map(|&q| f64::from(q)).sum::<f64>() / rows as f64;
+        self.d_q.clear();
+        self.d_q.resize(rows, -1.0 / rows as f32);
+        let d_a = self
+            .critic1
+            .input_grad(&mut self.critic1_ws, &self.d_q, sd..sd + ad)?;
+        self.d_actions.clear();
+        self.d_actions.extend_from_slice(d_a);
+
+        // + β C(Ô(s, a)): d(−β C/B)/da = −(β/B) C'(Ô) ∂Ô/∂a.
+        if let Some(term) = constraint {
+            let o_hat = term.surrogate.predict(states, actions, rows)?;
+            let beta = f64::from(term.beta);
+            let mut penalty = 0.0f64;
+            self.d_o.clear();
+            for &o in o_hat {
+                let o = f64::from(o);
+                penalty += term.constraint.value(o);
+                self.d_o
+                    .push((-beta * term.constraint.derivative(o) / rows as f64) as f32);
+            }
+            objective += beta * penalty / rows as f64;
+            term.surrogate
+                .add_action_vjp(states, actions, rows, &self.d_o, &mut self.d_actions)?;
+        }
+        Ok((objective as f32, &self.d_actions))
+    }
+
+    /// One Adam step of the actor on `−J(π(s))` ([`Td3Core::actor_objective_gradient`]);
+    /// returns the loss `−J`.
+    pub fn update_actor(
+        &mut self,
+        batch: &Batch,
+        constraint: Option<ConstraintTerm<'_>>,
+    ) -> Result<f32, AgentError> {
+        self.check_batch(batch)?;
+        let b = batch.size;
+        // π(s), kept in the actor's workspace for the backward pass.
+        let pi = self.actor.forward(&mut self.actor_ws, &batch.obs, b)?;
+        let mut actions = std::mem::take(&mut self.actions);
+        actions.clear();
+        actions.extend_from_slice(pi);
+        let objective = self
+            .actor_objective_gradient(&batch.obs, &actions, b, constraint)
+            .map(|(j, _)| j);
+        self.actions = actions;
+        let objective = objective?;
+        self.actor.zero_grad();
+        self.actor.backward(&mut self.actor_ws, &self.d_actions)?;
+        let (params, grads) = self.actor.params_and_grads_mut();
+        self.actor_adam.step(params, grads)?;
+        Ok(-objective)
+    }
+
+    /// θ'_i ← τ θ_i + (1 − τ) θ'_i, φ' ← τ φ + (1 − τ) φ'.
+    pub fn update_targets(&mut self) -> Result<(), AgentError> {
+        let tau = self.cfg.tau;
+        polyak(self.actor_target.params_mut(), self.actor.params(), tau)?;
+        polyak(self.critic1_target.params_mut(), self.critic1.params(), tau)?;
+        polyak(self.critic2_target.params_mut(), self.critic2.params(), tau)?;
+        Ok(())
+    }
+
+    /// Whether this update (the k-th, 1-based) steps the actor: every `policy_delay`-th, as
+    /// in Fujimoto et al.'s reference code.
+    pub fn policy_update_due(&self) -> bool {
+        (self.updates + 1).is_multiple_of(self.cfg.policy_delay)
+    }
+
+    /// Ends an update.
+    pub fn count_update(&mut self) {
+        self.updates += 1;
+    }
+
+    /// Q1(s, a) of `rows` rows (`rows × reward_dim`), in chunks of the batch size.
+    pub fn critic_value(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Result<Vec<f32>, AgentError> {
+        let (sd, ad) = (self.state_dim, self.action_dim);
+        if states.len() != rows * sd || actions.len() != rows * ad {
+            return Err(AgentError::Config(format!(
+                "critic_value: {rows} rows need {} state and {} action values, got {} and {}",
+                rows * sd,
+                rows * ad,
+                states.len(),
+                actions.len()
+            )));
+        }
+        let mut out = Vec::with_capacity(rows * self.reward_dim);
+        let mut start = 0;
+        while start < rows {
+            let n = self.batch_size.min(rows - start);
+            stage_pairs(
+                &mut self.critic1_ws,
+                &states[start * sd..(start + n) * sd],
+                &actions[start * ad..(start + n) * ad],
+                n,
+                sd,
+                ad,
+            )?;
+            out.extend_from_slice(self.critic1.forward_in_place(&mut self.critic1_ws)?);
+            start += n;
+        }
+        Ok(out)
+    }
+
+    /// Every network's tensors: `actor.`, `actor_target.`, `critic1.`, `critic2.`,
+    /// `critic1_target.`, `critic2_target.`.
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        let mut out = Vec::new();
+        for (prefix, net) in [
+            ("actor", &self.actor),
+            ("actor_target", &self.actor_target),
+            ("critic1", &self.critic1),
+            ("critic2", &self.critic2),
+            ("critic1_target", &self.critic1_target),
+            ("critic2_target", &self.critic2_target),
+        ] {
+            out.extend(named_tensors(prefix, net));
+        }
+        out
+    }
+}
+
+/// `r + C(o)`: TD3 carries the constraint in its reward (added to every reward component).
+pub fn penalised_rewards(
+    batch: &Batch,
+    constraint: &BandConstraint,
+    observable_dim: usize,
+    out: &mut Vec<f32>,
+) -> Result<(), AgentError> {
+    let (b, od, k) = (batch.size, observable_dim, constraint.observable);
+    if k >= od
+        || batch.observables.len() != b * od
+        || b == 0
+        || !batch.reward.len().is_multiple_of(b)
+    {
+        return Err(AgentError::Config(format!(
+            "observable {k} of a batch of {b} rows with {} observables and {} rewards",
+            batch.observables.len(),
+            batch.reward.len()
+        )));
+    }
+    let rd = batch.reward.len() / b;
+    out.clear();
+    for (r_row, o_row) in batch
+        .reward
+        .chunks_exact(rd)
+        .zip(batch.observables.chunks_exact(od))
+    {
+        let c = constraint.value(f64::from(o_row[k])) as f32;
+        out.extend(r_row.iter().map(|&r| r + c));
+    }
+    Ok(())
+}
+
+/// TD3 with the energy penalty in the reward: the paper's baseline.
+pub struct Td3 {
+    core: Td3Core,
+    constraint: BandConstraint,
+    observable_dim: usize,
+    rewards: Vec<f32>,
+    y: Vec<f32>,
+}
+
+impl Td3 {
+    pub fn new(cfg: &Td3Config, shape: &AgentShape, seed: u64) -> Result<Self, AgentError> {
+        super::check_constraint(shape)?;
+        Ok(Self {
+            core: Td3Core::new(cfg, shape, seed)?,
+            constraint: shape.constraint,
+            observable_dim: shape.observable_dim,
+            rewards: Vec::with_capacity(cfg.batch_size * shape.reward_dim),
+            y: Vec::with_capacity(cfg.batch_size * shape.reward_dim),
+        })
+    }
+
+    pub fn core(&self) -> &Td3Core {
+        &self.core
+    }
+
+    pub fn core_mut(&mut self) -> &mut Td3Core {
+        &mut self.core
+    }
+}
+
+impl Agent for Td3 {
+    fn kind(&self) -> AgentKind {
+        AgentKind::Td3
+    }
+
+    fn policy(&self) -> &Mlp {
+        self.core.actor()
+    }
+
+    fn update(&mut self, batch: &Batch, _replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
+        self.core.decay_learning_rates();
+        // r ← r + C(o)
+        penalised_rewards(
+            batch,
+            &self.constraint,
+            self.observable_dim,
+            &mut self.rewards,
+        )?;
+        // y ← r + γ (1 − d) min_i Q'_i(s', a')
+        self.core
+            .critic_targets(batch, &self.rewards, &mut self.y)?;
+        // Q_i ← argmin mean (Q_i(s, a) − y)²
+        let critic_loss = self.core.update_critics(batch, &self.y)?;
+        // every policy_delay updates: π ← argmax mean Q1(s, π(s)); soft target update
+        let mut actor_loss = None;
+        if self.core.policy_update_due() {
+            actor_loss = Some(self.core.update_actor(batch, None)?);
+            self.core.update_targets()?;
+        }
+        self.core.count_update();
+        Ok(UpdateStats {
+            critic_loss,
+            actor_loss,
+            surrogate_loss: None,
+        })
+    }
+
+    fn predict_observable(
+        &mut self,
+        _states: &[f32],
+        _actions: &[f32],
+        _rows: usize,
+    ) -> Option<Vec<f32>> {
+        None
+    }
+
+    fn critic_value(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        rows: usize,
+    ) -> Result<Vec<f32>, AgentError> {
+        self.core.critic_value(states, actions, rows)
+    }
+
+    fn equation(&self, _exact: Option<(f64, &[f64])>) -> Option<EquationReport> {
+        None
+    }
+
+    fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        self.core.tensors()
+    }
+
+    fn updates(&self) -> u64 {
+        self.core.updates()
+    }
+}

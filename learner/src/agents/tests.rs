@@ -1,0 +1,690 @@
+//! Agent tests on small synthetic problems (fast in release mode).
+
+use lcrl_physics::BandConstraint;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use super::*;
+use crate::config::{LibraryFit, TrainConfig};
+use crate::library::{LibraryConfig, Variables};
+use crate::replay::{Transition, TransitionShape};
+use crate::stlsq::{StlsqConfig, stlsq};
+use crate::surrogate::{LibrarySurrogate, NeuralSurrogate, Surrogate};
+
+/// The synthetic one-step problem: the state is ignored, the reward `−Σ a²` wants `a = 0`,
+/// the constrained observable `o = 0.3 + a0 + 0.5 a1` (observable 1 of three) must lie in
+/// [0.9, 1.2], which `a = 0` (o = 0.3) misses.
+const STATE_DIM: usize = 2;
+const ACTION_DIM: usize = 2;
+const INTERCEPT: f64 = 0.3;
+const COEFS: [f64; 2] = [1.0, 0.5];
+const BAND: (f64, f64) = (0.9, 1.2);
+const MARGIN: f64 = 0.05;
+
+fn observable(a: &[f32]) -> f32 {
+    (INTERCEPT + COEFS[0] * f64::from(a[0]) + COEFS[1] * f64::from(a[1])) as f32
+}
+
+fn true_band() -> BandConstraint {
+    BandConstraint {
+        observable: 1,
+        lower: BAND.0,
+        upper: BAND.1,
+        weight: 5.0,
+    }
+}
+
+fn shape() -> AgentShape {
+    AgentShape {
+        state_dim: STATE_DIM,
+        action_dim: ACTION_DIM,
+        reward_dim: 1,
+        observable_dim: 3,
+        constraint: true_band().tightened(MARGIN),
+    }
+}
+
+fn transition_shape() -> TransitionShape {
+    TransitionShape {
+        obs: STATE_DIM,
+        action: ACTION_DIM,
+        reward: 1,
+        observables: 3,
+        alpha: 0,
+    }
+}
+
+/// Small networks so that a few thousand updates take about a second.
+fn config(agent: AgentKind, seed: u64) -> TrainConfig {
+    let mut cfg = TrainConfig::defaults("8d", agent);
+    cfg.seed = seed;
+    cfg.td3.hidden = vec![64, 64];
+    cfg.td3.batch_size = 64;
+    cfg.td3.actor_lr = 1e-3;
+    cfg.td3.critic_lr = 1e-3;
+    cfg.td3.lr_decay = 1.0;
+    cfg.constraint.surrogate_hidden = vec![32, 32];
+    cfg.constraint.beta = 20.0;
+    cfg
+}
+
+fn push_step(replay: &mut ReplayBuffer, state: &[f32], action: &[f32], done: f32) {
+    let r = -action.iter().map(|a| a * a).sum::<f32>();
+    let o = observable(action);
+    let next: Vec<f32> = state.iter().map(|s| -s).collect();
+    replay
+        .push(&Transition {
+            obs: state,
+            action,
+            reward: &[r],
+            next_obs: &next,
+            done,
+            observables: &[r, o, 7.0],
+            alpha: &[],
+        })
+        .expect("shapes match");
+}
+
+/// The serial loop on the synthetic problem: uniform random actions during the warm-up,
+/// then `π(s) + N(0, 0.2)` clipped, one update per step.
+fn train(agent: &mut dyn Agent, steps: usize, seed: u64) -> ReplayBuffer {
+    let mut replay = ReplayBuffer::new(transition_shape(), steps);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut rows, mut batch) = (Vec::new(), Batch::default());
+    let warmup = 300;
+    let mut a = [0.0f32; ACTION_DIM];
+    for step in 0..steps {
+        let s: Vec<f32> = (0..STATE_DIM)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        if step < warmup {
+            a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
+        } else {
+            agent.policy().act(&s, &mut a).expect("shapes match");
+            for x in &mut a {
+                let noise: f32 = rng.sample(StandardNormal);
+                *x = (*x + 0.2 * noise).clamp(-1.0, 1.0);
+            }
+        }
+        push_step(&mut replay, &s, &a, 1.0);
+        if step + 1 >= warmup {
+            replay
+                .sample_into(64, &mut rng, &mut rows, &mut batch)
+                .expect("non-empty");
+            agent.update(&batch, &replay).expect("update");
+        }
+    }
+    replay
+}
+
+/// Observables and `Σ a²` of the deterministic policy on 32 fresh states.
+fn evaluate(agent: &dyn Agent) -> Vec<(f32, f32)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(999);
+    let mut a = [0.0f32; ACTION_DIM];
+    (0..32)
+        .map(|_| {
+            let s: Vec<f32> = (0..STATE_DIM)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            agent.policy().act(&s, &mut a).expect("shapes match");
+            (observable(&a), a.iter().map(|x| x * x).sum())
+        })
+        .collect()
+}
+
+/// The cheapest in-band action: `o` on the lower training edge 0.95, `a ∝ k`, so
+/// `Σ a² = (0.95 − 0.3)² / |k|²`.
+fn optimal_cost() -> f32 {
+    let k2 = COEFS[0] * COEFS[0] + COEFS[1] * COEFS[1];
+    ((BAND.0 + MARGIN - INTERCEPT).powi(2) / k2) as f32
+}
+
+fn assert_learns_the_band(kind: AgentKind) -> Box<dyn Agent> {
+    let mut agent = build(&config(kind, 11), &shape()).expect("agent");
+    train(agent.as_mut(), 4000, 5);
+    let results = evaluate(agent.as_ref());
+    let band = true_band();
+    for &(o, _) in &results {
+        assert!(
+            band.contains(f64::from(o)),
+            "{kind:?}: o = {o} outside {BAND:?}"
+        );
+    }
+    // In band, and not needlessly deep inside it: the mean cost is within 40 % of the
+    // cheapest in-band action's (0.338 at o = 0.95; o = 1.1, deep inside, costs 0.512; the
+    // reward's own optimum a = 0 costs 0 but is out of band).
+    let cost = results.iter().map(|r| r.1).sum::<f32>() / results.len() as f32;
+    assert!(
+        cost < 1.4 * optimal_cost(),
+        "{kind:?}: mean Σa² = {cost}, optimum {}",
+        optimal_cost()
+    );
+    agent
+}
+
+#[test]
+fn td3_with_the_penalty_in_its_reward_learns_the_band() {
+    assert_learns_the_band(AgentKind::Td3);
+}
+
+#[test]
+fn lc_td3_learns_the_band() {
+    let mut agent = assert_learns_the_band(AgentKind::LcTd3);
+    // Its surrogate learned the observable where the policy acts.
+    let s = [0.1f32, -0.4, 0.7, 0.2];
+    let a = [0.5f32, 0.3, 0.6, 0.2];
+    let pred = agent.predict_observable(&s, &a, 2).expect("a surrogate");
+    for (b, p) in pred.iter().enumerate() {
+        let exact = observable(&a[2 * b..2 * b + 2]);
+        assert!((p - exact).abs() < 0.05, "Ô = {p}, o = {exact}");
+    }
+}
+
+#[test]
+fn sparse_lc_td3_learns_the_band_and_the_equation() {
+    let agent = assert_learns_the_band(AgentKind::SparseLcTd3);
+    let report = agent
+        .equation(Some((INTERCEPT, &COEFS)))
+        .expect("sparse agents report their equation");
+    assert!(report.max_coef_rel_error < 0.05, "{report}");
+    assert!(report.intercept_rel_error < 0.05, "{report}");
+    assert!(report.spurious.is_empty(), "{report}");
+    let text = agent.learned_equation("E", 0.05).expect("an equation");
+    assert!(text.starts_with("E = 0.3"), "{text}");
+}
+
+#[test]
+fn stlsq_fit_is_least_squares_on_the_whole_buffer() {
+    let mut cfg = config(AgentKind::SparseLcTd3, 3);
+    cfg.constraint.library_fit = LibraryFit::Stlsq;
+    cfg.constraint.stlsq_every = 50;
+    cfg.constraint.library = LibraryConfig {
+        variables: Variables::Both,
+        cross_terms: true,
+        ..LibraryConfig::cebaf()
+    };
+    let mut agent = SparseLcTd3::new(&cfg.td3, &cfg.constraint, &shape(), cfg.seed).unwrap();
+    // 420 steps: 121 updates, refits at updates 0, 50 and 100 (incremental folds), the last
+    // on the 400 rows stored then.
+    let replay = train(&mut agent, 420, 8);
+    let lib = agent.surrogate().library().clone();
+    let (s, a, o) = replay.stored();
+    let rows = 400;
+    let mut features = vec![0.0; rows * lib.len()];
+    lib.evaluate(
+        &s[..rows * STATE_DIM],
+        &a[..rows * ACTION_DIM],
+        rows,
+        &mut features,
+    )
+    .unwrap();
+    let targets: Vec<f32> = o.chunks_exact(3).take(rows).map(|r| r[1]).collect();
+    let config = StlsqConfig {
+        threshold: 0.05,
+        ..StlsqConfig::default()
+    };
+    let expected = stlsq(&features, &targets, rows, lib.len(), &config).unwrap();
+    let w = agent.surrogate().weights();
+    for (got, want) in w.iter().zip(&expected) {
+        assert!((got - want).abs() < 1e-4, "{w:?} vs {expected:?}");
+    }
+    // Noise-free linear data: exactly the three true terms survive, at their values.
+    let report = agent.equation(Some((INTERCEPT, &COEFS))).unwrap();
+    assert_eq!(w.iter().filter(|x| **x != 0.0).count(), 3, "{report}");
+    assert!(report.max_rel_error < 1e-3, "{report}");
+}
+
+/// Batches with random states, actions and rewards; `terminal` sets d = 1 for every row,
+/// otherwise about half the rows continue.
+fn random_batch(rng: &mut ChaCha8Rng, size: usize, terminal: bool) -> Batch {
+    let mut v = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    let obs = v(size * STATE_DIM);
+    let action = v(size * ACTION_DIM);
+    let reward = v(size);
+    let next_obs = v(size * STATE_DIM);
+    let observables: Vec<f32> = action
+        .chunks_exact(ACTION_DIM)
+        .flat_map(|a| [0.0, observable(a), 0.0])
+        .collect();
+    let done = (0..size)
+        .map(|_| {
+            if terminal || rng.random_bool(0.5) {
+                1.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    Batch {
+        size,
+        obs,
+        action,
+        reward,
+        next_obs,
+        done,
+        observables,
+        alpha: Vec::new(),
+    }
+}
+
+/// Runs the same batches through two agents, the second forced through the target
+/// networks on every batch, and checks that they end bit-identical and that only the
+/// second ran the target networks on the terminal batches.
+fn skip_and_full_agree<A: Agent>(
+    mut skipping: A,
+    mut full: A,
+    core: impl Fn(&mut A) -> &mut Td3Core,
+    label: &str,
+) {
+    core(&mut full).set_skip_terminal_targets(false);
+    let replay = ReplayBuffer::new(transition_shape(), 1);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    // Terminal batches, then mixed ones (the target networks and their noise enter), then
+    // terminal again, then mixed: skipped draws must not shift the later noise.
+    let schedule: Vec<bool> = [[true; 8].as_slice(), &[false; 6], &[true; 5], &[false; 3]].concat();
+    for &terminal in &schedule {
+        let batch = random_batch(&mut rng, 64, terminal);
+        skipping.update(&batch, &replay).unwrap();
+        full.update(&batch, &replay).unwrap();
+    }
+    let (a, b) = (skipping.tensors(), full.tensors());
+    assert_eq!(a.len(), b.len());
+    for ((name, _, x), (_, _, y)) in a.iter().zip(&b) {
+        let same = x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits());
+        assert!(same, "{label}: {name} differs");
+    }
+    let mixed = schedule.iter().filter(|t| !**t).count() as u64;
+    assert_eq!(core(&mut skipping).target_passes(), mixed, "{label}");
+    assert_eq!(
+        core(&mut full).target_passes(),
+        schedule.len() as u64,
+        "{label}"
+    );
+}
+
+#[test]
+fn skipping_target_networks_on_terminal_batches_changes_nothing() {
+    let cfg = config(AgentKind::Td3, 21);
+    let td3 = || Td3::new(&cfg.td3, &shape(), cfg.seed).unwrap();
+    skip_and_full_agree(td3(), td3(), |a| a.core_mut(), "td3");
+    let lc = || LcTd3::new(&cfg.td3, &cfg.constraint, &shape(), cfg.seed).unwrap();
+    skip_and_full_agree(lc(), lc(), |a| a.core_mut(), "lc-td3");
+}
+
+/// `J(a) = mean_b [Q1(s_b, a_b) + β C(Ô(s_b, a_b))]`, evaluated from its parts in f64.
+fn objective(
+    core: &mut Td3Core,
+    surrogate: Option<(&mut dyn Surrogate, &BandConstraint, f32)>,
+    states: &[f32],
+    actions: &[f32],
+    rows: usize,
+) -> f64 {
+    let q = core.critic_value(states, actions, rows).unwrap();
+    let mut j: f64 = q.iter().map(|&q| f64::from(q)).sum();
+    if let Some((surrogate, constraint, beta)) = surrogate {
+        let o = surrogate.predict(states, actions, rows).unwrap();
+        j += f64::from(beta)
+            * o.iter()
+                .map(|&o| constraint.value(f64::from(o)))
+                .sum::<f64>();
+    }
+    j / rows as f64
+}
+
+/// `actor_objective_gradient` at `actions` against central differences of [`objective`]
+/// (β = 3, step 1e-4); returns the analytic gradient.
+fn check_gradient(
+    core: &mut Td3Core,
+    mut term: Option<(&mut dyn Surrogate, BandConstraint)>,
+    states: &[f32],
+    actions: &[f32],
+    rows: usize,
+) -> Vec<f32> {
+    let beta = 3.0;
+    // Small enough not to cross the ReLU kinks near these inputs (1e-3 crosses one), large
+    // enough for f32 round-off in J (~1e-6 at |J| ~ 10) to stay below 1e-2 of the gradient.
+    let eps = 1e-4f32;
+    let constraint_term = term.as_mut().map(|(s, c)| ConstraintTerm {
+        beta,
+        constraint: c,
+        surrogate: &mut **s,
+    });
+    let (j, grad) = core
+        .actor_objective_gradient(states, actions, rows, constraint_term)
+        .unwrap();
+    let grad = grad.to_vec();
+    let mut j_at = |a: &[f32]| {
+        let parts = term
+            .as_mut()
+            .map(|(s, c)| (&mut **s as &mut dyn Surrogate, &*c, beta));
+        objective(core, parts, states, a, rows)
+    };
+    let j_direct = j_at(actions);
+    assert!((f64::from(j) - j_direct).abs() < 1e-4 * (1.0 + j_direct.abs()));
+    let scale = grad.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+    for k in 0..actions.len() {
+        let mut a = actions.to_vec();
+        a[k] += eps;
+        let plus = j_at(&a);
+        a[k] -= 2.0 * eps;
+        let minus = j_at(&a);
+        let fd = -(plus - minus) / (2.0 * f64::from(eps));
+        assert!(
+            (f64::from(grad[k]) - fd).abs() < 1e-2 * f64::from(scale),
+            "component {k}: analytic {}, finite differences {fd}",
+            grad[k]
+        );
+    }
+    grad
+}
+
+/// The loss gradient `−∂J/∂a` of `actor_objective_gradient` against central differences of
+/// `J`, with and without the constraint term, for both surrogates and for bands above and
+/// below the predictions (C' = −w and +w).
+#[test]
+fn actor_objective_gradient_matches_finite_differences() {
+    let cfg = config(AgentKind::LcTd3, 2);
+    let mut core = Td3Core::new(&cfg.td3, &shape(), 2).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let rows = 5;
+    let batch = random_batch(&mut rng, rows, true);
+    let (states, actions) = (batch.obs.clone(), batch.action.clone());
+
+    // A neural surrogate after a few fitting steps, and a library one with cross terms whose
+    // weights are all non-zero (so ∂Ô/∂a depends on the action).
+    let mut neural = NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9).unwrap();
+    let library = LibraryConfig {
+        variables: Variables::Both,
+        cross_terms: true,
+        ..LibraryConfig::cebaf()
+    };
+    let mut poly = LibrarySurrogate::new(library, STATE_DIM, ACTION_DIM, 0.1).unwrap();
+    for _ in 0..5 {
+        let b = random_batch(&mut rng, 64, true);
+        let o: Vec<f32> = b.observables.chunks_exact(3).map(|r| r[1] * r[1]).collect();
+        neural.fit(&b.obs, &b.action, &o, 64).unwrap();
+        poly.fit_gradient_step(&b.obs, &b.action, &o, 64).unwrap();
+    }
+    let surrogates: [&mut dyn Surrogate; 2] = [&mut neural, &mut poly];
+
+    let without = check_gradient(&mut core, None, &states, &actions, rows);
+    for surrogate in surrogates {
+        let o: Vec<f32> = surrogate.predict(&states, &actions, rows).unwrap().to_vec();
+        let (lo, hi) = o.iter().fold((f64::MAX, f64::MIN), |(l, h), &x| {
+            (l.min(f64::from(x)), h.max(f64::from(x)))
+        });
+        // Bands clear of every prediction by far more than the step moves it.
+        for (lower, upper) in [(hi + 0.5, hi + 1.0), (lo - 1.0, lo - 0.5)] {
+            let band = BandConstraint {
+                observable: 1,
+                lower,
+                upper,
+                weight: 5.0,
+            };
+            let with = check_gradient(
+                &mut core,
+                Some((&mut *surrogate, band)),
+                &states,
+                &actions,
+                rows,
+            );
+            // The constraint term is not negligible next to Q1's part.
+            let diff = with
+                .iter()
+                .zip(&without)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(diff > 0.1, "constraint term too small to test: {diff}");
+        }
+    }
+}
+
+#[test]
+fn same_seed_gives_identical_agents_and_another_seed_does_not() {
+    for kind in [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3] {
+        let run = |seed: u64| {
+            let mut agent = build(&config(kind, seed), &shape()).unwrap();
+            let replay = ReplayBuffer::new(transition_shape(), 1);
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            for i in 0..12 {
+                let batch = random_batch(&mut rng, 64, i % 3 == 0);
+                agent.update(&batch, &replay).unwrap();
+            }
+            agent.tensors()
+        };
+        let (a, b, c) = (run(7), run(7), run(8));
+        assert_eq!(a, b, "{kind:?}");
+        let actor = |t: &[(String, Vec<usize>, Vec<f32>)]| t[0].2.clone();
+        assert_eq!(a[0].0, "actor.layers.0.weight");
+        assert_ne!(actor(&a), actor(&c), "{kind:?}: the seed must matter");
+    }
+}
+
+#[test]
+fn learning_rates_decay_after_every_lr_decay_every_updates() {
+    let mut cfg = config(AgentKind::Td3, 1);
+    cfg.td3.lr_decay = 0.5;
+    cfg.td3.lr_decay_every = 3;
+    let mut agent = Td3::new(&cfg.td3, &shape(), 1).unwrap();
+    let replay = ReplayBuffer::new(transition_shape(), 1);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for k in 0..8u32 {
+        agent
+            .update(&random_batch(&mut rng, 64, true), &replay)
+            .unwrap();
+        // Update k (0-based) ran at lr₀ · 0.5^⌊k/3⌋.
+        let factor = 0.5f64.powi((k / 3) as i32);
+        let (actor, critic) = agent.core().learning_rates();
+        assert!(
+            (actor - f64::from(cfg.td3.actor_lr) * factor).abs() < 1e-12,
+            "update {k}"
+        );
+        assert!(
+            (critic - f64::from(cfg.td3.critic_lr) * factor).abs() < 1e-12,
+            "update {k}"
+        );
+    }
+
+    // Behaviour, not bookkeeping: with decay 0 every 2 updates, updates 0 and 1 learn and
+    // every later one leaves actor and critics exactly where they are, while the targets
+    // still move towards them.
+    cfg.td3.lr_decay = 0.0;
+    cfg.td3.lr_decay_every = 2;
+    let mut agent = Td3::new(&cfg.td3, &shape(), 1).unwrap();
+    let learned = |t: &[(String, Vec<usize>, Vec<f32>)], prefix: &str| -> Vec<f32> {
+        t.iter()
+            .filter(|(n, _, _)| n.split('.').next() == Some(prefix))
+            .flat_map(|(_, _, v)| v.clone())
+            .collect()
+    };
+    let mut snapshots = vec![agent.tensors()];
+    for _ in 0..6 {
+        agent
+            .update(&random_batch(&mut rng, 64, true), &replay)
+            .unwrap();
+        snapshots.push(agent.tensors());
+    }
+    assert_ne!(
+        learned(&snapshots[0], "critic1"),
+        learned(&snapshots[1], "critic1")
+    );
+    assert_ne!(
+        learned(&snapshots[1], "critic1"),
+        learned(&snapshots[2], "critic1")
+    );
+    // The actor steps on updates 1, 3, 5 (policy delay 2); only the first had lr > 0.
+    assert_ne!(
+        learned(&snapshots[1], "actor"),
+        learned(&snapshots[2], "actor")
+    );
+    for net in ["actor", "critic1", "critic2"] {
+        assert_eq!(
+            learned(&snapshots[2], net),
+            learned(&snapshots[6], net),
+            "{net}"
+        );
+    }
+    assert_ne!(
+        learned(&snapshots[2], "actor_target"),
+        learned(&snapshots[6], "actor_target")
+    );
+}
+
+#[test]
+fn build_checks_shapes_and_names_every_tensor() {
+    let mut bad = shape();
+    bad.reward_dim = 2;
+    assert!(build(&config(AgentKind::Td3, 0), &bad).is_err());
+    let mut bad = shape();
+    bad.constraint.observable = 3;
+    assert!(build(&config(AgentKind::LcTd3, 0), &bad).is_err());
+
+    for (kind, extra) in [
+        (AgentKind::Td3, None),
+        (AgentKind::LcTd3, Some("surrogate.layers.0.weight")),
+        (AgentKind::SparseLcTd3, Some("library.weights")),
+    ] {
+        let mut agent = build(&config(kind, 0), &shape()).unwrap();
+        assert_eq!(agent.kind(), kind);
+        let replay = ReplayBuffer::new(transition_shape(), 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        agent
+            .update(&random_batch(&mut rng, 64, true), &replay)
+            .unwrap();
+        assert_eq!(agent.updates(), 1);
+        let tensors = agent.tensors();
+        let names: Vec<&str> = tensors.iter().map(|(n, _, _)| n.as_str()).collect();
+        for prefix in [
+            "actor",
+            "actor_target",
+            "critic1",
+            "critic2",
+            "critic1_target",
+            "critic2_target",
+        ] {
+            for layer in ["layers.0.weight", "layers.2.bias"] {
+                let name = format!("{prefix}.{layer}");
+                assert!(names.contains(&name.as_str()), "{kind:?}: no {name}");
+            }
+        }
+        if let Some(extra) = extra {
+            assert!(names.contains(&extra), "{kind:?}: no {extra}");
+        }
+        for (name, shape, values) in &tensors {
+            assert_eq!(shape.iter().product::<usize>(), values.len(), "{name}");
+        }
+        // The actor's tensors are exactly the policy's parameters.
+        let actor: Vec<f32> = tensors
+            .iter()
+            .filter(|(n, _, _)| n.starts_with("actor.layers"))
+            .flat_map(|(_, _, v)| v.clone())
+            .collect();
+        assert_eq!(actor, agent.policy().params());
+        // Q1 of a pair, by the critic itself and through the agent.
+        let q = agent.critic_value(&[0.2, 0.1], &[0.3, -0.4], 1).unwrap();
+        assert_eq!(q.len(), 1);
+        assert!(agent.critic_value(&[0.2], &[0.3, -0.4], 1).is_err());
+    }
+}
+
+#[test]
+fn predictions_come_in_chunks_of_any_length() {
+    for kind in [AgentKind::LcTd3, AgentKind::SparseLcTd3] {
+        let mut agent = build(&config(kind, 4), &shape()).unwrap();
+        let replay = ReplayBuffer::new(transition_shape(), 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for _ in 0..3 {
+            agent
+                .update(&random_batch(&mut rng, 64, true), &replay)
+                .unwrap();
+        }
+        // 150 rows: more than one workspace (64) of them.
+        let b = random_batch(&mut rng, 150, true);
+        let all = agent.predict_observable(&b.obs, &b.action, 150).unwrap();
+        assert_eq!(all.len(), 150);
+        for r in [0, 63, 64, 149] {
+            let one = agent
+                .predict_observable(
+                    &b.obs[r * STATE_DIM..(r + 1) * STATE_DIM],
+                    &b.action[r * ACTION_DIM..(r + 1) * ACTION_DIM],
+                    1,
+                )
+                .unwrap();
+            assert!(
+                (one[0] - all[r]).abs() <= 1e-6 * (1.0 + all[r].abs()),
+                "{kind:?} row {r}"
+            );
+        }
+        assert!(
+            agent
+                .predict_observable(&b.obs, &b.action[..3], 150)
+                .is_none()
+        );
+    }
+    let mut td3 = build(&config(AgentKind::Td3, 4), &shape()).unwrap();
+    assert!(td3.predict_observable(&[0.0; 2], &[0.0; 2], 1).is_none());
+}
+
+/// One update at the paper's sizes (batch 256, hidden 256-256) on 8D: run with
+/// `cargo test --release -p lcrl-learner update_timing -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn update_timing() {
+    let dim = 8;
+    let shape = AgentShape {
+        state_dim: dim,
+        action_dim: dim,
+        reward_dim: 1,
+        observable_dim: 1,
+        constraint: BandConstraint {
+            observable: 0,
+            lower: 0.9,
+            upper: 1.2,
+            weight: 5.0,
+        },
+    };
+    let ts = TransitionShape {
+        obs: dim,
+        action: dim,
+        reward: 1,
+        observables: 1,
+        alpha: 0,
+    };
+    let mut replay = ReplayBuffer::new(ts, 1000);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    for _ in 0..1000 {
+        let v: Vec<f32> = (0..3 * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let o = v[dim..2 * dim].iter().sum::<f32>();
+        replay
+            .push(&Transition {
+                obs: &v[..dim],
+                action: &v[dim..2 * dim],
+                reward: &[-o * o],
+                next_obs: &v[2 * dim..],
+                done: 1.0,
+                observables: &[o],
+                alpha: &[],
+            })
+            .unwrap();
+    }
+    for kind in [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3] {
+        let cfg = TrainConfig::defaults("8d", kind);
+        let mut agent = build(&cfg, &shape).unwrap();
+        let (mut rows, mut batch) = (Vec::new(), Batch::default());
+        let n = 200;
+        let mut total = std::time::Duration::ZERO;
+        for _ in 0..n {
+            replay
+                .sample_into(256, &mut rng, &mut rows, &mut batch)
+                .unwrap();
+            let t = std::time::Instant::now();
+            agent.update(&batch, &replay).unwrap();
+            total += t.elapsed();
+        }
+        println!(
+            "{}: {:.3} ms per update",
+            kind.name(),
+            total.as_secs_f64() * 1e3 / f64::from(n)
+        );
+    }
+}

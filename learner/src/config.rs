@@ -1,0 +1,311 @@
+//! Training configuration: TOML file, per-problem defaults, CLI overrides.
+//!
+//! Resolution order: built-in defaults for the problem → `--config FILE` → command-line flags.
+//! The resolved configuration is written into the run directory as `config.toml`, so a run
+//! can always be repeated from its own directory.
+
+use serde::{Deserialize, Serialize};
+
+use crate::library::LibraryConfig;
+
+/// Which of the paper's three agents to train.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum AgentKind {
+    /// TD3 with the energy penalty C(E) in the reward.
+    Td3,
+    /// TD3 + a neural surrogate of the energy; the constraint acts on the actor's objective.
+    LcTd3,
+    /// TD3 + a sparse polynomial-library surrogate whose equation can be read.
+    SparseLcTd3,
+}
+
+impl AgentKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            AgentKind::Td3 => "td3",
+            AgentKind::LcTd3 => "lc-td3",
+            AgentKind::SparseLcTd3 => "sparse-lc-td3",
+        }
+    }
+}
+
+/// How Sparse-LC-TD3 fits its library weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum LibraryFit {
+    /// The paper's: one gradient step on the batch's MSE every update (Adam).
+    GradientDescent,
+    /// Ours: sequentially thresholded least squares on the whole replay buffer, every
+    /// `stlsq_every` updates (SINDy's optimiser, one of the paper's proposed remedies).
+    Stlsq,
+}
+
+/// TD3 hyper-parameters shared by all three agents.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Td3Config {
+    pub hidden: Vec<usize>,
+    pub batch_size: usize,
+    pub actor_lr: f32,
+    pub critic_lr: f32,
+    /// Multiplicative learning-rate decay applied every `lr_decay_every` updates.
+    pub lr_decay: f32,
+    pub lr_decay_every: u64,
+    pub gamma: f32,
+    /// Polyak coefficient of the target networks.
+    pub tau: f32,
+    pub policy_delay: u64,
+    /// Target policy smoothing noise σ and its clip c.
+    pub target_noise: f32,
+    pub target_noise_clip: f32,
+    /// Transitions collected with uniformly random actions before learning starts.
+    pub warmup: u64,
+    /// Gaussian exploration noise σ (in action units), decayed ×`exploration_decay` every
+    /// `exploration_decay_every` actions.
+    pub exploration_noise: f32,
+    pub exploration_decay: f32,
+    pub exploration_decay_every: u64,
+    /// Gradient updates per inserted transition (the rate limiter's ratio).
+    pub updates_per_step: u32,
+    pub replay_capacity: usize,
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        // The paper authors' public toolkit defaults (algorithms.md, "Defaults").
+        Self {
+            hidden: vec![256, 256],
+            batch_size: 256,
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            lr_decay: 0.95,
+            lr_decay_every: 1000,
+            gamma: 0.99,
+            tau: 0.005,
+            policy_delay: 2,
+            target_noise: 0.2,
+            target_noise_clip: 0.5,
+            warmup: 500,
+            exploration_noise: 0.01,
+            exploration_decay: 0.95,
+            exploration_decay_every: 1000,
+            updates_per_step: 1,
+            replay_capacity: 1_000_000,
+        }
+    }
+}
+
+/// The constraint and the surrogates of the LC agents.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConstraintConfig {
+    /// β: weight of the constraint term in the LC agents' actor objective.
+    pub beta: f32,
+    /// Training-only narrowing of the constrained band on each side (MeV for CEBAF):
+    /// agents aim just inside the edge instead of straddling it; evaluation uses the true band.
+    pub margin: f64,
+    /// Hidden sizes and learning rate of LC-TD3's neural surrogate.
+    pub surrogate_hidden: Vec<usize>,
+    pub surrogate_lr: f32,
+    /// Sparse-LC-TD3's library and fit.
+    pub library: LibraryConfig,
+    pub library_fit: LibraryFit,
+    pub library_lr: f32,
+    /// Updates between STLSQ refits.
+    pub stlsq_every: u64,
+    /// STLSQ threshold on coefficients.
+    pub stlsq_threshold: f32,
+    /// Pendulum's kinetic-energy bound T_max.
+    pub tmax: f64,
+}
+
+impl Default for ConstraintConfig {
+    fn default() -> Self {
+        Self {
+            beta: 20.0,
+            margin: 0.05,
+            surrogate_hidden: vec![256, 256],
+            surrogate_lr: 1e-3,
+            library: LibraryConfig::default(),
+            library_fit: LibraryFit::GradientDescent,
+            library_lr: 1e-2,
+            stlsq_every: 1000,
+            stlsq_threshold: 0.05,
+            tmax: 2.0,
+        }
+    }
+}
+
+/// Evaluation schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Environment steps between evaluations.
+    pub every: u64,
+    /// Fixed, seeded start states of the deterministic-policy evaluation (32 in the spec).
+    pub configurations: usize,
+    /// Seed of those start states, independent of the training seed so that every trial is
+    /// scored on the same states.
+    pub seed: u64,
+    /// Pendulum: evaluation episodes.
+    pub episodes: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            every: 1000,
+            configurations: 32,
+            seed: 12345,
+            episodes: 10,
+        }
+    }
+}
+
+/// Everything a training run needs; written to `config.toml` in the run directory.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// `8d`, `16d`, `32d`, `north-linac` or `pendulum`.
+    pub problem: String,
+    /// A cavity table to load instead of the shipped one (CEBAF problems only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub table: Option<std::path::PathBuf>,
+    pub agent: AgentKind,
+    pub objective: lcrl_physics::Objective,
+    /// Environment steps (transitions) of the run.
+    pub steps: u64,
+    pub seed: u64,
+    #[serde(default)]
+    pub td3: Td3Config,
+    #[serde(default)]
+    pub constraint: ConstraintConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("config {path}: {message}")]
+    Parse { path: String, message: String },
+    #[error("invalid configuration: {0}")]
+    Invalid(String),
+}
+
+impl TrainConfig {
+    /// Built-in defaults for a problem and agent.
+    pub fn defaults(problem: &str, agent: AgentKind) -> Self {
+        let pendulum = problem == "pendulum";
+        let mut cfg = Self {
+            problem: problem.to_string(),
+            table: None,
+            agent,
+            objective: if pendulum {
+                lcrl_physics::Objective::Reward
+            } else {
+                lcrl_physics::Objective::Heat
+            },
+            steps: if pendulum { 20_000 } else { 15_000 },
+            seed: 0,
+            td3: Td3Config::default(),
+            constraint: ConstraintConfig::default(),
+            eval: EvalConfig::default(),
+        };
+        if pendulum {
+            // Pendulum is a 200-step control task, not a one-step configuration choice:
+            // the usual TD3 settings (Fujimoto et al.; CleanRL) rather than the CEBAF toolkit's.
+            cfg.td3.exploration_noise = 0.1;
+            cfg.td3.exploration_decay = 1.0;
+            cfg.td3.lr_decay = 1.0;
+            cfg.td3.warmup = 1000;
+            cfg.td3.actor_lr = 1e-3;
+            cfg.td3.critic_lr = 1e-3;
+            cfg.constraint.margin = 0.0;
+            cfg.eval.every = 2000;
+        }
+        cfg
+    }
+
+    /// Defaults for `problem`/`agent`, overlaid with the TOML text of a config file (any
+    /// subset of the keys). Keys the file does not name keep their defaults.
+    pub fn from_toml_over_defaults(
+        text: &str,
+        path: &str,
+        problem: &str,
+        agent: AgentKind,
+    ) -> Result<Self, ConfigError> {
+        let parse_err = |message: String| ConfigError::Parse {
+            path: path.to_string(),
+            message,
+        };
+        let file: toml::Table = toml::from_str(text).map_err(|e| parse_err(e.to_string()))?;
+        let defaults = toml::Table::try_from(Self::defaults(problem, agent))
+            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        let merged = merge(defaults, file);
+        merged
+            .try_into()
+            .map_err(|e: toml::de::Error| parse_err(e.to_string()))
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot serialise: {e}\n"))
+    }
+
+    /// Checks that cross fields and ranges make sense, naming the offending key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
+        let t = &self.td3;
+        if t.batch_size == 0 {
+            return bad("td3.batch_size must be at least 1".into());
+        }
+        if t.hidden.is_empty() || t.hidden.contains(&0) {
+            return bad(format!(
+                "td3.hidden must list positive layer sizes, got {:?}",
+                t.hidden
+            ));
+        }
+        if !(0.0..=1.0).contains(&t.tau) || !(0.0..=1.0).contains(&t.gamma) {
+            return bad(format!(
+                "td3.tau ({}) and td3.gamma ({}) must lie in [0, 1]",
+                t.tau, t.gamma
+            ));
+        }
+        if t.policy_delay == 0 || t.updates_per_step == 0 {
+            return bad("td3.policy_delay and td3.updates_per_step must be at least 1".into());
+        }
+        if self.steps == 0 {
+            return bad("steps must be at least 1".into());
+        }
+        if self.eval.configurations == 0 || self.eval.every == 0 {
+            return bad("eval.configurations and eval.every must be at least 1".into());
+        }
+        if self.constraint.margin < 0.0 {
+            return bad(format!(
+                "constraint.margin must be ≥ 0, got {}",
+                self.constraint.margin
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Recursive overlay of TOML tables: `top` wins, sub-tables merge key by key.
+fn merge(mut base: toml::Table, top: toml::Table) -> toml::Table {
+    for (key, value) in top {
+        match (base.remove(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => {
+                base.insert(key, toml::Value::Table(merge(b, t)));
+            }
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
+    }
+    base
+}

@@ -1,0 +1,244 @@
+//! `learner`: trains TD3, LC-TD3 or Sparse-LC-TD3 agents.
+//!
+//! Exit status: 0 on success, 2 for bad input (unknown problem, bad config or table),
+//! 1 for failures during training.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
+use lcrl_learner::train::{Evaluation, LogProgress, Progress, train_serial};
+use lcrl_physics::Objective;
+use lcrl_physics::registry::{Choice, load_linac};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "learner",
+    version,
+    about = "lcrl learner: RL with learnable physics constraints"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Train an agent and write a run directory (config.toml, metrics.csv, summary.json,
+    /// equation.txt for sparse agents, checkpoint.safetensors).
+    Train(TrainArgs),
+}
+
+#[derive(Debug, Args)]
+struct TrainArgs {
+    /// Run environment, actor and learner in this one process (no IPC).
+    #[arg(long)]
+    serial: bool,
+    /// Problem: 8d, 16d, 32d, north-linac (CEBAF) or pendulum.
+    #[arg(long, default_value = "8d")]
+    problem: String,
+    /// Cavity table CSV to use instead of the shipped one (CEBAF problems).
+    #[arg(long, value_name = "FILE")]
+    table: Option<PathBuf>,
+    /// Agent: td3, lc-td3 or sparse-lc-td3.
+    #[arg(long, value_enum, default_value = "sparse-lc-td3")]
+    agent: AgentKind,
+    /// Objective: heat, trip or multi on CEBAF (default heat); reward on pendulum.
+    #[arg(long, value_parser = parse_objective)]
+    objective: Option<Objective>,
+    /// Environment steps (default 15000 on CEBAF, 20000 on pendulum).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Seed of every random stream of the run.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// TOML file overriding any subset of the defaults (see `config.toml` of any run for
+    /// every key); command-line flags override the file.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Run directory (default runs/<problem>-<agent>-<objective>-s<seed>-<unix time>).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// β, the constraint's weight in the LC agents' actor objective.
+    #[arg(long)]
+    beta: Option<f32>,
+    /// Training-only narrowing of the energy band on each side, MeV.
+    #[arg(long)]
+    margin: Option<f64>,
+    /// Sparse-LC-TD3 library fit: gradient-descent (the paper's) or stlsq.
+    #[arg(long, value_enum)]
+    library_fit: Option<LibraryFit>,
+    /// Pendulum: kinetic-energy bound T_max of the constraint.
+    #[arg(long)]
+    tmax: Option<f64>,
+}
+
+fn parse_objective(s: &str) -> Result<Objective, String> {
+    match s {
+        "heat" => Ok(Objective::Heat),
+        "trip" => Ok(Objective::Trip),
+        "multi" => Ok(Objective::Multi),
+        "reward" => Ok(Objective::Reward),
+        other => Err(format!(
+            "unknown objective {other:?}: expected heat, trip, multi or reward"
+        )),
+    }
+}
+
+/// Marks errors that are the user's (exit status 2).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct BadInput(String);
+
+fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
+    let mut cfg = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| BadInput(format!("cannot read {}: {e}", path.display())))?;
+            TrainConfig::from_toml_over_defaults(
+                &text,
+                &path.display().to_string(),
+                &args.problem,
+                args.agent,
+            )
+            .map_err(|e| BadInput(e.to_string()))?
+        }
+        None => TrainConfig::defaults(&args.problem, args.agent),
+    };
+    cfg.problem = args.problem.clone();
+    cfg.agent = args.agent;
+    if let Some(t) = &args.table {
+        cfg.table = Some(t.clone());
+    }
+    if let Some(o) = args.objective {
+        cfg.objective = o;
+    }
+    if let Some(s) = args.steps {
+        cfg.steps = s;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    if let Some(b) = args.beta {
+        cfg.constraint.beta = b;
+    }
+    if let Some(m) = args.margin {
+        cfg.constraint.margin = m;
+    }
+    if let Some(f) = args.library_fit {
+        cfg.constraint.library_fit = f;
+    }
+    if let Some(t) = args.tmax {
+        cfg.constraint.tmax = t;
+    }
+    cfg.validate().map_err(|e| BadInput(e.to_string()))?;
+    // Refuse an unknown problem or a bad table now, with exit status 2, not mid-run.
+    if let Choice::Cebaf(problem) =
+        Choice::by_name(&cfg.problem).map_err(|e| BadInput(e.to_string()))?
+    {
+        load_linac(problem, cfg.table.as_deref()).map_err(|e| BadInput(e.to_string()))?;
+    }
+    Ok(cfg)
+}
+
+/// A progress bar on a terminal.
+struct BarProgress(indicatif::ProgressBar);
+
+impl Progress for BarProgress {
+    fn on_eval(&mut self, e: &Evaluation, _total: u64) {
+        self.0.set_position(e.step);
+        self.0.set_message(format!(
+            "heat {:.3} trip {:.4} E {:.3} in-band {:.0}% {:.0} upd/s",
+            e.heat,
+            e.trip,
+            e.energy,
+            100.0 * e.in_band,
+            e.updates_per_s
+        ));
+    }
+    fn finish(&mut self) {
+        self.0.finish();
+    }
+}
+
+fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    if !args.serial {
+        return Err(BadInput(
+            "only serial training (--serial) is available in this build; the multi-process \
+             runtime comes with deploy/run_local.sh"
+                .into(),
+        )
+        .into());
+    }
+    let cfg = resolve(args)?;
+    let out = args.out.clone().unwrap_or_else(|| {
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        PathBuf::from("runs").join(format!(
+            "{}-{}-{}-s{}-{t}",
+            cfg.problem,
+            cfg.agent.name(),
+            cfg.objective.name(),
+            cfg.seed
+        ))
+    });
+    let mut progress: Box<dyn Progress> = if std::io::stderr().is_terminal() {
+        let bar = indicatif::ProgressBar::new(cfg.steps);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed} {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        Box::new(BarProgress(bar))
+    } else {
+        Box::new(LogProgress)
+    };
+    let summary = train_serial(&cfg, &out, progress.as_mut())
+        .with_context(|| format!("training {} on {}", cfg.agent.name(), cfg.problem))?;
+    let e = &summary.final_eval;
+    println!(
+        "{} {} {}: heat {:.3} W, trip {:.4} /h, energy {:.3} MeV, in band {:.0}%, converged {}, gap {}",
+        summary.problem,
+        summary.agent,
+        summary.objective,
+        e.heat,
+        e.trip,
+        e.energy,
+        100.0 * e.in_band,
+        summary.converged,
+        summary
+            .gap_pct
+            .map_or("n/a".to_string(), |g| format!("{g:.2}%"))
+    );
+    println!("results: {}", out.display());
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Train(args) => train(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("learner: {e:#}");
+            if e.downcast_ref::<BadInput>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::from(1)
+            }
+        }
+    }
+}

@@ -1,0 +1,602 @@
+//! Serial training: environment, actor and learner in one process, no IPC (Sample Factory's
+//! debugging mode, and the reference the distributed runtime must reproduce bit for bit).
+//!
+//! The loop is the paper's: the actor observes s and acts with exploration noise, the
+//! transition `(s, a, r, s', d, o)` goes into the replay buffer, and after the warm-up the
+//! learner makes `updates_per_step` updates per inserted transition, after which the actor
+//! takes the new policy weights. Every `eval.every` steps the deterministic policy is scored.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use lcrl_actor::{Actor, Adder, Exploration, Transition};
+use lcrl_nn::Mlp;
+use lcrl_physics::optimum::{ReferenceOptimum, reference_optimum};
+use lcrl_physics::registry::{Choice, EnvOptions, build_env, load_linac};
+use lcrl_physics::{BandConstraint, Env, EnvSpec, Linac, Objective, Problem};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::agents::{self, Agent, AgentShape};
+use crate::config::TrainConfig;
+use crate::replay::{Batch, ReplayBuffer, ReplayError, TransitionShape};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error(transparent)]
+    Registry(#[from] lcrl_physics::registry::RegistryError),
+    #[error(transparent)]
+    Env(#[from] lcrl_physics::EnvError),
+    #[error(transparent)]
+    Agent(#[from] agents::AgentError),
+    #[error(transparent)]
+    Nn(#[from] lcrl_nn::NnError),
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    #[error(transparent)]
+    Optimum(#[from] lcrl_physics::optimum::OptimumError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Checkpoint(String),
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Independent random streams derived from the run's seed, one per role, so that adding a
+/// draw in one role never shifts another's (and the distributed runtime can reproduce them).
+pub mod seeds {
+    pub const ENV: u64 = 1;
+    pub const ACTOR: u64 = 2;
+    pub const AGENT: u64 = 3;
+    pub const REPLAY: u64 = 4;
+
+    /// SplitMix64 of `seed` and a stream number.
+    pub fn stream(seed: u64, stream: u64) -> u64 {
+        let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+}
+
+/// One evaluation of the deterministic policy.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub step: u64,
+    /// Mean objective reward (CEBAF: of the evaluation configurations; Pendulum: mean return).
+    pub reward: f64,
+    /// Means over the evaluation configurations (CEBAF only; NaN otherwise).
+    pub heat: f64,
+    pub trip: f64,
+    pub energy: f64,
+    /// Fraction of configurations (CEBAF) or steps (Pendulum) inside the constraint band.
+    pub in_band: f64,
+    /// Mean relative error of the surrogate's prediction of the constrained observable on
+    /// the evaluation configurations (NaN for TD3).
+    pub surrogate_error: f64,
+    pub updates_per_s: f64,
+}
+
+impl Evaluation {
+    pub const CSV_HEADER: &'static str =
+        "step,reward,heat,trip,energy,in_band,surrogate_error,updates_per_s";
+
+    pub fn csv_row(&self) -> String {
+        let f = |x: f64| {
+            if x.is_finite() {
+                format!("{x:.6}")
+            } else {
+                String::new()
+            }
+        };
+        format!(
+            "{},{},{},{},{},{},{},{}",
+            self.step,
+            f(self.reward),
+            f(self.heat),
+            f(self.trip),
+            f(self.energy),
+            f(self.in_band),
+            f(self.surrogate_error),
+            f(self.updates_per_s)
+        )
+    }
+
+    pub fn converged(&self) -> bool {
+        self.in_band >= 1.0
+    }
+}
+
+/// `summary.json` of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub problem: String,
+    pub agent: String,
+    pub objective: String,
+    pub seed: u64,
+    pub steps: u64,
+    pub updates: u64,
+    pub wall_s: f64,
+    pub final_eval: Evaluation,
+    /// All evaluation configurations inside the true energy band (CEBAF).
+    pub converged: bool,
+    /// Gap of the run's objective to the reference optimum, in % (CEBAF only).
+    pub gap_pct: Option<f64>,
+    pub gap_heat_pct: Option<f64>,
+    pub gap_trip_pct: Option<f64>,
+    pub optimum: Option<OptimumSummary>,
+    /// Sparse-LC-TD3's learned equation against the exact one (`equation.txt` in full).
+    pub equation: Option<EquationSummary>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EquationSummary {
+    pub learned: String,
+    pub exact: String,
+    pub intercept_rel_error: f64,
+    /// Largest relative error over the linear action coefficients.
+    pub max_coef_rel_error: f64,
+    /// Terms above τ = 0.05 that the exact model does not have.
+    pub spurious: Vec<String>,
+}
+
+/// The reference optimiser's numbers for the run's problem (they need the analytic model).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OptimumSummary {
+    pub min_heat: f64,
+    pub trip_at_min_heat: f64,
+    pub min_trip: f64,
+    pub heat_at_min_trip: f64,
+    pub multi_heat: f64,
+    pub multi_trip: f64,
+}
+
+/// The serial mode's adder: straight into the replay buffer.
+impl Adder for ReplayBuffer {
+    type Error = ReplayError;
+    fn add(&mut self, t: &Transition<'_>) -> Result<(), ReplayError> {
+        self.push(t)
+    }
+}
+
+/// What a run is trained on: the environment and, for CEBAF, its model for scoring.
+struct Setup {
+    env: Box<dyn Env>,
+    eval_env: Box<dyn Env>,
+    spec: EnvSpec,
+    cebaf: Option<(&'static Problem, Linac)>,
+}
+
+fn setup(cfg: &TrainConfig) -> Result<Setup, TrainError> {
+    let choice = Choice::by_name(&cfg.problem)?;
+    let options = |seed| EnvOptions {
+        problem: &cfg.problem,
+        table: cfg.table.as_deref(),
+        objective: Some(cfg.objective),
+        seed,
+        t_max: matches!(choice, Choice::Pendulum).then_some(cfg.constraint.tmax),
+    };
+    let (env, _) = build_env(&options(seeds::stream(cfg.seed, seeds::ENV)))?;
+    let (eval_env, _) = build_env(&options(cfg.eval.seed))?;
+    let spec = env.spec().clone();
+    let cebaf = match choice {
+        Choice::Cebaf(problem) => Some((problem, load_linac(problem, cfg.table.as_deref())?)),
+        Choice::Pendulum => None,
+    };
+    Ok(Setup {
+        env,
+        eval_env,
+        spec,
+        cebaf,
+    })
+}
+
+/// Score the deterministic policy (see [`Evaluation`]).
+pub fn evaluate(
+    env: &mut dyn Env,
+    policy: &Mlp,
+    agent: &mut dyn Agent,
+    cfg: &TrainConfig,
+    band: &BandConstraint,
+) -> Result<Evaluation, TrainError> {
+    let spec = env.spec().clone();
+    let mut action = vec![0.0f32; spec.action_dim];
+    let mut env_action = Vec::new();
+    let mut eval = Evaluation {
+        heat: f64::NAN,
+        trip: f64::NAN,
+        energy: f64::NAN,
+        ..Default::default()
+    };
+    if spec.episode_len == 1 {
+        let n = cfg.eval.configurations;
+        let (mut states, mut actions, mut observed) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut reward, mut heat, mut trip, mut energy, mut inside) = (0.0, 0.0, 0.0, 0.0, 0usize);
+        for i in 0..n {
+            let obs: Vec<f32> = env
+                .reset(Some(cfg.eval.seed + i as u64))
+                .iter()
+                .map(|&x| x as f32)
+                .collect();
+            policy.act(&obs, &mut action)?;
+            lcrl_actor::to_env_units(
+                &action,
+                &spec.action_low,
+                &spec.action_high,
+                &mut env_action,
+            );
+            let step = env.step(&env_action)?;
+            let o = step.observables[band.observable];
+            reward += step.reward.iter().sum::<f64>();
+            energy += step.observables[0];
+            heat += step.observables.get(1).copied().unwrap_or(f64::NAN);
+            trip += step.observables.get(2).copied().unwrap_or(f64::NAN);
+            inside += usize::from(band.contains(o));
+            states.extend_from_slice(&obs);
+            actions.extend_from_slice(&action);
+            observed.push(o);
+        }
+        let nf = n as f64;
+        eval.reward = reward / nf;
+        eval.heat = heat / nf;
+        eval.trip = trip / nf;
+        eval.energy = energy / nf;
+        eval.in_band = inside as f64 / nf;
+        eval.surrogate_error = surrogate_error(agent, &states, &actions, &observed);
+    } else {
+        let (mut total, mut inside, mut steps) = (0.0, 0usize, 0usize);
+        let (mut states, mut actions, mut observed) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..cfg.eval.episodes {
+            let mut obs: Vec<f32> = env
+                .reset(Some(cfg.eval.seed + i as u64))
+                .iter()
+                .map(|&x| x as f32)
+                .collect();
+            loop {
+                policy.act(&obs, &mut action)?;
+                lcrl_actor::to_env_units(
+                    &action,
+                    &spec.action_low,
+                    &spec.action_high,
+                    &mut env_action,
+                );
+                let step = env.step(&env_action)?;
+                let o = step.observables[band.observable];
+                total += step.reward.iter().sum::<f64>();
+                inside += usize::from(band.contains(o));
+                steps += 1;
+                if i == 0 {
+                    states.extend_from_slice(&obs);
+                    actions.extend_from_slice(&action);
+                    observed.push(o);
+                }
+                if step.done() {
+                    break;
+                }
+                obs = step.next_obs.iter().map(|&x| x as f32).collect();
+            }
+        }
+        eval.reward = total / cfg.eval.episodes.max(1) as f64;
+        eval.in_band = inside as f64 / steps.max(1) as f64;
+        eval.surrogate_error = surrogate_error(agent, &states, &actions, &observed);
+    }
+    Ok(eval)
+}
+
+/// Mean of |ô − o| / max(|o|, 1e-6): the surrogate's relative error on given pairs.
+fn surrogate_error(
+    agent: &mut dyn Agent,
+    states: &[f32],
+    actions: &[f32],
+    observed: &[f64],
+) -> f64 {
+    match agent.predict_observable(states, actions, observed.len()) {
+        Some(pred) if !observed.is_empty() => {
+            pred.iter()
+                .zip(observed)
+                .map(|(&p, &o)| (f64::from(p) - o).abs() / o.abs().max(1e-6))
+                .sum::<f64>()
+                / observed.len() as f64
+        }
+        _ => f64::NAN,
+    }
+}
+
+/// Run directory: `config.toml`, `metrics.csv`, `summary.json`, `equation.txt` (sparse
+/// agents), `checkpoint.safetensors`.
+pub struct RunDir {
+    pub path: PathBuf,
+    metrics: std::fs::File,
+}
+
+impl RunDir {
+    /// Create (or reuse an empty) directory; refuse one that already holds a run.
+    pub fn create(path: &Path, cfg: &TrainConfig) -> Result<Self, TrainError> {
+        std::fs::create_dir_all(path).map_err(io_err(path))?;
+        let metrics_path = path.join("metrics.csv");
+        if metrics_path.exists() {
+            return Err(TrainError::Io {
+                path: metrics_path,
+                source: std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    "this directory already holds a run; choose another --out",
+                ),
+            });
+        }
+        let config_path = path.join("config.toml");
+        std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
+        let mut metrics = std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;
+        writeln!(metrics, "{}", Evaluation::CSV_HEADER).map_err(io_err(&metrics_path))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            metrics,
+        })
+    }
+
+    pub fn log(&mut self, eval: &Evaluation) -> Result<(), TrainError> {
+        let p = self.path.join("metrics.csv");
+        writeln!(self.metrics, "{}", eval.csv_row()).map_err(io_err(&p))?;
+        self.metrics.flush().map_err(io_err(&p))
+    }
+
+    pub fn write(&self, name: &str, contents: &[u8]) -> Result<(), TrainError> {
+        let p = self.path.join(name);
+        // Write then rename, so a reader (or a crash) never sees half a file.
+        let tmp = self.path.join(format!(".{name}.tmp"));
+        std::fs::write(&tmp, contents).map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, &p).map_err(io_err(&p))
+    }
+}
+
+/// Safetensors bytes of every agent tensor (PyTorch: `safetensors.torch.load_file`).
+pub fn checkpoint_bytes(
+    agent: &dyn Agent,
+    metadata: Vec<(String, String)>,
+) -> Result<Vec<u8>, TrainError> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let tensors = agent.tensors();
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, data)| data.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), b)| {
+            TensorView::new(Dtype::F32, shape.clone(), b)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| TrainError::Checkpoint(format!("tensor {name}: {e}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let meta = metadata.into_iter().collect();
+    safetensors::serialize(views, Some(meta)).map_err(|e| TrainError::Checkpoint(e.to_string()))
+}
+
+/// The agent's shape and constraint for an environment.
+pub fn agent_shape(spec: &EnvSpec, cfg: &TrainConfig) -> AgentShape {
+    AgentShape {
+        state_dim: spec.obs_dim,
+        action_dim: spec.action_dim,
+        reward_dim: spec.objective_names.len(),
+        observable_dim: spec.observable_names.len(),
+        constraint: spec.constraint.tightened(cfg.constraint.margin),
+    }
+}
+
+/// A progress reporter: a bar on a terminal, log lines otherwise.
+pub trait Progress {
+    fn on_eval(&mut self, eval: &Evaluation, total_steps: u64);
+    fn finish(&mut self) {}
+}
+
+/// Plain log lines through `tracing`.
+pub struct LogProgress;
+
+impl Progress for LogProgress {
+    fn on_eval(&mut self, e: &Evaluation, total: u64) {
+        tracing::info!(
+            "step {}/{}  reward {:.4}  heat {:.3}  trip {:.4}  energy {:.3}  in-band {:.0}%  surrogate err {:.2e}  {:.0} updates/s",
+            e.step,
+            total,
+            e.reward,
+            e.heat,
+            e.trip,
+            e.energy,
+            100.0 * e.in_band,
+            e.surrogate_error,
+            e.updates_per_s
+        );
+    }
+}
+
+/// Train in one process. Writes the run directory and returns the summary.
+pub fn train_serial(
+    cfg: &TrainConfig,
+    out: &Path,
+    progress: &mut dyn Progress,
+) -> Result<Summary, TrainError> {
+    cfg.validate()?;
+    let Setup {
+        mut env,
+        mut eval_env,
+        spec,
+        cebaf,
+    } = setup(cfg)?;
+    let shape = agent_shape(&spec, cfg);
+    let mut agent = agents::build(cfg, &shape)?;
+    let mut run = RunDir::create(out, cfg)?;
+
+    let exploration = Exploration {
+        warmup: cfg.td3.warmup,
+        sigma: cfg.td3.exploration_noise,
+        decay: cfg.td3.exploration_decay,
+        decay_every: cfg.td3.exploration_decay_every,
+    };
+    let mut actor = Actor::new(
+        agent.policy().clone(),
+        exploration,
+        seeds::stream(cfg.seed, seeds::ACTOR),
+    );
+    let mut replay = ReplayBuffer::new(
+        TransitionShape {
+            obs: spec.obs_dim,
+            action: spec.action_dim,
+            reward: spec.objective_names.len(),
+            observables: spec.observable_names.len(),
+            alpha: 0,
+        },
+        cfg.td3.replay_capacity.min(cfg.steps as usize).max(1),
+    );
+    let mut sample_rng = ChaCha8Rng::seed_from_u64(seeds::stream(cfg.seed, seeds::REPLAY));
+    let (mut rows, mut batch) = (Vec::new(), Batch::default());
+    let true_band = spec.constraint;
+
+    let started = Instant::now();
+    let (mut window_start, mut window_updates) = (Instant::now(), 0u64);
+    let mut last_eval = Evaluation::default();
+    for step in 1..=cfg.steps {
+        actor.step(env.as_mut(), &mut replay).map_err(|e| match e {
+            lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
+            lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
+            lcrl_actor::ActorError::Adder(e) => TrainError::Replay(e),
+        })?;
+        if step >= cfg.td3.warmup {
+            for _ in 0..cfg.td3.updates_per_step {
+                replay.sample_into(cfg.td3.batch_size, &mut sample_rng, &mut rows, &mut batch)?;
+                agent.update(&batch, &replay)?;
+                window_updates += 1;
+            }
+            actor.load_policy(agent.policy().params())?;
+        }
+        if step % cfg.eval.every == 0 || step == cfg.steps {
+            let policy = agent.policy().clone();
+            let mut eval = evaluate(eval_env.as_mut(), &policy, agent.as_mut(), cfg, &true_band)?;
+            eval.step = step;
+            eval.updates_per_s =
+                window_updates as f64 / window_start.elapsed().as_secs_f64().max(1e-9);
+            (window_start, window_updates) = (Instant::now(), 0);
+            run.log(&eval)?;
+            progress.on_eval(&eval, cfg.steps);
+            last_eval = eval;
+        }
+    }
+    progress.finish();
+
+    let optimum = match &cebaf {
+        Some((problem, linac)) => Some(reference_optimum(problem, linac, 0)?),
+        None => None,
+    };
+    let equation = agent.equation(
+        cebaf
+            .as_ref()
+            .map(|(_, l)| l.energy_equation())
+            .as_ref()
+            .map(|(i, c)| (*i, c.as_slice())),
+    );
+    match (
+        &equation,
+        agent.learned_equation("KE'", crate::equation::DEFAULT_TAU),
+    ) {
+        (Some(report), _) => run.write("equation.txt", report.to_string().as_bytes())?,
+        // No exact model to compare with (Pendulum): the learned equation alone.
+        (None, Some(learned)) => run.write("equation.txt", format!("{learned}\n").as_bytes())?,
+        (None, None) => {}
+    }
+    let summary = summarise(
+        cfg,
+        agent.as_ref(),
+        &last_eval,
+        optimum.as_ref(),
+        equation.as_ref(),
+        started,
+    );
+    let meta = vec![
+        ("problem".to_string(), cfg.problem.clone()),
+        ("agent".to_string(), cfg.agent.name().to_string()),
+        ("step".to_string(), cfg.steps.to_string()),
+        ("updates".to_string(), agent.updates().to_string()),
+    ];
+    run.write(
+        "checkpoint.safetensors",
+        &checkpoint_bytes(agent.as_ref(), meta)?,
+    )?;
+    let json =
+        serde_json::to_vec_pretty(&summary).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    run.write("summary.json", &json)?;
+    Ok(summary)
+}
+
+fn pct(value: f64, best: f64) -> f64 {
+    100.0 * (value - best) / best.abs().max(1e-12)
+}
+
+fn summarise(
+    cfg: &TrainConfig,
+    agent: &dyn Agent,
+    eval: &Evaluation,
+    optimum: Option<&ReferenceOptimum>,
+    equation: Option<&crate::equation::EquationReport>,
+    started: Instant,
+) -> Summary {
+    let gap_heat = optimum.map(|o| pct(eval.heat, o.min_heat.heat));
+    let gap_trip = optimum.map(|o| pct(eval.trip, o.min_trip.trip));
+    let gap = match cfg.objective {
+        Objective::Heat => gap_heat,
+        Objective::Trip => gap_trip,
+        // The multi objective's cost 0.5 (Ĥ + T̂) is compared in the problem's box units.
+        // The multi objective's cost 0.5 (Ĥ + T̂) is compared in the problem's box units; the
+        // evaluation's reward is minus that cost.
+        Objective::Multi => optimum.map(|o| pct(-eval.reward, multi_cost(cfg, &o.min_multi))),
+        Objective::Vector | Objective::Reward => None,
+    };
+    Summary {
+        problem: cfg.problem.clone(),
+        agent: cfg.agent.name().to_string(),
+        objective: cfg.objective.name().to_string(),
+        seed: cfg.seed,
+        steps: cfg.steps,
+        updates: agent.updates(),
+        wall_s: started.elapsed().as_secs_f64(),
+        converged: eval.converged(),
+        final_eval: eval.clone(),
+        gap_pct: gap,
+        gap_heat_pct: gap_heat,
+        gap_trip_pct: gap_trip,
+        optimum: optimum.map(|o| OptimumSummary {
+            min_heat: o.min_heat.heat,
+            trip_at_min_heat: o.min_heat.trip,
+            min_trip: o.min_trip.trip,
+            heat_at_min_trip: o.min_trip.heat,
+            multi_heat: o.min_multi.heat,
+            multi_trip: o.min_multi.trip,
+        }),
+        equation: equation.map(|r| EquationSummary {
+            learned: r.learned_equation.clone(),
+            exact: r.exact_equation.clone(),
+            intercept_rel_error: r.intercept_rel_error,
+            max_coef_rel_error: r.max_coef_rel_error,
+            spurious: r.spurious.clone(),
+        }),
+    }
+}
+
+/// `0.5 (Ĥ + T̂)` of a configuration: the multi objective's cost.
+fn multi_cost(cfg: &TrainConfig, c: &lcrl_physics::optimum::Configuration) -> f64 {
+    match Problem::by_name(&cfg.problem) {
+        Ok(p) => 0.5 * (p.normalised_heat(c.heat) + p.normalised_trip(c.trip)),
+        Err(_) => f64::NAN,
+    }
+}
