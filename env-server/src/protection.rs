@@ -1,0 +1,409 @@
+//! Machine protection: the checks every action passes before it reaches the simulator or a
+//! real machine, and the watchdog's memory of the last safe settings.
+//!
+//! The rules (architecture.md, "Machine protection"):
+//! - a non-finite action component is refused;
+//! - a component outside `[action_low, action_high]` by more than the tolerance is refused;
+//!   within the tolerance it is clamped onto the bound, so every cavity stays inside its
+//!   gradient range;
+//! - with a change limit, a component further than the limit from the machine's current
+//!   setting is refused (an interlock: nothing is applied, not even a shortened step);
+//! - after a silence the watchdog returns the machine to its last safe settings.
+//!
+//! A refusal never changes anything; it is answered with a [`Status`] and counted.
+
+use std::fmt;
+use std::time::{Duration, Instant};
+
+use lcrl_proto::Status;
+
+/// Tolerance on the action bounds when none is given: absorbs the rounding of a client's
+/// own clipping, nothing more.
+pub const DEFAULT_TOLERANCE: f64 = 1e-9;
+
+/// Why an action was refused.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Refusal {
+    WrongDimension {
+        expected: usize,
+        got: usize,
+    },
+    NonFinite {
+        index: usize,
+        value: f64,
+    },
+    OutOfRange {
+        index: usize,
+        value: f64,
+        low: f64,
+        high: f64,
+    },
+    ChangeLimited {
+        index: usize,
+        from: f64,
+        to: f64,
+        limit: f64,
+    },
+}
+
+impl Refusal {
+    pub fn status(&self) -> Status {
+        match self {
+            Refusal::WrongDimension { .. } => Status::WrongDimension,
+            Refusal::NonFinite { .. } => Status::NonFiniteAction,
+            Refusal::OutOfRange { .. } => Status::OutOfRangeAction,
+            Refusal::ChangeLimited { .. } => Status::ChangeLimited,
+        }
+    }
+}
+
+impl fmt::Display for Refusal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Refusal::WrongDimension { expected, got } => {
+                write!(
+                    f,
+                    "the action has {got} components, this machine takes {expected}"
+                )
+            }
+            Refusal::NonFinite { index, value } => {
+                write!(
+                    f,
+                    "action[{index}] = {value:?} is not finite; nothing applied"
+                )
+            }
+            Refusal::OutOfRange {
+                index,
+                value,
+                low,
+                high,
+            } => {
+                write!(
+                    f,
+                    "action[{index}] = {value:?} is outside [{low:?}, {high:?}]; nothing applied"
+                )
+            }
+            Refusal::ChangeLimited {
+                index,
+                from,
+                to,
+                limit,
+            } => write!(
+                f,
+                "action[{index}] would move from {from:?} to {to:?}, more than the per-step limit {limit:?}; \
+                 nothing applied"
+            ),
+        }
+    }
+}
+
+/// A protection setting that cannot be enforced.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ProtectionError {
+    #[error("action bounds: {low} low and {high} high bounds given")]
+    BoundsLength { low: usize, high: usize },
+    #[error("action bound {index}: [{low}, {high}] is not a finite, non-empty interval")]
+    BadBound { index: usize, low: f64, high: f64 },
+    #[error("tolerance {0} must be finite and non-negative")]
+    BadTolerance(f64),
+    #[error("per-step change limit {0} must be finite and positive")]
+    BadChangeLimit(f64),
+}
+
+/// The action checks of one machine.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Protection {
+    low: Vec<f64>,
+    high: Vec<f64>,
+    tolerance: f64,
+    max_step_change: Option<f64>,
+}
+
+impl Protection {
+    pub fn new(
+        low: Vec<f64>,
+        high: Vec<f64>,
+        tolerance: f64,
+        max_step_change: Option<f64>,
+    ) -> Result<Self, ProtectionError> {
+        if low.len() != high.len() {
+            return Err(ProtectionError::BoundsLength {
+                low: low.len(),
+                high: high.len(),
+            });
+        }
+        if let Some((index, (&l, &h))) = low
+            .iter()
+            .zip(&high)
+            .enumerate()
+            .find(|(_, (l, h))| !(l.is_finite() && h.is_finite() && l < h))
+        {
+            return Err(ProtectionError::BadBound {
+                index,
+                low: l,
+                high: h,
+            });
+        }
+        if !(tolerance.is_finite() && tolerance >= 0.0) {
+            return Err(ProtectionError::BadTolerance(tolerance));
+        }
+        if let Some(limit) = max_step_change
+            && !(limit.is_finite() && limit > 0.0)
+        {
+            return Err(ProtectionError::BadChangeLimit(limit));
+        }
+        Ok(Self {
+            low,
+            high,
+            tolerance,
+            max_step_change,
+        })
+    }
+
+    pub fn dim(&self) -> usize {
+        self.low.len()
+    }
+
+    pub fn tolerance(&self) -> f64 {
+        self.tolerance
+    }
+
+    pub fn max_step_change(&self) -> Option<f64> {
+        self.max_step_change
+    }
+
+    /// Check `action` against the rules; `current` is the machine's setting now (in action
+    /// units), when it has one. Returns the action to apply: `action` with components that
+    /// lie within the tolerance outside a bound clamped onto it, so it is always inside
+    /// `[low, high]`.
+    pub fn check(&self, action: &[f64], current: Option<&[f64]>) -> Result<Vec<f64>, Refusal> {
+        if action.len() != self.dim() {
+            return Err(Refusal::WrongDimension {
+                expected: self.dim(),
+                got: action.len(),
+            });
+        }
+        // Non-finite first, over the whole vector: the most dangerous refusal is reported
+        // even when another component is also out of range.
+        if let Some((index, &value)) = action.iter().enumerate().find(|(_, a)| !a.is_finite()) {
+            return Err(Refusal::NonFinite { index, value });
+        }
+        let mut applied = Vec::with_capacity(action.len());
+        for (index, ((&value, &low), &high)) in
+            action.iter().zip(&self.low).zip(&self.high).enumerate()
+        {
+            if value < low - self.tolerance || value > high + self.tolerance {
+                return Err(Refusal::OutOfRange {
+                    index,
+                    value,
+                    low,
+                    high,
+                });
+            }
+            applied.push(value.clamp(low, high));
+        }
+        if let (Some(limit), Some(current)) = (self.max_step_change, current) {
+            for (index, (&to, &from)) in applied.iter().zip(current).enumerate() {
+                let change = (to - from).abs();
+                // A NaN setting refuses rather than passes.
+                if change.is_nan() || change > limit {
+                    return Err(Refusal::ChangeLimited {
+                        index,
+                        from,
+                        to,
+                        limit,
+                    });
+                }
+            }
+        }
+        Ok(applied)
+    }
+}
+
+/// The watchdog's memory for one machine: when it was last spoken to, and the last settings
+/// known to be safe.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SafeSettings {
+    safe_state: Option<Vec<f64>>,
+    last_activity: Instant,
+    /// Activity since the last restore: a silent machine is restored once, not every tick.
+    armed: bool,
+}
+
+impl SafeSettings {
+    pub fn new(now: Instant) -> Self {
+        Self {
+            safe_state: None,
+            last_activity: now,
+            armed: false,
+        }
+    }
+
+    /// The agent spoke to this machine.
+    pub fn note_activity(&mut self, now: Instant) {
+        self.last_activity = now;
+        self.armed = true;
+    }
+
+    /// The machine now sits in a safe state (the start of an episode, or a step whose
+    /// observables met the constraint): remember it, as a `reset_to` state.
+    pub fn record_safe(&mut self, state: Vec<f64>) {
+        self.safe_state = Some(state);
+    }
+
+    pub fn safe_state(&self) -> Option<&[f64]> {
+        self.safe_state.as_deref()
+    }
+
+    pub fn last_activity(&self) -> Instant {
+        self.last_activity
+    }
+
+    /// Whether the watchdog must act: armed, and silent for at least `silence`.
+    pub fn due(&self, silence: Duration, now: Instant) -> bool {
+        self.armed && now.saturating_duration_since(self.last_activity) >= silence
+    }
+
+    /// Disarm and hand out the state to restore (`None` if no safe state is known yet).
+    pub fn take_restore(&mut self) -> Option<&[f64]> {
+        self.armed = false;
+        self.safe_state.as_deref()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unit(n: usize, limit: Option<f64>) -> Protection {
+        Protection::new(vec![-1.0; n], vec![1.0; n], 1e-6, limit).unwrap()
+    }
+
+    #[test]
+    fn accepts_in_range_actions_unchanged() {
+        let p = unit(3, None);
+        assert_eq!(p.check(&[-1.0, 0.25, 1.0], None), Ok(vec![-1.0, 0.25, 1.0]));
+    }
+
+    #[test]
+    fn refuses_non_finite_components_before_anything_else() {
+        let p = unit(3, None);
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            // Component 0 is also out of range; the non-finite one is what is reported.
+            let r = p.check(&[5.0, 0.0, bad], None).unwrap_err();
+            assert!(matches!(r, Refusal::NonFinite { index: 2, .. }), "{r:?}");
+            assert_eq!(r.status(), Status::NonFiniteAction);
+        }
+    }
+
+    #[test]
+    fn clamps_within_the_tolerance_and_refuses_beyond_it() {
+        let p = unit(2, None);
+        assert_eq!(
+            p.check(&[1.0 + 5e-7, -1.0 - 5e-7], None),
+            Ok(vec![1.0, -1.0])
+        );
+        let r = p.check(&[0.0, 1.0 + 2e-6], None).unwrap_err();
+        assert_eq!(
+            r,
+            Refusal::OutOfRange {
+                index: 1,
+                value: 1.0 + 2e-6,
+                low: -1.0,
+                high: 1.0
+            }
+        );
+        assert_eq!(r.status(), Status::OutOfRangeAction);
+        assert!(matches!(
+            p.check(&[-1e300, 0.0], None),
+            Err(Refusal::OutOfRange { index: 0, .. })
+        ));
+        // Per-component bounds, not one shared range.
+        let q = Protection::new(vec![-2.0, 0.0], vec![2.0, 0.5], 0.0, None).unwrap();
+        assert!(q.check(&[1.9, 0.4], None).is_ok());
+        assert!(matches!(
+            q.check(&[1.9, 0.6], None),
+            Err(Refusal::OutOfRange { index: 1, .. })
+        ));
+    }
+
+    #[test]
+    fn refuses_the_wrong_dimension_naming_both() {
+        let r = unit(8, None).check(&[0.0; 7], None).unwrap_err();
+        assert_eq!(
+            r,
+            Refusal::WrongDimension {
+                expected: 8,
+                got: 7
+            }
+        );
+        let text = r.to_string();
+        assert!(text.contains('7') && text.contains('8'), "{text}");
+    }
+
+    #[test]
+    fn change_limit_is_relative_to_the_current_setting() {
+        let p = unit(2, Some(0.1));
+        let current = [0.5, -0.5];
+        assert_eq!(
+            p.check(&[0.59, -0.41], Some(&current)),
+            Ok(vec![0.59, -0.41])
+        );
+        let r = p.check(&[0.5, -0.65], Some(&current)).unwrap_err();
+        assert!(
+            matches!(r, Refusal::ChangeLimited { index: 1, .. }),
+            "{r:?}"
+        );
+        assert_eq!(r.status(), Status::ChangeLimited);
+        // No current setting (a machine that has none yet): no limit to apply.
+        assert!(p.check(&[-1.0, 1.0], None).is_ok());
+        // A NaN setting cannot be moved from safely.
+        assert!(p.check(&[0.0, 0.0], Some(&[f64::NAN, 0.0])).is_err());
+        // Without a limit, any in-range move passes.
+        assert!(
+            unit(2, None)
+                .check(&[-1.0, 1.0], Some(&[1.0, -1.0]))
+                .is_ok()
+        );
+    }
+
+    #[test]
+    fn refuses_settings_that_cannot_be_enforced() {
+        assert!(matches!(
+            Protection::new(vec![0.0], vec![], 0.0, None),
+            Err(ProtectionError::BoundsLength { .. })
+        ));
+        assert!(matches!(
+            Protection::new(vec![1.0], vec![1.0], 0.0, None),
+            Err(ProtectionError::BadBound { .. })
+        ));
+        assert!(Protection::new(vec![f64::NEG_INFINITY], vec![1.0], 0.0, None).is_err());
+        assert!(Protection::new(vec![0.0], vec![1.0], f64::NAN, None).is_err());
+        assert!(Protection::new(vec![0.0], vec![1.0], 0.0, Some(0.0)).is_err());
+        assert!(Protection::new(vec![0.0], vec![1.0], 0.0, Some(f64::INFINITY)).is_err());
+    }
+
+    #[test]
+    fn watchdog_fires_once_per_silence_and_hands_out_the_last_safe_state() {
+        let t0 = Instant::now();
+        let silence = Duration::from_millis(100);
+        let mut s = SafeSettings::new(t0);
+        assert!(
+            !s.due(silence, t0 + silence * 5),
+            "never spoken to: nothing to guard"
+        );
+        s.note_activity(t0);
+        s.record_safe(vec![0.1, 0.2]);
+        assert!(!s.due(silence, t0 + silence / 2));
+        assert!(s.due(silence, t0 + silence));
+        assert_eq!(s.take_restore(), Some(&[0.1, 0.2][..]));
+        assert!(
+            !s.due(silence, t0 + silence * 3),
+            "restored once, then quiet"
+        );
+        s.note_activity(t0 + silence * 3);
+        s.record_safe(vec![0.3, 0.4]);
+        assert!(s.due(silence, t0 + silence * 4));
+        assert_eq!(s.take_restore(), Some(&[0.3, 0.4][..]));
+    }
+}

@@ -1,0 +1,370 @@
+//! Run ids, service names and the per-run iceoryx2 configuration.
+//!
+//! Every run gets its own file prefix (`/dev/shm/lcrl_<run_id>.…`) and its own root
+//! directory (`/tmp/iceoryx2/lcrl_<run_id>/`), so parallel runs and parallel tests never see
+//! each other's services, and a run's leftovers can be found and removed by name. The prefix
+//! ends in `.`, which a run id cannot contain, so no run's files start with another's prefix.
+
+use std::path::PathBuf;
+
+use iceoryx2::config::Config;
+use iceoryx2::prelude::{
+    CallbackProgression, FileName, Node, NodeState, Path, SemanticString, ServiceName, ipc,
+};
+
+use crate::ProtoError;
+use crate::layout::NAME_LEN;
+
+/// Longest run id accepted. The tightest limit is a Unix socket's path (107 bytes): each
+/// iceoryx2 event listener is one, at `<root><prefix><u128 id>.event`, and the run id is in
+/// both the root and the prefix: `20 + L + 6 + L + 39 + 6 ≤ 107` allows 18; 16 leaves room.
+pub const RUN_ID_MAX_LEN: usize = 16;
+
+/// Longest path of a Unix domain socket (`sun_path` is 108 bytes with its NUL).
+const UNIX_SOCKET_PATH_MAX: usize = 107;
+
+// Root, prefix, the 39 digits of a u128 listener id, ".event": see `RUN_ID_MAX_LEN`.
+const _: () = assert!(
+    IPC_BASE_DIR.len()
+        + "/lcrl_/".len()
+        + RUN_ID_MAX_LEN
+        + "lcrl_.".len()
+        + RUN_ID_MAX_LEN
+        + 39
+        + ".event".len()
+        <= UNIX_SOCKET_PATH_MAX
+);
+
+/// Directory under which every run's iceoryx2 root lies.
+pub const IPC_BASE_DIR: &str = "/tmp/iceoryx2";
+
+/// Where iceoryx2 keeps shared-memory files on Linux.
+pub const SHM_DIR: &str = "/dev/shm";
+
+/// A validated run id: 1 to [`RUN_ID_MAX_LEN`] characters of `[A-Za-z0-9_-]`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct RunId(String);
+
+fn check_token(what: &'static str, value: &str, max: usize) -> Result<(), ProtoError> {
+    let reason = if value.is_empty() {
+        Some("is empty".to_string())
+    } else if value.len() > max {
+        Some(format!(
+            "has {} characters, at most {max} allowed",
+            value.len()
+        ))
+    } else {
+        value
+            .chars()
+            .find(|c| !(c.is_ascii_alphanumeric() || *c == '_' || *c == '-'))
+            .map(|c| format!("contains {c:?}; only A-Z, a-z, 0-9, '_' and '-' are allowed"))
+    };
+    match reason {
+        Some(reason) => Err(ProtoError::BadToken {
+            what,
+            value: value.to_string(),
+            reason,
+        }),
+        None => Ok(()),
+    }
+}
+
+impl RunId {
+    pub fn new(run_id: &str) -> Result<Self, ProtoError> {
+        check_token("run id", run_id, RUN_ID_MAX_LEN)?;
+        Ok(Self(run_id.to_string()))
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// The file-name prefix of every shared-memory file of this run.
+    pub fn file_prefix(&self) -> String {
+        format!("lcrl_{}.", self.0)
+    }
+
+    /// This run's iceoryx2 root directory.
+    pub fn root_dir(&self) -> PathBuf {
+        PathBuf::from(format!("{IPC_BASE_DIR}/lcrl_{}/", self.0))
+    }
+
+    /// The iceoryx2 configuration of every node of this run: defaults, with this run's
+    /// prefix and root. Nodes clean up the resources of dead nodes of the same run when they
+    /// are created, which is what lets a killed process restart under its old names.
+    pub fn iceoryx_config(&self) -> Result<Config, ProtoError> {
+        let mut config = Config::default();
+        let prefix = self.file_prefix();
+        config.global.prefix =
+            FileName::new(prefix.as_bytes()).map_err(|e| ProtoError::Config {
+                reason: format!("prefix {prefix:?}: {e:?}"),
+            })?;
+        let root = self.root_dir();
+        let root_text = root.to_string_lossy();
+        let root_path = Path::new(root_text.as_bytes()).map_err(|e| ProtoError::Config {
+            reason: format!("root {root_text:?}: {e:?}"),
+        })?;
+        config.global.set_root_path(&root_path);
+        config.global.node.cleanup_dead_nodes_on_creation = true;
+        config.global.node.cleanup_dead_nodes_on_destruction = true;
+        Ok(config)
+    }
+
+    /// Every file this run has left: shared memory in `/dev/shm` and anything (other than
+    /// directories) under its root. Empty once all of the run's processes have exited
+    /// cleanly. For tests and for `deploy` scripts that check a clean shutdown.
+    pub fn leftover_files(&self) -> Vec<PathBuf> {
+        let prefix = self.file_prefix();
+        let mut found: Vec<PathBuf> = std::fs::read_dir(SHM_DIR)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .map(|e| e.path())
+            .collect();
+        let mut stack = vec![self.root_dir()];
+        while let Some(dir) = stack.pop() {
+            for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+                let path = entry.path();
+                if entry.file_type().is_ok_and(|t| t.is_dir()) {
+                    stack.push(path);
+                } else {
+                    found.push(path);
+                }
+            }
+        }
+        found.sort();
+        found
+    }
+
+    /// Call when a process of the run has dropped its node(s). Removes the resources of the
+    /// run's dead nodes (processes killed with -9); then, if no live node is left, removes the
+    /// run's node-counter segment (`…node….global_mgmt`, which iceoryx2 keeps for as long
+    /// as its domain may be used) and the empty root directories. After the last process of
+    /// a run has called this, the run leaves no file behind. Returns the live nodes left.
+    pub fn release(&self) -> Result<usize, ProtoError> {
+        let config = self.iceoryx_config()?;
+        let mut alive = 0usize;
+        let mut dead = Vec::new();
+        Node::<ipc::Service>::list(&config, |state| {
+            match state {
+                NodeState::Dead(view) => dead.push(view),
+                // Undefined or inaccessible nodes may belong to a process being born: keep
+                // the run's shared files for them.
+                _ => alive += 1,
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| ProtoError::Config {
+            reason: format!("listing the run's nodes: {e:?}"),
+        })?;
+        for view in dead {
+            // Another process may be cleaning the same node: that is fine, it gets done.
+            let _ = view.try_remove_stale_resources();
+        }
+        if alive == 0 {
+            // SAFETY: no node of this run is alive, so no process of the run uses the
+            // segment; it only holds the counter of node ids, which a later process of the
+            // run recreates (ids also carry the process id and creation time).
+            let _ =
+                unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&config) };
+            self.remove_empty_root();
+        }
+        Ok(alive)
+    }
+
+    /// Remove the run's root directory if nothing but empty directories is left in it
+    /// (iceoryx2 removes its files but not the directories it made). Never removes a file.
+    pub fn remove_empty_root(&self) {
+        fn prune(dir: &std::path::Path) -> bool {
+            let Ok(entries) = std::fs::read_dir(dir) else {
+                return false;
+            };
+            let mut empty = true;
+            for entry in entries.flatten() {
+                let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
+                if !(is_dir && prune(&entry.path())) {
+                    empty = false;
+                }
+            }
+            empty && std::fs::remove_dir(dir).is_ok()
+        }
+        prune(&self.root_dir());
+    }
+}
+
+impl std::fmt::Display for RunId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::str::FromStr for RunId {
+    type Err = ProtoError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::new(s)
+    }
+}
+
+/// Check a problem name for use in service names and the spec: like a run id, and short
+/// enough for the spec's fixed name field.
+pub fn check_problem_name(problem: &str) -> Result<(), ProtoError> {
+    check_token("problem name", problem, NAME_LEN - 1)
+}
+
+/// The service names of one env-server: `lcrl/<run_id>/env/<problem>/<role>`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EnvServiceNames {
+    /// Request-response: [`crate::EnvRequest`] → [`crate::EnvResponse`].
+    pub step: String,
+    /// Publish-subscribe with history 1: [`crate::EnvSpecMsg`].
+    pub spec: String,
+    /// Publish-subscribe with history 1: [`crate::EnvStatusMsg`].
+    pub status: String,
+    /// Event: clients notify after sending a request, so the server need not poll.
+    pub request_ready: String,
+    /// Event: the server notifies after answering, so clients need not poll.
+    pub response_ready: String,
+}
+
+impl EnvServiceNames {
+    pub fn new(run: &RunId, problem: &str) -> Result<Self, ProtoError> {
+        check_problem_name(problem)?;
+        let base = format!("lcrl/{}/env/{problem}", run.as_str());
+        Ok(Self {
+            step: format!("{base}/step"),
+            spec: format!("{base}/spec"),
+            status: format!("{base}/status"),
+            request_ready: format!("{base}/request-ready"),
+            response_ready: format!("{base}/response-ready"),
+        })
+    }
+
+    /// The common beginning of every env-server service name of a run: what a client lists
+    /// to discover which problems are served.
+    pub fn run_prefix(run: &RunId) -> String {
+        format!("lcrl/{}/env/", run.as_str())
+    }
+}
+
+/// A service name as iceoryx2 takes it.
+pub fn service_name(name: &str) -> Result<ServiceName, ProtoError> {
+    ServiceName::new(name).map_err(|e| ProtoError::Config {
+        reason: format!("service name {name:?}: {e:?}"),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_ids_are_validated() {
+        for good in ["a", "run-1", "Test_42", &"x".repeat(RUN_ID_MAX_LEN)] {
+            assert!(RunId::new(good).is_ok(), "{good}");
+        }
+        for bad in [
+            "",
+            "a/b",
+            "a.b",
+            "a b",
+            "ü",
+            "../x",
+            &"x".repeat(RUN_ID_MAX_LEN + 1),
+        ] {
+            let err = RunId::new(bad).unwrap_err().to_string();
+            assert!(err.contains("run id"), "{err}");
+        }
+    }
+
+    #[test]
+    fn the_longest_event_socket_path_of_the_longest_run_id_fits() {
+        let run = RunId::new(&"r".repeat(RUN_ID_MAX_LEN)).unwrap();
+        let worst = format!(
+            "{}{}{}.event",
+            run.root_dir().display(),
+            run.file_prefix(),
+            u128::MAX
+        );
+        assert!(
+            worst.len() <= UNIX_SOCKET_PATH_MAX,
+            "{} bytes: {worst}",
+            worst.len()
+        );
+    }
+
+    #[test]
+    fn a_node_and_an_event_listener_work_with_the_longest_run_id() {
+        let run = RunId::new(&format!("L{}", std::process::id())).unwrap();
+        let run = RunId::new(&format!(
+            "{}{}",
+            run,
+            "x".repeat(RUN_ID_MAX_LEN - run.as_str().len())
+        ))
+        .unwrap();
+        {
+            let node = iceoryx2::prelude::NodeBuilder::new()
+                .config(&run.iceoryx_config().unwrap())
+                .create::<ipc::Service>()
+                .unwrap();
+            let event = node
+                .service_builder(&service_name("lcrl/probe").unwrap())
+                .event()
+                .create()
+                .unwrap();
+            let listener = event.listener_builder().create().unwrap();
+            let notifier = event.notifier_builder().create().unwrap();
+            notifier.notify().unwrap();
+            let mut heard = 0;
+            listener
+                .timed_wait(|_| heard += 1, std::time::Duration::from_secs(1))
+                .unwrap();
+            assert_eq!(heard, 1);
+        }
+        assert_eq!(run.release().unwrap(), 0);
+        assert!(
+            run.leftover_files().is_empty(),
+            "{:?}",
+            run.leftover_files()
+        );
+        assert!(!run.root_dir().exists());
+    }
+
+    #[test]
+    fn no_run_prefix_is_a_prefix_of_another_runs() {
+        let a = RunId::new("abc").unwrap();
+        let b = RunId::new("abc_d").unwrap();
+        assert!(!b.file_prefix().starts_with(&a.file_prefix()));
+        assert!(!b.root_dir().starts_with(a.root_dir()));
+    }
+
+    #[test]
+    fn config_carries_the_runs_prefix_and_root() {
+        let run = RunId::new("cfg-test").unwrap();
+        let config = run.iceoryx_config().unwrap();
+        assert_eq!(config.global.prefix.as_bytes(), b"lcrl_cfg-test.");
+        assert_eq!(
+            config.global.root_path().as_bytes(),
+            b"/tmp/iceoryx2/lcrl_cfg-test/"
+        );
+    }
+
+    #[test]
+    fn service_names_are_under_the_run_and_valid() {
+        let run = RunId::new("r7").unwrap();
+        let names = EnvServiceNames::new(&run, "north-linac").unwrap();
+        assert_eq!(names.step, "lcrl/r7/env/north-linac/step");
+        assert!(names.spec.starts_with(&EnvServiceNames::run_prefix(&run)));
+        for n in [
+            &names.step,
+            &names.spec,
+            &names.status,
+            &names.request_ready,
+            &names.response_ready,
+        ] {
+            assert!(service_name(n).is_ok());
+        }
+        assert!(EnvServiceNames::new(&run, "bad/name").is_err());
+        assert!(EnvServiceNames::new(&run, &"p".repeat(NAME_LEN)).is_err());
+    }
+}
