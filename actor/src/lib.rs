@@ -4,6 +4,8 @@
 //! env-server across iceoryx2, nor whether the adder writes the replay buffer directly or
 //! publishes to a learner process.
 
+pub mod remote;
+
 use lcrl_nn::Mlp;
 use lcrl_physics::{Env, EnvError};
 use rand::{Rng, SeedableRng};
@@ -78,6 +80,21 @@ pub struct StepOutcome {
     pub episode_done: bool,
 }
 
+/// What an actor carries from one step to the next besides its policy and settings, for
+/// checkpoints: restored into an actor built with the same policy layout and exploration,
+/// it continues exactly as the saved one would have.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActorState {
+    /// The exploration (and preference-drawing) generator.
+    pub rng: ChaCha8Rng,
+    /// Actions taken (the exploration schedule's clock).
+    pub steps: u64,
+    /// Observation of the episode in progress, `None` between episodes.
+    pub obs: Option<Vec<f32>>,
+    /// Preference weights of the episode in progress (empty for single-objective policies).
+    pub alpha: Vec<f32>,
+}
+
 pub struct Actor {
     policy: Mlp,
     exploration: Exploration,
@@ -87,6 +104,9 @@ pub struct Actor {
     /// episode ends.
     obs: Option<Vec<f32>>,
     alpha: Vec<f32>,
+    /// Conditional multi-objective agents: objectives to draw fresh preference weights α
+    /// for at the start of every episode (0: α stays as [`Actor::set_alpha`] left it).
+    preferences: usize,
     // Reused buffers: one step allocates nothing once warm.
     action: Vec<f32>,
     env_action: Vec<f64>,
@@ -102,6 +122,7 @@ impl Actor {
             steps: 0,
             obs: None,
             alpha: Vec::new(),
+            preferences: 0,
             action: vec![0.0; action_dim],
             env_action: Vec::with_capacity(action_dim),
         }
@@ -121,10 +142,79 @@ impl Actor {
         self.steps
     }
 
+    /// Whether an episode is in progress (the next step continues it rather than resetting).
+    pub fn in_episode(&self) -> bool {
+        self.obs.is_some()
+    }
+
+    /// The generator, step count and episode in progress, for a checkpoint.
+    pub fn state(&self) -> ActorState {
+        ActorState {
+            rng: self.rng.clone(),
+            steps: self.steps,
+            obs: self.obs.clone(),
+            alpha: self.alpha.clone(),
+        }
+    }
+
+    /// Restores [`Actor::state`]'s output. An observation in progress must fit the policy's
+    /// input together with α.
+    pub fn restore_state(&mut self, state: ActorState) -> Result<(), lcrl_nn::NnError> {
+        if let Some(obs) = &state.obs {
+            let input = self.policy.layout().input_dim();
+            if obs.len() + state.alpha.len() != input {
+                return Err(lcrl_nn::NnError::Layout(format!(
+                    "actor state: {} observations and {} preference weights for a policy \
+                     reading {input}",
+                    obs.len(),
+                    state.alpha.len()
+                )));
+            }
+        }
+        self.rng = state.rng;
+        self.steps = state.steps;
+        self.obs = state.obs;
+        self.alpha = state.alpha;
+        Ok(())
+    }
+
     /// Set the preference weights appended to observations for the episodes that follow.
     pub fn set_alpha(&mut self, alpha: &[f32]) {
         self.alpha.clear();
         self.alpha.extend_from_slice(alpha);
+    }
+
+    /// Draw new preference weights α over `objectives` objectives at the start of every
+    /// episode, from this actor's generator (so they are reproducible from its seed), for a
+    /// conditional multi-objective policy `π(s | α)`. For two objectives
+    /// `α = (u, 1 − u)` with `u ~ U[0, 1]`; for more, α is uniform on the simplex. `0` or
+    /// `1` turns the draws off (a single objective has no preference to draw).
+    pub fn with_preferences(mut self, objectives: usize) -> Self {
+        self.preferences = if objectives > 1 { objectives } else { 0 };
+        self
+    }
+
+    /// The preference weights of the episode in progress (empty for single-objective
+    /// policies).
+    pub fn alpha(&self) -> &[f32] {
+        &self.alpha
+    }
+
+    fn draw_alpha(&mut self) {
+        let k = self.preferences;
+        self.alpha.clear();
+        if k == 2 {
+            let u: f32 = self.rng.random_range(0.0..=1.0);
+            self.alpha.extend_from_slice(&[u, 1.0 - u]);
+        } else {
+            // Normalised exponential spacings are uniform on the simplex.
+            for _ in 0..k {
+                let u: f32 = self.rng.random_range(f32::MIN_POSITIVE..=1.0);
+                self.alpha.push(-u.ln());
+            }
+            let total: f32 = self.alpha.iter().sum();
+            self.alpha.iter_mut().for_each(|w| *w /= total);
+        }
     }
 
     /// Deterministic policy action for `obs` (with α appended when set), in `[−1, 1]`.
@@ -145,7 +235,13 @@ impl Actor {
     ) -> Result<StepOutcome, ActorError<A::Error>> {
         let obs = match self.obs.take() {
             Some(obs) => obs,
-            None => to_f32(&env.reset(None)),
+            None => {
+                // A new episode: a new preference for conditional policies.
+                if self.preferences > 0 {
+                    self.draw_alpha();
+                }
+                to_f32(&env.reset(None))
+            }
         };
         if self.steps < self.exploration.warmup {
             for a in &mut self.action {
@@ -304,5 +400,128 @@ mod tests {
             adder.0
         };
         assert_eq!(run(), run());
+    }
+
+    #[test]
+    fn a_restored_state_continues_the_same_transitions() {
+        let e = Exploration {
+            warmup: 20,
+            sigma: 0.3,
+            decay: 0.9,
+            decay_every: 25,
+        };
+        let mut env = PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum");
+        let mut actor = pendulum_actor(e);
+        let mut adder = Collect::default();
+        for _ in 0..130 {
+            actor.step(&mut env, &mut adder).expect("step");
+        }
+        // Mid-episode: the state carries the observation in progress.
+        let (saved, saved_env) = (actor.state(), env.clone());
+        assert!(actor.in_episode() && saved.obs.is_some());
+        let mut rest = Collect::default();
+        for _ in 0..100 {
+            actor.step(&mut env, &mut rest).expect("step");
+        }
+        // Another seed: only the restored state can make the two runs agree.
+        let layout = Layout::mlp(3, &[8], 1, Activation::Tanh).expect("valid layout");
+        let mut resumed = Actor::new(Mlp::new(layout, 3), e, 1234);
+        resumed.restore_state(saved).expect("restore");
+        let mut env = saved_env;
+        let mut again = Collect::default();
+        for _ in 0..100 {
+            resumed.step(&mut env, &mut again).expect("step");
+        }
+        assert_eq!(rest.0, again.0);
+        assert_eq!(resumed.steps(), 230);
+        // A state whose observation does not fit the policy is refused.
+        let mut bad = resumed.state();
+        bad.obs = Some(vec![0.0; 5]);
+        assert!(resumed.restore_state(bad).is_err());
+    }
+
+    /// (obs, action, α) of a transition.
+    type AlphaRecord = (Vec<f32>, Vec<f32>, Vec<f32>);
+
+    #[derive(Default)]
+    struct CollectAlpha(Vec<AlphaRecord>);
+
+    impl Adder for CollectAlpha {
+        type Error = std::convert::Infallible;
+        fn add(&mut self, t: &Transition<'_>) -> Result<(), Self::Error> {
+            self.0
+                .push((t.obs.to_vec(), t.action.to_vec(), t.alpha.to_vec()));
+            Ok(())
+        }
+    }
+
+    fn conditional_run(seed: u64, steps: usize) -> (Actor, Vec<AlphaRecord>) {
+        let mut env = PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum");
+        let e = Exploration {
+            warmup: 0,
+            sigma: 0.0,
+            decay: 1.0,
+            decay_every: 1000,
+        };
+        // π(s | α) reads the 3 observations and 2 weights.
+        let layout = Layout::mlp(5, &[8], 1, Activation::Tanh).expect("valid layout");
+        let mut actor = Actor::new(Mlp::new(layout, 3), e, seed).with_preferences(2);
+        let mut adder = CollectAlpha::default();
+        for _ in 0..steps {
+            actor.step(&mut env, &mut adder).expect("step");
+        }
+        (actor, adder.0)
+    }
+
+    #[test]
+    fn preferences_are_drawn_per_episode_and_condition_the_policy() {
+        let (actor, t) = conditional_run(9, 1000);
+        let episodes: Vec<&[f32]> = t.chunks(200).map(|e| e[0].2.as_slice()).collect();
+        for (k, episode) in t.chunks(200).enumerate() {
+            // One α per episode, on the simplex.
+            assert!(episode.iter().all(|x| x.2 == episode[0].2), "episode {k}");
+            let a = &episode[0].2;
+            assert_eq!(a.len(), 2);
+            assert!((0.0..=1.0).contains(&a[0]) && (a[0] + a[1] - 1.0).abs() < 1e-6);
+        }
+        for pair in episodes.windows(2) {
+            assert_ne!(pair[0], pair[1], "a new episode draws a new α");
+        }
+        // Without noise the action is π([s, α]).
+        for (obs, action, alpha) in t.iter().step_by(37) {
+            let input: Vec<f32> = obs.iter().chain(alpha).copied().collect();
+            let mut expected = [0.0f32];
+            actor.policy().act(&input, &mut expected).expect("act");
+            assert_eq!(action.as_slice(), &expected);
+        }
+        assert_eq!(actor.alpha(), t[999].2.as_slice());
+        // Seeded: the same seed draws the same α, another seed others.
+        assert_eq!(conditional_run(9, 1000).1, t);
+        assert_ne!(conditional_run(10, 1000).1[0].2, t[0].2);
+    }
+
+    #[test]
+    fn one_objective_draws_nothing_and_changes_nothing() {
+        let run = |conditional: bool| {
+            let mut env = PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum");
+            let e = Exploration {
+                warmup: 10,
+                sigma: 0.2,
+                decay: 1.0,
+                decay_every: 1000,
+            };
+            let mut actor = pendulum_actor(e);
+            if conditional {
+                actor = actor.with_preferences(1);
+            }
+            let mut adder = CollectAlpha::default();
+            for _ in 0..450 {
+                actor.step(&mut env, &mut adder).expect("step");
+            }
+            adder.0
+        };
+        let plain = run(false);
+        assert_eq!(run(true), plain);
+        assert!(plain.iter().all(|x| x.2.is_empty()));
     }
 }

@@ -6,7 +6,50 @@
 
 use serde::{Deserialize, Serialize};
 
+use lcrl_physics::Objective;
+
 use crate::library::LibraryConfig;
+
+/// The name of an objective in configs, run names and summaries. The environment's two-reward
+/// `vector` objective is what the conditional multi-objective (`pareto`) agents train on, and
+/// is named after them.
+pub fn objective_name(objective: Objective) -> &'static str {
+    match objective {
+        Objective::Vector => "pareto",
+        other => other.name(),
+    }
+}
+
+/// Parses an objective name: `heat`, `trip`, `multi`, `pareto` (conditional multi-objective
+/// agents on the reward vector (−Ĥ, −T̂); `vector` is accepted as its other name) or
+/// `reward` (Pendulum's own).
+pub fn parse_objective(name: &str) -> Result<Objective, String> {
+    match name {
+        "heat" => Ok(Objective::Heat),
+        "trip" => Ok(Objective::Trip),
+        "multi" => Ok(Objective::Multi),
+        "pareto" | "vector" => Ok(Objective::Vector),
+        "reward" => Ok(Objective::Reward),
+        other => Err(format!(
+            "unknown objective {other:?}: expected heat, trip, multi, pareto or reward"
+        )),
+    }
+}
+
+/// `objective = "pareto"` (and the other names of [`parse_objective`]) in TOML.
+mod objective_key {
+    use lcrl_physics::Objective;
+    use serde::{Deserialize, Deserializer, Serializer, de::Error};
+
+    pub fn serialize<S: Serializer>(objective: &Objective, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(super::objective_name(*objective))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Objective, D::Error> {
+        let name = String::deserialize(d)?;
+        super::parse_objective(&name).map_err(D::Error::custom)
+    }
+}
 
 /// Which of the paper's three agents to train.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -150,6 +193,11 @@ pub struct EvalConfig {
     pub seed: u64,
     /// Pendulum: evaluation episodes.
     pub episodes: usize,
+    /// `pareto` runs: evaluation preferences `α = (u, 1 − u)`, `u` evenly spaced over [0, 1]
+    /// (the paper's 500).
+    pub preferences: usize,
+    /// `pareto` runs: weighted sums the reference optimiser solves for its front.
+    pub optimum_front_points: usize,
 }
 
 impl Default for EvalConfig {
@@ -159,6 +207,8 @@ impl Default for EvalConfig {
             configurations: 32,
             seed: 12345,
             episodes: 10,
+            preferences: crate::pareto::DEFAULT_PREFERENCES,
+            optimum_front_points: 500,
         }
     }
 }
@@ -173,6 +223,9 @@ pub struct TrainConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub table: Option<std::path::PathBuf>,
     pub agent: AgentKind,
+    /// `heat`, `trip`, `multi`, `pareto` (CEBAF) or `reward` (Pendulum); see
+    /// [`parse_objective`].
+    #[serde(with = "objective_key")]
     pub objective: lcrl_physics::Objective,
     /// Environment steps (transitions) of the run.
     pub steps: u64,
@@ -285,6 +338,15 @@ impl TrainConfig {
         if self.eval.configurations == 0 || self.eval.every == 0 {
             return bad("eval.configurations and eval.every must be at least 1".into());
         }
+        if self.objective == Objective::Vector
+            && (self.eval.preferences < 2 || self.eval.optimum_front_points < 2)
+        {
+            return bad(format!(
+                "pareto runs need eval.preferences and eval.optimum_front_points ≥ 2, got {} \
+                 and {}",
+                self.eval.preferences, self.eval.optimum_front_points
+            ));
+        }
         if self.constraint.margin < 0.0 {
             return bad(format!(
                 "constraint.margin must be ≥ 0, got {}",
@@ -308,4 +370,42 @@ fn merge(mut base: toml::Table, top: toml::Table) -> toml::Table {
         }
     }
     base
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn objective_names_round_trip_and_pareto_is_the_vector_objective() {
+        for o in [
+            Objective::Heat,
+            Objective::Trip,
+            Objective::Multi,
+            Objective::Vector,
+            Objective::Reward,
+        ] {
+            assert_eq!(parse_objective(objective_name(o)), Ok(o));
+        }
+        assert_eq!(parse_objective("pareto"), Ok(Objective::Vector));
+        assert_eq!(parse_objective("vector"), Ok(Objective::Vector));
+        assert!(parse_objective("hypervolume").is_err());
+
+        let mut cfg = TrainConfig::defaults("8d", AgentKind::Td3);
+        cfg.objective = Objective::Vector;
+        let text = cfg.to_toml();
+        assert!(text.contains("objective = \"pareto\""), "{text}");
+        let back = TrainConfig::from_toml_over_defaults(&text, "config.toml", "8d", AgentKind::Td3)
+            .expect("parses");
+        assert_eq!(back, cfg);
+        let bad = TrainConfig::from_toml_over_defaults(
+            "objective = \"pareto-ish\"",
+            "x.toml",
+            "8d",
+            AgentKind::Td3,
+        );
+        assert!(bad.is_err());
+        cfg.eval.preferences = 1;
+        assert!(cfg.validate().is_err());
+    }
 }

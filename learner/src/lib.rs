@@ -2,10 +2,17 @@
 //! the training loop in serial mode.
 
 pub mod agents;
+pub mod checkpoint;
 pub mod config;
+pub mod distributed;
 pub mod equation;
+pub mod hypervolume;
 pub mod library;
+pub mod pareto;
+pub mod plots;
 pub mod replay;
+pub mod report;
 pub mod stlsq;
 pub mod surrogate;
+pub mod sweep;
 pub mod train;

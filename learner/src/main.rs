@@ -10,9 +10,12 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
-use lcrl_learner::train::{Evaluation, LogProgress, Progress, train_serial};
+use lcrl_learner::train::{Evaluation, LogProgress, Progress, SerialOptions, train_serial_with};
 use lcrl_physics::Objective;
 use lcrl_physics::registry::{Choice, load_linac};
+
+mod distributed_cli;
+mod experiments_cli;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -30,6 +33,17 @@ enum Command {
     /// Train an agent and write a run directory (config.toml, metrics.csv, summary.json,
     /// equation.txt for sparse agents, checkpoint.safetensors).
     Train(TrainArgs),
+    /// Normalised hypervolume (NH) of heat,trip points in a CSV file; points outside the box
+    /// are clipped to it (see --help).
+    #[command(long_about = experiments_cli::HV_ABOUT)]
+    Hv(experiments_cli::HvArgs),
+    /// Run trials over problems × objectives × agents as separate processes, resumably, and
+    /// write summary.md / summary.csv; or write a Slurm array script (--slurm).
+    Sweep(experiments_cli::SweepArgs),
+    /// Rebuild summary.md / summary.csv of a sweep directory from its trial directories.
+    Summarize(experiments_cli::SummarizeArgs),
+    /// Figures (PNG, SVG) and index.html for a run or sweep directory.
+    Report(experiments_cli::ReportArgs),
 }
 
 #[derive(Debug, Args)]
@@ -37,6 +51,24 @@ struct TrainArgs {
     /// Run environment, actor and learner in this one process (no IPC).
     #[arg(long)]
     serial: bool,
+    /// Distributed mode: the run id (at most 16 of A-Z a-z 0-9 _ -) shared with the
+    /// env-server and the actors.
+    #[arg(long, conflicts_with = "serial")]
+    run_id: Option<String>,
+    /// Distributed mode: publish the policy after every transition; actors wait for it.
+    #[arg(long, requires = "run_id")]
+    lockstep: bool,
+    /// Distributed mode: publish the policy every this many updates.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    publish_every: u64,
+    /// Write a resumable checkpoint (state.bin: weights, optimiser state, replay buffer, RNG
+    /// states, counters) every this many updates; 0 turns it off.
+    #[arg(long, default_value_t = 0, value_name = "M")]
+    checkpoint_every: u64,
+    /// Continue the run in DIR from its last checkpoint (its config.toml is used; --steps may
+    /// extend the run, other settings may not change).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "out"])]
+    resume: Option<PathBuf>,
     /// Problem: 8d, 16d, 32d, north-linac (CEBAF) or pendulum.
     #[arg(long, default_value = "8d")]
     problem: String,
@@ -46,8 +78,9 @@ struct TrainArgs {
     /// Agent: td3, lc-td3 or sparse-lc-td3.
     #[arg(long, value_enum, default_value = "sparse-lc-td3")]
     agent: AgentKind,
-    /// Objective: heat, trip or multi on CEBAF (default heat); reward on pendulum.
-    #[arg(long, value_parser = parse_objective)]
+    /// Objective: heat, trip or multi on CEBAF (default heat), or pareto for a conditional
+    /// multi-objective policy scored by hypervolume; reward on pendulum.
+    #[arg(long, value_parser = lcrl_learner::config::parse_objective)]
     objective: Option<Objective>,
     /// Environment steps (default 15000 on CEBAF, 20000 on pendulum).
     #[arg(long)]
@@ -76,22 +109,10 @@ struct TrainArgs {
     tmax: Option<f64>,
 }
 
-fn parse_objective(s: &str) -> Result<Objective, String> {
-    match s {
-        "heat" => Ok(Objective::Heat),
-        "trip" => Ok(Objective::Trip),
-        "multi" => Ok(Objective::Multi),
-        "reward" => Ok(Objective::Reward),
-        other => Err(format!(
-            "unknown objective {other:?}: expected heat, trip, multi or reward"
-        )),
-    }
-}
-
 /// Marks errors that are the user's (exit status 2).
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
-struct BadInput(String);
+pub(crate) struct BadInput(pub(crate) String);
 
 fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     let mut cfg = match &args.config {
@@ -164,17 +185,9 @@ impl Progress for BarProgress {
     }
 }
 
-fn train(args: &TrainArgs) -> anyhow::Result<()> {
-    if !args.serial {
-        return Err(BadInput(
-            "only serial training (--serial) is available in this build; the multi-process \
-             runtime comes with deploy/run_local.sh"
-                .into(),
-        )
-        .into());
-    }
-    let cfg = resolve(args)?;
-    let out = args.out.clone().unwrap_or_else(|| {
+/// `runs/<problem>-<agent>-<objective>-s<seed>-<unix time>` unless `--out` names one.
+fn default_out(args: &TrainArgs, cfg: &TrainConfig) -> PathBuf {
+    args.out.clone().unwrap_or_else(|| {
         let t = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
@@ -183,10 +196,32 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
             "{}-{}-{}-s{}-{t}",
             cfg.problem,
             cfg.agent.name(),
-            cfg.objective.name(),
+            lcrl_learner::config::objective_name(cfg.objective),
             cfg.seed
         ))
-    });
+    })
+}
+
+fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    if !args.serial {
+        return distributed_cli::train(args);
+    }
+    let (cfg, out) = match &args.resume {
+        Some(dir) => {
+            let cfg = lcrl_learner::checkpoint::resume_config(dir, args.steps)
+                .map_err(|e| BadInput(e.to_string()))?;
+            (cfg, dir.clone())
+        }
+        None => {
+            let cfg = resolve(args)?;
+            let out = default_out(args, &cfg);
+            (cfg, out)
+        }
+    };
+    let options = SerialOptions {
+        checkpoint_every: args.checkpoint_every,
+        resume: args.resume.is_some(),
+    };
     let mut progress: Box<dyn Progress> = if std::io::stderr().is_terminal() {
         let bar = indicatif::ProgressBar::new(cfg.steps);
         bar.set_style(
@@ -197,7 +232,7 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         Box::new(LogProgress)
     };
-    let summary = train_serial(&cfg, &out, progress.as_mut())
+    let summary = train_serial_with(&cfg, &out, progress.as_mut(), &options)
         .with_context(|| format!("training {} on {}", cfg.agent.name(), cfg.problem))?;
     let e = &summary.final_eval;
     println!(
@@ -229,6 +264,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Train(args) => train(args),
+        Command::Hv(args) => experiments_cli::hv(args),
+        Command::Sweep(args) => experiments_cli::sweep(args),
+        Command::Summarize(args) => experiments_cli::summarize(args),
+        Command::Report(args) => experiments_cli::report(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -190,6 +190,37 @@ impl ReplayBuffer {
         Ok(())
     }
 
+    /// Enlarges the buffer to `capacity` rows (nothing if it is not larger), keeping every
+    /// stored transition, oldest first; for a resumed run given more steps than its
+    /// checkpoint's, whose buffer was sized by the old step count.
+    pub fn grow(&mut self, capacity: usize) {
+        if capacity <= self.capacity {
+            return;
+        }
+        let s = self.shape;
+        // A full ring's oldest row is at `head`; an unfilled one is in insertion order.
+        let oldest = if self.len == self.capacity {
+            self.head
+        } else {
+            0
+        };
+        let len = self.len;
+        for (v, w) in [
+            (&mut self.obs, s.obs),
+            (&mut self.action, s.action),
+            (&mut self.reward, s.reward),
+            (&mut self.next_obs, s.obs),
+            (&mut self.done, 1),
+            (&mut self.observables, s.observables),
+            (&mut self.alpha, s.alpha),
+        ] {
+            v[..len * w].rotate_left(oldest * w);
+            v.resize(capacity * w, 0.0);
+        }
+        self.head = len;
+        self.capacity = capacity;
+    }
+
     /// Every stored `(state, action, observables)` row in storage order: what a least-squares
     /// fit of the surrogate (STLSQ) uses.
     pub fn stored(&self) -> (&[f32], &[f32], &[f32]) {

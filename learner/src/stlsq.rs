@@ -156,6 +156,33 @@ impl NormalEquations {
         Ok(())
     }
 
+    /// The sums as one flat array, `[rows, Σ o², Σ x xᵀ (column-major), Σ x o]`, for
+    /// checkpoints ([`NormalEquations::from_flat`] reads it back exactly).
+    pub fn to_flat(&self) -> Vec<f64> {
+        let mut out = Vec::with_capacity(2 + self.terms * (self.terms + 1));
+        out.push(self.rows as f64);
+        out.push(self.target_sq);
+        out.extend_from_slice(self.gram.as_slice());
+        out.extend_from_slice(self.rhs.as_slice());
+        out
+    }
+
+    /// Normal equations of `terms` terms from [`NormalEquations::to_flat`]'s array.
+    pub fn from_flat(terms: usize, flat: &[f64]) -> Result<Self, StlsqError> {
+        let mut n = Self::new(terms)?;
+        check_len("normal equations", flat.len(), 2 + terms * (terms + 1))?;
+        let rows = flat[0];
+        if !(rows >= 0.0 && rows.fract() == 0.0 && rows < 2f64.powi(53)) {
+            return Err(StlsqError::NonFinite { row: 0 });
+        }
+        n.rows = rows as u64;
+        n.target_sq = flat[1];
+        let g = terms * terms;
+        n.gram.as_mut_slice().copy_from_slice(&flat[2..2 + g]);
+        n.rhs.as_mut_slice().copy_from_slice(&flat[2 + g..]);
+        Ok(n)
+    }
+
     /// Forgets every row.
     pub fn clear(&mut self) {
         self.rows = 0;

@@ -12,6 +12,7 @@
 use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace};
 
 use crate::agents::AgentError;
+use crate::checkpoint::AgentState;
 use crate::library::{LibraryConfig, PolynomialLibrary, WeightFit};
 use crate::replay::ReplayBuffer;
 use crate::stlsq::{NormalEquations, StlsqConfig};
@@ -247,6 +248,42 @@ impl Surrogate for NeuralSurrogate {
     }
 }
 
+impl NeuralSurrogate {
+    /// Network, optimiser and target scale into a checkpoint, under `prefix.`.
+    pub fn save_state(&self, prefix: &str, state: &mut AgentState) {
+        state.put_tensor(&format!("{prefix}.net"), self.net.params());
+        state.put_adam(&format!("{prefix}.adam"), &self.adam);
+        if let Some(s) = self.scale {
+            state.put_f64s(
+                &format!("{prefix}.target_scale"),
+                &[f64::from(s.mean), f64::from(s.std)],
+            );
+        }
+    }
+
+    /// Restores [`NeuralSurrogate::save_state`]'s entries.
+    pub fn load_state(&mut self, prefix: &str, state: &AgentState) -> Result<(), AgentError> {
+        let net = state.tensor(&format!("{prefix}.net"), self.net.params().len())?;
+        self.net.load_params(net)?;
+        state.restore_adam(&format!("{prefix}.adam"), &mut self.adam)?;
+        self.scale = match state.f64s(&format!("{prefix}.target_scale")) {
+            None => None,
+            // Stored from f32s, so the round trip is exact.
+            Some(&[mean, std]) => Some(TargetScale {
+                mean: mean as f32,
+                std: std as f32,
+            }),
+            Some(other) => {
+                return Err(AgentError::Config(format!(
+                    "checkpoint: {prefix}.target_scale has {} values, not 2",
+                    other.len()
+                )));
+            }
+        };
+        Ok(())
+    }
+}
+
 /// Writes the rows `[s_b, a_b]` into a network's input staging area.
 pub(crate) fn stage_pairs(
     ws: &mut Workspace,
@@ -404,6 +441,36 @@ impl LibrarySurrogate {
         self.folded = len;
         self.w = normal.stlsq(config)?.weights;
         self.initialised = true;
+        Ok(())
+    }
+
+    /// `w`, its optimiser and the STLSQ normal equations into a checkpoint, under `prefix.`.
+    pub fn save_state(&self, prefix: &str, state: &mut AgentState) {
+        state.put_tensor(&format!("{prefix}.weights"), &self.w);
+        state.put_adam(&format!("{prefix}.adam"), &self.adam);
+        state.put_counter(
+            &format!("{prefix}.initialised"),
+            u64::from(self.initialised),
+        );
+        state.put_counter(&format!("{prefix}.folded"), self.folded as u64);
+        if let Some(normal) = &self.normal {
+            state.put_f64s(&format!("{prefix}.normal_equations"), &normal.to_flat());
+        }
+    }
+
+    /// Restores [`LibrarySurrogate::save_state`]'s entries.
+    pub fn load_state(&mut self, prefix: &str, state: &AgentState) -> Result<(), AgentError> {
+        let w = state.tensor(&format!("{prefix}.weights"), self.w.len())?;
+        self.w.copy_from_slice(w);
+        state.restore_adam(&format!("{prefix}.adam"), &mut self.adam)?;
+        self.initialised = state.counter(&format!("{prefix}.initialised"))? != 0;
+        let folded = state.counter(&format!("{prefix}.folded"))?;
+        self.folded = usize::try_from(folded)
+            .map_err(|_| AgentError::Config(format!("checkpoint: {prefix}.folded = {folded}")))?;
+        self.normal = match state.f64s(&format!("{prefix}.normal_equations")) {
+            Some(flat) => Some(NormalEquations::from_flat(self.library.len(), flat)?),
+            None => None,
+        };
         Ok(())
     }
 

@@ -5,6 +5,13 @@
 //! transition `(s, a, r, s', d, o)` goes into the replay buffer, and after the warm-up the
 //! learner makes `updates_per_step` updates per inserted transition, after which the actor
 //! takes the new policy weights. Every `eval.every` steps the deterministic policy is scored.
+//!
+//! `pareto` runs (objective `Vector`: the reward is (−Ĥ, −T̂)) train the conditional
+//! multi-objective agents: the actor draws α = (u, 1 − u) per episode, the replay buffer
+//! stores it, and each evaluation scores the policy at `eval.preferences` values of α
+//! ([`crate::pareto`]), logging the NH of its in-band front; at the end the run directory
+//! also holds `front.csv` (the final policy's in-band points) and `optimum_front.csv` (the
+//! reference optimiser's front).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -19,8 +26,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{self, Agent, AgentShape};
-use crate::config::TrainConfig;
+use crate::agents::{self, Agent, AgentShape, preference_dim};
+use crate::config::{TrainConfig, objective_name};
+use crate::pareto::{OptimumFront, ParetoEvaluation, evaluate_front, optimum_front};
 use crate::replay::{Batch, ReplayBuffer, ReplayError, TransitionShape};
 
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +47,8 @@ pub enum TrainError {
     Replay(#[from] ReplayError),
     #[error(transparent)]
     Optimum(#[from] lcrl_physics::optimum::OptimumError),
+    #[error(transparent)]
+    Pareto(#[from] crate::pareto::ParetoError),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -46,6 +56,8 @@ pub enum TrainError {
     },
     #[error("{0}")]
     Checkpoint(String),
+    #[error(transparent)]
+    State(#[from] crate::checkpoint::CheckpointError),
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -88,11 +100,16 @@ pub struct Evaluation {
     /// the evaluation configurations (NaN for TD3).
     pub surrogate_error: f64,
     pub updates_per_s: f64,
+    /// `pareto` runs: normalised hypervolume of the in-band front over the evaluation
+    /// preferences (the means above are over those preferences' configurations, and
+    /// `reward` is the mean of `α · r`).
+    #[serde(default)]
+    pub nh: Option<f64>,
 }
 
 impl Evaluation {
     pub const CSV_HEADER: &'static str =
-        "step,reward,heat,trip,energy,in_band,surrogate_error,updates_per_s";
+        "step,reward,heat,trip,energy,in_band,surrogate_error,updates_per_s,nh";
 
     pub fn csv_row(&self) -> String {
         let f = |x: f64| {
@@ -102,16 +119,26 @@ impl Evaluation {
                 String::new()
             }
         };
+        // The surrogate error spans many decades (1e-7 for an exact sparse model): keep its
+        // significant digits.
+        let e = |x: f64| {
+            if x.is_finite() {
+                format!("{x:.4e}")
+            } else {
+                String::new()
+            }
+        };
         format!(
-            "{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{}",
             self.step,
             f(self.reward),
             f(self.heat),
             f(self.trip),
             f(self.energy),
             f(self.in_band),
-            f(self.surrogate_error),
-            f(self.updates_per_s)
+            e(self.surrogate_error),
+            f(self.updates_per_s),
+            f(self.nh.unwrap_or(f64::NAN))
         )
     }
 
@@ -140,6 +167,12 @@ pub struct Summary {
     pub optimum: Option<OptimumSummary>,
     /// Sparse-LC-TD3's learned equation against the exact one (`equation.txt` in full).
     pub equation: Option<EquationSummary>,
+    /// `pareto` runs: NH of the final policy's in-band front (`front.csv`) and of the
+    /// reference optimiser's front (`optimum_front.csv`), in the problem's box.
+    #[serde(default)]
+    pub nh: Option<f64>,
+    #[serde(default)]
+    pub optimum_nh: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -173,14 +206,14 @@ impl Adder for ReplayBuffer {
 }
 
 /// What a run is trained on: the environment and, for CEBAF, its model for scoring.
-struct Setup {
-    env: Box<dyn Env>,
-    eval_env: Box<dyn Env>,
-    spec: EnvSpec,
-    cebaf: Option<(&'static Problem, Linac)>,
+pub(crate) struct Setup {
+    pub env: Box<dyn Env>,
+    pub eval_env: Box<dyn Env>,
+    pub spec: EnvSpec,
+    pub cebaf: Option<(&'static Problem, Linac)>,
 }
 
-fn setup(cfg: &TrainConfig) -> Result<Setup, TrainError> {
+pub(crate) fn setup(cfg: &TrainConfig) -> Result<Setup, TrainError> {
     let choice = Choice::by_name(&cfg.problem)?;
     let options = |seed| EnvOptions {
         problem: &cfg.problem,
@@ -296,6 +329,41 @@ pub fn evaluate(
     Ok(eval)
 }
 
+/// Score a conditional policy at every evaluation preference ([`crate::pareto`]); the
+/// [`Evaluation`]'s means are over those preferences' configurations.
+pub fn evaluate_pareto(
+    env: &mut dyn Env,
+    policy: &Mlp,
+    agent: &mut dyn Agent,
+    cfg: &TrainConfig,
+    problem: &Problem,
+    band: &BandConstraint,
+) -> Result<(Evaluation, ParetoEvaluation), TrainError> {
+    let front = evaluate_front(
+        env,
+        policy,
+        problem,
+        band,
+        cfg.eval.seed,
+        cfg.eval.preferences,
+    )?;
+    let n = front.points.len().max(1) as f64;
+    let mean =
+        |f: fn(&crate::pareto::PolicyPoint) -> f64| front.points.iter().map(f).sum::<f64>() / n;
+    let observed: Vec<f64> = front.points.iter().map(|p| p.energy).collect();
+    let eval = Evaluation {
+        reward: mean(|p| p.scalarised_reward),
+        heat: mean(|p| p.heat),
+        trip: mean(|p| p.trip),
+        energy: mean(|p| p.energy),
+        in_band: front.in_band_fraction(),
+        surrogate_error: surrogate_error(agent, &front.states, &front.actions, &observed),
+        nh: Some(front.nh),
+        ..Default::default()
+    };
+    Ok((eval, front))
+}
+
 /// Mean of |ô − o| / max(|o|, 1e-6): the surrogate's relative error on given pairs.
 fn surrogate_error(
     agent: &mut dyn Agent,
@@ -340,6 +408,36 @@ impl RunDir {
         std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
         let mut metrics = std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;
         writeln!(metrics, "{}", Evaluation::CSV_HEADER).map_err(io_err(&metrics_path))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            metrics,
+        })
+    }
+
+    /// Reopen a run directory to resume it after `step`: `config.toml` rewritten (a resume
+    /// may change `steps`), `metrics.csv` cut back to its rows up to `step` (later ones were
+    /// logged by the run after its checkpoint) and appended to.
+    pub fn reopen(path: &Path, cfg: &TrainConfig, step: u64) -> Result<Self, TrainError> {
+        let metrics_path = path.join("metrics.csv");
+        let text = std::fs::read_to_string(&metrics_path).map_err(io_err(&metrics_path))?;
+        let mut kept = String::new();
+        for (i, line) in text.lines().enumerate() {
+            let row_step = line.split(',').next().and_then(|x| x.parse::<u64>().ok());
+            if i == 0 || row_step.is_some_and(|s| s <= step) {
+                kept.push_str(line);
+                kept.push('\n');
+            }
+        }
+        // Rewritten before it is opened for appending, so the handle is the new file's.
+        let tmp = path.join(".metrics.csv.tmp");
+        std::fs::write(&tmp, kept).map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, &metrics_path).map_err(io_err(&metrics_path))?;
+        let config_path = path.join("config.toml");
+        std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
+        let metrics = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&metrics_path)
+            .map_err(io_err(&metrics_path))?;
         Ok(Self {
             path: path.to_path_buf(),
             metrics,
@@ -407,6 +505,20 @@ pub struct LogProgress;
 
 impl Progress for LogProgress {
     fn on_eval(&mut self, e: &Evaluation, total: u64) {
+        if let Some(nh) = e.nh {
+            tracing::info!(
+                "step {}/{}  NH {:.2}  in-band {:.0}% of preferences  mean heat {:.3}  mean trip {:.4}  surrogate err {:.2e}  {:.0} updates/s",
+                e.step,
+                total,
+                nh,
+                100.0 * e.in_band,
+                e.heat,
+                e.trip,
+                e.surrogate_error,
+                e.updates_per_s
+            );
+            return;
+        }
         tracing::info!(
             "step {}/{}  reward {:.4}  heat {:.3}  trip {:.4}  energy {:.3}  in-band {:.0}%  surrogate err {:.2e}  {:.0} updates/s",
             e.step,
@@ -428,6 +540,27 @@ pub fn train_serial(
     out: &Path,
     progress: &mut dyn Progress,
 ) -> Result<Summary, TrainError> {
+    train_serial_with(cfg, out, progress, &SerialOptions::default())
+}
+
+/// Checkpointing and resuming of a serial run ([`crate::checkpoint`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SerialOptions {
+    /// Write `state.bin` and `checkpoint.safetensors` every this many updates (at the first
+    /// episode end once due) and at the end of the run; 0: only the final weights.
+    pub checkpoint_every: u64,
+    /// Continue the run in `out` from its `state.bin` instead of starting one.
+    pub resume: bool,
+}
+
+/// [`train_serial`] with checkpoints and resuming: a resumed run ends with the weights,
+/// counters and files an uninterrupted run of the same configuration would have.
+pub fn train_serial_with(
+    cfg: &TrainConfig,
+    out: &Path,
+    progress: &mut dyn Progress,
+    options: &SerialOptions,
+) -> Result<Summary, TrainError> {
     cfg.validate()?;
     let Setup {
         mut env,
@@ -436,8 +569,16 @@ pub fn train_serial(
         cebaf,
     } = setup(cfg)?;
     let shape = agent_shape(&spec, cfg);
+    let pareto = match (cfg.objective, &cebaf) {
+        (Objective::Vector, Some((problem, _))) => Some(*problem),
+        (Objective::Vector, None) => {
+            return Err(TrainError::Config(crate::config::ConfigError::Invalid(
+                format!("pareto runs need a CEBAF problem, not {}", cfg.problem),
+            )));
+        }
+        _ => None,
+    };
     let mut agent = agents::build(cfg, &shape)?;
-    let mut run = RunDir::create(out, cfg)?;
 
     let exploration = Exploration {
         warmup: cfg.td3.warmup,
@@ -445,18 +586,20 @@ pub fn train_serial(
         decay: cfg.td3.exploration_decay,
         decay_every: cfg.td3.exploration_decay_every,
     };
+    // Conditional agents: α drawn per episode from the actor's own stream.
     let mut actor = Actor::new(
         agent.policy().clone(),
         exploration,
         seeds::stream(cfg.seed, seeds::ACTOR),
-    );
+    )
+    .with_preferences(shape.reward_dim);
     let mut replay = ReplayBuffer::new(
         TransitionShape {
             obs: spec.obs_dim,
             action: spec.action_dim,
             reward: spec.objective_names.len(),
             observables: spec.observable_names.len(),
-            alpha: 0,
+            alpha: preference_dim(shape.reward_dim),
         },
         cfg.td3.replay_capacity.min(cfg.steps as usize).max(1),
     );
@@ -464,10 +607,42 @@ pub fn train_serial(
     let (mut rows, mut batch) = (Vec::new(), Batch::default());
     let true_band = spec.constraint;
 
+    let resumed = match options.resume {
+        true => Some(crate::checkpoint::restore_serial(
+            out,
+            cfg,
+            crate::checkpoint::SerialParts {
+                agent: agent.as_mut(),
+                actor: &mut actor,
+                replay: &mut replay,
+                sample_rng: &mut sample_rng,
+                env: env.as_mut(),
+            },
+        )?),
+        false => None,
+    };
+    let mut run = match &resumed {
+        Some(r) => RunDir::reopen(out, cfg, r.step)?,
+        None => RunDir::create(out, cfg)?,
+    };
+    let first_step = resumed.as_ref().map_or(1, |r| r.step + 1);
+    let wall_before = resumed.as_ref().map_or(0.0, |r| r.wall_s);
+    // Episodes the training env started: a resume replays as many resets.
+    let mut episodes = resumed.as_ref().map_or(0, |r| r.episodes);
+    let every = options.checkpoint_every;
+    let mut next_checkpoint = match every {
+        0 => u64::MAX,
+        _ => (agent.updates() / every + 1) * every,
+    };
+
     let started = Instant::now();
     let (mut window_start, mut window_updates) = (Instant::now(), 0u64);
-    let mut last_eval = Evaluation::default();
-    for step in 1..=cfg.steps {
+    let mut last_eval = resumed.and_then(|r| r.last_eval).unwrap_or_default();
+    let mut last_front: Option<ParetoEvaluation> = None;
+    for step in first_step..=cfg.steps {
+        if !actor.in_episode() {
+            episodes += 1;
+        }
         actor.step(env.as_mut(), &mut replay).map_err(|e| match e {
             lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
             lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
@@ -483,7 +658,21 @@ pub fn train_serial(
         }
         if step % cfg.eval.every == 0 || step == cfg.steps {
             let policy = agent.policy().clone();
-            let mut eval = evaluate(eval_env.as_mut(), &policy, agent.as_mut(), cfg, &true_band)?;
+            let mut eval = match pareto {
+                Some(problem) => {
+                    let (eval, front) = evaluate_pareto(
+                        eval_env.as_mut(),
+                        &policy,
+                        agent.as_mut(),
+                        cfg,
+                        problem,
+                        &true_band,
+                    )?;
+                    last_front = Some(front);
+                    eval
+                }
+                None => evaluate(eval_env.as_mut(), &policy, agent.as_mut(), cfg, &true_band)?,
+            };
             eval.step = step;
             eval.updates_per_s =
                 window_updates as f64 / window_start.elapsed().as_secs_f64().max(1e-9);
@@ -492,16 +681,94 @@ pub fn train_serial(
             progress.on_eval(&eval, cfg.steps);
             last_eval = eval;
         }
+        // Between episodes only: the env's generator is restored by replaying its resets.
+        if every > 0
+            && !actor.in_episode()
+            && (agent.updates() >= next_checkpoint || step == cfg.steps)
+        {
+            let counters = crate::checkpoint::SerialCounters {
+                step,
+                episodes,
+                wall_s: wall_before + started.elapsed().as_secs_f64(),
+            };
+            let view = crate::checkpoint::SerialView {
+                agent: agent.as_ref(),
+                actor: &actor,
+                replay: &replay,
+                sample_rng: &sample_rng,
+            };
+            let evaluated = (last_eval.step > 0).then_some(&last_eval);
+            crate::checkpoint::write_serial(out, cfg, counters, evaluated, view)?;
+            let meta = vec![
+                ("problem".to_string(), cfg.problem.clone()),
+                ("agent".to_string(), cfg.agent.name().to_string()),
+                ("step".to_string(), step.to_string()),
+                ("updates".to_string(), agent.updates().to_string()),
+            ];
+            run.write(
+                "checkpoint.safetensors",
+                &checkpoint_bytes(agent.as_ref(), meta)?,
+            )?;
+            next_checkpoint = (agent.updates() / every + 1) * every;
+        }
     }
     progress.finish();
+    finish_run(RunEnd {
+        cfg,
+        run: &run,
+        agent: agent.as_ref(),
+        cebaf: cebaf.as_ref(),
+        pareto,
+        last_front,
+        last_eval: &last_eval,
+        started,
+        wall_before,
+    })
+}
 
-    let optimum = match &cebaf {
+/// The end of a run, serial or distributed: what [`finish_run`] needs.
+pub(crate) struct RunEnd<'a> {
+    pub cfg: &'a TrainConfig,
+    pub run: &'a RunDir,
+    pub agent: &'a dyn Agent,
+    pub cebaf: Option<&'a (&'static Problem, Linac)>,
+    pub pareto: Option<&'static Problem>,
+    pub last_front: Option<ParetoEvaluation>,
+    pub last_eval: &'a Evaluation,
+    pub started: Instant,
+    /// Wall time of the run before a resume.
+    pub wall_before: f64,
+}
+
+/// Write the end-of-run files (fronts, equation, final weights, summary) and return the
+/// summary.
+pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
+    let RunEnd {
+        cfg,
+        run,
+        agent,
+        cebaf,
+        pareto,
+        last_front,
+        last_eval,
+        started,
+        wall_before,
+    } = end;
+    let optimum = match cebaf {
         Some((problem, linac)) => Some(reference_optimum(problem, linac, 0)?),
         None => None,
     };
+    let fronts: Option<(ParetoEvaluation, OptimumFront)> = match (cebaf, last_front) {
+        (Some((problem, linac)), Some(front)) if pareto.is_some() => {
+            let optimum_front = optimum_front(problem, linac, cfg.eval.optimum_front_points)?;
+            run.write("front.csv", front.front_csv().as_bytes())?;
+            run.write("optimum_front.csv", optimum_front.csv().as_bytes())?;
+            Some((front, optimum_front))
+        }
+        _ => None,
+    };
     let equation = agent.equation(
         cebaf
-            .as_ref()
             .map(|(_, l)| l.energy_equation())
             .as_ref()
             .map(|(i, c)| (*i, c.as_slice())),
@@ -515,24 +782,26 @@ pub fn train_serial(
         (None, Some(learned)) => run.write("equation.txt", format!("{learned}\n").as_bytes())?,
         (None, None) => {}
     }
-    let summary = summarise(
+    let mut summary = summarise(
         cfg,
-        agent.as_ref(),
-        &last_eval,
+        agent,
+        last_eval,
         optimum.as_ref(),
         equation.as_ref(),
         started,
     );
+    summary.wall_s += wall_before;
+    if let Some((front, optimum_front)) = &fronts {
+        summary.nh = Some(front.nh);
+        summary.optimum_nh = Some(optimum_front.nh);
+    }
     let meta = vec![
         ("problem".to_string(), cfg.problem.clone()),
         ("agent".to_string(), cfg.agent.name().to_string()),
         ("step".to_string(), cfg.steps.to_string()),
         ("updates".to_string(), agent.updates().to_string()),
     ];
-    run.write(
-        "checkpoint.safetensors",
-        &checkpoint_bytes(agent.as_ref(), meta)?,
-    )?;
+    run.write("checkpoint.safetensors", &checkpoint_bytes(agent, meta)?)?;
     let json =
         serde_json::to_vec_pretty(&summary).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
     run.write("summary.json", &json)?;
@@ -551,8 +820,11 @@ fn summarise(
     equation: Option<&crate::equation::EquationReport>,
     started: Instant,
 ) -> Summary {
-    let gap_heat = optimum.map(|o| pct(eval.heat, o.min_heat.heat));
-    let gap_trip = optimum.map(|o| pct(eval.trip, o.min_trip.trip));
+    // A pareto run's means span every preference: no single optimum to compare them with
+    // (its NH beside the optimiser front's is the comparison).
+    let optimum_gaps = optimum.filter(|_| cfg.objective != Objective::Vector);
+    let gap_heat = optimum_gaps.map(|o| pct(eval.heat, o.min_heat.heat));
+    let gap_trip = optimum_gaps.map(|o| pct(eval.trip, o.min_trip.trip));
     let gap = match cfg.objective {
         Objective::Heat => gap_heat,
         Objective::Trip => gap_trip,
@@ -565,7 +837,7 @@ fn summarise(
     Summary {
         problem: cfg.problem.clone(),
         agent: cfg.agent.name().to_string(),
-        objective: cfg.objective.name().to_string(),
+        objective: objective_name(cfg.objective).to_string(),
         seed: cfg.seed,
         steps: cfg.steps,
         updates: agent.updates(),
@@ -590,6 +862,8 @@ fn summarise(
             max_coef_rel_error: r.max_coef_rel_error,
             spurious: r.spurious.clone(),
         }),
+        nh: None,
+        optimum_nh: None,
     }
 }
 

@@ -40,6 +40,7 @@
 pub mod client;
 pub mod layout;
 pub mod run;
+pub mod runtime;
 pub mod signals;
 pub mod spec;
 

@@ -8,6 +8,7 @@ use lcrl_physics::BandConstraint;
 
 use super::td3::{ConstraintTerm, Td3Core, derive_seed};
 use super::{Agent, AgentError, AgentShape, UpdateStats, check_constraint, named_tensors};
+use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, Td3Config};
 use crate::equation::EquationReport;
 use crate::replay::{Batch, ReplayBuffer};
@@ -153,5 +154,17 @@ impl Agent for LcTd3 {
 
     fn updates(&self) -> u64 {
         self.core.updates()
+    }
+    fn save_state(&self) -> AgentState {
+        let mut state = AgentState::new(AgentKind::LcTd3.name());
+        self.core.save_state(&mut state);
+        self.surrogate.save_state("surrogate", &mut state);
+        state
+    }
+
+    fn load_state(&mut self, state: &AgentState) -> Result<(), AgentError> {
+        state.expect_agent(AgentKind::LcTd3.name())?;
+        self.core.load_state(state)?;
+        self.surrogate.load_state("surrogate", state)
     }
 }

@@ -2,6 +2,10 @@
 //! paper's algorithms differ: TD3 puts the constraint into the reward; LC-TD3 and
 //! Sparse-LC-TD3 fit a surrogate of the constrained observable every update and put
 //! `β · C(surrogate(s, π(s)))` into the actor's objective.
+//!
+//! Each has a conditional multi-objective form, chosen by the shape's `reward_dim > 1`
+//! (heat and trip): the policy `π(s | α)` and vector critics `Q(s, a, α)` read the episode's
+//! preference weights α, and the actor maximises `α · Q1` plus the same constraint term.
 
 pub mod lc_td3;
 pub mod sparse_lc_td3;
@@ -12,11 +16,12 @@ mod tests;
 
 pub use lc_td3::LcTd3;
 pub use sparse_lc_td3::SparseLcTd3;
-pub use td3::{ConstraintTerm, Td3, Td3Core};
+pub use td3::{ConstraintTerm, Td3, Td3Core, preference_dim};
 
 use lcrl_nn::Mlp;
 use lcrl_physics::BandConstraint;
 
+use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, TrainConfig};
 use crate::equation::EquationReport;
 use crate::replay::{Batch, ReplayBuffer};
@@ -72,7 +77,9 @@ pub trait Agent: Send {
         actions: &[f32],
         rows: usize,
     ) -> Option<Vec<f32>>;
-    /// Critic Q1's value of (state, action) rows, for the local-accuracy study.
+    /// Critic Q1's value of (state, action) rows, for the local-accuracy study: `rows ×
+    /// reward_dim` values. `states` are rows of the policy's input (`[s, α]` for the
+    /// conditional multi-objective agents).
     fn critic_value(
         &mut self,
         states: &[f32],
@@ -92,21 +99,23 @@ pub trait Agent: Send {
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)>;
     /// Updates done so far.
     fn updates(&self) -> u64;
+    /// Everything an update reads and changes (networks and targets, each Adam's `(t, m, v)`
+    /// and rate, generators, counters, the surrogate's fit state), for `state.bin`
+    /// checkpoints ([`crate::checkpoint`]).
+    fn save_state(&self) -> AgentState;
+    /// Restores [`Agent::save_state`]'s output into an agent built from the same
+    /// configuration, which then continues exactly as the saved one would have; a state of
+    /// another agent or shape is refused.
+    fn load_state(&mut self, state: &AgentState) -> Result<(), AgentError>;
 }
 
 /// Build the agent a configuration asks for.
 ///
 /// The networks are seeded from `cfg.seed` (one derived stream per network and one for the
-/// target-policy noise), so the same configuration gives the same agent.
+/// target-policy noise), so the same configuration gives the same agent. A shape with more
+/// than one reward component gives the conditional multi-objective form of the agent
+/// ([`td3`]): α in the actor's and critics' inputs, `α · Q1` in the actor's objective.
 pub fn build(cfg: &TrainConfig, shape: &AgentShape) -> Result<Box<dyn Agent>, AgentError> {
-    if shape.reward_dim != 1 {
-        // TODO(issue 6): the conditional multi-objective agents (α in the actor's input,
-        // α · Q1 in its objective). The critics already output `reward_dim` values.
-        return Err(AgentError::Config(format!(
-            "{} reward components: the multi-objective agents are issue 6's",
-            shape.reward_dim
-        )));
-    }
     Ok(match cfg.agent {
         AgentKind::Td3 => Box::new(Td3::new(&cfg.td3, shape, cfg.seed)?),
         AgentKind::LcTd3 => Box::new(LcTd3::new(&cfg.td3, &cfg.constraint, shape, cfg.seed)?),

@@ -11,6 +11,7 @@ use lcrl_physics::BandConstraint;
 
 use super::td3::{ConstraintTerm, Td3Core};
 use super::{Agent, AgentError, AgentShape, UpdateStats, check_constraint};
+use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, LibraryFit, Td3Config};
 use crate::equation::{DEFAULT_TAU, EquationReport, compare_with_exact, format_equation_for};
 use crate::replay::{Batch, ReplayBuffer};
@@ -193,5 +194,17 @@ impl Agent for SparseLcTd3 {
 
     fn updates(&self) -> u64 {
         self.core.updates()
+    }
+    fn save_state(&self) -> AgentState {
+        let mut state = AgentState::new(AgentKind::SparseLcTd3.name());
+        self.core.save_state(&mut state);
+        self.surrogate.save_state("library", &mut state);
+        state
+    }
+
+    fn load_state(&mut self, state: &AgentState) -> Result<(), AgentError> {
+        state.expect_agent(AgentKind::SparseLcTd3.name())?;
+        self.core.load_state(state)?;
+        self.surrogate.load_state("library", state)
     }
 }

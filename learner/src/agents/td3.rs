@@ -12,6 +12,13 @@
 //! ```
 //!
 //! Actions are in the normalised units `[−1, 1]` of the actor's tanh output.
+//!
+//! **Conditional multi-objective agents** (`reward_dim = k > 1`): every transition carries the
+//! preference weights α of its episode (one per objective, on the simplex). α is appended to
+//! the actor's input, `π(s | α)` reads `[s, α]`, and to the critics', `Q(s, a, α)` reads
+//! `[s, a, α]` and returns one value per objective, each trained on its own reward
+//! component. The actor maximises `mean α · Q1(s, π(s | α), α)` (plus the constraint term).
+//! With `k = 1` there is no α and every network and number is as in single-objective TD3.
 
 use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace, polyak};
 use lcrl_physics::BandConstraint;
@@ -20,10 +27,82 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::{Agent, AgentError, AgentShape, UpdateStats, named_tensors};
+use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, Td3Config};
 use crate::equation::EquationReport;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::surrogate::{Surrogate, stage_pairs};
+
+/// Preference weights per transition for `reward_dim` reward components: none for one
+/// component, one weight per component otherwise.
+pub fn preference_dim(reward_dim: usize) -> usize {
+    if reward_dim > 1 { reward_dim } else { 0 }
+}
+
+fn check_rows(what: &str, got: usize, expected: usize) -> Result<(), AgentError> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(AgentError::Config(format!(
+            "{what}: expected {expected} values, got {got}"
+        )))
+    }
+}
+
+/// Writes the critic's input rows `[s_b, a_b, α_b]` (`[s_b, a_b]` when `alpha_dim = 0`).
+#[allow(clippy::too_many_arguments)]
+fn stage_critic_input(
+    ws: &mut Workspace,
+    states: &[f32],
+    actions: &[f32],
+    alpha: &[f32],
+    rows: usize,
+    state_dim: usize,
+    action_dim: usize,
+    alpha_dim: usize,
+) -> Result<(), AgentError> {
+    if alpha_dim == 0 {
+        return stage_pairs(ws, states, actions, rows, state_dim, action_dim);
+    }
+    check_rows("state rows", states.len(), rows * state_dim)?;
+    check_rows("action rows", actions.len(), rows * action_dim)?;
+    check_rows("preference rows", alpha.len(), rows * alpha_dim)?;
+    let input = ws.input_mut(rows)?;
+    let (sd, ad) = (state_dim, action_dim);
+    for (((row, s), a), w) in input
+        .chunks_exact_mut(sd + ad + alpha_dim)
+        .zip(states.chunks_exact(sd))
+        .zip(actions.chunks_exact(ad))
+        .zip(alpha.chunks_exact(alpha_dim))
+    {
+        row[..sd].copy_from_slice(s);
+        row[sd..sd + ad].copy_from_slice(a);
+        row[sd + ad..].copy_from_slice(w);
+    }
+    Ok(())
+}
+
+/// The actor's input rows `[s_b, α_b]` into `out`.
+fn conditioned_states(
+    states: &[f32],
+    alpha: &[f32],
+    rows: usize,
+    state_dim: usize,
+    alpha_dim: usize,
+    out: &mut Vec<f32>,
+) -> Result<(), AgentError> {
+    check_rows("state rows", states.len(), rows * state_dim)?;
+    check_rows("preference rows", alpha.len(), rows * alpha_dim)?;
+    out.clear();
+    for (s, w) in states
+        .chunks_exact(state_dim)
+        .zip(alpha.chunks_exact(alpha_dim))
+    {
+        out.extend_from_slice(s);
+        out.extend_from_slice(w);
+    }
+    Ok(())
+}
 
 /// Seeds of the networks and the target-noise stream, derived from the run's seed:
 /// SplitMix64 of (SplitMix64 of `seed`) + k. Hashing the seed first keeps these streams
@@ -51,6 +130,8 @@ pub struct Td3Core {
     state_dim: usize,
     action_dim: usize,
     reward_dim: usize,
+    /// Length of α: `reward_dim` for the conditional multi-objective agents, else 0.
+    alpha_dim: usize,
     batch_size: usize,
     cfg: Td3Config,
 
@@ -85,6 +166,8 @@ pub struct Td3Core {
     q_min: Vec<f32>,
     d_q: Vec<f32>,
     d_o: Vec<f32>,
+    /// Conditional agents: the actor's input rows `[s, α]` (or `[s', α]`).
+    actor_input: Vec<f32>,
 }
 
 impl Td3Core {
@@ -101,13 +184,14 @@ impl Td3Core {
             ));
         }
         let b = cfg.batch_size;
+        let kd = preference_dim(rd);
         let actor = Mlp::new(
-            Layout::mlp(sd, &cfg.hidden, ad, Activation::Tanh)?,
+            Layout::mlp(sd + kd, &cfg.hidden, ad, Activation::Tanh)?,
             derive_seed(seed, 1),
         );
         let critic = |k| -> Result<Mlp, AgentError> {
             Ok(Mlp::new(
-                Layout::mlp(sd + ad, &cfg.hidden, rd, Activation::Identity)?,
+                Layout::mlp(sd + ad + kd, &cfg.hidden, rd, Activation::Identity)?,
                 derive_seed(seed, k),
             ))
         };
@@ -116,6 +200,7 @@ impl Td3Core {
             state_dim: sd,
             action_dim: ad,
             reward_dim: rd,
+            alpha_dim: kd,
             batch_size: b,
             cfg: cfg.clone(),
             actor_adam: Adam::new(actor.params().len(), f64::from(cfg.actor_lr)),
@@ -140,6 +225,7 @@ impl Td3Core {
             q_min: Vec::with_capacity(b * rd),
             d_q: Vec::with_capacity(b * rd),
             d_o: Vec::with_capacity(b),
+            actor_input: Vec::with_capacity(b * (sd + kd)),
         })
     }
 
@@ -149,6 +235,11 @@ impl Td3Core {
 
     pub fn critic1(&self) -> &Mlp {
         &self.critic1
+    }
+
+    /// Length of the preference vector α (0 for single-objective agents).
+    pub fn alpha_dim(&self) -> usize {
+        self.alpha_dim
     }
 
     pub fn updates(&self) -> u64 {
@@ -185,6 +276,7 @@ impl Td3Core {
             ("batch.reward", batch.reward.len(), b * self.reward_dim),
             ("batch.next_obs", batch.next_obs.len(), b * self.state_dim),
             ("batch.done", batch.done.len(), b),
+            ("batch.alpha", batch.alpha.len(), b * self.alpha_dim),
         ];
         for (what, got, expected) in shapes {
             if got != expected {
@@ -250,9 +342,23 @@ impl Td3Core {
         let mut rng = self.noise_rng.clone();
         rng.set_stream(self.updates);
         let (sigma, c) = (self.cfg.target_noise, self.cfg.target_noise_clip);
+        let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
+        let next_input = if kd == 0 {
+            &batch.next_obs
+        } else {
+            conditioned_states(
+                &batch.next_obs,
+                &batch.alpha,
+                b,
+                sd,
+                kd,
+                &mut self.actor_input,
+            )?;
+            &self.actor_input
+        };
         let next = self
             .actor_target
-            .forward(&mut self.actor_ws, &batch.next_obs, b)?;
+            .forward(&mut self.actor_ws, next_input, b)?;
         self.actions.clear();
         self.actions.extend(next.iter().map(|&a| {
             let eps: f32 = rng.sample::<f32, _>(StandardNormal) * sigma;
@@ -260,23 +366,18 @@ impl Td3Core {
         }));
 
         // min_i Q'_i(s', a')
-        let (sd, ad) = (self.state_dim, self.action_dim);
-        stage_pairs(
-            &mut self.critic1_ws,
-            &batch.next_obs,
-            &self.actions,
-            b,
-            sd,
-            ad,
-        )?;
-        stage_pairs(
-            &mut self.critic2_ws,
-            &batch.next_obs,
-            &self.actions,
-            b,
-            sd,
-            ad,
-        )?;
+        for ws in [&mut self.critic1_ws, &mut self.critic2_ws] {
+            stage_critic_input(
+                ws,
+                &batch.next_obs,
+                &self.actions,
+                &batch.alpha,
+                b,
+                sd,
+                ad,
+                kd,
+            )?;
+        }
         let q1 = self.critic1_target.forward_in_place(&mut self.critic1_ws)?;
         self.q_min.clear();
         self.q_min.extend_from_slice(q1);
@@ -315,7 +416,7 @@ impl Td3Core {
                 y.len()
             )));
         }
-        let (sd, ad) = (self.state_dim, self.action_dim);
+        let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
         let mut loss = 0.0f32;
         for (critic, adam, ws) in [
             (
@@ -329,7 +430,7 @@ impl Td3Core {
                 &mut self.critic2_ws,
             ),
         ] {
-            stage_pairs(ws, &batch.obs, &batch.action, b, sd, ad)?;
+            stage_critic_input(ws, &batch.obs, &batch.action, &batch.alpha, b, sd, ad, kd)?;
             let q = critic.forward_in_place(ws)?;
             self.d_q.clear();
             let mut sse = 0.0f64;
@@ -347,34 +448,51 @@ impl Td3Core {
         Ok(loss)
     }
 
-    /// The actor's objective `J(a) = mean_b [Q1(s_b, a_b) + β C(Ô(s_b, a_b))]` at the given
-    /// actions (the constraint part only with `constraint`), and the gradient of the loss
-    /// `−J` with respect to the actions, `batch × action_dim`.
+    /// The actor's objective `J(a) = mean_b [α_b · Q1(s_b, a_b, α_b) + β C(Ô(s_b, a_b))]` at
+    /// the given actions (the constraint part only with `constraint`), and the gradient of the
+    /// loss `−J` with respect to the actions, `batch × action_dim`.
     ///
-    /// Reward components: for `reward_dim = 1` the objective is Q1 itself. TODO(issue 6):
-    /// the multi-objective agents maximise `α · Q1(s, π(s | α))` with the α of each row;
-    /// this is where the weights enter (`d_q` per component), together with the actor's
-    /// α-conditioned input.
+    /// `states` are the environment's states (the surrogate reads them as they are), `alpha`
+    /// the rows' preference weights: empty for single-objective agents, whose objective is Q1
+    /// itself, `rows × reward_dim` for the conditional multi-objective agents.
     pub fn actor_objective_gradient(
         &mut self,
         states: &[f32],
         actions: &[f32],
+        alpha: &[f32],
         rows: usize,
         constraint: Option<ConstraintTerm<'_>>,
     ) -> Result<(f32, &[f32]), AgentError> {
-        if self.reward_dim != 1 {
-            return Err(AgentError::Config(format!(
-                "the actor objective for {} reward components (α · Q) is issue 6's",
-                self.reward_dim
-            )));
-        }
-        let (sd, ad) = (self.state_dim, self.action_dim);
-        // mean Q1(s, a) and d(−mean Q1)/da through Q1's action columns.
-        stage_pairs(&mut self.critic1_ws, states, actions, rows, sd, ad)?;
+        let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
+        check_rows("preference rows", alpha.len(), rows * kd)?;
+        stage_critic_input(
+            &mut self.critic1_ws,
+            states,
+            actions,
+            alpha,
+            rows,
+            sd,
+            ad,
+            kd,
+        )?;
         let q = self.critic1.forward_in_place(&mut self.critic1_ws)?;
-        let mut objective = q.iter().map(|&q| f64::from(q)).sum::<f64>() / rows as f64;
+        let mut objective;
         self.d_q.clear();
-        self.d_q.resize(rows, -1.0 / rows as f32);
+        if kd == 0 {
+            // mean Q1(s, a) and d(−mean Q1)/da through Q1's action columns.
+            objective = q.iter().map(|&q| f64::from(q)).sum::<f64>() / rows as f64;
+            self.d_q.resize(rows, -1.0 / rows as f32);
+        } else {
+            // mean α · Q1(s, a, α): component j of row b has weight α_bj, so its upstream
+            // gradient in the loss −J is −α_bj / B.
+            objective = q
+                .iter()
+                .zip(alpha)
+                .map(|(&q, &w)| f64::from(w) * f64::from(q))
+                .sum::<f64>()
+                / rows as f64;
+            self.d_q.extend(alpha.iter().map(|&w| -w / rows as f32));
+        }
         let d_a = self
             .critic1
             .input_grad(&mut self.critic1_ws, &self.d_q, sd..sd + ad)?;
@@ -409,13 +527,26 @@ impl Td3Core {
     ) -> Result<f32, AgentError> {
         self.check_batch(batch)?;
         let b = batch.size;
-        // π(s), kept in the actor's workspace for the backward pass.
-        let pi = self.actor.forward(&mut self.actor_ws, &batch.obs, b)?;
+        // π(s | α), kept in the actor's workspace for the backward pass.
+        let input = if self.alpha_dim == 0 {
+            &batch.obs
+        } else {
+            conditioned_states(
+                &batch.obs,
+                &batch.alpha,
+                b,
+                self.state_dim,
+                self.alpha_dim,
+                &mut self.actor_input,
+            )?;
+            &self.actor_input
+        };
+        let pi = self.actor.forward(&mut self.actor_ws, input, b)?;
         let mut actions = std::mem::take(&mut self.actions);
         actions.clear();
         actions.extend_from_slice(pi);
         let objective = self
-            .actor_objective_gradient(&batch.obs, &actions, b, constraint)
+            .actor_objective_gradient(&batch.obs, &actions, &batch.alpha, b, constraint)
             .map(|(j, _)| j);
         self.actions = actions;
         let objective = objective?;
@@ -447,33 +578,48 @@ impl Td3Core {
     }
 
     /// Q1(s, a) of `rows` rows (`rows × reward_dim`), in chunks of the batch size.
+    ///
+    /// `states` are rows of the actor's input: `s`, or `[s, α]` for the conditional
+    /// multi-objective agents (so that the critic is asked about the preference the policy
+    /// was asked about).
     pub fn critic_value(
         &mut self,
         states: &[f32],
         actions: &[f32],
         rows: usize,
     ) -> Result<Vec<f32>, AgentError> {
-        let (sd, ad) = (self.state_dim, self.action_dim);
-        if states.len() != rows * sd || actions.len() != rows * ad {
+        let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
+        let width = sd + kd;
+        if states.len() != rows * width || actions.len() != rows * ad {
             return Err(AgentError::Config(format!(
                 "critic_value: {rows} rows need {} state and {} action values, got {} and {}",
-                rows * sd,
+                rows * width,
                 rows * ad,
                 states.len(),
                 actions.len()
             )));
         }
+        let (mut s, mut w) = (Vec::new(), Vec::new());
         let mut out = Vec::with_capacity(rows * self.reward_dim);
         let mut start = 0;
         while start < rows {
             let n = self.batch_size.min(rows - start);
-            stage_pairs(
+            let chunk = &states[start * width..(start + n) * width];
+            s.clear();
+            w.clear();
+            for row in chunk.chunks_exact(width) {
+                s.extend_from_slice(&row[..sd]);
+                w.extend_from_slice(&row[sd..]);
+            }
+            stage_critic_input(
                 &mut self.critic1_ws,
-                &states[start * sd..(start + n) * sd],
+                &s,
                 &actions[start * ad..(start + n) * ad],
+                &w,
                 n,
                 sd,
                 ad,
+                kd,
             )?;
             out.extend_from_slice(self.critic1.forward_in_place(&mut self.critic1_ws)?);
             start += n;
@@ -496,6 +642,56 @@ impl Td3Core {
             out.extend(named_tensors(prefix, net));
         }
         out
+    }
+}
+
+impl Td3Core {
+    /// Networks, targets, optimisers, the target-noise generator and the counters into a
+    /// checkpoint ([`Agent::save_state`]).
+    pub fn save_state(&self, state: &mut AgentState) {
+        for (name, net) in [
+            ("actor", &self.actor),
+            ("actor_target", &self.actor_target),
+            ("critic1", &self.critic1),
+            ("critic2", &self.critic2),
+            ("critic1_target", &self.critic1_target),
+            ("critic2_target", &self.critic2_target),
+        ] {
+            state.put_tensor(name, net.params());
+        }
+        state.put_adam("actor", &self.actor_adam);
+        state.put_adam("critic1", &self.critic1_adam);
+        state.put_adam("critic2", &self.critic2_adam);
+        state.put_rng("target_noise", &self.noise_rng);
+        state.put_counter("updates", self.updates);
+        state.put_counter("target_passes", self.target_passes);
+        state.put_counter(
+            "skip_terminal_targets",
+            u64::from(self.skip_terminal_targets),
+        );
+    }
+
+    /// Restores [`Td3Core::save_state`]'s entries (same layouts).
+    pub fn load_state(&mut self, state: &AgentState) -> Result<(), AgentError> {
+        for (name, net) in [
+            ("actor", &mut self.actor),
+            ("actor_target", &mut self.actor_target),
+            ("critic1", &mut self.critic1),
+            ("critic2", &mut self.critic2),
+            ("critic1_target", &mut self.critic1_target),
+            ("critic2_target", &mut self.critic2_target),
+        ] {
+            let params = state.tensor(name, net.params().len())?;
+            net.load_params(params)?;
+        }
+        state.restore_adam("actor", &mut self.actor_adam)?;
+        state.restore_adam("critic1", &mut self.critic1_adam)?;
+        state.restore_adam("critic2", &mut self.critic2_adam)?;
+        self.noise_rng = state.rng("target_noise")?;
+        self.updates = state.counter("updates")?;
+        self.target_passes = state.counter("target_passes")?;
+        self.skip_terminal_targets = state.counter("skip_terminal_targets")? != 0;
+        Ok(())
     }
 }
 
@@ -626,5 +822,15 @@ impl Agent for Td3 {
 
     fn updates(&self) -> u64 {
         self.core.updates()
+    }
+    fn save_state(&self) -> AgentState {
+        let mut state = AgentState::new(AgentKind::Td3.name());
+        self.core.save_state(&mut state);
+        state
+    }
+
+    fn load_state(&mut self, state: &AgentState) -> Result<(), AgentError> {
+        state.expect_agent(AgentKind::Td3.name())?;
+        self.core.load_state(state)
     }
 }

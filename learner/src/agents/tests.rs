@@ -312,16 +312,28 @@ fn skipping_target_networks_on_terminal_batches_changes_nothing() {
     skip_and_full_agree(lc(), lc(), |a| a.core_mut(), "lc-td3");
 }
 
-/// `J(a) = mean_b [Q1(s_b, a_b) + β C(Ô(s_b, a_b))]`, evaluated from its parts in f64.
+/// `J(a) = mean_b [Q1(s_b, a_b) + β C(Ô(s_b, a_b))]`, evaluated from its parts in f64; with
+/// preference rows `alpha`, `α_b · Q1(s_b, a_b, α_b)` in place of `Q1(s_b, a_b)`.
 fn objective(
     core: &mut Td3Core,
     surrogate: Option<(&mut dyn Surrogate, &BandConstraint, f32)>,
     states: &[f32],
+    alpha: &[f32],
     actions: &[f32],
     rows: usize,
 ) -> f64 {
-    let q = core.critic_value(states, actions, rows).unwrap();
-    let mut j: f64 = q.iter().map(|&q| f64::from(q)).sum();
+    let k = alpha.len() / rows;
+    let mut j: f64 = if k == 0 {
+        let q = core.critic_value(states, actions, rows).unwrap();
+        q.iter().map(|&q| f64::from(q)).sum()
+    } else {
+        let input = conditioned(states, alpha, rows);
+        let q = core.critic_value(&input, actions, rows).unwrap();
+        q.iter()
+            .zip(alpha)
+            .map(|(&q, &w)| f64::from(w) * f64::from(q))
+            .sum()
+    };
     if let Some((surrogate, constraint, beta)) = surrogate {
         let o = surrogate.predict(states, actions, rows).unwrap();
         j += f64::from(beta)
@@ -338,6 +350,7 @@ fn check_gradient(
     core: &mut Td3Core,
     mut term: Option<(&mut dyn Surrogate, BandConstraint)>,
     states: &[f32],
+    alpha: &[f32],
     actions: &[f32],
     rows: usize,
 ) -> Vec<f32> {
@@ -351,14 +364,14 @@ fn check_gradient(
         surrogate: &mut **s,
     });
     let (j, grad) = core
-        .actor_objective_gradient(states, actions, rows, constraint_term)
+        .actor_objective_gradient(states, actions, alpha, rows, constraint_term)
         .unwrap();
     let grad = grad.to_vec();
     let mut j_at = |a: &[f32]| {
         let parts = term
             .as_mut()
             .map(|(s, c)| (&mut **s as &mut dyn Surrogate, &*c, beta));
-        objective(core, parts, states, a, rows)
+        objective(core, parts, states, alpha, a, rows)
     };
     let j_direct = j_at(actions);
     assert!((f64::from(j) - j_direct).abs() < 1e-4 * (1.0 + j_direct.abs()));
@@ -408,7 +421,7 @@ fn actor_objective_gradient_matches_finite_differences() {
     }
     let surrogates: [&mut dyn Surrogate; 2] = [&mut neural, &mut poly];
 
-    let without = check_gradient(&mut core, None, &states, &actions, rows);
+    let without = check_gradient(&mut core, None, &states, &[], &actions, rows);
     for surrogate in surrogates {
         let o: Vec<f32> = surrogate.predict(&states, &actions, rows).unwrap().to_vec();
         let (lo, hi) = o.iter().fold((f64::MAX, f64::MIN), |(l, h), &x| {
@@ -426,6 +439,7 @@ fn actor_objective_gradient_matches_finite_differences() {
                 &mut core,
                 Some((&mut *surrogate, band)),
                 &states,
+                &[],
                 &actions,
                 rows,
             );
@@ -533,7 +547,7 @@ fn learning_rates_decay_after_every_lr_decay_every_updates() {
 #[test]
 fn build_checks_shapes_and_names_every_tensor() {
     let mut bad = shape();
-    bad.reward_dim = 2;
+    bad.reward_dim = 0;
     assert!(build(&config(AgentKind::Td3, 0), &bad).is_err());
     let mut bad = shape();
     bad.constraint.observable = 3;
@@ -685,6 +699,288 @@ fn update_timing() {
             "{}: {:.3} ms per update",
             kind.name(),
             total.as_secs_f64() * 1e3 / f64::from(n)
+        );
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Conditional multi-objective agents (issue 6).
+
+/// Rows `[s_b, α_b]`.
+fn conditioned(states: &[f32], alpha: &[f32], rows: usize) -> Vec<f32> {
+    let (sd, k) = (states.len() / rows, alpha.len() / rows);
+    states
+        .chunks_exact(sd)
+        .zip(alpha.chunks_exact(k))
+        .flat_map(|(s, w)| s.iter().chain(w).copied())
+        .collect()
+}
+
+/// The synthetic problem with two objectives, heat-like `(a0 − 0.5)² + a1²` and trip-like
+/// `(a0 + 0.5)² + a1²` (rewards their negatives): for `α = (u, 1 − u)` the scalarised optimum
+/// is `a = (u − 0.5, 0)`. `constraint` picks the band: on the constant observable 2 (never
+/// active) or the usual one on `o = 0.3 + a0 + 0.5 a1`.
+fn conditional_shape(constraint: BandConstraint) -> AgentShape {
+    AgentShape {
+        reward_dim: 2,
+        constraint,
+        ..shape()
+    }
+}
+
+fn inactive_band() -> BandConstraint {
+    BandConstraint {
+        observable: 2,
+        lower: 0.0,
+        upper: 10.0,
+        weight: 5.0,
+    }
+}
+
+fn conditional_rewards(a: &[f32]) -> [f32; 2] {
+    [
+        -((a[0] - 0.5).powi(2) + a[1] * a[1]),
+        -((a[0] + 0.5).powi(2) + a[1] * a[1]),
+    ]
+}
+
+/// π(s | α) at a state.
+fn act_at(agent: &dyn Agent, s: &[f32], u: f32) -> [f32; ACTION_DIM] {
+    let mut a = [0.0f32; ACTION_DIM];
+    let input: Vec<f32> = s.iter().copied().chain([u, 1.0 - u]).collect();
+    agent.policy().act(&input, &mut a).expect("shapes match");
+    a
+}
+
+/// The serial loop with a preference `α = (u, 1 − u)`, `u ~ U[0, 1]`, per (one-step)
+/// episode, stored with the transition.
+fn train_conditional(agent: &mut dyn Agent, steps: usize, seed: u64) {
+    let shape = TransitionShape {
+        reward: 2,
+        alpha: 2,
+        ..transition_shape()
+    };
+    let mut replay = ReplayBuffer::new(shape, steps);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut rows, mut batch) = (Vec::new(), Batch::default());
+    let warmup = 300;
+    for step in 0..steps {
+        let s: Vec<f32> = (0..STATE_DIM)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let u: f32 = rng.random_range(0.0..=1.0);
+        let mut a = [0.0f32; ACTION_DIM];
+        if step < warmup {
+            a.iter_mut().for_each(|x| *x = rng.random_range(-1.0..1.0));
+        } else {
+            a = act_at(agent, &s, u);
+            for x in &mut a {
+                let noise: f32 = rng.sample(StandardNormal);
+                *x = (*x + 0.2 * noise).clamp(-1.0, 1.0);
+            }
+        }
+        let next: Vec<f32> = s.iter().map(|x| -x).collect();
+        replay
+            .push(&Transition {
+                obs: &s,
+                action: &a,
+                reward: &conditional_rewards(&a),
+                next_obs: &next,
+                done: 1.0,
+                observables: &[0.0, observable(&a), 7.0],
+                alpha: &[u, 1.0 - u],
+            })
+            .expect("shapes match");
+        if step + 1 >= warmup {
+            replay
+                .sample_into(64, &mut rng, &mut rows, &mut batch)
+                .expect("non-empty");
+            agent.update(&batch, &replay).expect("update");
+        }
+    }
+}
+
+#[test]
+fn conditional_networks_read_alpha_and_critics_give_one_value_per_objective() {
+    for kind in [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3] {
+        let mut agent = build(&config(kind, 0), &conditional_shape(true_band())).unwrap();
+        assert_eq!(
+            agent.policy().layout().input_dim(),
+            STATE_DIM + 2,
+            "{kind:?}"
+        );
+        let critic = agent
+            .tensors()
+            .into_iter()
+            .find(|(n, _, _)| n == "critic1.layers.0.weight")
+            .expect("critic1");
+        assert_eq!(
+            critic.1[1],
+            STATE_DIM + ACTION_DIM + 2,
+            "{kind:?}: [s, a, α]"
+        );
+        let q = agent
+            .critic_value(&[0.2, 0.1, 0.3, 0.7], &[0.3, -0.4], 1)
+            .unwrap();
+        assert_eq!(q.len(), 2, "{kind:?}");
+        // Q(s, a, α) depends on α.
+        let q_other = agent
+            .critic_value(&[0.2, 0.1, 0.9, 0.1], &[0.3, -0.4], 1)
+            .unwrap();
+        assert_ne!(q, q_other, "{kind:?}");
+        assert!(agent.critic_value(&[0.2, 0.1], &[0.3, -0.4], 1).is_err());
+
+        // Batches must carry α, one pair per row.
+        let replay = ReplayBuffer::new(transition_shape(), 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut batch = random_batch(&mut rng, 64, true);
+        batch.reward = (0..128).map(|_| rng.random_range(-1.0..0.0)).collect();
+        assert!(agent.update(&batch, &replay).is_err(), "{kind:?}: no α");
+        batch.alpha = (0..64)
+            .flat_map(|_| {
+                let u: f32 = rng.random_range(0.0..=1.0);
+                [u, 1.0 - u]
+            })
+            .collect();
+        agent.update(&batch, &replay).unwrap();
+        agent.update(&batch, &replay).unwrap();
+        assert_eq!(agent.updates(), 2);
+    }
+}
+
+/// The gradient of `−mean α · Q1(s, a, α)` (plus the constraint term) against central
+/// differences, and α changes it.
+#[test]
+fn conditional_actor_gradient_matches_finite_differences() {
+    let cfg = config(AgentKind::LcTd3, 2);
+    let mut core = Td3Core::new(&cfg.td3, &conditional_shape(true_band()), 2).unwrap();
+    assert_eq!(core.alpha_dim(), 2);
+    let mut rng = ChaCha8Rng::seed_from_u64(16);
+    let rows = 5;
+    let batch = random_batch(&mut rng, rows, true);
+    let (states, actions) = (batch.obs.clone(), batch.action.clone());
+    let alpha: Vec<f32> = (0..rows)
+        .flat_map(|_| {
+            let u: f32 = rng.random_range(0.0..=1.0);
+            [u, 1.0 - u]
+        })
+        .collect();
+    let without = check_gradient(&mut core, None, &states, &alpha, &actions, rows);
+
+    let mut neural = NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9).unwrap();
+    for _ in 0..5 {
+        let b = random_batch(&mut rng, 64, true);
+        let o: Vec<f32> = b.observables.chunks_exact(3).map(|r| r[1] * r[1]).collect();
+        neural.fit(&b.obs, &b.action, &o, 64).unwrap();
+    }
+    let o: Vec<f32> = neural.predict(&states, &actions, rows).unwrap().to_vec();
+    let hi = o.iter().fold(f64::MIN, |h, &x| h.max(f64::from(x)));
+    let band = BandConstraint {
+        observable: 1,
+        lower: hi + 0.5,
+        upper: hi + 1.0,
+        weight: 5.0,
+    };
+    let with = check_gradient(
+        &mut core,
+        Some((&mut neural, band)),
+        &states,
+        &alpha,
+        &actions,
+        rows,
+    );
+    assert!(with.iter().zip(&without).any(|(a, b)| (a - b).abs() > 0.1));
+
+    // Pure heat against pure trip preference: different objectives, different gradients.
+    let heat: Vec<f32> = (0..rows).flat_map(|_| [1.0, 0.0]).collect();
+    let trip: Vec<f32> = (0..rows).flat_map(|_| [0.0, 1.0]).collect();
+    let g_heat = check_gradient(&mut core, None, &states, &heat, &actions, rows);
+    let g_trip = check_gradient(&mut core, None, &states, &trip, &actions, rows);
+    assert_ne!(g_heat, g_trip);
+    // A preference row of the wrong length is refused.
+    assert!(
+        core.actor_objective_gradient(&states, &actions, &alpha[..7], rows, None)
+            .is_err()
+    );
+}
+
+/// Trained on random preferences, the conditional policy follows the scalarised optimum
+/// `a = (u − 0.5, 0)` across α (a policy that ignored α would miss the ends by 0.5).
+#[test]
+fn conditional_td3_learns_preference_dependent_actions() {
+    let mut agent = build(
+        &config(AgentKind::Td3, 3),
+        &conditional_shape(inactive_band()),
+    )
+    .unwrap();
+    train_conditional(agent.as_mut(), 4000, 6);
+    let mut rng = ChaCha8Rng::seed_from_u64(999);
+    for u in [0.0f32, 0.25, 0.5, 0.75, 1.0] {
+        let mut mean_a0 = 0.0;
+        for _ in 0..8 {
+            let s: Vec<f32> = (0..STATE_DIM)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let a = act_at(agent.as_ref(), &s, u);
+            assert!(
+                (a[0] - (u - 0.5)).abs() < 0.15 && a[1].abs() < 0.1,
+                "u = {u}: π = {a:?}, optimum ({}, 0)",
+                u - 0.5
+            );
+            mean_a0 += a[0] / 8.0;
+        }
+        assert!(
+            (mean_a0 - (u - 0.5)).abs() < 0.1,
+            "u = {u}: mean a0 {mean_a0}, optimum {}",
+            u - 0.5
+        );
+    }
+}
+
+/// With the band on `o = 0.3 + a0 + 0.5 a1`, every agent keeps every preference's action in
+/// band, near the training edge `o = 0.95` where the scalarised optimum lies: the projection
+/// of `(u − 0.5, 0)` onto that line, `a0 = c + (0.65 − c)/1.25`, `a1 = 0.5 (0.65 − c)/1.25`
+/// with `c = u − 0.5` (so a1 falls from 0.46 at u = 0 to 0.06 at u = 1).
+#[test]
+fn conditional_agents_keep_every_preference_in_band() {
+    for kind in [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3] {
+        let mut agent = build(
+            &config(kind, 11),
+            &conditional_shape(true_band().tightened(MARGIN)),
+        )
+        .unwrap();
+        train_conditional(agent.as_mut(), 4000, 5);
+        let mut rng = ChaCha8Rng::seed_from_u64(998);
+        let mut mean_a1 = Vec::new();
+        for u in [0.0f32, 0.5, 1.0] {
+            let c = u - 0.5;
+            let t = (BAND.0 + MARGIN - INTERCEPT) as f32 - c;
+            let expected = [c + t / 1.25, 0.5 * t / 1.25];
+            let mut mean = [0.0f32; 2];
+            for _ in 0..8 {
+                let s: Vec<f32> = (0..STATE_DIM)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect();
+                let a = act_at(agent.as_ref(), &s, u);
+                let o = observable(&a);
+                assert!(
+                    true_band().contains(f64::from(o)),
+                    "{kind:?}, u = {u}: o = {o} outside {BAND:?}"
+                );
+                mean[0] += a[0] / 8.0;
+                mean[1] += a[1] / 8.0;
+            }
+            let distance = (mean[0] - expected[0]).hypot(mean[1] - expected[1]);
+            assert!(
+                distance < 0.15,
+                "{kind:?}, u = {u}: mean π = {mean:?}, optimum {expected:?}"
+            );
+            mean_a1.push(mean[1]);
+        }
+        // The trade-off follows α: the trip-minded policy (u = 0) leans on a1 far more.
+        assert!(
+            mean_a1[0] - mean_a1[2] > 0.2,
+            "{kind:?}: mean a1 {mean_a1:?} across u = 0, 0.5, 1"
         );
     }
 }

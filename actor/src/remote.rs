@@ -1,0 +1,389 @@
+//! The actor's side of the distributed runtime: an env-server behind the [`Env`] trait (so
+//! [`crate::Actor::step`] runs unchanged), an [`Adder`] that publishes transitions to the
+//! learner, and the policy received from the learner.
+
+use std::cell::RefCell;
+use std::time::{Duration, Instant};
+
+use lcrl_nn::{Activation, Layout, Mlp};
+use lcrl_physics::{BandConstraint, Env, EnvError, EnvSpec, Step};
+use lcrl_proto::iceoryx2::port::publisher::Publisher;
+use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
+use lcrl_proto::iceoryx2::prelude::ipc;
+use lcrl_proto::runtime::{
+    ACTIVATION_IDENTITY, ACTIVATION_RELU, ACTIVATION_TANH, MAX_LAYERS, PolicyHeader, RuntimeError,
+    TransitionMsg, TransitionView,
+};
+use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo, Termination};
+
+use crate::{Adder, Exploration, Transition};
+
+thread_local! {
+    // iceoryx2 ports are not `Send`, but `Env` must be: the client lives in the thread that
+    // connected it, and a `RemoteEnv` moved to another thread finds none there.
+    static CLIENT: RefCell<Option<EnvClient>> = const { RefCell::new(None) };
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RemoteError {
+    #[error(transparent)]
+    Client(#[from] ClientError),
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    #[error("{0}")]
+    Mismatch(String),
+    #[error("no policy from the learner of run {run} within {waited:?}")]
+    NoLearner { run: String, waited: Duration },
+    #[error("interrupted")]
+    Interrupted,
+    #[error("the env-server connection is not on this thread")]
+    WrongThread,
+}
+
+/// One env-server machine, as an [`Env`]. The first reset without a seed reseeds the
+/// server's machine with `first_seed`, so its draws are those of a local environment built
+/// with that seed (the serial mode's).
+pub struct RemoteEnv {
+    spec: EnvSpec,
+    first_seed: Option<u64>,
+    /// The last failure of the connection; [`Env::reset`] cannot return one.
+    failure: Option<ClientError>,
+}
+
+fn spec_from_info(info: &SpecInfo) -> EnvSpec {
+    EnvSpec {
+        problem: info.problem.clone(),
+        obs_dim: info.obs_dim,
+        action_dim: info.action_dim,
+        observable_names: info.observable_names.clone(),
+        objective_names: info.objective_names.clone(),
+        action_low: info.action_low.clone(),
+        action_high: info.action_high.clone(),
+        episode_len: info.episode_len,
+        constraint: BandConstraint {
+            observable: info.constraint.observable,
+            lower: info.constraint.lower,
+            upper: info.constraint.upper,
+            weight: info.constraint.weight,
+        },
+        table_hash: info.table_hash,
+    }
+}
+
+impl RemoteEnv {
+    /// Connect on this thread (one remote env per thread).
+    pub fn connect(
+        run: &RunId,
+        problem: &str,
+        actor_id: u64,
+        timeout: Duration,
+        first_seed: u64,
+    ) -> Result<Self, RemoteError> {
+        let client = EnvClient::connect(run, problem, actor_id, timeout)?;
+        let spec = spec_from_info(client.spec());
+        CLIENT.with(|c| *c.borrow_mut() = Some(client));
+        Ok(Self {
+            spec,
+            first_seed: Some(first_seed),
+            failure: None,
+        })
+    }
+
+    /// The error behind the last failed reset or step, if any.
+    pub fn take_failure(&mut self) -> Option<ClientError> {
+        self.failure.take()
+    }
+
+    fn with_client<T>(
+        &mut self,
+        f: impl FnOnce(&mut EnvClient) -> Result<T, ClientError>,
+    ) -> Option<T> {
+        let result = CLIENT.with(|c| c.borrow_mut().as_mut().map(f));
+        match result {
+            Some(Ok(v)) => Some(v),
+            Some(Err(e)) => {
+                self.failure = Some(e);
+                None
+            }
+            None => None,
+        }
+    }
+
+    /// Drop this thread's connection (before the process releases its run).
+    pub fn disconnect() {
+        CLIENT.with(|c| *c.borrow_mut() = None);
+    }
+}
+
+impl Env for RemoteEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+        let seed = seed.or(self.first_seed);
+        self.first_seed = None;
+        // A failed reset returns no observation; the following step then fails and the
+        // caller reads the cause with `take_failure`.
+        self.with_client(|c| c.reset(seed))
+            .map(|r| r.obs)
+            .unwrap_or_default()
+    }
+
+    fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
+        self.with_client(|c| c.reset_to(state))
+            .map(|r| r.obs)
+            .ok_or(EnvError::NotReset)
+    }
+
+    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        let reply = self
+            .with_client(|c| c.step(action))
+            .ok_or(EnvError::NotReset)?;
+        Ok(Step {
+            next_obs: reply.obs,
+            reward: reply.reward,
+            constraint: reply.constraint,
+            terminated: reply.terminated,
+            truncated: reply.truncated,
+            observables: reply.observables,
+        })
+    }
+}
+
+/// Publishes each transition with the actor's id and the next sequence number. A
+/// transition that reached no learner (none connected: not yet, restarting, or finished)
+/// is kept as pending; the caller retries it with [`PublishAdder::retry_pending`] before
+/// stepping again, so nothing is lost and nothing is sent twice.
+pub struct PublishAdder {
+    publisher: Publisher<ipc::Service, TransitionMsg, ()>,
+    notifier: lcrl_proto::iceoryx2::port::notifier::Notifier<ipc::Service>,
+    actor_id: u64,
+    /// Sequence number of the last transition delivered (the first is 1).
+    pub sent: u64,
+    pending: Option<Box<TransitionMsg>>,
+}
+
+impl PublishAdder {
+    pub fn new(
+        publisher: Publisher<ipc::Service, TransitionMsg, ()>,
+        notifier: lcrl_proto::iceoryx2::port::notifier::Notifier<ipc::Service>,
+        actor_id: u64,
+    ) -> Self {
+        Self {
+            publisher,
+            notifier,
+            actor_id,
+            sent: 0,
+            pending: None,
+        }
+    }
+
+    /// True while a transition waits for a learner.
+    pub fn has_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    /// Send the pending transition again; true once it was delivered (or none waited).
+    pub fn retry_pending(&mut self) -> Result<bool, RemoteError> {
+        let Some(msg) = self.pending.take() else {
+            return Ok(true);
+        };
+        let _ = self.publisher.update_connections();
+        self.deliver(msg)
+    }
+
+    fn deliver(&mut self, msg: Box<TransitionMsg>) -> Result<bool, RemoteError> {
+        // Blocks (retrying) while the learner's buffer is full.
+        let receivers = self
+            .publisher
+            .send_copy(*msg)
+            .map_err(|e| RuntimeError::Ipc {
+                during: "sending a transition".into(),
+                reason: format!("{e:?}"),
+            })?;
+        if receivers == 0 {
+            self.pending = Some(msg);
+            return Ok(false);
+        }
+        self.sent = msg.sequence;
+        // A missed wake-up only delays the learner to its next wait slice.
+        let _ = self.notifier.notify();
+        Ok(true)
+    }
+}
+
+impl Adder for PublishAdder {
+    type Error = RemoteError;
+    fn add(&mut self, t: &Transition<'_>) -> Result<(), RemoteError> {
+        let view = TransitionView {
+            obs: t.obs,
+            action: t.action,
+            reward: t.reward,
+            next_obs: t.next_obs,
+            done: t.done,
+            observables: t.observables,
+            alpha: t.alpha,
+        };
+        let mut msg = Box::new(TransitionMsg::zeroed());
+        msg.fill(self.actor_id, self.sent + 1, &view)?;
+        self.deliver(msg)?;
+        Ok(())
+    }
+}
+
+/// A policy publication, copied out of shared memory.
+#[derive(Debug, Clone)]
+pub struct PolicyUpdate {
+    pub header: PolicyHeader,
+    pub params: Vec<f32>,
+}
+
+impl PolicyUpdate {
+    pub fn is_final(&self) -> bool {
+        self.header.final_flag != 0
+    }
+
+    /// The network layout the header describes.
+    pub fn layout(&self) -> Result<Layout, RemoteError> {
+        let h = &self.header;
+        let layers = h.layers as usize;
+        if layers == 0 || layers > MAX_LAYERS {
+            return Err(RemoteError::Mismatch(format!(
+                "policy header has {layers} layers (1 to {MAX_LAYERS} supported)"
+            )));
+        }
+        let sizes = h.sizes[..=layers].iter().map(|&s| s as usize).collect();
+        let activations = h.activations[..layers]
+            .iter()
+            .map(|&a| match a {
+                ACTIVATION_IDENTITY => Ok(Activation::Identity),
+                ACTIVATION_RELU => Ok(Activation::Relu),
+                ACTIVATION_TANH => Ok(Activation::Tanh),
+                other => Err(RemoteError::Mismatch(format!(
+                    "unknown activation code {other} in the policy header"
+                ))),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Layout::new(sizes, activations)
+            .map_err(|e| RemoteError::Mismatch(format!("policy header layout: {e}")))
+    }
+
+    /// Build the policy, refusing weights whose layout hash is not the layout's.
+    pub fn policy(&self) -> Result<Mlp, RemoteError> {
+        let layout = self.layout()?;
+        check_hash(&layout, &self.header)?;
+        Mlp::from_params(layout, &self.params)
+            .map_err(|e| RemoteError::Mismatch(format!("policy weights: {e}")))
+    }
+
+    pub fn exploration(&self) -> Exploration {
+        Exploration {
+            warmup: self.header.warmup,
+            sigma: self.header.sigma,
+            decay: self.header.decay,
+            decay_every: self.header.decay_every,
+        }
+    }
+}
+
+/// Refuse a header whose layout hash is not `layout`'s, naming both.
+pub fn check_hash(layout: &Layout, header: &PolicyHeader) -> Result<(), RemoteError> {
+    if layout.hash() != header.layout_hash {
+        return Err(RemoteError::Mismatch(format!(
+            "policy layout mismatch: this actor's network ({layout}) has layout hash {:#018x}, \
+             the learner's weights carry {:#018x}",
+            layout.hash(),
+            header.layout_hash
+        )));
+    }
+    Ok(())
+}
+
+/// The header fields describing `layout` (sizes, activation codes, hash).
+pub fn describe_layout(layout: &Layout, header: &mut PolicyHeader) -> Result<(), RuntimeError> {
+    let layers = layout.activations().len();
+    if layers > MAX_LAYERS {
+        return Err(RuntimeError::TooLarge {
+            what: "policy layers",
+            got: layers,
+            max: MAX_LAYERS,
+        });
+    }
+    header.layers = layers as u32;
+    for (slot, &s) in header.sizes.iter_mut().zip(layout.sizes()) {
+        *slot = s as u32;
+    }
+    for (slot, &a) in header.activations.iter_mut().zip(layout.activations()) {
+        *slot = match a {
+            Activation::Identity => ACTIVATION_IDENTITY,
+            Activation::Relu => ACTIVATION_RELU,
+            Activation::Tanh => ACTIVATION_TANH,
+        };
+    }
+    header.layout_hash = layout.hash();
+    header.param_count = layout.param_count() as u64;
+    Ok(())
+}
+
+/// The newest policy waiting on `subscriber` (older ones are skipped), if any.
+pub fn latest_policy(
+    subscriber: &lcrl_proto::iceoryx2::port::subscriber::Subscriber<
+        ipc::Service,
+        [f32],
+        PolicyHeader,
+    >,
+) -> Result<Option<PolicyUpdate>, RemoteError> {
+    let mut latest = None;
+    loop {
+        match subscriber.receive() {
+            Ok(Some(sample)) => {
+                latest = Some(PolicyUpdate {
+                    header: *sample.user_header(),
+                    params: sample.payload().to_vec(),
+                });
+            }
+            Ok(None) => return Ok(latest),
+            Err(e) => {
+                return Err(RemoteError::Runtime(RuntimeError::Ipc {
+                    during: "receiving the policy".into(),
+                    reason: format!("{e:?}"),
+                }));
+            }
+        }
+    }
+}
+
+/// Wait (blocking on `listener`, in slices) until `accept` takes a received policy.
+pub fn wait_for_policy(
+    subscriber: &lcrl_proto::iceoryx2::port::subscriber::Subscriber<
+        ipc::Service,
+        [f32],
+        PolicyHeader,
+    >,
+    listener: &lcrl_proto::iceoryx2::port::listener::Listener<ipc::Service>,
+    termination: Termination,
+    deadline: Option<Instant>,
+    mut accept: impl FnMut(&PolicyUpdate) -> bool,
+) -> Result<Option<PolicyUpdate>, RemoteError> {
+    loop {
+        if let Some(update) = latest_policy(subscriber)?
+            && (accept(&update) || update.is_final())
+        {
+            return Ok(Some(update));
+        }
+        if termination.requested() {
+            return Err(RemoteError::Interrupted);
+        }
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            return Ok(None);
+        }
+        // Drain the events so the next wait blocks; a slice bounds a missed notification.
+        listener
+            .timed_wait(|_| {}, Duration::from_millis(10))
+            .map_err(|e| RuntimeError::Ipc {
+                during: "waiting for a policy".into(),
+                reason: format!("{e:?}"),
+            })?;
+    }
+}

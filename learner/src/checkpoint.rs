@@ -1,0 +1,829 @@
+//! Checkpoints of a training run, and resuming from them.
+//!
+//! Beside `checkpoint.safetensors` (the weights, for other tools) a run directory holds
+//! `state.bin`: everything the training loop carries from one update to the next, in
+//! bincode 2 through serde, so that a resumed run continues bit for bit where the
+//! checkpointed one stood:
+//!
+//! - the configuration it was made with (TOML text), the step, update and episode counters;
+//! - the agent ([`AgentState`]): every network and target network, every Adam's `(t, m, v)`
+//!   and learning rate, the target-noise generator, the surrogate's fit state;
+//! - the replay buffer and the generator that samples its batches;
+//! - serial mode: the actor ([`ActorSnapshot`]: exploration generator, step count, episode
+//!   in progress, preference weights), and the number of episodes its environment started.
+//!
+//! **The environment's generator** is not stored: the simulators draw from it only when an
+//! episode starts (`reset(None)`), so a fresh environment built from the same seed and reset
+//! as many times as the checkpointed one gives the same generator state
+//! ([`replay_env_resets`]). For this to hold the actor must be between episodes, so serial
+//! mode writes a due checkpoint at the first episode end once it is due (at once for CEBAF,
+//! whose episodes are one step long; Pendulum's at most 199 steps later).
+//!
+//! The file is `LCRLSTAT`, a format version, the payload's length and its FNV-1a 64 hash,
+//! then the payload; a wrong magic, version, length or hash is refused before decoding, and
+//! a resume with a configuration that differs in any key but `steps` is refused, naming the
+//! keys. It is written to a temporary file, synced and renamed, so a crash leaves either the
+//! previous checkpoint or the new one.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use lcrl_actor::{Actor, ActorState};
+use lcrl_nn::Adam;
+use lcrl_physics::Env;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::agents::{Agent, AgentError};
+use crate::config::TrainConfig;
+use crate::replay::ReplayBuffer;
+use crate::train::Evaluation;
+
+/// Name of the state file in a run directory.
+pub const STATE_FILE: &str = "state.bin";
+/// Version of the [`TrainingState`] layout; bumped on any change to it.
+pub const FORMAT_VERSION: u32 = 1;
+const MAGIC: &[u8; 8] = b"LCRLSTAT";
+/// Magic, version (u32), payload length (u64), payload hash (u64).
+const HEADER_LEN: usize = 8 + 4 + 8 + 8;
+/// Configuration keys a resume may change: the run's length (to extend a run).
+pub const RESUMABLE_KEYS: &[&str] = &["steps"];
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: not an lcrl training state (no LCRLSTAT header)")]
+    NotAState { path: PathBuf },
+    #[error("{path}: training-state format version {found}; this build reads version {expected}")]
+    Version {
+        path: PathBuf,
+        found: u32,
+        expected: u32,
+    },
+    #[error("{path}: {what}: the file is truncated or corrupted")]
+    Corrupt { path: PathBuf, what: String },
+    #[error("{path}: cannot decode the training state: {message}")]
+    Decode { path: PathBuf, message: String },
+    #[error("cannot encode the training state: {0}")]
+    Encode(String),
+    #[error(
+        "{path} was written by a run with another configuration; differing keys: {}",
+        differences.join("; ")
+    )]
+    ConfigMismatch {
+        path: PathBuf,
+        /// `key: checkpoint value → this run's value`, one per differing key.
+        differences: Vec<String>,
+    },
+    #[error("{path}: the checkpoint's configuration does not parse: {message}")]
+    Config { path: PathBuf, message: String },
+    #[error("{0}")]
+    Restore(String),
+    #[error(transparent)]
+    Agent(#[from] AgentError),
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// One flat f32 tensor (a network's parameters, a weight vector).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TensorState {
+    pub name: String,
+    pub values: Vec<f32>,
+}
+
+/// An Adam optimiser: steps taken, learning rate, first and second moments.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AdamState {
+    pub name: String,
+    pub t: u64,
+    pub lr: f64,
+    pub m: Vec<f32>,
+    pub v: Vec<f32>,
+}
+
+/// An agent's mutable state, by name: what [`Agent::save_state`] writes and
+/// [`Agent::load_state`] reads back into an agent built from the same configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentState {
+    /// [`crate::config::AgentKind::name`] of the agent that wrote it.
+    pub agent: String,
+    pub tensors: Vec<TensorState>,
+    pub optimisers: Vec<AdamState>,
+    pub rngs: Vec<(String, ChaCha8Rng)>,
+    pub counters: Vec<(String, u64)>,
+    /// Double-precision arrays (STLSQ's normal equations, a surrogate's target scale).
+    pub f64_arrays: Vec<(String, Vec<f64>)>,
+}
+
+fn missing(what: &str, name: &str) -> AgentError {
+    AgentError::Config(format!(
+        "checkpoint: no {what} named {name:?} in the agent state"
+    ))
+}
+
+fn wrong_len(what: &str, name: &str, expected: usize, got: usize) -> AgentError {
+    AgentError::Config(format!(
+        "checkpoint: {what} {name:?} has {got} values, this agent needs {expected}"
+    ))
+}
+
+impl AgentState {
+    pub fn new(agent: &str) -> Self {
+        Self {
+            agent: agent.to_string(),
+            tensors: Vec::new(),
+            optimisers: Vec::new(),
+            rngs: Vec::new(),
+            counters: Vec::new(),
+            f64_arrays: Vec::new(),
+        }
+    }
+
+    /// Refuses a state written by another agent.
+    pub fn expect_agent(&self, agent: &str) -> Result<(), AgentError> {
+        if self.agent == agent {
+            Ok(())
+        } else {
+            Err(AgentError::Config(format!(
+                "checkpoint: the state is of agent {}, not {agent}",
+                self.agent
+            )))
+        }
+    }
+
+    pub fn put_tensor(&mut self, name: &str, values: &[f32]) {
+        self.tensors.push(TensorState {
+            name: name.to_string(),
+            values: values.to_vec(),
+        });
+    }
+
+    /// The tensor `name`, which must have `len` values.
+    pub fn tensor(&self, name: &str, len: usize) -> Result<&[f32], AgentError> {
+        let t = self
+            .tensors
+            .iter()
+            .find(|t| t.name == name)
+            .ok_or_else(|| missing("tensor", name))?;
+        if t.values.len() != len {
+            return Err(wrong_len("tensor", name, len, t.values.len()));
+        }
+        Ok(&t.values)
+    }
+
+    pub fn put_adam(&mut self, name: &str, adam: &Adam) {
+        self.optimisers.push(AdamState {
+            name: name.to_string(),
+            t: adam.t(),
+            lr: adam.lr(),
+            m: adam.m().to_vec(),
+            v: adam.v().to_vec(),
+        });
+    }
+
+    /// Restores optimiser `name` into `adam` (same parameter count).
+    pub fn restore_adam(&self, name: &str, adam: &mut Adam) -> Result<(), AgentError> {
+        let s = self
+            .optimisers
+            .iter()
+            .find(|o| o.name == name)
+            .ok_or_else(|| missing("optimiser", name))?;
+        let len = adam.m().len();
+        if s.m.len() != len || s.v.len() != len {
+            return Err(wrong_len("optimiser", name, len, s.m.len().max(s.v.len())));
+        }
+        adam.set_state(s.t, &s.m, &s.v)?;
+        adam.set_lr(s.lr);
+        Ok(())
+    }
+
+    pub fn put_rng(&mut self, name: &str, rng: &ChaCha8Rng) {
+        self.rngs.push((name.to_string(), rng.clone()));
+    }
+
+    pub fn rng(&self, name: &str) -> Result<ChaCha8Rng, AgentError> {
+        self.rngs
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, r)| r.clone())
+            .ok_or_else(|| missing("generator", name))
+    }
+
+    pub fn put_counter(&mut self, name: &str, value: u64) {
+        self.counters.push((name.to_string(), value));
+    }
+
+    pub fn counter(&self, name: &str) -> Result<u64, AgentError> {
+        self.counters
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|&(_, v)| v)
+            .ok_or_else(|| missing("counter", name))
+    }
+
+    pub fn put_f64s(&mut self, name: &str, values: &[f64]) {
+        self.f64_arrays.push((name.to_string(), values.to_vec()));
+    }
+
+    /// The f64 array `name`, if present (optional parts of a state, such as normal
+    /// equations not built yet, are simply left out).
+    pub fn f64s(&self, name: &str) -> Option<&[f64]> {
+        self.f64_arrays
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_slice())
+    }
+}
+
+/// [`ActorState`] in serialisable form.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActorSnapshot {
+    pub rng: ChaCha8Rng,
+    pub steps: u64,
+    pub obs: Option<Vec<f32>>,
+    pub alpha: Vec<f32>,
+}
+
+impl From<ActorState> for ActorSnapshot {
+    fn from(s: ActorState) -> Self {
+        Self {
+            rng: s.rng,
+            steps: s.steps,
+            obs: s.obs,
+            alpha: s.alpha,
+        }
+    }
+}
+
+impl From<ActorSnapshot> for ActorState {
+    fn from(s: ActorSnapshot) -> Self {
+        Self {
+            rng: s.rng,
+            steps: s.steps,
+            obs: s.obs,
+            alpha: s.alpha,
+        }
+    }
+}
+
+/// Everything in `state.bin`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingState {
+    /// The run's configuration as `config.toml` text (TOML rather than bincode so that the
+    /// comparison on resume can name keys, and optional keys round-trip).
+    pub config_toml: String,
+    /// Environment steps (transitions inserted) done.
+    pub step: u64,
+    /// Learner updates done.
+    pub updates: u64,
+    /// Serial mode: episodes the actor's environment started (resets to replay).
+    pub episodes: u64,
+    /// Wall time of the run up to the checkpoint, seconds (resumed runs add theirs).
+    pub wall_s: f64,
+    /// The latest evaluation, for the summary of a run resumed after it.
+    pub last_eval: Option<Evaluation>,
+    pub agent: AgentState,
+    pub replay: ReplayBuffer,
+    /// The generator that samples the replay buffer's batches.
+    pub sample_rng: ChaCha8Rng,
+    /// Serial mode's actor; `None` in distributed mode, where actors keep their own.
+    pub actor: Option<ActorSnapshot>,
+    /// Any further counters of the runtime (distributed mode: sequence numbers, weight
+    /// version), by name.
+    pub counters: Vec<(String, u64)>,
+}
+
+/// [`TrainingState`] with the replay buffer borrowed, so a checkpoint does not copy it.
+/// Field for field the same layout: bincode writes fields in order, by type.
+#[derive(Serialize)]
+struct TrainingStateRef<'a> {
+    config_toml: &'a str,
+    step: u64,
+    updates: u64,
+    episodes: u64,
+    wall_s: f64,
+    last_eval: &'a Option<Evaluation>,
+    agent: &'a AgentState,
+    replay: &'a ReplayBuffer,
+    sample_rng: &'a ChaCha8Rng,
+    actor: &'a Option<ActorSnapshot>,
+    counters: &'a [(String, u64)],
+}
+
+impl<'a> From<&'a TrainingState> for TrainingStateRef<'a> {
+    fn from(s: &'a TrainingState) -> Self {
+        Self {
+            config_toml: &s.config_toml,
+            step: s.step,
+            updates: s.updates,
+            episodes: s.episodes,
+            wall_s: s.wall_s,
+            last_eval: &s.last_eval,
+            agent: &s.agent,
+            replay: &s.replay,
+            sample_rng: &s.sample_rng,
+            actor: &s.actor,
+            counters: &s.counters,
+        }
+    }
+}
+
+/// FNV-1a 64 of the payload: detects truncation and flipped bytes before decoding.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+fn encode_ref(state: &TrainingStateRef<'_>) -> Result<Vec<u8>, CheckpointError> {
+    let payload = bincode::serde::encode_to_vec(state, bincode::config::standard())
+        .map_err(|e| CheckpointError::Encode(e.to_string()))?;
+    let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    out.extend_from_slice(&fnv1a(&payload).to_le_bytes());
+    out.extend_from_slice(&payload);
+    Ok(out)
+}
+
+/// The bytes of `state.bin` for a state (header and bincode payload).
+pub fn to_bytes(state: &TrainingState) -> Result<Vec<u8>, CheckpointError> {
+    encode_ref(&state.into())
+}
+
+/// Decodes `state.bin` bytes; `path` names the source in errors.
+pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<TrainingState, CheckpointError> {
+    let path = path.to_path_buf();
+    if bytes.len() < 8 || &bytes[..8] != MAGIC {
+        return Err(CheckpointError::NotAState { path });
+    }
+    if bytes.len() < HEADER_LEN {
+        return Err(CheckpointError::Corrupt {
+            path,
+            what: format!("{} bytes, shorter than the header", bytes.len()),
+        });
+    }
+    let word = |at: usize| {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(&bytes[at..at + 8]);
+        u64::from_le_bytes(b)
+    };
+    let mut v = [0u8; 4];
+    v.copy_from_slice(&bytes[8..12]);
+    let found = u32::from_le_bytes(v);
+    if found != FORMAT_VERSION {
+        return Err(CheckpointError::Version {
+            path,
+            found,
+            expected: FORMAT_VERSION,
+        });
+    }
+    let (len, hash) = (word(12), word(20));
+    let payload = &bytes[HEADER_LEN..];
+    if payload.len() as u64 != len {
+        return Err(CheckpointError::Corrupt {
+            path,
+            what: format!("payload of {} bytes, the header says {len}", payload.len()),
+        });
+    }
+    if fnv1a(payload) != hash {
+        return Err(CheckpointError::Corrupt {
+            path,
+            what: "checksum mismatch".to_string(),
+        });
+    }
+    let (state, used): (TrainingState, usize) =
+        bincode::serde::decode_from_slice(payload, bincode::config::standard()).map_err(|e| {
+            CheckpointError::Decode {
+                path: path.clone(),
+                message: e.to_string(),
+            }
+        })?;
+    if used != payload.len() {
+        return Err(CheckpointError::Decode {
+            path,
+            message: format!("{} trailing bytes", payload.len() - used),
+        });
+    }
+    Ok(state)
+}
+
+/// Writes `bytes` to `dir/name` atomically: a temporary file in the same directory,
+/// synced, then renamed over the old one.
+fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let tmp = dir.join(format!(".{name}.tmp"));
+    let path = dir.join(name);
+    let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
+    f.write_all(bytes).map_err(io_err(&tmp))?;
+    f.sync_all().map_err(io_err(&tmp))?;
+    drop(f);
+    std::fs::rename(&tmp, &path).map_err(io_err(&path))
+}
+
+/// Writes `dir/state.bin` atomically.
+pub fn write_state(dir: &Path, state: &TrainingState) -> Result<(), CheckpointError> {
+    write_atomic(dir, STATE_FILE, &to_bytes(state)?)
+}
+
+/// Reads and checks `dir/state.bin` (header, checksum, decoding; not the configuration).
+pub fn read_state(dir: &Path) -> Result<TrainingState, CheckpointError> {
+    let path = dir.join(STATE_FILE);
+    let bytes = std::fs::read(&path).map_err(io_err(&path))?;
+    from_bytes(&bytes, &path)
+}
+
+/// Every leaf of a TOML table as `a.b.c = value`.
+fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, String)>) {
+    for (k, v) in table {
+        let key = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match v {
+            toml::Value::Table(t) => flatten(&key, t, out),
+            other => out.push((key, other.to_string())),
+        }
+    }
+}
+
+fn parse_config(text: &str, path: &Path) -> Result<TrainConfig, CheckpointError> {
+    toml::from_str(text).map_err(|e: toml::de::Error| CheckpointError::Config {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+/// The keys (other than [`RESUMABLE_KEYS`]) whose values differ between a checkpoint's
+/// configuration and `cfg`, as `key: checkpoint → run`.
+pub fn config_differences(
+    state: &TrainingState,
+    cfg: &TrainConfig,
+    path: &Path,
+) -> Result<Vec<String>, CheckpointError> {
+    let saved = parse_config(&state.config_toml, path)?;
+    let table = |c: &TrainConfig| {
+        toml::Table::try_from(c).map_err(|e| CheckpointError::Config {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
+    };
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    flatten("", &table(&saved)?, &mut a);
+    flatten("", &table(cfg)?, &mut b);
+    let lookup = |v: &[(String, String)], k: &str| {
+        v.iter()
+            .find(|(key, _)| key == k)
+            .map(|(_, x)| x.clone())
+            .unwrap_or_else(|| "(unset)".to_string())
+    };
+    let mut keys: Vec<&String> = a.iter().chain(&b).map(|(k, _)| k).collect();
+    keys.sort();
+    keys.dedup();
+    Ok(keys
+        .into_iter()
+        .filter(|k| !RESUMABLE_KEYS.contains(&k.as_str()))
+        .filter_map(|k| {
+            let (x, y) = (lookup(&a, k), lookup(&b, k));
+            (x != y).then(|| format!("{k}: {x} → {y}"))
+        })
+        .collect())
+}
+
+/// Refuses a checkpoint made with another configuration (any key but [`RESUMABLE_KEYS`]).
+pub fn check_config(
+    state: &TrainingState,
+    cfg: &TrainConfig,
+    path: &Path,
+) -> Result<(), CheckpointError> {
+    let differences = config_differences(state, cfg, path)?;
+    if differences.is_empty() {
+        Ok(())
+    } else {
+        Err(CheckpointError::ConfigMismatch {
+            path: path.to_path_buf(),
+            differences,
+        })
+    }
+}
+
+/// The configuration to resume `dir` with: the checkpoint's own, with `steps` replaced when
+/// given (to extend a run). What `learner train --resume DIR [--steps N]` trains.
+pub fn resume_config(dir: &Path, steps: Option<u64>) -> Result<TrainConfig, CheckpointError> {
+    let state = read_state(dir)?;
+    let mut cfg = parse_config(&state.config_toml, &dir.join(STATE_FILE))?;
+    if let Some(steps) = steps {
+        cfg.steps = steps;
+    }
+    Ok(cfg)
+}
+
+/// Brings a freshly built environment (seeded as the checkpointed run's) to the generator
+/// state of one that has started `episodes` episodes: the simulators draw from their
+/// generator only on `reset(None)`.
+pub fn replay_env_resets(env: &mut dyn Env, episodes: u64) {
+    for _ in 0..episodes {
+        env.reset(None);
+    }
+}
+
+/// What serial mode restores into the objects it built from the configuration.
+pub struct SerialParts<'a> {
+    pub agent: &'a mut dyn Agent,
+    pub actor: &'a mut Actor,
+    pub replay: &'a mut ReplayBuffer,
+    pub sample_rng: &'a mut ChaCha8Rng,
+    pub env: &'a mut dyn Env,
+}
+
+/// The counters a resumed serial run continues from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Resumed {
+    pub step: u64,
+    pub episodes: u64,
+    pub wall_s: f64,
+    pub last_eval: Option<Evaluation>,
+}
+
+/// Restores `dir/state.bin` into serial mode's objects, after checking the configuration.
+/// The replay buffer keeps the capacity `parts.replay` was built with when that is larger
+/// (a run extended with more steps).
+pub fn restore_serial(
+    dir: &Path,
+    cfg: &TrainConfig,
+    parts: SerialParts<'_>,
+) -> Result<Resumed, CheckpointError> {
+    let path = dir.join(STATE_FILE);
+    let state = read_state(dir)?;
+    check_config(&state, cfg, &path)?;
+    if state.step >= cfg.steps {
+        return Err(CheckpointError::Restore(format!(
+            "{}: the checkpoint is at step {} and the run has {} steps: nothing to resume \
+             (pass more --steps to extend it)",
+            path.display(),
+            state.step,
+            cfg.steps
+        )));
+    }
+    let actor = state.actor.ok_or_else(|| {
+        CheckpointError::Restore(format!(
+            "{}: a distributed run's checkpoint (no actor state); resume it in distributed mode",
+            path.display()
+        ))
+    })?;
+    if actor.obs.is_some() {
+        return Err(CheckpointError::Restore(format!(
+            "{}: checkpointed inside an episode; serial mode checkpoints between episodes",
+            path.display()
+        )));
+    }
+    if state.replay.shape() != parts.replay.shape() {
+        return Err(CheckpointError::Restore(format!(
+            "{}: replay transitions of shape {:?}, this run stores {:?}",
+            path.display(),
+            state.replay.shape(),
+            parts.replay.shape()
+        )));
+    }
+    parts.agent.load_state(&state.agent)?;
+    if parts.agent.updates() != state.updates {
+        return Err(CheckpointError::Restore(format!(
+            "{}: {} updates in the header, {} in the agent state",
+            path.display(),
+            state.updates,
+            parts.agent.updates()
+        )));
+    }
+    let capacity = parts.replay.capacity();
+    *parts.replay = state.replay;
+    if capacity > parts.replay.capacity() {
+        parts.replay.grow(capacity);
+    }
+    *parts.sample_rng = state.sample_rng;
+    parts
+        .actor
+        .restore_state(actor.into())
+        .map_err(|e| CheckpointError::Restore(format!("{}: actor: {e}", path.display())))?;
+    parts
+        .actor
+        .load_policy(parts.agent.policy().params())
+        .map_err(|e| CheckpointError::Restore(format!("{}: policy: {e}", path.display())))?;
+    replay_env_resets(parts.env, state.episodes);
+    Ok(Resumed {
+        step: state.step,
+        episodes: state.episodes,
+        wall_s: state.wall_s,
+        last_eval: state.last_eval,
+    })
+}
+
+/// Serial mode's counters at a checkpoint.
+#[derive(Debug, Clone, Copy)]
+pub struct SerialCounters {
+    pub step: u64,
+    pub episodes: u64,
+    pub wall_s: f64,
+}
+
+/// What serial mode's checkpoint reads.
+pub struct SerialView<'a> {
+    pub agent: &'a dyn Agent,
+    pub actor: &'a Actor,
+    pub replay: &'a ReplayBuffer,
+    pub sample_rng: &'a ChaCha8Rng,
+}
+
+/// Writes serial mode's `dir/state.bin` (the replay buffer is written in place, not copied).
+pub fn write_serial(
+    dir: &Path,
+    cfg: &TrainConfig,
+    counters: SerialCounters,
+    last_eval: Option<&Evaluation>,
+    view: SerialView<'_>,
+) -> Result<(), CheckpointError> {
+    let last_eval = last_eval.cloned();
+    let agent_state = view.agent.save_state();
+    let actor = Some(ActorSnapshot::from(view.actor.state()));
+    let state = TrainingStateRef {
+        config_toml: &cfg.to_toml(),
+        step: counters.step,
+        updates: view.agent.updates(),
+        episodes: counters.episodes,
+        wall_s: counters.wall_s,
+        last_eval: &last_eval,
+        agent: &agent_state,
+        replay: view.replay,
+        sample_rng: view.sample_rng,
+        actor: &actor,
+        counters: &[],
+    };
+    write_atomic(dir, STATE_FILE, &encode_ref(&state)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::{Transition, TransitionShape};
+    use rand::{RngCore, SeedableRng};
+
+    const SHAPE: TransitionShape = TransitionShape {
+        obs: 2,
+        action: 1,
+        reward: 1,
+        observables: 1,
+        alpha: 0,
+    };
+
+    /// Transition `k`: every field holds `k` (so rows can be told apart).
+    fn push(replay: &mut ReplayBuffer, k: f32) {
+        replay
+            .push(&Transition {
+                obs: &[k, k],
+                action: &[k],
+                reward: &[k],
+                next_obs: &[k, k],
+                done: 1.0,
+                observables: &[k],
+                alpha: &[],
+            })
+            .expect("push");
+    }
+
+    fn sample_state() -> TrainingState {
+        let mut replay = ReplayBuffer::new(SHAPE, 8);
+        for k in 0..5 {
+            push(&mut replay, k as f32);
+        }
+        let mut agent = AgentState::new("td3");
+        agent.put_tensor("actor", &[1.0, -2.5, f32::MIN_POSITIVE]);
+        let mut adam = Adam::new(3, 1e-3);
+        let mut p = [0.1f32, 0.2, 0.3];
+        adam.step(&mut p, &[0.5, -0.5, 1.0]).expect("step");
+        agent.put_adam("actor", &adam);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        rng.next_u64();
+        agent.put_rng("target_noise", &rng);
+        agent.put_counter("updates", 17);
+        agent.put_f64s("normal", &[1.0, f64::NAN]);
+        TrainingState {
+            config_toml: TrainConfig::defaults("8d", crate::config::AgentKind::Td3).to_toml(),
+            step: 5,
+            updates: 17,
+            episodes: 5,
+            wall_s: 1.5,
+            last_eval: Some(Evaluation {
+                step: 4,
+                heat: f64::NAN,
+                ..Default::default()
+            }),
+            agent,
+            replay,
+            sample_rng: ChaCha8Rng::seed_from_u64(9),
+            actor: Some(ActorSnapshot {
+                rng: ChaCha8Rng::seed_from_u64(11),
+                steps: 5,
+                obs: None,
+                alpha: vec![],
+            }),
+            counters: vec![("weights_version".into(), 4)],
+        }
+    }
+
+    #[test]
+    fn a_state_round_trips_through_its_bytes() {
+        let state = sample_state();
+        let bytes = to_bytes(&state).expect("encode");
+        let back = from_bytes(&bytes, Path::new("mem")).expect("decode");
+        // NaN ≠ NaN: compare the parts without NaNs directly, the rest by their bits.
+        assert_eq!(back.replay, state.replay);
+        assert_eq!(back.sample_rng, state.sample_rng);
+        assert_eq!(back.actor, state.actor);
+        assert_eq!(back.agent.tensors, state.agent.tensors);
+        assert_eq!(back.agent.optimisers, state.agent.optimisers);
+        assert_eq!(back.agent.rngs, state.agent.rngs);
+        assert_eq!(back.counters, state.counters);
+        let nan_bits = |s: &TrainingState| s.agent.f64_arrays[0].1[1].to_bits();
+        assert_eq!(nan_bits(&back), nan_bits(&state));
+        assert_eq!(to_bytes(&back).expect("encode"), bytes);
+        // A restored generator continues the same stream.
+        let (mut a, mut b) = (
+            state.agent.rng("target_noise").expect("rng"),
+            back.agent.rngs[0].1.clone(),
+        );
+        assert_eq!(a.next_u64(), b.next_u64());
+    }
+
+    #[test]
+    fn agent_state_lookups_name_what_is_missing_or_mis_sized() {
+        let state = sample_state().agent;
+        assert_eq!(state.tensor("actor", 3).expect("actor").len(), 3);
+        let e = state.tensor("actor", 4).expect_err("size").to_string();
+        assert!(
+            e.contains("\"actor\" has 3 values, this agent needs 4"),
+            "{e}"
+        );
+        let e = state.tensor("critic1", 3).expect_err("missing").to_string();
+        assert!(e.contains("no tensor named \"critic1\""), "{e}");
+        let mut adam = Adam::new(3, 0.5);
+        state.restore_adam("actor", &mut adam).expect("adam");
+        assert_eq!((adam.t(), adam.lr()), (1, 1e-3));
+        assert!(state.restore_adam("actor", &mut Adam::new(2, 0.5)).is_err());
+        assert!(state.expect_agent("lc-td3").is_err());
+    }
+
+    #[test]
+    fn config_differences_name_every_changed_key_but_steps() {
+        let state = sample_state();
+        let mut cfg = TrainConfig::defaults("8d", crate::config::AgentKind::Td3);
+        cfg.steps += 100;
+        assert!(
+            config_differences(&state, &cfg, Path::new("s"))
+                .expect("diff")
+                .is_empty()
+        );
+        cfg.seed = 99;
+        cfg.td3.hidden = vec![8];
+        let d = config_differences(&state, &cfg, Path::new("s")).expect("diff");
+        assert_eq!(d.len(), 2, "{d:?}");
+        assert!(d[0].starts_with("seed: 0 → 99"), "{d:?}");
+        assert!(d[1].starts_with("td3.hidden: [256, 256] → [8]"), "{d:?}");
+    }
+
+    #[test]
+    fn grown_buffers_keep_their_rows_oldest_first() {
+        // Wrapped: capacity 4 after 6 pushes holds 2, 3, 4, 5 (slots 4, 5, 2, 3).
+        let mut replay = ReplayBuffer::new(SHAPE, 4);
+        for k in 0..6 {
+            push(&mut replay, k as f32);
+        }
+        replay.grow(6);
+        push(&mut replay, 6.0);
+        assert_eq!(
+            (replay.len(), replay.capacity(), replay.inserted()),
+            (5, 6, 7)
+        );
+        assert_eq!(replay.stored().1, &[2.0, 3.0, 4.0, 5.0, 6.0]);
+        // Unfilled: growing is the same as having been built larger.
+        let (mut small, mut large) = (ReplayBuffer::new(SHAPE, 3), ReplayBuffer::new(SHAPE, 7));
+        for k in 0..3 {
+            push(&mut small, k as f32);
+            push(&mut large, k as f32);
+        }
+        small.grow(7);
+        assert_eq!(small, large);
+    }
+}

@@ -1,0 +1,308 @@
+//! The `hv`, `sweep`, `summarize` and `report` subcommands (the binary's side; the work is
+//! in the library's `hypervolume`, `sweep` and `report` modules).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use lcrl_learner::config::AgentKind;
+use lcrl_learner::hypervolume::{normalised_hypervolume, pareto_front};
+use lcrl_learner::report::data::read_points_csv;
+use lcrl_learner::report::local_accuracy::LocalAccuracyOptions;
+use lcrl_learner::report::{ReportError, ReportOptions, write_report};
+use lcrl_learner::sweep::{
+    SlurmOptions, SweepError, SweepEvent, SweepPlan, SweepSummary, TrialStatus, run_sweep,
+    write_slurm_script,
+};
+use lcrl_physics::Problem;
+
+use crate::BadInput;
+
+pub const HV_ABOUT: &str = "\
+Normalised hypervolume NH = 100 · HV / box area of the (heat, trip) points in a CSV file, both
+objectives minimised, computed exactly in 2D.
+
+The file needs a header naming the columns heat and trip (in any order, any case; other columns
+are ignored) and one point per row; every value must be a finite number. The box runs from the
+ideal point (the good corner) to the reference point (the bad corner). As is the usual
+convention, each point is first clipped into the box coordinate-wise: a point beyond the ideal
+point counts as the ideal point, and a point worse than the reference in some coordinate lands on
+the box's edge and adds nothing. NH is therefore between 0 and 100. Point order and duplicates do
+not matter.
+
+Example (the 8d problem's box): learner hv --ref 22.4,0.05 --ideal 20.9,0.015 front.csv";
+
+#[derive(Debug, Args)]
+pub struct HvArgs {
+    /// Reference point H,T: the bad corner of the box (heat W, trip /h), e.g. 22.4,0.05.
+    #[arg(long = "ref", value_name = "H,T", value_parser = parse_point)]
+    reference: Option<[f64; 2]>,
+    /// Ideal point H,T: the good corner of the box, e.g. 20.9,0.015.
+    #[arg(long, value_name = "H,T", value_parser = parse_point)]
+    ideal: Option<[f64; 2]>,
+    /// Use a CEBAF problem's box (8d, 16d, 32d, north-linac); --ref and --ideal override it.
+    #[arg(long)]
+    problem: Option<String>,
+    /// CSV file with columns heat,trip.
+    file: PathBuf,
+}
+
+fn parse_point(s: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [h, t] = parts.as_slice() else {
+        return Err(format!(
+            "expected H,T (two numbers separated by a comma), got {s:?}"
+        ));
+    };
+    let num = |x: &str| {
+        x.parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| format!("{x:?} is not a finite number"))
+    };
+    Ok([num(h)?, num(t)?])
+}
+
+pub fn hv(args: &HvArgs) -> anyhow::Result<()> {
+    let problem = match &args.problem {
+        Some(name) => Some(Problem::by_name(name).map_err(|e| BadInput(e.to_string()))?),
+        None => None,
+    };
+    let (Some(reference), Some(ideal)) = (
+        args.reference.or(problem.map(|p| p.hv_ref)),
+        args.ideal.or(problem.map(|p| p.hv_ideal)),
+    ) else {
+        return Err(
+            BadInput("give the box: --ref H,T and --ideal H,T, or --problem".into()).into(),
+        );
+    };
+    if !(reference[0] > ideal[0] && reference[1] > ideal[1]) {
+        return Err(BadInput(format!(
+            "the reference point {reference:?} must be worse (larger) than the ideal point \
+             {ideal:?} in both heat and trip"
+        ))
+        .into());
+    }
+    let points = read_points_csv(&args.file).map_err(|e| BadInput(e.to_string()))?;
+    let nh = normalised_hypervolume(&points, reference, ideal);
+    let outside = points
+        .iter()
+        .filter(|p| {
+            p[0] < ideal[0] || p[0] > reference[0] || p[1] < ideal[1] || p[1] > reference[1]
+        })
+        .count();
+    eprintln!(
+        "{}: {} points, {} on the Pareto front, {outside} outside the box (clipped to it); \
+         ideal ({}, {}), reference ({}, {})",
+        args.file.display(),
+        points.len(),
+        pareto_front(&points).len(),
+        ideal[0],
+        ideal[1],
+        reference[0],
+        reference[1]
+    );
+    println!("{nh:.4}");
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    /// Problems, comma-separated (8d, 16d, 32d, north-linac, pendulum).
+    #[arg(long, value_delimiter = ',', default_value = "8d")]
+    problems: Vec<String>,
+    /// Agents, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_enum,
+        default_value = "td3,lc-td3,sparse-lc-td3"
+    )]
+    agents: Vec<AgentKind>,
+    /// Objectives, comma-separated: heat, trip, multi, pareto (CEBAF); reward (pendulum).
+    #[arg(long, value_delimiter = ',', default_value = "heat")]
+    objectives: Vec<String>,
+    /// Trials per problem, objective and agent; trial k has seed seed-base + k.
+    #[arg(long, default_value_t = 8)]
+    trials: usize,
+    /// Environment steps of every trial.
+    #[arg(long)]
+    steps: u64,
+    /// Trials running at once (default 1). With --slurm: the most array tasks running at once.
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Sweep directory: <problem>/<objective>/<agent>/trial-<k>/ run directories, and
+    /// summary.md / summary.csv.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Config file passed to every trial (`learner train --config`).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Seed of trial 0.
+    #[arg(long, default_value_t = 0)]
+    seed_base: u64,
+    /// Write a Slurm array job script (one trial per array task) to FILE instead of running.
+    #[arg(long, value_name = "FILE")]
+    slurm: Option<PathBuf>,
+    /// With --slurm: the time limit of each array task (#SBATCH --time), e.g. 02:00:00.
+    #[arg(long, requires = "slurm")]
+    slurm_time: Option<String>,
+}
+
+/// Plan errors and resuming over other settings are the user's (exit status 2).
+fn sweep_error(e: SweepError) -> anyhow::Error {
+    match e {
+        SweepError::Plan(_) | SweepError::Mismatch { .. } => BadInput(e.to_string()).into(),
+        other => other.into(),
+    }
+}
+
+pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
+    let plan = SweepPlan {
+        problems: args.problems.clone(),
+        objectives: args.objectives.clone(),
+        agents: args.agents.clone(),
+        trials: args.trials,
+        steps: args.steps,
+        seed_base: args.seed_base,
+        config: args.config.clone(),
+        out: args.out.clone(),
+    };
+    plan.validate().map_err(sweep_error)?;
+    let exe = std::env::current_exe().context("locating the learner executable")?;
+    if let Some(path) = &args.slurm {
+        let opts = SlurmOptions {
+            max_running: args.jobs,
+            time: args.slurm_time.clone(),
+        };
+        write_slurm_script(&plan, &exe, &opts, path).map_err(sweep_error)?;
+        println!(
+            "wrote {} ({} array tasks); submit it with `sbatch {}`, then gather the results \
+             with `learner summarize {}`",
+            path.display(),
+            plan.trials().len(),
+            path.display(),
+            plan.out.display()
+        );
+        return Ok(());
+    }
+    let total = plan.trials().len();
+    let mut done = 0usize;
+    let outcome = run_sweep(
+        &plan,
+        &exe,
+        args.jobs.unwrap_or(1),
+        &mut |event| match event {
+            SweepEvent::Started { trial } => {
+                eprintln!("[{done}/{total}] {}: started", trial.name())
+            }
+            SweepEvent::Done { trial, status } => {
+                done += 1;
+                match status {
+                    TrialStatus::AlreadyDone => {
+                        eprintln!("[{done}/{total}] {}: done already", trial.name())
+                    }
+                    TrialStatus::Finished { wall } => eprintln!(
+                        "[{done}/{total}] {}: finished in {:.1} s",
+                        trial.name(),
+                        wall.as_secs_f64()
+                    ),
+                    TrialStatus::Failed { reason, log } => eprintln!(
+                        "[{done}/{total}] {}: FAILED ({reason}); log: {}",
+                        trial.name(),
+                        log.display()
+                    ),
+                }
+            }
+        },
+    )
+    .map_err(sweep_error)?;
+    let summary = SweepSummary::gather(&plan.out)?;
+    let [md, csv] = summary.write(&plan.out)?;
+    println!(
+        "{} trials: {} run now, {} done before, {} failed; summary: {} and {}",
+        total,
+        outcome.finished,
+        outcome.already_done,
+        outcome.failed.len(),
+        md.display(),
+        csv.display()
+    );
+    if outcome.failed.is_empty() {
+        Ok(())
+    } else {
+        let names: Vec<String> = outcome.failed.iter().map(|(t, _)| t.name()).collect();
+        anyhow::bail!(
+            "{} trials failed ({}); their train.log files say why, and running the same \
+             command again retries them",
+            names.len(),
+            names.join(", ")
+        )
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct SummarizeArgs {
+    /// Sweep directory (from `learner sweep` or its Slurm script).
+    dir: PathBuf,
+}
+
+pub fn summarize(args: &SummarizeArgs) -> anyhow::Result<()> {
+    if !args.dir.is_dir() {
+        return Err(BadInput(format!("{} is not a directory", args.dir.display())).into());
+    }
+    let summary = SweepSummary::gather(&args.dir)?;
+    if summary.rows.is_empty() {
+        return Err(BadInput(format!(
+            "{} holds no <problem>/<objective>/<agent>/trial-<k> directories",
+            args.dir.display()
+        ))
+        .into());
+    }
+    let [md, csv] = summary.write(&args.dir)?;
+    print!("{}", summary.to_markdown());
+    eprintln!("wrote {} and {}", md.display(), csv.display());
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// A run directory (learner train --out) or a sweep directory (learner sweep --out).
+    dir: PathBuf,
+    /// Where to write the report (default DIR/report).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Skip the local-accuracy study (it re-evaluates every trained agent from its checkpoint).
+    #[arg(long)]
+    no_local_accuracy: bool,
+    /// Local-accuracy study: random actions per start state and distance δ.
+    #[arg(long, default_value_t = 16)]
+    samples: usize,
+    /// Local-accuracy study: start states (the evaluation states).
+    #[arg(long, default_value_t = 8)]
+    states: usize,
+}
+
+pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
+    let opts = ReportOptions {
+        out: args.out.clone(),
+        local_accuracy: (!args.no_local_accuracy).then(|| LocalAccuracyOptions {
+            samples: args.samples.max(1),
+            states: args.states.max(1),
+            ..LocalAccuracyOptions::default()
+        }),
+    };
+    let out = write_report(&args.dir, &opts).map_err(|e| match e {
+        ReportError::NotARunOrSweep(_) => anyhow::Error::from(BadInput(e.to_string())),
+        other => other.into(),
+    })?;
+    for n in &out.notes {
+        eprintln!("note: {n}");
+    }
+    println!(
+        "report: {} ({} files)",
+        out.index.display(),
+        out.files.len() + 1
+    );
+    Ok(())
+}

@@ -1,0 +1,398 @@
+//! The report's figures, built from run directories: training curves, surrogate error,
+//! Pareto fronts, learned vs exact coefficients, and the local-accuracy study. A figure
+//! shows one series per agent: the mean over its trials with ± one standard deviation
+//! shaded (or as error bars), or the single run as it is.
+
+use std::collections::BTreeMap;
+
+use lcrl_physics::Problem;
+
+use super::data::{Coefficient, RunData};
+use super::local_accuracy::LocalAccuracy;
+use crate::hypervolume::pareto_front;
+use crate::plots::{Figure, Panel, Point, REFERENCE_COLOR, Scale, Series, Style};
+use crate::sweep::{Stat, agent_label};
+
+/// An agent's colour, the same in every figure.
+pub fn agent_color(agent: &str) -> usize {
+    match agent {
+        "td3" => 0,
+        "lc-td3" => 1,
+        "sparse-lc-td3" => 2,
+        _ => 4,
+    }
+}
+
+/// The runs of one agent on one problem and objective.
+pub struct AgentRuns<'a> {
+    pub agent: String,
+    pub runs: Vec<&'a RunData>,
+}
+
+/// Mean ± std over runs (sample std; no spread for one run) of `value(run)` sequences keyed
+/// by x, at each x some run has.
+fn aggregate(per_run: Vec<Vec<(f64, f64)>>) -> Vec<Point> {
+    let mut by_x: BTreeMap<u64, (f64, Vec<f64>)> = BTreeMap::new();
+    for series in per_run {
+        for (x, y) in series {
+            by_x.entry(x.to_bits()).or_insert((x, Vec::new())).1.push(y);
+        }
+    }
+    let mut points: Vec<Point> = by_x
+        .into_values()
+        .map(|(x, ys)| {
+            let s = Stat::of(ys);
+            if s.std.is_finite() {
+                Point::with_spread(x, s.mean, s.mean - s.std, s.mean + s.std)
+            } else {
+                Point::new(x, s.mean)
+            }
+        })
+        .collect();
+    points.sort_by(|a, b| a.x.total_cmp(&b.x));
+    points
+}
+
+fn title(problem: &str, objective: &str) -> String {
+    format!("{problem}, {objective} objective")
+}
+
+/// Training curves: reward, heat, trip, energy (the band shaded), in-band fraction, and NH
+/// when the runs log it.
+pub fn training_curves(problem: &str, objective: &str, agents: &[AgentRuns<'_>]) -> Option<Figure> {
+    let band = Problem::by_name(problem).ok().map(|p| {
+        (
+            p.energy_target - p.energy_half_width,
+            p.energy_target + p.energy_half_width,
+        )
+    });
+    // (metrics column, panel title, y label, shaded band)
+    type Spec<'a> = (&'a str, &'a str, &'a str, Option<(f64, f64)>);
+    let specs: [Spec<'_>; 6] = [
+        ("reward", "Evaluation reward", "mean reward", None),
+        ("heat", "Heat load", "heat (W)", None),
+        ("trip", "Trip rate", "trip (/h)", None),
+        ("energy", "Energy gain (band shaded)", "energy (MeV)", band),
+        ("in_band", "Configurations in band", "fraction", None),
+        ("nh", "Pareto coverage", "NH", None),
+    ];
+    let panels: Vec<Panel> = specs
+        .iter()
+        .map(|(column, name, y_label, y_band)| Panel {
+            title: (*name).into(),
+            x_label: "step".into(),
+            y_label: (*y_label).into(),
+            series: agents
+                .iter()
+                .map(|a| Series {
+                    label: agent_label(&a.agent),
+                    style: Style::Line,
+                    color: agent_color(&a.agent),
+                    points: aggregate(
+                        a.runs
+                            .iter()
+                            .filter_map(|r| r.metrics.as_ref())
+                            .map(|m| m.series(column))
+                            .collect(),
+                    ),
+                })
+                .collect(),
+            y_band: *y_band,
+            ..Panel::default()
+        })
+        .filter(Panel::has_data)
+        .collect();
+    (!panels.is_empty()).then(|| {
+        Figure::new(
+            format!("Training curves: {}", title(problem, objective)),
+            panels,
+            2,
+        )
+    })
+}
+
+/// The surrogate's relative error on the evaluation configurations over training.
+pub fn surrogate_error(problem: &str, objective: &str, agents: &[AgentRuns<'_>]) -> Option<Figure> {
+    let panel = Panel {
+        title: "Surrogate relative error |Ô − E| / |E|".into(),
+        x_label: "step".into(),
+        y_label: "relative error".into(),
+        y_scale: Scale::Log,
+        series: agents
+            .iter()
+            .map(|a| Series {
+                label: agent_label(&a.agent),
+                style: Style::Line,
+                color: agent_color(&a.agent),
+                points: aggregate(
+                    a.runs
+                        .iter()
+                        .filter_map(|r| r.metrics.as_ref())
+                        .map(|m| m.series("surrogate_error"))
+                        .collect(),
+                ),
+            })
+            .filter(|s| !s.points.is_empty())
+            .collect(),
+        ..Panel::default()
+    };
+    panel.has_data().then(|| {
+        Figure::new(
+            format!("Surrogate error: {}", title(problem, objective)),
+            vec![panel],
+            1,
+        )
+    })
+}
+
+/// The run whose NH is the median of its agent's runs (the representative front).
+fn median_nh_run<'a>(runs: &[&'a RunData]) -> Option<(&'a RunData, f64)> {
+    let mut with_nh: Vec<(&RunData, f64)> =
+        runs.iter().filter_map(|r| Some((*r, r.nh()?))).collect();
+    with_nh.sort_by(|a, b| a.1.total_cmp(&b.1));
+    with_nh.get(with_nh.len().saturating_sub(1) / 2).copied()
+}
+
+/// Each agent's in-band configurations and Pareto front (its median-NH trial) against the
+/// reference optimiser's front.
+pub fn pareto_fronts(problem: &str, agents: &[AgentRuns<'_>]) -> Option<Figure> {
+    let mut series = Vec::new();
+    for a in agents {
+        let Some((run, nh)) = median_nh_run(&a.runs) else {
+            continue;
+        };
+        let points = run.front.as_deref().unwrap_or_default();
+        let color = agent_color(&a.agent);
+        series.push(Series {
+            label: String::new(),
+            style: Style::Markers,
+            color,
+            points: points.iter().map(|p| Point::new(p[0], p[1])).collect(),
+        });
+        let which = if a.runs.len() > 1 {
+            "median trial, "
+        } else {
+            ""
+        };
+        series.push(Series {
+            label: format!("{} ({which}NH {nh:.2})", agent_label(&a.agent)),
+            style: Style::Front,
+            color,
+            points: pareto_front(points)
+                .iter()
+                .map(|p| Point::new(p[0], p[1]))
+                .collect(),
+        });
+    }
+    let optimum = agents
+        .iter()
+        .flat_map(|a| &a.runs)
+        .find_map(|r| Some((r.optimum_front.as_deref()?, r.optimum_nh())));
+    if let Some((front, nh)) = optimum {
+        series.push(Series {
+            label: match nh {
+                Some(nh) => format!("optimiser (NH {nh:.2})"),
+                None => "optimiser".into(),
+            },
+            style: Style::Front,
+            color: REFERENCE_COLOR,
+            points: pareto_front(front)
+                .iter()
+                .map(|p| Point::new(p[0], p[1]))
+                .collect(),
+        });
+    }
+    let panel = Panel {
+        title: "In-band configurations and Pareto fronts".into(),
+        x_label: "heat (W)".into(),
+        y_label: "trip (/h)".into(),
+        series,
+        ..Panel::default()
+    };
+    panel.has_data().then(|| {
+        let mut fig = Figure::new(format!("Pareto fronts: {problem}"), vec![panel], 1);
+        fig.panel_size = (760, 540);
+        fig
+    })
+}
+
+/// Sparse-LC-TD3's learned coefficients against the exact model's (mean ± std over trials),
+/// the intercept left out of the axes (it is tens to thousands of MeV, the coefficients about
+/// one) and named in the title instead.
+pub fn coefficients(problem: &str, objective: &str, agents: &[AgentRuns<'_>]) -> Option<Figure> {
+    let a = agents.iter().find(|a| a.agent == "sparse-lc-td3")?;
+    let tables: Vec<&Vec<Coefficient>> = a
+        .runs
+        .iter()
+        .filter_map(|r| r.coefficients.as_ref())
+        .collect();
+    let first = tables.first()?;
+    let terms: Vec<(String, Option<f64>)> =
+        first.iter().map(|c| (c.term.clone(), c.exact)).collect();
+    let learned = |term: &str| {
+        Stat::of(
+            tables
+                .iter()
+                .filter_map(|t| t.iter().find(|c| c.term == term).map(|c| c.learned)),
+        )
+    };
+    let point = |x: f64, s: Stat| {
+        if s.std.is_finite() {
+            Point::with_spread(x, s.mean, s.mean - s.std, s.mean + s.std)
+        } else {
+            Point::new(x, s.mean)
+        }
+    };
+    let intercept = terms.iter().find(|(t, _)| t == "1");
+    let others: Vec<&(String, Option<f64>)> = terms.iter().filter(|(t, _)| t != "1").collect();
+    let scatter = Series {
+        label: "learned".into(),
+        style: Style::Markers,
+        color: agent_color(&a.agent),
+        points: others
+            .iter()
+            .map(|(t, exact)| point(exact.unwrap_or(0.0), learned(t)))
+            .collect(),
+    };
+    let by_term_learned = Series {
+        label: "learned".into(),
+        style: Style::Markers,
+        color: agent_color(&a.agent),
+        points: others
+            .iter()
+            .enumerate()
+            .map(|(k, (t, _))| point(k as f64, learned(t)))
+            .collect(),
+    };
+    let by_term_exact = Series {
+        label: "exact".into(),
+        style: Style::OpenMarkers,
+        color: REFERENCE_COLOR,
+        points: others
+            .iter()
+            .enumerate()
+            .filter_map(|(k, (_, e))| e.map(|e| Point::new(k as f64, e)))
+            .collect(),
+    };
+    let header = match intercept {
+        Some((_, Some(exact))) => format!(
+            "Learned energy model: {} (intercept {:.3} learned, {exact:.3} exact, MeV)",
+            title(problem, objective),
+            learned("1").mean
+        ),
+        _ => format!("Learned energy model: {}", title(problem, objective)),
+    };
+    let panels = vec![
+        Panel {
+            title: "Coefficients: learned vs exact (spurious terms at exact = 0)".into(),
+            x_label: "exact coefficient (MeV per unit action)".into(),
+            y_label: "learned coefficient".into(),
+            series: vec![scatter],
+            diagonal: true,
+            ..Panel::default()
+        },
+        Panel {
+            title: "Coefficients by term (a0, a1, ..., then spurious terms)".into(),
+            x_label: "term".into(),
+            y_label: "coefficient".into(),
+            series: vec![by_term_exact, by_term_learned],
+            ..Panel::default()
+        },
+    ];
+    Some(Figure::new(header, panels, 2))
+}
+
+/// The local-accuracy study: critic and surrogate relative errors against δ, per agent
+/// (one run: mean ± std over samples; several: mean of the runs' means ± std over runs).
+pub fn local_accuracy(
+    problem: &str,
+    objective: &str,
+    studies: &[(String, Vec<&LocalAccuracy>)],
+) -> Option<Figure> {
+    let series_of = |critic: bool| -> Vec<Series> {
+        studies
+            .iter()
+            .map(|(agent, runs)| {
+                let mut per_delta: BTreeMap<u64, (f64, Vec<f64>, f64)> = BTreeMap::new();
+                for study in runs {
+                    for p in &study.points {
+                        let (m, s) = if critic {
+                            (p.critic_mean, p.critic_std)
+                        } else {
+                            (p.surrogate_mean, p.surrogate_std)
+                        };
+                        let e =
+                            per_delta
+                                .entry(p.delta.to_bits())
+                                .or_insert((p.delta, Vec::new(), s));
+                        e.1.push(m);
+                    }
+                }
+                let points = per_delta
+                    .into_values()
+                    .filter_map(|(delta, means, sample_std)| {
+                        let s = Stat::of(means);
+                        if !s.mean.is_finite() {
+                            return None;
+                        }
+                        let spread = if s.n > 1 { s.std } else { sample_std };
+                        // On a log axis the lower end must stay positive.
+                        let low = (s.mean - spread).max(s.mean * 1e-3);
+                        Some(Point::with_spread(delta, s.mean, low, s.mean + spread))
+                    })
+                    .collect();
+                Series {
+                    label: agent_label(agent),
+                    style: Style::Line,
+                    color: agent_color(agent),
+                    points,
+                }
+            })
+            .filter(|s| !s.points.is_empty())
+            .collect()
+    };
+    let panel = |name: &str, critic: bool| Panel {
+        title: name.into(),
+        x_label: "distance δ from the chosen configuration".into(),
+        y_label: "relative error".into(),
+        x_scale: Scale::Log,
+        y_scale: Scale::Log,
+        series: series_of(critic),
+        ..Panel::default()
+    };
+    let panels: Vec<Panel> = [
+        panel("Critic: |Q1 − R| / max(|R|, 1)", true),
+        panel("Surrogate: |Ô − E| / |E|", false),
+    ]
+    .into_iter()
+    .filter(Panel::has_data)
+    .collect();
+    (!panels.is_empty()).then(|| {
+        Figure::new(
+            format!("Local accuracy: {}", title(problem, objective)),
+            panels,
+            2,
+        )
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn aggregate_gives_mean_and_sample_std_per_step() {
+        let pts = aggregate(vec![
+            vec![(100.0, 1.0), (200.0, 3.0)],
+            vec![(100.0, 3.0), (200.0, 5.0), (300.0, 7.0)],
+        ]);
+        assert_eq!(pts.len(), 3);
+        // Step 100: values 1 and 3 → mean 2, sample std √2.
+        assert_eq!(pts[0].x, 100.0);
+        assert!((pts[0].y - 2.0).abs() < 1e-12);
+        let (lo, hi) = pts[0].spread.unwrap();
+        assert!((hi - lo - 2.0 * 2f64.sqrt()).abs() < 1e-12);
+        // Step 300: one run only, no spread.
+        assert_eq!((pts[2].y, pts[2].spread), (7.0, None));
+    }
+}

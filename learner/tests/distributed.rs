@@ -1,0 +1,354 @@
+//! The distributed runtime end to end: env-server, actor and learner processes over
+//! iceoryx2. Needs the `actor` and `env-server` binaries beside the learner's
+//! (`cargo build --release -p lcrl-actor -p lcrl-env-server` first).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use lcrl_proto::RunId;
+
+const CONFIG: &str = "[td3]\nwarmup = 100\nbatch_size = 64\nhidden = [64, 64]\n\n[eval]\nevery = 500\nconfigurations = 10\n";
+
+fn bin(name: &str) -> PathBuf {
+    let learner = Path::new(env!("CARGO_BIN_EXE_learner"));
+    let path = learner
+        .parent()
+        .expect("the learner binary lies in a directory")
+        .join(name);
+    assert!(
+        path.exists(),
+        "{} is not built: run `cargo build --release -p lcrl-actor -p lcrl-env-server` before these tests",
+        path.display()
+    );
+    path
+}
+
+/// The processes a test started: killed (SIGKILL) on every exit path that did not stop
+/// them itself, after which the run's files of dead nodes are removed.
+struct Processes(Vec<(String, Child)>, RunId);
+
+impl Processes {
+    fn spawn(&mut self, name: &str, command: &mut Command, log: &Path) -> u32 {
+        let file = std::fs::File::create(log).expect("log file");
+        let child = command
+            .stdout(Stdio::from(file.try_clone().expect("log file")))
+            .stderr(Stdio::from(file))
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        let pid = child.id();
+        self.0.push((name.to_string(), child));
+        pid
+    }
+
+    fn child(&mut self, name: &str) -> &mut Child {
+        &mut self
+            .0
+            .iter_mut()
+            .find(|(n, _)| n == name)
+            .unwrap_or_else(|| panic!("no process {name}"))
+            .1
+    }
+
+    /// Wait for `name` to exit; its exit status code.
+    fn wait(&mut self, name: &str, timeout: Duration) -> i32 {
+        let deadline = Instant::now() + timeout;
+        let child = self.child(name);
+        loop {
+            if let Some(status) = child.try_wait().expect("try_wait") {
+                return status.code().unwrap_or(-1);
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{name} did not exit within {timeout:?}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn signal(&mut self, name: &str, signal: &str) {
+        let pid = self.child(name).id();
+        let status = Command::new("kill")
+            .args([signal, &pid.to_string()])
+            .status()
+            .expect("kill");
+        assert!(status.success(), "kill {signal} {name}");
+    }
+}
+
+impl Drop for Processes {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.0 {
+            if child.try_wait().ok().flatten().is_none() {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+        let _ = self.1.release();
+    }
+}
+
+fn run_id(tag: &str) -> RunId {
+    RunId::new(&format!("{tag}{}", std::process::id())).expect("valid run id")
+}
+
+fn env_server(run: &RunId) -> Command {
+    let mut c = Command::new(bin("env-server"));
+    c.args(["serve", "--problem", "8d", "--run-id", run.as_str()]);
+    c
+}
+
+fn learner(run: Option<&RunId>, steps: u64, seed: u64, config: &Path, out: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_learner"));
+    c.args(["train", "--problem", "8d", "--agent", "sparse-lc-td3"]);
+    c.args(["--steps", &steps.to_string(), "--seed", &seed.to_string()]);
+    c.arg("--config").arg(config).arg("--out").arg(out);
+    match run {
+        Some(run) => c.args(["--run-id", run.as_str()]),
+        None => c.arg("--serial"),
+    };
+    c
+}
+
+fn actor(run: &RunId, id: u64) -> Command {
+    let mut c = Command::new(bin("actor"));
+    c.args(["--run-id", run.as_str(), "--problem", "8d"]);
+    c.args(["--actor-id", &id.to_string()]);
+    c
+}
+
+/// Stop the env-server cleanly and check that the run left no file behind.
+fn finish(procs: &mut Processes, run: &RunId) {
+    stop_env_server(procs, run);
+    assert!(
+        run.leftover_files().is_empty(),
+        "left behind: {:?}",
+        run.leftover_files()
+    );
+}
+
+fn stop_env_server(procs: &mut Processes, run: &RunId) {
+    procs.signal("env-server", "-TERM");
+    assert_eq!(procs.wait("env-server", Duration::from_secs(10)), 0);
+    let _ = run.release();
+}
+
+#[derive(serde::Deserialize)]
+struct Transport {
+    received_per_actor: BTreeMap<u64, u64>,
+    inserted: u64,
+    gaps: u64,
+    duplicates: u64,
+    refused: u64,
+}
+
+fn transport(out: &Path) -> Transport {
+    let text = std::fs::read_to_string(out.join("transport.json")).expect("transport.json");
+    serde_json::from_str(&text).expect("transport.json parses")
+}
+
+fn tensors(path: &Path) -> BTreeMap<String, Vec<u8>> {
+    let bytes = std::fs::read(path).expect("checkpoint");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    st.tensors()
+        .into_iter()
+        .map(|(name, view)| (name, view.data().to_vec()))
+        .collect()
+}
+
+fn log_of(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_default()
+}
+
+#[test]
+fn lockstep_with_one_actor_reproduces_the_serial_weights_bit_for_bit() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("config.toml");
+    std::fs::write(&config, CONFIG).expect("config");
+    let (steps, seed) = (600, 11);
+    let run = run_id("ls");
+    let mut procs = Processes(Vec::new(), run.clone());
+
+    let serial = dir.path().join("serial");
+    let status = learner(None, steps, seed, &config, &serial)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .expect("serial learner");
+    assert!(status.success());
+
+    let dist = dir.path().join("dist");
+    procs.spawn(
+        "env-server",
+        &mut env_server(&run),
+        &dir.path().join("es.log"),
+    );
+    procs.spawn(
+        "learner",
+        learner(Some(&run), steps, seed, &config, &dist).arg("--lockstep"),
+        &dir.path().join("learner.log"),
+    );
+    procs.spawn(
+        "actor",
+        actor(&run, 0).arg("--lockstep"),
+        &dir.path().join("actor.log"),
+    );
+    let learner_status = procs.wait("learner", Duration::from_secs(120));
+    assert_eq!(
+        learner_status,
+        0,
+        "learner: {}",
+        log_of(&dir.path().join("learner.log"))
+    );
+    assert_eq!(procs.wait("actor", Duration::from_secs(10)), 0);
+    finish(&mut procs, &run);
+
+    let t = transport(&dist);
+    assert_eq!((t.inserted, t.gaps, t.duplicates), (steps, 0, 0));
+    let a = tensors(&serial.join("checkpoint.safetensors"));
+    let b = tensors(&dist.join("checkpoint.safetensors"));
+    let policy: Vec<&String> = a.keys().filter(|k| k.starts_with("actor.")).collect();
+    assert!(!policy.is_empty(), "no actor tensors in {:?}", a.keys());
+    for name in policy {
+        assert!(
+            a[name] == b[name],
+            "tensor {name} differs from the serial run's"
+        );
+    }
+    // Everything else too (critics, surrogate, library): the same training, step by step.
+    assert_eq!(a, b);
+    // The same evaluations (updates/s aside).
+    let metrics = |p: &Path| -> Vec<String> {
+        std::fs::read_to_string(p.join("metrics.csv"))
+            .expect("metrics")
+            .lines()
+            .map(|l| {
+                let mut f: Vec<&str> = l.split(',').collect();
+                f.remove(7);
+                f.join(",")
+            })
+            .collect()
+    };
+    assert_eq!(metrics(&serial), metrics(&dist));
+}
+
+#[test]
+fn two_actors_lose_and_duplicate_no_transition() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("config.toml");
+    std::fs::write(&config, CONFIG).expect("config");
+    let steps = 1500;
+    let run = run_id("tw");
+    let mut procs = Processes(Vec::new(), run.clone());
+    let out = dir.path().join("run");
+    procs.spawn(
+        "env-server",
+        &mut env_server(&run),
+        &dir.path().join("es.log"),
+    );
+    procs.spawn(
+        "learner",
+        &mut learner(Some(&run), steps, 3, &config, &out),
+        &dir.path().join("learner.log"),
+    );
+    for id in [0, 1] {
+        procs.spawn(
+            &format!("actor{id}"),
+            &mut actor(&run, id),
+            &dir.path().join(format!("actor{id}.log")),
+        );
+    }
+    let status = procs.wait("learner", Duration::from_secs(120));
+    assert_eq!(status, 0, "{}", log_of(&dir.path().join("learner.log")));
+    for id in [0, 1] {
+        assert_eq!(
+            procs.wait(&format!("actor{id}"), Duration::from_secs(10)),
+            0
+        );
+    }
+    finish(&mut procs, &run);
+
+    let t = transport(&out);
+    assert_eq!((t.gaps, t.duplicates, t.refused), (0, 0, 0));
+    assert_eq!(t.inserted, steps);
+    assert_eq!(t.received_per_actor.values().sum::<u64>(), steps);
+    assert_eq!(
+        t.received_per_actor.keys().copied().collect::<Vec<_>>(),
+        vec![0, 1]
+    );
+    assert!(t.received_per_actor.values().all(|&n| n > 0));
+    assert!(out.join("summary.json").exists());
+    assert!(out.join("checkpoint.safetensors").exists());
+}
+
+#[test]
+fn a_killed_actor_does_not_stop_training_and_a_new_one_gets_current_weights() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("config.toml");
+    std::fs::write(&config, CONFIG).expect("config");
+    let steps = 4000;
+    let run = run_id("kl");
+    let mut procs = Processes(Vec::new(), run.clone());
+    let out = dir.path().join("run");
+    procs.spawn(
+        "env-server",
+        &mut env_server(&run),
+        &dir.path().join("es.log"),
+    );
+    procs.spawn(
+        "learner",
+        &mut learner(Some(&run), steps, 4, &config, &out),
+        &dir.path().join("learner.log"),
+    );
+    for id in [0, 1] {
+        procs.spawn(
+            &format!("actor{id}"),
+            &mut actor(&run, id),
+            &dir.path().join(format!("actor{id}.log")),
+        );
+    }
+    // Mid-run: after the first evaluation (step 500) is in metrics.csv.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while log_of(&out.join("metrics.csv")).lines().count() < 2 {
+        assert!(Instant::now() < deadline, "no evaluation within a minute");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    procs.signal("actor0", "-KILL");
+    procs.wait("actor0", Duration::from_secs(5));
+    let late_log = dir.path().join("actor2.log");
+    procs.spawn("actor2", &mut actor(&run, 2), &late_log);
+
+    let status = procs.wait("learner", Duration::from_secs(120));
+    assert_eq!(status, 0, "{}", log_of(&dir.path().join("learner.log")));
+    for name in ["actor1", "actor2"] {
+        assert_eq!(procs.wait(name, Duration::from_secs(10)), 0, "{name}");
+    }
+    stop_env_server(&mut procs, &run);
+    // No shared memory is left. The killed actor's node-monitor files under the run's
+    // root may remain (iceoryx2's cleanup of a dead node sometimes stops half-way); they
+    // are the only thing allowed, and removed here.
+    let leftovers = run.leftover_files();
+    assert!(
+        leftovers
+            .iter()
+            .all(|p| p.starts_with(run.root_dir().join("nodes"))),
+        "left behind: {leftovers:?}"
+    );
+    let _ = std::fs::remove_dir_all(run.root_dir());
+
+    let t = transport(&out);
+    assert_eq!(t.inserted, steps);
+    assert_eq!((t.gaps, t.duplicates), (0, 0));
+    assert!(t.received_per_actor.get(&2).is_some_and(|&n| n > 0));
+    assert!(t.received_per_actor.get(&0).is_some_and(|&n| n < steps));
+    // The late joiner started from the learner's current policy, not the initial one.
+    let log = log_of(&late_log);
+    let version: u64 = log
+        .split("at policy version ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no join line in {log}"));
+    assert!(version > 0, "the late actor joined at version {version}");
+}

@@ -1,0 +1,258 @@
+//! Checkpoint and resume of serial training: a run that dies after a checkpoint and is
+//! resumed ends with the same weights, bit for bit, and the same counters as one that ran
+//! uninterrupted; damaged or foreign checkpoints are refused with a reason.
+
+use std::path::Path;
+
+use lcrl_learner::checkpoint::{self, CheckpointError};
+use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
+use lcrl_learner::train::{
+    Evaluation, Progress, SerialOptions, Summary, TrainError, train_serial, train_serial_with,
+};
+
+/// Small and fast: 8d (or Pendulum), batch 64, hidden [64, 64].
+fn config(problem: &str, agent: AgentKind, steps: u64) -> TrainConfig {
+    let mut cfg = TrainConfig::defaults(problem, agent);
+    cfg.steps = steps;
+    cfg.seed = 7;
+    cfg.td3.hidden = vec![64, 64];
+    cfg.td3.batch_size = 64;
+    cfg.td3.warmup = 100;
+    // Decays inside the run, so the restored update count must drive them.
+    cfg.td3.lr_decay_every = 300;
+    cfg.td3.exploration_decay_every = 300;
+    cfg.constraint.surrogate_hidden = vec![32, 32];
+    cfg.eval.every = 250;
+    cfg.eval.configurations = 8;
+    cfg.eval.episodes = 1;
+    cfg
+}
+
+/// Quiet progress that stops the "process" at one evaluation, as a kill would: what is on
+/// disk stays as the run left it.
+struct CrashAt(Option<u64>);
+
+impl Progress for CrashAt {
+    fn on_eval(&mut self, eval: &Evaluation, _total: u64) {
+        if Some(eval.step) == self.0 {
+            panic!("simulated crash at step {}", eval.step);
+        }
+    }
+}
+
+/// Every tensor of `checkpoint.safetensors`, by name, as raw little-endian bytes.
+fn weights(dir: &Path) -> Vec<(String, Vec<usize>, Vec<u8>)> {
+    let bytes = std::fs::read(dir.join("checkpoint.safetensors")).expect("weights");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    let mut out: Vec<_> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, t)| (name, t.shape().to_vec(), t.data().to_vec()))
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// `metrics.csv` without the wall-clock column (updates/s).
+fn metrics(dir: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let skip = header
+        .iter()
+        .position(|h| *h == "updates_per_s")
+        .expect("updates_per_s column");
+    lines
+        .map(|l| {
+            l.split(',')
+                .enumerate()
+                .filter(|&(i, _)| i != skip)
+                .map(|(_, x)| x.to_string())
+                .collect()
+        })
+        .collect()
+}
+
+fn same_summary(a: &Summary, b: &Summary) {
+    assert_eq!(a.steps, b.steps);
+    assert_eq!(a.updates, b.updates);
+    let strip = |e: &Evaluation| Evaluation {
+        updates_per_s: 0.0,
+        ..e.clone()
+    };
+    assert_eq!(
+        format!("{:?}", strip(&a.final_eval)),
+        format!("{:?}", strip(&b.final_eval))
+    );
+    assert_eq!(a.equation, b.equation);
+}
+
+fn options(every: u64, resume: bool) -> SerialOptions {
+    SerialOptions {
+        checkpoint_every: every,
+        resume,
+    }
+}
+
+/// Killed after a checkpoint, resumed in a fresh call: the same weights as an
+/// uninterrupted run, for each agent, STLSQ's normal equations, and Pendulum (whose
+/// checkpoints wait for the episode's end and whose env generator is replayed).
+#[test]
+fn a_resumed_run_ends_bit_identical_to_an_uninterrupted_one() {
+    let mut stlsq = config("8d", AgentKind::SparseLcTd3, 1500);
+    stlsq.constraint.library_fit = LibraryFit::Stlsq;
+    stlsq.constraint.stlsq_every = 150;
+    let cases = [
+        config("8d", AgentKind::SparseLcTd3, 1500),
+        config("8d", AgentKind::LcTd3, 1500),
+        config("8d", AgentKind::Td3, 1500),
+        stlsq,
+        config("pendulum", AgentKind::Td3, 1500),
+    ];
+    let every = 400;
+    for cfg in cases {
+        let name = format!("{} {}", cfg.problem, cfg.agent.name());
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let (straight, broken) = (tmp.path().join("straight"), tmp.path().join("broken"));
+        let reference = train_serial(&cfg, &straight, &mut CrashAt(None)).expect("train");
+
+        let crashed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            train_serial_with(
+                &cfg,
+                &broken,
+                &mut CrashAt(Some(1250)),
+                &options(every, false),
+            )
+        }));
+        assert!(
+            crashed.is_err(),
+            "{name}: the first run must die at step 1250"
+        );
+        // The last checkpoint before the crash: update 800, at step warmup + 800 − 1 (one
+        // update per step from step `warmup` on); Pendulum's waits for the episode's end
+        // (step 1000). The next is due at step 1299, after the crash.
+        let state = checkpoint::read_state(&broken).expect("state.bin");
+        let due_step = cfg.td3.warmup + 2 * every - 1;
+        let expected_step = match cfg.problem.as_str() {
+            "pendulum" => due_step.div_ceil(200) * 200,
+            _ => due_step,
+        };
+        assert_eq!(state.step, expected_step, "{name}");
+        assert_eq!(state.updates, expected_step - cfg.td3.warmup + 1, "{name}");
+        assert_eq!(state.replay.inserted(), expected_step, "{name}");
+        assert!(metrics(&broken).iter().any(|r| r[0] == "1250"));
+
+        let resumed = train_serial_with(&cfg, &broken, &mut CrashAt(None), &options(every, true))
+            .unwrap_or_else(|e| panic!("{name}: resume: {e}"));
+        same_summary(&reference, &resumed);
+        assert_eq!(
+            weights(&straight),
+            weights(&broken),
+            "{name}: final weights"
+        );
+        // The rows the dead run logged after its checkpoint were dropped, not duplicated.
+        assert_eq!(metrics(&straight), metrics(&broken), "{name}: metrics");
+        // The final checkpoint is at the run's end, or its last episode end (Pendulum).
+        let last = match cfg.problem.as_str() {
+            "pendulum" => 1500 / 200 * 200,
+            _ => 1500,
+        };
+        assert_eq!(checkpoint::read_state(&broken).expect("final").step, last);
+    }
+}
+
+/// A finished run extended with more steps matches a run that had them from the start
+/// (its replay buffer, sized by the old step count, grows).
+#[test]
+fn a_finished_run_extended_with_more_steps_matches_the_longer_run() {
+    let long = config("8d", AgentKind::SparseLcTd3, 1500);
+    let short = TrainConfig {
+        steps: 750,
+        ..long.clone()
+    };
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let (straight, extended) = (tmp.path().join("straight"), tmp.path().join("extended"));
+    let reference = train_serial(&long, &straight, &mut CrashAt(None)).expect("train");
+    train_serial_with(&short, &extended, &mut CrashAt(None), &options(1000, false))
+        .expect("short run");
+    let cfg = checkpoint::resume_config(&extended, Some(1500)).expect("config");
+    assert_eq!(cfg, long);
+    let summary = train_serial_with(&cfg, &extended, &mut CrashAt(None), &options(1000, true))
+        .expect("extend");
+    same_summary(&reference, &summary);
+    assert_eq!(weights(&straight), weights(&extended));
+    // Nothing left to do: refused rather than silently rewriting the summary.
+    let again = train_serial_with(&cfg, &extended, &mut CrashAt(None), &options(1000, true));
+    let msg = again.expect_err("nothing to resume").to_string();
+    assert!(msg.contains("nothing to resume"), "{msg}");
+}
+
+fn resume_error(cfg: &TrainConfig, dir: &Path) -> String {
+    match train_serial_with(cfg, dir, &mut CrashAt(None), &options(100, true)) {
+        Ok(_) => panic!("the resume must be refused"),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn damaged_or_foreign_checkpoints_are_refused_with_the_reason() {
+    let cfg = config("8d", AgentKind::SparseLcTd3, 400);
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("run");
+    let crashed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        train_serial_with(&cfg, &dir, &mut CrashAt(Some(400)), &options(100, false))
+    }));
+    assert!(crashed.is_err());
+    let good = std::fs::read(dir.join(checkpoint::STATE_FILE)).expect("state.bin");
+    assert!(checkpoint::read_state(&dir).is_ok());
+
+    // Another agent, another batch size: refused, naming each key and both values.
+    let other = TrainConfig {
+        agent: AgentKind::Td3,
+        ..cfg.clone()
+    };
+    let msg = resume_error(&other, &dir);
+    assert!(msg.contains("agent: \"sparse-lc-td3\" → \"td3\""), "{msg}");
+    let mut other = cfg.clone();
+    other.td3.batch_size = 32;
+    other.constraint.beta = 1.0;
+    let msg = resume_error(&other, &dir);
+    assert!(
+        msg.contains("td3.batch_size: 64 → 32") && msg.contains("constraint.beta"),
+        "{msg}"
+    );
+    assert!(!msg.contains("steps"), "{msg}");
+
+    // A flipped payload byte, a cut file, another file, another format version.
+    let state_path = dir.join(checkpoint::STATE_FILE);
+    let mut flipped = good.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 0x40;
+    std::fs::write(&state_path, &flipped).expect("write");
+    let msg = resume_error(&cfg, &dir);
+    assert!(msg.contains("checksum mismatch"), "{msg}");
+    std::fs::write(&state_path, &good[..good.len() - 100]).expect("write");
+    let msg = resume_error(&cfg, &dir);
+    assert!(msg.contains("truncated or corrupted"), "{msg}");
+    std::fs::write(&state_path, b"[td3]\nbatch_size = 64\n").expect("write");
+    let msg = resume_error(&cfg, &dir);
+    assert!(msg.contains("not an lcrl training state"), "{msg}");
+    let mut future = good.clone();
+    future[8..12].copy_from_slice(&(checkpoint::FORMAT_VERSION + 1).to_le_bytes());
+    std::fs::write(&state_path, &future).expect("write");
+    match checkpoint::read_state(&dir) {
+        Err(CheckpointError::Version { found, .. }) => {
+            assert_eq!(found, checkpoint::FORMAT_VERSION + 1)
+        }
+        other => panic!("expected a version error, got {other:?}"),
+    }
+    std::fs::remove_file(&state_path).expect("rm");
+    assert!(matches!(
+        train_serial_with(&cfg, &dir, &mut CrashAt(None), &options(100, true)),
+        Err(TrainError::State(CheckpointError::Io { .. }))
+    ));
+
+    // The intact file still resumes.
+    std::fs::write(&state_path, &good).expect("write");
+    train_serial_with(&cfg, &dir, &mut CrashAt(None), &options(100, true)).expect("resume");
+}

@@ -1,0 +1,538 @@
+//! The distributed runtime's messages: transitions from actors to the learner, and the
+//! policy broadcast from the learner to actors.
+//!
+//! | service | pattern | payload |
+//! |---|---|---|
+//! | `lcrl/R/transitions` | publish-subscribe, no overflow, retry until delivered | [`TransitionMsg`] |
+//! | `lcrl/R/transitions-ready` | event | actors → learner, after each send |
+//! | `lcrl/R/policy` | publish-subscribe, history 1, overflow | `[f32]` with [`PolicyHeader`] |
+//! | `lcrl/R/policy-ready` | event | learner → actors, after each publication |
+//!
+//! Transitions are never dropped: the service has overflow disabled and every actor's
+//! publisher retries until delivered, so a slow learner slows its actors. Policies are
+//! latest-value: an actor only ever wants the newest, so overflow may drop older ones, and
+//! history 1 hands the current policy to an actor that joins late.
+//!
+//! The policy header also carries what an actor needs to be the serial mode's actor: the
+//! network layout (sizes and activations), the exploration schedule, the number of
+//! preference weights to draw, and the base seeds of the actor's and its env's random
+//! streams. An actor with id `k` uses [`per_actor_seed`]`(base, k)`, which is `base` itself
+//! for actor 0, so a one-actor run draws exactly the serial run's numbers.
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use crate::layout::{MAX_DIM, MAX_OBJECTIVES, MAX_OBSERVABLES, PROTOCOL_VERSION};
+use crate::run::{RunId, service_name};
+
+type Ipc = ipc::Service;
+
+/// Most layers of a policy network the header can describe.
+pub const MAX_LAYERS: usize = 8;
+/// Most actors (publishers of transitions, subscribers of the policy) in one run.
+pub const MAX_ACTORS: usize = 64;
+/// Subscriber buffer of the learner's transition subscriber: below ~64, retrying
+/// publishers sleep and throughput collapses.
+pub const TRANSITION_BUFFER: usize = 256;
+
+/// Activation codes of [`PolicyHeader::activations`].
+pub const ACTIVATION_IDENTITY: u32 = 0;
+pub const ACTIVATION_RELU: u32 = 1;
+pub const ACTIVATION_TANH: u32 = 2;
+
+/// Errors of the runtime's services.
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    #[error(transparent)]
+    Proto(#[from] crate::ProtoError),
+    #[error("iceoryx2 failed {during}: {reason}")]
+    Ipc { during: String, reason: String },
+    #[error("{what}: {got} values, at most {max} fit")]
+    TooLarge {
+        what: &'static str,
+        got: usize,
+        max: usize,
+    },
+    #[error("malformed {what}: {reason}")]
+    Malformed { what: &'static str, reason: String },
+}
+
+fn ipc(during: impl Into<String>, e: impl std::fmt::Debug) -> RuntimeError {
+    RuntimeError::Ipc {
+        during: during.into(),
+        reason: format!("{e:?}"),
+    }
+}
+
+/// One transition `(s, a, r, s', d, o)` and the episode's preference weights α, with the
+/// actor's id and its sequence number (1, 2, … per actor) so the learner can see a gap or
+/// a duplicate. Values are `f32`, the replay buffer's type; only the first `*_len` entries
+/// of each array are meaningful.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("lcrl::Transition")]
+pub struct TransitionMsg {
+    pub actor_id: u64,
+    pub sequence: u64,
+    pub protocol_version: u32,
+    pub obs_len: u32,
+    pub action_len: u32,
+    pub reward_len: u32,
+    pub observables_len: u32,
+    pub alpha_len: u32,
+    /// 1.0 when the next state is terminal, else 0.0.
+    pub done: f32,
+    pub _pad: u32,
+    pub obs: [f32; MAX_DIM],
+    pub action: [f32; MAX_DIM],
+    pub next_obs: [f32; MAX_DIM],
+    pub reward: [f32; MAX_OBJECTIVES],
+    pub observables: [f32; MAX_OBSERVABLES],
+    pub alpha: [f32; MAX_OBJECTIVES],
+}
+
+/// The borrowed fields of a [`TransitionMsg`].
+#[derive(Debug, Clone, Copy)]
+pub struct TransitionView<'a> {
+    pub obs: &'a [f32],
+    pub action: &'a [f32],
+    pub reward: &'a [f32],
+    pub next_obs: &'a [f32],
+    pub done: f32,
+    pub observables: &'a [f32],
+    pub alpha: &'a [f32],
+}
+
+fn put(
+    what: &'static str,
+    dst: &mut [f32],
+    src: &[f32],
+    len: &mut u32,
+) -> Result<(), RuntimeError> {
+    if src.len() > dst.len() {
+        return Err(RuntimeError::TooLarge {
+            what,
+            got: src.len(),
+            max: dst.len(),
+        });
+    }
+    dst[..src.len()].copy_from_slice(src);
+    *len = src.len() as u32;
+    Ok(())
+}
+
+fn get<'a>(what: &'static str, src: &'a [f32], len: u32) -> Result<&'a [f32], RuntimeError> {
+    src.get(..len as usize)
+        .ok_or_else(|| RuntimeError::Malformed {
+            what: "transition",
+            reason: format!("{what} length {len} exceeds its capacity {}", src.len()),
+        })
+}
+
+impl TransitionMsg {
+    /// Fill `self` (e.g. a loaned sample) with `t`; refuses fields beyond the capacities.
+    pub fn fill(
+        &mut self,
+        actor_id: u64,
+        sequence: u64,
+        t: &TransitionView<'_>,
+    ) -> Result<(), RuntimeError> {
+        self.actor_id = actor_id;
+        self.sequence = sequence;
+        self.protocol_version = PROTOCOL_VERSION;
+        self.done = t.done;
+        self._pad = 0;
+        put("obs", &mut self.obs, t.obs, &mut self.obs_len)?;
+        put("action", &mut self.action, t.action, &mut self.action_len)?;
+        // next_obs has the obs length by construction; a different one is refused.
+        if t.next_obs.len() != t.obs.len() {
+            return Err(RuntimeError::Malformed {
+                what: "transition",
+                reason: format!(
+                    "next_obs has {} values, obs {}",
+                    t.next_obs.len(),
+                    t.obs.len()
+                ),
+            });
+        }
+        self.next_obs[..t.next_obs.len()].copy_from_slice(t.next_obs);
+        put("reward", &mut self.reward, t.reward, &mut self.reward_len)?;
+        put(
+            "observables",
+            &mut self.observables,
+            t.observables,
+            &mut self.observables_len,
+        )?;
+        put("alpha", &mut self.alpha, t.alpha, &mut self.alpha_len)
+    }
+
+    /// The valid fields; refuses lengths beyond the capacities (a malformed peer).
+    pub fn view(&self) -> Result<TransitionView<'_>, RuntimeError> {
+        Ok(TransitionView {
+            obs: get("obs", &self.obs, self.obs_len)?,
+            action: get("action", &self.action, self.action_len)?,
+            reward: get("reward", &self.reward, self.reward_len)?,
+            next_obs: get("next_obs", &self.next_obs, self.obs_len)?,
+            done: self.done,
+            observables: get("observables", &self.observables, self.observables_len)?,
+            alpha: get("alpha", &self.alpha, self.alpha_len)?,
+        })
+    }
+}
+
+/// The user header of a policy publication; the payload is the policy's `param_count`
+/// parameters (`f32`, in the network's own order).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("lcrl::PolicyHeader")]
+pub struct PolicyHeader {
+    /// Updates the learner had made when it published these weights.
+    pub version: u64,
+    /// Transitions the learner had inserted into its replay buffer: a lockstep actor that
+    /// sent its n-th transition waits for weights with `transitions ≥ n`.
+    pub transitions: u64,
+    /// `Layout::hash` of the network (FNV-1a of its text form): an actor refuses weights
+    /// of another layout.
+    pub layout_hash: u64,
+    pub param_count: u64,
+    /// Base seeds of actors' exploration streams and of their environments' streams.
+    pub actor_seed: u64,
+    pub env_seed: u64,
+    /// Exploration: uniform actions for `warmup` steps, then Gaussian σ decayed ×`decay`
+    /// every `decay_every` steps.
+    pub warmup: u64,
+    pub decay_every: u64,
+    pub sigma: f32,
+    pub decay: f32,
+    pub protocol_version: u32,
+    /// 1 when training is over: actors exit.
+    pub final_flag: u32,
+    /// Preference weights α to draw per episode (0: none).
+    pub preferences: u32,
+    /// Layers of the network; `sizes[..=layers]` and `activations[..layers]` are valid.
+    pub layers: u32,
+    pub sizes: [u32; MAX_LAYERS + 1],
+    pub activations: [u32; MAX_LAYERS],
+    pub _pad: u32,
+}
+
+/// Spread a base seed over actors: actor 0 keeps `base` (so a one-actor run reproduces the
+/// serial run); others get a SplitMix64 mix of it with their id.
+pub fn per_actor_seed(base: u64, actor_id: u64) -> u64 {
+    if actor_id == 0 {
+        return base;
+    }
+    let mut z = base ^ actor_id.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Service names of a run's runtime: `lcrl/<run>/…`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RuntimeServiceNames {
+    pub transitions: String,
+    pub transitions_ready: String,
+    pub policy: String,
+    pub policy_ready: String,
+}
+
+impl RuntimeServiceNames {
+    pub fn new(run: &RunId) -> Self {
+        let base = format!("lcrl/{}", run.as_str());
+        Self {
+            transitions: format!("{base}/transitions"),
+            transitions_ready: format!("{base}/transitions-ready"),
+            policy: format!("{base}/policy"),
+            policy_ready: format!("{base}/policy-ready"),
+        }
+    }
+}
+
+/// A node of the run, leaving signals to the process (see [`crate::Termination`]).
+pub fn run_node(run: &RunId) -> Result<Node<Ipc>, RuntimeError> {
+    NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .config(&run.iceoryx_config()?)
+        .create::<Ipc>()
+        .map_err(|e| ipc("creating a node", e))
+}
+
+/// The transition service, opened or created with the same settings by learner and actors.
+pub fn transition_service(
+    node: &Node<Ipc>,
+    names: &RuntimeServiceNames,
+) -> Result<PubSubFactory<Ipc, TransitionMsg, ()>, RuntimeError> {
+    node.service_builder(&service_name(&names.transitions)?)
+        .publish_subscribe::<TransitionMsg>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(TRANSITION_BUFFER)
+        .history_size(0)
+        .max_publishers(MAX_ACTORS)
+        .max_subscribers(2)
+        .max_nodes(MAX_ACTORS + 4)
+        .open_or_create()
+        .map_err(|e| ipc(format!("opening {}", names.transitions), e))
+}
+
+/// The policy service (slices of `f32` with a [`PolicyHeader`]).
+pub fn policy_service(
+    node: &Node<Ipc>,
+    names: &RuntimeServiceNames,
+) -> Result<PubSubFactory<Ipc, [f32], PolicyHeader>, RuntimeError> {
+    node.service_builder(&service_name(&names.policy)?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<PolicyHeader>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(2)
+        .max_publishers(1)
+        .max_subscribers(MAX_ACTORS)
+        .max_nodes(MAX_ACTORS + 4)
+        .open_or_create()
+        .map_err(|e| ipc(format!("opening {}", names.policy), e))
+}
+
+fn event_service(
+    node: &Node<Ipc>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, RuntimeError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_listeners(MAX_ACTORS)
+        .max_notifiers(MAX_ACTORS)
+        .max_nodes(MAX_ACTORS + 4)
+        .open_or_create()
+        .map_err(|e| ipc(format!("opening {name}"), e))
+}
+
+/// A notifier on an event service of the run.
+pub fn notifier(node: &Node<Ipc>, name: &str) -> Result<Notifier<Ipc>, RuntimeError> {
+    event_service(node, name)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| ipc(format!("creating a notifier on {name}"), e))
+}
+
+/// A listener on an event service of the run.
+pub fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, RuntimeError> {
+    event_service(node, name)?
+        .listener_builder()
+        .create()
+        .map_err(|e| ipc(format!("creating a listener on {name}"), e))
+}
+
+/// An actor's transition publisher: retries until delivered, never drops.
+pub fn transition_publisher(
+    service: &PubSubFactory<Ipc, TransitionMsg, ()>,
+) -> Result<Publisher<Ipc, TransitionMsg, ()>, RuntimeError> {
+    service
+        .publisher_builder()
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .max_loaned_samples(2)
+        .create()
+        .map_err(|e| ipc("creating the transition publisher", e))
+}
+
+/// The learner's transition subscriber.
+pub fn transition_subscriber(
+    service: &PubSubFactory<Ipc, TransitionMsg, ()>,
+) -> Result<Subscriber<Ipc, TransitionMsg, ()>, RuntimeError> {
+    service
+        .subscriber_builder()
+        .buffer_size(TRANSITION_BUFFER)
+        .create()
+        .map_err(|e| ipc("creating the transition subscriber", e))
+}
+
+/// An actor's policy subscriber, asking for the current policy (history 1).
+pub fn policy_subscriber(
+    service: &PubSubFactory<Ipc, [f32], PolicyHeader>,
+) -> Result<Subscriber<Ipc, [f32], PolicyHeader>, RuntimeError> {
+    service
+        .subscriber_builder()
+        .history_request(1)
+        .buffer_size(2)
+        .create()
+        .map_err(|e| ipc("creating the policy subscriber", e))
+}
+
+/// The learner's policy publisher for `param_count` parameters.
+pub fn policy_publisher(
+    service: &PubSubFactory<Ipc, [f32], PolicyHeader>,
+    param_count: usize,
+) -> Result<Publisher<Ipc, [f32], PolicyHeader>, RuntimeError> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(param_count.max(1))
+        .create()
+        .map_err(|e| ipc("creating the policy publisher", e))
+}
+
+/// Publish `params` with `header` (its `param_count` and protocol version are set here).
+pub fn publish_policy(
+    publisher: &Publisher<Ipc, [f32], PolicyHeader>,
+    header: &PolicyHeader,
+    params: &[f32],
+) -> Result<(), RuntimeError> {
+    let mut sample = publisher
+        .loan_slice_uninit(params.len())
+        .map_err(|e| ipc("loaning a policy sample", e))?;
+    *sample.user_header_mut() = PolicyHeader {
+        param_count: params.len() as u64,
+        protocol_version: PROTOCOL_VERSION,
+        ..*header
+    };
+    sample
+        .write_from_slice(params)
+        .send()
+        .map_err(|e| ipc("sending the policy", e))?;
+    Ok(())
+}
+
+/// Publish one transition (blocks while the learner's buffer is full). Returns how many
+/// subscribers received it: 0 means no learner is connected and nothing was delivered.
+pub fn publish_transition(
+    publisher: &Publisher<Ipc, TransitionMsg, ()>,
+    actor_id: u64,
+    sequence: u64,
+    t: &TransitionView<'_>,
+) -> Result<usize, RuntimeError> {
+    let mut msg = TransitionMsg::zeroed();
+    msg.fill(actor_id, sequence, t)?;
+    publisher
+        .send_copy(msg)
+        .map_err(|e| ipc("sending a transition", e))
+}
+
+impl TransitionMsg {
+    pub fn zeroed() -> Self {
+        Self {
+            actor_id: 0,
+            sequence: 0,
+            protocol_version: PROTOCOL_VERSION,
+            obs_len: 0,
+            action_len: 0,
+            reward_len: 0,
+            observables_len: 0,
+            alpha_len: 0,
+            done: 0.0,
+            _pad: 0,
+            obs: [0.0; MAX_DIM],
+            action: [0.0; MAX_DIM],
+            next_obs: [0.0; MAX_DIM],
+            reward: [0.0; MAX_OBJECTIVES],
+            observables: [0.0; MAX_OBSERVABLES],
+            alpha: [0.0; MAX_OBJECTIVES],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layouts_have_no_implicit_padding() {
+        let t = std::mem::size_of::<TransitionMsg>();
+        assert_eq!(
+            t,
+            8 * 2 + 4 * 8 + 4 * (3 * MAX_DIM + 2 * MAX_OBJECTIVES + MAX_OBSERVABLES)
+        );
+        let h = std::mem::size_of::<PolicyHeader>();
+        assert_eq!(h, 8 * 8 + 4 * 6 + 4 * (2 * MAX_LAYERS + 1) + 4);
+    }
+
+    #[test]
+    fn a_transition_round_trips_and_oversize_fields_are_refused() {
+        let (obs, action, next) = ([1.0, 2.0, 3.0], [0.5, -0.5], [4.0, 5.0, 6.0]);
+        let view = TransitionView {
+            obs: &obs,
+            action: &action,
+            reward: &[-1.5],
+            next_obs: &next,
+            done: 1.0,
+            observables: &[1.0, 2.0, 3.0],
+            alpha: &[],
+        };
+        let mut msg = TransitionMsg::zeroed();
+        msg.fill(7, 42, &view).unwrap();
+        let back = msg.view().unwrap();
+        assert_eq!((msg.actor_id, msg.sequence), (7, 42));
+        assert_eq!(back.obs, obs);
+        assert_eq!(back.next_obs, next);
+        assert_eq!(back.action, action);
+        assert_eq!(back.reward, [-1.5]);
+        assert_eq!(back.done, 1.0);
+        let big = vec![0.0; MAX_DIM + 1];
+        let too_big = TransitionView {
+            obs: &big,
+            next_obs: &big,
+            ..view
+        };
+        assert!(msg.fill(0, 1, &too_big).is_err());
+        msg.obs_len = MAX_DIM as u32 + 1;
+        assert!(msg.view().is_err());
+    }
+
+    #[test]
+    fn actor_zero_keeps_the_base_seed_and_others_differ() {
+        assert_eq!(per_actor_seed(123, 0), 123);
+        let seeds: std::collections::HashSet<u64> =
+            (0..100).map(|k| per_actor_seed(123, k)).collect();
+        assert_eq!(seeds.len(), 100);
+    }
+
+    #[test]
+    fn weights_and_transitions_cross_a_node() {
+        let run = RunId::new(&format!("rt{}", std::process::id())).unwrap();
+        {
+            let names = RuntimeServiceNames::new(&run);
+            let node = run_node(&run).unwrap();
+            let policy = policy_service(&node, &names).unwrap();
+            let publisher = policy_publisher(&policy, 4).unwrap();
+            let header = PolicyHeader {
+                version: 3,
+                layout_hash: 99,
+                ..Default::default()
+            };
+            publish_policy(&publisher, &header, &[1.0, 2.0, 3.0, 4.0]).unwrap();
+            // A late subscriber gets the last policy from the history.
+            let subscriber = policy_subscriber(&policy).unwrap();
+            use iceoryx2::port::update_connections::UpdateConnections;
+            publisher.update_connections().unwrap();
+            let sample = subscriber.receive().unwrap().expect("history sample");
+            assert_eq!(sample.user_header().version, 3);
+            assert_eq!(sample.user_header().param_count, 4);
+            assert_eq!(sample.payload(), &[1.0, 2.0, 3.0, 4.0]);
+
+            let transitions = transition_service(&node, &names).unwrap();
+            let sub = transition_subscriber(&transitions).unwrap();
+            let publ = transition_publisher(&transitions).unwrap();
+            let view = TransitionView {
+                obs: &[1.0],
+                action: &[0.1],
+                reward: &[2.0],
+                next_obs: &[3.0],
+                done: 0.0,
+                observables: &[],
+                alpha: &[],
+            };
+            for seq in 1..=300 {
+                publish_transition(&publ, 5, seq, &view).unwrap();
+                let got = sub.receive().unwrap().expect("a transition");
+                assert_eq!(got.payload().sequence, seq);
+            }
+        }
+        assert_eq!(run.release().unwrap(), 0);
+        assert!(
+            run.leftover_files().is_empty(),
+            "{:?}",
+            run.leftover_files()
+        );
+    }
+}
