@@ -4,6 +4,7 @@
 
 use lcrl_learner::config::{AgentKind, TrainConfig, parse_objective};
 use lcrl_learner::hypervolume::{normalised_hypervolume, pareto_front};
+use lcrl_learner::report::{ReportOptions, write_report};
 use lcrl_learner::train::{LogProgress, train_serial};
 use lcrl_physics::Problem;
 
@@ -107,6 +108,27 @@ fn pareto_run(agent: AgentKind, steps: u64) {
     assert_eq!(rows.len() as u64, steps.div_ceil(1000));
     let last = rows.last().expect("evaluations");
     assert!((last[8] - nh).abs() < 1e-5, "{} vs {nh}", last[8]);
+
+    // The run's report: the front against the optimiser's, and the curves, as non-empty
+    // PNG and SVG files, and an index.html that shows them.
+    let report = write_report(&out, &ReportOptions::default())
+        .unwrap_or_else(|e| panic!("report of the {} run: {e}", agent.name()));
+    for name in ["pareto-8d", "curves-8d-pareto"] {
+        for ext in ["png", "svg"] {
+            let path = report.dir.join(format!("{name}.{ext}"));
+            let len = std::fs::metadata(&path)
+                .unwrap_or_else(|e| {
+                    panic!("{}: {e}; report wrote {:?}", path.display(), report.files)
+                })
+                .len();
+            assert!(len > 1000, "{} has only {len} bytes", path.display());
+        }
+    }
+    let index = std::fs::read_to_string(&report.index).expect("index.html");
+    assert!(
+        index.contains("pareto-8d.png"),
+        "index.html does not show the front"
+    );
 }
 
 #[test]

@@ -144,7 +144,10 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
             .summary
             .as_ref()
             .map(|s| s.objective.clone())
-            .or(run.config.as_ref().map(|c| c.objective.name().to_string()))
+            .or(run
+                .config
+                .as_ref()
+                .map(|c| crate::config::objective_name(c.objective).to_string()))
             .unwrap_or_else(|| "unknown".into());
         let record = TrialRecord::load(&problem, &objective, &agent, 0, source)?;
         let title = format!(
