@@ -22,7 +22,6 @@ use std::time::{Duration, Instant};
 
 use lcrl_actor::Transition;
 use lcrl_actor::remote::describe_layout;
-use lcrl_physics::Objective;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::PortFactory as _;
 use lcrl_proto::runtime::{self, PolicyHeader, RuntimeError, RuntimeServiceNames};
@@ -31,13 +30,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{self, preference_dim};
+use crate::agents;
 use crate::config::TrainConfig;
-use crate::pareto::ParetoEvaluation;
-use crate::replay::{Batch, ReplayBuffer, TransitionShape};
+use crate::replay::Batch;
 use crate::train::{
-    Evaluation, Progress, RunEnd, Setup, Summary, TrainError, agent_shape, evaluate,
-    evaluate_pareto, finish_run, seeds, setup,
+    Evaluation, Progress, RunEnd, Setup, Summary, TrainError, agent_shape, finish_run, seeds, setup,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -164,37 +161,18 @@ pub fn train_distributed(
 ) -> Result<(Summary, TransportStats), DistributedError> {
     cfg.validate().map_err(TrainError::from)?;
     let Setup {
-        mut eval_env,
+        eval_env,
         spec,
         cebaf,
         ..
     } = setup(cfg)?;
     handshake(options, cfg, &spec)?;
     let shape = agent_shape(&spec, cfg);
-    let pareto = match (cfg.objective, &cebaf) {
-        (Objective::Vector, Some((problem, _))) => Some(*problem),
-        (Objective::Vector, None) => {
-            return Err(DistributedError::Mismatch(format!(
-                "pareto runs need a CEBAF problem, not {}",
-                cfg.problem
-            )));
-        }
-        _ => None,
-    };
+    let pareto = crate::train::pareto_problem(cfg, &cebaf)?;
     let mut agent = agents::build(cfg, &shape)?;
-    let mut replay = ReplayBuffer::new(
-        TransitionShape {
-            obs: spec.obs_dim,
-            action: spec.action_dim,
-            reward: spec.objective_names.len(),
-            observables: spec.observable_names.len(),
-            alpha: preference_dim(shape.reward_dim),
-        },
-        cfg.td3.replay_capacity.min(cfg.steps as usize).max(1),
-    );
+    let mut replay = crate::train::replay_buffer(&spec, &shape, cfg);
     let mut sample_rng = ChaCha8Rng::seed_from_u64(seeds::stream(cfg.seed, seeds::REPLAY));
     let (mut rows, mut batch) = (Vec::new(), Batch::default());
-    let true_band = spec.constraint;
     let mut run = crate::train::RunDir::create(out, cfg)?;
 
     let names = RuntimeServiceNames::new(&options.run);
@@ -238,9 +216,7 @@ pub fn train_distributed(
     let publish_every = options.publish_every.max(1);
     let mut last_sequence: BTreeMap<u64, u64> = BTreeMap::new();
     let started = Instant::now();
-    let (mut window_start, mut window_updates) = (Instant::now(), 0u64);
-    let mut last_eval = Evaluation::default();
-    let mut last_front: Option<ParetoEvaluation> = None;
+    let mut scorer = crate::train::Scorer::new(eval_env, &spec, pareto, Evaluation::default());
     let mut since_publish = 0u64;
     let mut last_refresh = Instant::now();
     let mut inserted = 0u64;
@@ -322,7 +298,7 @@ pub fn train_distributed(
             for _ in 0..cfg.td3.updates_per_step {
                 replay.sample_into(cfg.td3.batch_size, &mut sample_rng, &mut rows, &mut batch)?;
                 agent.update(&batch, &replay)?;
-                window_updates += 1;
+                scorer.count_update();
                 since_publish += 1;
             }
         }
@@ -337,31 +313,7 @@ pub fn train_distributed(
             )?;
             since_publish = 0;
         }
-        if step.is_multiple_of(cfg.eval.every) || step == cfg.steps {
-            let policy = agent.policy().clone();
-            let mut eval = match pareto {
-                Some(problem) => {
-                    let (eval, front) = evaluate_pareto(
-                        eval_env.as_mut(),
-                        &policy,
-                        agent.as_mut(),
-                        cfg,
-                        problem,
-                        &true_band,
-                    )?;
-                    last_front = Some(front);
-                    eval
-                }
-                None => evaluate(eval_env.as_mut(), &policy, agent.as_mut(), cfg, &true_band)?,
-            };
-            eval.step = step;
-            eval.updates_per_s =
-                window_updates as f64 / window_start.elapsed().as_secs_f64().max(1e-9);
-            (window_start, window_updates) = (Instant::now(), 0);
-            run.log(&eval)?;
-            progress.on_eval(&eval, cfg.steps);
-            last_eval = eval;
-        }
+        scorer.maybe_score(step, cfg, agent.as_mut(), &mut run, progress)?;
     }
     progress.finish();
 
@@ -401,8 +353,8 @@ pub fn train_distributed(
         agent: agent.as_ref(),
         cebaf: cebaf.as_ref(),
         pareto,
-        last_front,
-        last_eval: &last_eval,
+        last_front: scorer.last_front,
+        last_eval: &scorer.last_eval,
         started,
         wall_before: 0.0,
     })?;

@@ -553,6 +553,105 @@ pub struct SerialOptions {
     pub resume: bool,
 }
 
+/// `Some(problem)` for a pareto run (conditional multi-objective agents), which needs a CEBAF
+/// problem's model to score its front; `None` for single-objective runs.
+pub(crate) fn pareto_problem(
+    cfg: &TrainConfig,
+    cebaf: &Option<(&'static Problem, Linac)>,
+) -> Result<Option<&'static Problem>, TrainError> {
+    match (cfg.objective, cebaf) {
+        (Objective::Vector, Some((problem, _))) => Ok(Some(*problem)),
+        (Objective::Vector, None) => Err(TrainError::Config(crate::config::ConfigError::Invalid(
+            format!("pareto runs need a CEBAF problem, not {}", cfg.problem),
+        ))),
+        _ => Ok(None),
+    }
+}
+
+/// The replay buffer for an environment and agent shape.
+pub(crate) fn replay_buffer(spec: &EnvSpec, shape: &AgentShape, cfg: &TrainConfig) -> ReplayBuffer {
+    ReplayBuffer::new(
+        TransitionShape {
+            obs: spec.obs_dim,
+            action: spec.action_dim,
+            reward: spec.objective_names.len(),
+            observables: spec.observable_names.len(),
+            alpha: preference_dim(shape.reward_dim),
+        },
+        cfg.td3.replay_capacity.min(cfg.steps as usize).max(1),
+    )
+}
+
+/// Scores the deterministic policy every `eval.every` steps, for the serial and the
+/// distributed learner alike: evaluates it (its front too, for pareto runs), logs the row
+/// with the updates/s since the last one, and reports progress.
+pub(crate) struct Scorer {
+    eval_env: Box<dyn Env>,
+    /// The true constraint band (evaluation never uses the training margin).
+    true_band: BandConstraint,
+    pareto: Option<&'static Problem>,
+    window_start: Instant,
+    window_updates: u64,
+    pub last_eval: Evaluation,
+    pub last_front: Option<ParetoEvaluation>,
+}
+
+impl Scorer {
+    pub(crate) fn new(
+        eval_env: Box<dyn Env>,
+        spec: &EnvSpec,
+        pareto: Option<&'static Problem>,
+        last_eval: Evaluation,
+    ) -> Self {
+        Self {
+            eval_env,
+            true_band: spec.constraint,
+            pareto,
+            window_start: Instant::now(),
+            window_updates: 0,
+            last_eval,
+            last_front: None,
+        }
+    }
+
+    pub(crate) fn count_update(&mut self) {
+        self.window_updates += 1;
+    }
+
+    /// Score at `step` if an evaluation is due (every `eval.every` steps, and at the end).
+    pub(crate) fn maybe_score(
+        &mut self,
+        step: u64,
+        cfg: &TrainConfig,
+        agent: &mut dyn Agent,
+        run: &mut RunDir,
+        progress: &mut dyn Progress,
+    ) -> Result<(), TrainError> {
+        if !(step.is_multiple_of(cfg.eval.every) || step == cfg.steps) {
+            return Ok(());
+        }
+        let policy = agent.policy().clone();
+        let env = self.eval_env.as_mut();
+        let mut eval = match self.pareto {
+            Some(problem) => {
+                let (eval, front) =
+                    evaluate_pareto(env, &policy, agent, cfg, problem, &self.true_band)?;
+                self.last_front = Some(front);
+                eval
+            }
+            None => evaluate(env, &policy, agent, cfg, &self.true_band)?,
+        };
+        eval.step = step;
+        eval.updates_per_s =
+            self.window_updates as f64 / self.window_start.elapsed().as_secs_f64().max(1e-9);
+        (self.window_start, self.window_updates) = (Instant::now(), 0);
+        run.log(&eval)?;
+        progress.on_eval(&eval, cfg.steps);
+        self.last_eval = eval;
+        Ok(())
+    }
+}
+
 /// [`train_serial`] with checkpoints and resuming: a resumed run ends with the weights,
 /// counters and files an uninterrupted run of the same configuration would have.
 pub fn train_serial_with(
@@ -564,20 +663,12 @@ pub fn train_serial_with(
     cfg.validate()?;
     let Setup {
         mut env,
-        mut eval_env,
+        eval_env,
         spec,
         cebaf,
     } = setup(cfg)?;
     let shape = agent_shape(&spec, cfg);
-    let pareto = match (cfg.objective, &cebaf) {
-        (Objective::Vector, Some((problem, _))) => Some(*problem),
-        (Objective::Vector, None) => {
-            return Err(TrainError::Config(crate::config::ConfigError::Invalid(
-                format!("pareto runs need a CEBAF problem, not {}", cfg.problem),
-            )));
-        }
-        _ => None,
-    };
+    let pareto = pareto_problem(cfg, &cebaf)?;
     let mut agent = agents::build(cfg, &shape)?;
 
     let exploration = Exploration {
@@ -593,19 +684,9 @@ pub fn train_serial_with(
         seeds::stream(cfg.seed, seeds::ACTOR),
     )
     .with_preferences(shape.reward_dim);
-    let mut replay = ReplayBuffer::new(
-        TransitionShape {
-            obs: spec.obs_dim,
-            action: spec.action_dim,
-            reward: spec.objective_names.len(),
-            observables: spec.observable_names.len(),
-            alpha: preference_dim(shape.reward_dim),
-        },
-        cfg.td3.replay_capacity.min(cfg.steps as usize).max(1),
-    );
+    let mut replay = replay_buffer(&spec, &shape, cfg);
     let mut sample_rng = ChaCha8Rng::seed_from_u64(seeds::stream(cfg.seed, seeds::REPLAY));
     let (mut rows, mut batch) = (Vec::new(), Batch::default());
-    let true_band = spec.constraint;
 
     let resumed = match options.resume {
         true => Some(crate::checkpoint::restore_serial(
@@ -636,9 +717,8 @@ pub fn train_serial_with(
     };
 
     let started = Instant::now();
-    let (mut window_start, mut window_updates) = (Instant::now(), 0u64);
-    let mut last_eval = resumed.and_then(|r| r.last_eval).unwrap_or_default();
-    let mut last_front: Option<ParetoEvaluation> = None;
+    let last_eval = resumed.and_then(|r| r.last_eval).unwrap_or_default();
+    let mut scorer = Scorer::new(eval_env, &spec, pareto, last_eval);
     for step in first_step..=cfg.steps {
         if !actor.in_episode() {
             episodes += 1;
@@ -652,35 +732,11 @@ pub fn train_serial_with(
             for _ in 0..cfg.td3.updates_per_step {
                 replay.sample_into(cfg.td3.batch_size, &mut sample_rng, &mut rows, &mut batch)?;
                 agent.update(&batch, &replay)?;
-                window_updates += 1;
+                scorer.count_update();
             }
             actor.load_policy(agent.policy().params())?;
         }
-        if step % cfg.eval.every == 0 || step == cfg.steps {
-            let policy = agent.policy().clone();
-            let mut eval = match pareto {
-                Some(problem) => {
-                    let (eval, front) = evaluate_pareto(
-                        eval_env.as_mut(),
-                        &policy,
-                        agent.as_mut(),
-                        cfg,
-                        problem,
-                        &true_band,
-                    )?;
-                    last_front = Some(front);
-                    eval
-                }
-                None => evaluate(eval_env.as_mut(), &policy, agent.as_mut(), cfg, &true_band)?,
-            };
-            eval.step = step;
-            eval.updates_per_s =
-                window_updates as f64 / window_start.elapsed().as_secs_f64().max(1e-9);
-            (window_start, window_updates) = (Instant::now(), 0);
-            run.log(&eval)?;
-            progress.on_eval(&eval, cfg.steps);
-            last_eval = eval;
-        }
+        scorer.maybe_score(step, cfg, agent.as_mut(), &mut run, progress)?;
         // Between episodes only: the env's generator is restored by replaying its resets.
         if every > 0
             && !actor.in_episode()
@@ -697,7 +753,7 @@ pub fn train_serial_with(
                 replay: &replay,
                 sample_rng: &sample_rng,
             };
-            let evaluated = (last_eval.step > 0).then_some(&last_eval);
+            let evaluated = (scorer.last_eval.step > 0).then_some(&scorer.last_eval);
             crate::checkpoint::write_serial(out, cfg, counters, evaluated, view)?;
             let meta = vec![
                 ("problem".to_string(), cfg.problem.clone()),
@@ -719,8 +775,8 @@ pub fn train_serial_with(
         agent: agent.as_ref(),
         cebaf: cebaf.as_ref(),
         pareto,
-        last_front,
-        last_eval: &last_eval,
+        last_front: scorer.last_front,
+        last_eval: &scorer.last_eval,
         started,
         wall_before,
     })
