@@ -41,6 +41,7 @@ pub mod client;
 pub mod layout;
 pub mod run;
 pub mod runtime;
+pub mod wake;
 pub mod signals;
 pub mod spec;
 

@@ -1,1 +1,139 @@
-//! Cross-process integration tests live in `tests/tests/`.
+//! Support for the cross-process tests in `tests/tests/`: finding the workspace's release
+//! binaries, starting processes that are killed on every exit path, and waiting on files
+//! and logs with deadlines.
+//!
+//! The binaries must be built first (`cargo build --release --workspace`, as the README's
+//! test command does): a test crate cannot ask cargo for another package's binaries.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use lcrl_proto::RunId;
+
+/// The workspace root (where `deploy/` and `target/` are).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ lies in the workspace")
+        .to_path_buf()
+}
+
+/// A release binary of the workspace, beside this test's own `deps/` directory (so a
+/// custom `CARGO_TARGET_DIR` works too).
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("the test binary's path");
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("test binaries lie in <target>/<profile>/deps");
+    let path = dir.join(name);
+    assert!(
+        path.exists(),
+        "{} is not built: run `cargo build --release --workspace` before these tests",
+        path.display()
+    );
+    path
+}
+
+/// A run id of this test process's own: `tag` (at most 6 characters) and the pid.
+pub fn run_id(tag: &str) -> RunId {
+    RunId::new(&format!("{tag}{}", std::process::id())).expect("valid run id")
+}
+
+/// The processes a test started: killed (SIGKILL) on every exit path that did not stop
+/// them itself, after which the run's files of dead nodes are removed.
+pub struct Processes {
+    children: Vec<(String, Child)>,
+    run: RunId,
+}
+
+impl Processes {
+    pub fn new(run: &RunId) -> Self {
+        Self {
+            children: Vec::new(),
+            run: run.clone(),
+        }
+    }
+
+    /// Start `command` as `name` with stdout and stderr into `log`; its pid.
+    pub fn spawn(&mut self, name: &str, command: &mut Command, log: &Path) -> u32 {
+        let file = std::fs::File::create(log).expect("log file");
+        let child = command
+            .stdout(Stdio::from(file.try_clone().expect("log file")))
+            .stderr(Stdio::from(file))
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        let pid = child.id();
+        // A restarted process takes the name of the one it replaces.
+        self.children.retain(|(n, _)| n != name);
+        self.children.push((name.to_string(), child));
+        pid
+    }
+
+    pub fn child(&mut self, name: &str) -> &mut Child {
+        &mut self
+            .children
+            .iter_mut()
+            .find(|(n, _)| n == name)
+            .unwrap_or_else(|| panic!("no process {name}"))
+            .1
+    }
+
+    /// Whether `name` is still running.
+    pub fn running(&mut self, name: &str) -> bool {
+        self.child(name).try_wait().expect("try_wait").is_none()
+    }
+
+    /// Wait for `name` to exit; its exit status code (-1 when killed by a signal).
+    pub fn wait(&mut self, name: &str, timeout: Duration) -> i32 {
+        let deadline = Instant::now() + timeout;
+        let child = self.child(name);
+        loop {
+            if let Some(status) = child.try_wait().expect("try_wait") {
+                return status.code().unwrap_or(-1);
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{name} did not exit within {timeout:?}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Send `signal` (as `kill` spells it: "-TERM", "-KILL", …) to `name`.
+    pub fn signal(&mut self, name: &str, signal: &str) {
+        let pid = self.child(name).id();
+        let status = Command::new("kill")
+            .args([signal, &pid.to_string()])
+            .status()
+            .expect("kill");
+        assert!(status.success(), "kill {signal} {name}");
+    }
+}
+
+impl Drop for Processes {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.children {
+            if child.try_wait().ok().flatten().is_none() {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+        let _ = self.run.release();
+    }
+}
+
+/// A file's text, or "" while it does not exist.
+pub fn log_of(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_default()
+}
+
+/// Poll `ready` every 10 ms until it holds; panics with `what` after `timeout`.
+pub fn wait_until(what: &str, timeout: Duration, mut ready: impl FnMut() -> bool) {
+    let deadline = Instant::now() + timeout;
+    while !ready() {
+        assert!(Instant::now() < deadline, "{what} within {timeout:?}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}

@@ -1,97 +1,15 @@
 //! The distributed runtime end to end: env-server, actor and learner processes over
-//! iceoryx2. Needs the `actor` and `env-server` binaries beside the learner's
-//! (`cargo build --release -p lcrl-actor -p lcrl-env-server` first).
+//! iceoryx2 (the release binaries, built first by the README's test command).
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use lcrl_proto::RunId;
+use lcrl_tests::{Processes, bin, log_of, run_id};
 
 const CONFIG: &str = "[td3]\nwarmup = 100\nbatch_size = 64\nhidden = [64, 64]\n\n[eval]\nevery = 500\nconfigurations = 10\n";
-
-fn bin(name: &str) -> PathBuf {
-    let learner = Path::new(env!("CARGO_BIN_EXE_learner"));
-    let path = learner
-        .parent()
-        .expect("the learner binary lies in a directory")
-        .join(name);
-    assert!(
-        path.exists(),
-        "{} is not built: run `cargo build --release -p lcrl-actor -p lcrl-env-server` before these tests",
-        path.display()
-    );
-    path
-}
-
-/// The processes a test started: killed (SIGKILL) on every exit path that did not stop
-/// them itself, after which the run's files of dead nodes are removed.
-struct Processes(Vec<(String, Child)>, RunId);
-
-impl Processes {
-    fn spawn(&mut self, name: &str, command: &mut Command, log: &Path) -> u32 {
-        let file = std::fs::File::create(log).expect("log file");
-        let child = command
-            .stdout(Stdio::from(file.try_clone().expect("log file")))
-            .stderr(Stdio::from(file))
-            .spawn()
-            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
-        let pid = child.id();
-        self.0.push((name.to_string(), child));
-        pid
-    }
-
-    fn child(&mut self, name: &str) -> &mut Child {
-        &mut self
-            .0
-            .iter_mut()
-            .find(|(n, _)| n == name)
-            .unwrap_or_else(|| panic!("no process {name}"))
-            .1
-    }
-
-    /// Wait for `name` to exit; its exit status code.
-    fn wait(&mut self, name: &str, timeout: Duration) -> i32 {
-        let deadline = Instant::now() + timeout;
-        let child = self.child(name);
-        loop {
-            if let Some(status) = child.try_wait().expect("try_wait") {
-                return status.code().unwrap_or(-1);
-            }
-            assert!(
-                Instant::now() < deadline,
-                "{name} did not exit within {timeout:?}"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    fn signal(&mut self, name: &str, signal: &str) {
-        let pid = self.child(name).id();
-        let status = Command::new("kill")
-            .args([signal, &pid.to_string()])
-            .status()
-            .expect("kill");
-        assert!(status.success(), "kill {signal} {name}");
-    }
-}
-
-impl Drop for Processes {
-    fn drop(&mut self) {
-        for (_, child) in &mut self.0 {
-            if child.try_wait().ok().flatten().is_none() {
-                let _ = child.kill();
-                let _ = child.wait();
-            }
-        }
-        let _ = self.1.release();
-    }
-}
-
-fn run_id(tag: &str) -> RunId {
-    RunId::new(&format!("{tag}{}", std::process::id())).expect("valid run id")
-}
 
 fn env_server(run: &RunId) -> Command {
     let mut c = Command::new(bin("env-server"));
@@ -100,7 +18,7 @@ fn env_server(run: &RunId) -> Command {
 }
 
 fn learner(run: Option<&RunId>, steps: u64, seed: u64, config: &Path, out: &Path) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_learner"));
+    let mut c = Command::new(bin("learner"));
     c.args(["train", "--problem", "8d", "--agent", "sparse-lc-td3"]);
     c.args(["--steps", &steps.to_string(), "--seed", &seed.to_string()]);
     c.arg("--config").arg(config).arg("--out").arg(out);
@@ -157,10 +75,6 @@ fn tensors(path: &Path) -> BTreeMap<String, Vec<u8>> {
         .collect()
 }
 
-fn log_of(path: &Path) -> String {
-    std::fs::read_to_string(path).unwrap_or_default()
-}
-
 #[test]
 fn lockstep_with_one_actor_reproduces_the_serial_weights_bit_for_bit() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -168,7 +82,7 @@ fn lockstep_with_one_actor_reproduces_the_serial_weights_bit_for_bit() {
     std::fs::write(&config, CONFIG).expect("config");
     let (steps, seed) = (600, 11);
     let run = run_id("ls");
-    let mut procs = Processes(Vec::new(), run.clone());
+    let mut procs = Processes::new(&run);
 
     let serial = dir.path().join("serial");
     let status = learner(None, steps, seed, &config, &serial)
@@ -240,7 +154,7 @@ fn two_actors_lose_and_duplicate_no_transition() {
     std::fs::write(&config, CONFIG).expect("config");
     let steps = 1500;
     let run = run_id("tw");
-    let mut procs = Processes(Vec::new(), run.clone());
+    let mut procs = Processes::new(&run);
     let out = dir.path().join("run");
     procs.spawn(
         "env-server",
@@ -290,7 +204,7 @@ fn a_killed_actor_does_not_stop_training_and_a_new_one_gets_current_weights() {
     // Long enough that the late actor normally joins mid-run (a few seconds of training).
     let steps = 12_000;
     let run = run_id("kl");
-    let mut procs = Processes(Vec::new(), run.clone());
+    let mut procs = Processes::new(&run);
     let out = dir.path().join("run");
     procs.spawn(
         "env-server",
