@@ -41,9 +41,9 @@ pub mod client;
 pub mod layout;
 pub mod run;
 pub mod runtime;
-pub mod wake;
 pub mod signals;
 pub mod spec;
+pub mod wake;
 
 pub use iceoryx2;
 

@@ -1,6 +1,9 @@
-//! Waiting on an iceoryx2 [`Listener`] from tokio. iceoryx2 has no async API, but an ipc
-//! listener is backed by a file descriptor that turns readable when a notifier fires, so a
-//! task can await it with [`AsyncFd`] instead of parking a thread in `timed_wait`.
+//! The tokio side of an lcrl process: awaiting an iceoryx2 [`Listener`] and the process's
+//! [`Termination`].
+//!
+//! iceoryx2 has no async API, but an ipc listener is backed by a file descriptor that turns
+//! readable when a notifier fires, so a task can await it with [`AsyncFd`] instead of
+//! parking a thread in `timed_wait`.
 
 use std::os::fd::{AsRawFd, RawFd};
 use std::time::Duration;
@@ -10,7 +13,28 @@ use iceoryx2::prelude::FileDescriptorBased as _;
 use iceoryx2::service::ipc::Service as Ipc;
 use tokio::io::unix::AsyncFd;
 
+use crate::Termination;
 use crate::runtime::RuntimeError;
+
+/// Resolves once SIGINT or SIGTERM has arrived (the [`Termination`] flag is set).
+///
+/// The flag stays the one record of a signal ([`Termination::install`] explains why it is
+/// not left to iceoryx2 or to tokio alone); tokio's signal streams, registered after it,
+/// chain to that handler and only wake this task at once. The flag is also polled, for a
+/// signal that came before the streams existed. Install the termination first.
+pub async fn terminated(termination: Termination) {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut interrupt = signal(SignalKind::interrupt()).ok();
+    let mut terminate = signal(SignalKind::terminate()).ok();
+    let mut poll = tokio::time::interval(Duration::from_millis(100));
+    while !termination.requested() {
+        tokio::select! {
+            _ = async { interrupt.as_mut()?.recv().await }, if interrupt.is_some() => {}
+            _ = async { terminate.as_mut()?.recv().await }, if terminate.is_some() => {}
+            _ = poll.tick() => {}
+        }
+    }
+}
 
 /// The listener's fd, for [`AsyncFd`]; it never changes while the listener lives.
 struct ListenerFd(Listener<Ipc>);
@@ -93,7 +117,10 @@ mod tests {
                 .expect("async listener");
             let n = notifier(&node, "wake/test").expect("notifier");
             // Nothing sent: the wait times out.
-            let quiet = l.wait_timeout(Duration::from_millis(50)).await.expect("wait");
+            let quiet = l
+                .wait_timeout(Duration::from_millis(50))
+                .await
+                .expect("wait");
             assert_eq!(quiet, None);
             // Three notifications before the wait: one wake drains them all.
             for _ in 0..3 {
@@ -102,7 +129,10 @@ mod tests {
             let woke = l.wait_timeout(Duration::from_secs(5)).await.expect("wait");
             assert!(woke.is_some_and(|k| k >= 1), "woke {woke:?}");
             // Drained: the next wait is quiet again rather than spinning on old events.
-            let again = l.wait_timeout(Duration::from_millis(50)).await.expect("wait");
+            let again = l
+                .wait_timeout(Duration::from_millis(50))
+                .await
+                .expect("wait");
             assert_eq!(again, None);
         });
         let _ = run.release();
