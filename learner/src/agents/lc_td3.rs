@@ -3,14 +3,12 @@
 //! to the surrogate's prediction in the actor's objective:
 //! `max_π mean [Q1(s, π(s)) + β C(O_ξ(s, π(s)))]`.
 
-use lcrl_nn::Mlp;
 use lcrl_physics::BandConstraint;
 
 use super::td3::{ConstraintTerm, Td3Core, derive_seed};
 use super::{Agent, AgentError, AgentShape, UpdateStats, check_constraint, named_tensors};
 use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, Td3Config};
-use crate::equation::EquationReport;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::surrogate::{NeuralSurrogate, observable_column};
 
@@ -51,14 +49,6 @@ impl LcTd3 {
         })
     }
 
-    pub fn core(&self) -> &Td3Core {
-        &self.core
-    }
-
-    pub fn core_mut(&mut self) -> &mut Td3Core {
-        &mut self.core
-    }
-
     pub fn surrogate(&self) -> &NeuralSurrogate {
         &self.surrogate
     }
@@ -69,8 +59,12 @@ impl Agent for LcTd3 {
         AgentKind::LcTd3
     }
 
-    fn policy(&self) -> &Mlp {
-        self.core.actor()
+    fn core(&self) -> &Td3Core {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut Td3Core {
+        &mut self.core
     }
 
     fn update(&mut self, batch: &Batch, _replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
@@ -125,19 +119,6 @@ impl Agent for LcTd3 {
         )
     }
 
-    fn critic_value(
-        &mut self,
-        states: &[f32],
-        actions: &[f32],
-        rows: usize,
-    ) -> Result<Vec<f32>, AgentError> {
-        self.core.critic_value(states, actions, rows)
-    }
-
-    fn equation(&self, _exact: Option<(f64, &[f64])>) -> Option<EquationReport> {
-        None
-    }
-
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
         let mut out = self.core.tensors();
         out.extend(named_tensors("surrogate", self.surrogate.net()));
@@ -152,9 +133,6 @@ impl Agent for LcTd3 {
         out
     }
 
-    fn updates(&self) -> u64 {
-        self.core.updates()
-    }
     fn save_state(&self) -> AgentState {
         let mut state = AgentState::new(AgentKind::LcTd3.name());
         self.core.save_state(&mut state);

@@ -64,8 +64,13 @@ pub enum AgentError {
 /// What the training loop (serial or distributed) needs of an agent.
 pub trait Agent: Send {
     fn kind(&self) -> AgentKind;
+    /// The TD3 machinery every agent shares: actor, twin critics, targets, optimisers.
+    fn core(&self) -> &Td3Core;
+    fn core_mut(&mut self) -> &mut Td3Core;
     /// The deterministic policy π(s) (outputs in [−1, 1]); its parameters are what actors run.
-    fn policy(&self) -> &Mlp;
+    fn policy(&self) -> &Mlp {
+        self.core().actor()
+    }
     /// One TD3 update (plus the surrogate fit for LC agents) on a batch. `replay` gives
     /// whole-buffer access for fits that use it (STLSQ).
     fn update(&mut self, batch: &Batch, replay: &ReplayBuffer) -> Result<UpdateStats, AgentError>;
@@ -76,7 +81,10 @@ pub trait Agent: Send {
         states: &[f32],
         actions: &[f32],
         rows: usize,
-    ) -> Option<Vec<f32>>;
+    ) -> Option<Vec<f32>> {
+        let _ = (states, actions, rows);
+        None
+    }
     /// Critic Q1's value of (state, action) rows, for the local-accuracy study: `rows ×
     /// reward_dim` values. `states` are rows of the policy's input (`[s, α]` for the
     /// conditional multi-objective agents).
@@ -85,9 +93,14 @@ pub trait Agent: Send {
         states: &[f32],
         actions: &[f32],
         rows: usize,
-    ) -> Result<Vec<f32>, AgentError>;
+    ) -> Result<Vec<f32>, AgentError> {
+        self.core_mut().critic_value(states, actions, rows)
+    }
     /// Sparse agents: the learned equation against exact coefficients, if these are known.
-    fn equation(&self, exact: Option<(f64, &[f64])>) -> Option<EquationReport>;
+    fn equation(&self, exact: Option<(f64, &[f64])>) -> Option<EquationReport> {
+        let _ = exact;
+        None
+    }
     /// Sparse agents: the learned equation alone (`lhs = ...`, terms with `|w| > tau`), for
     /// problems without a known exact model (Pendulum).
     fn learned_equation(&self, lhs: &str, tau: f64) -> Option<String> {
@@ -98,7 +111,9 @@ pub trait Agent: Send {
     /// `library.weights`), with its shape, for safetensors checkpoints.
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)>;
     /// Updates done so far.
-    fn updates(&self) -> u64;
+    fn updates(&self) -> u64 {
+        self.core().updates()
+    }
     /// Everything an update reads and changes (networks and targets, each Adam's `(t, m, v)`
     /// and rate, generators, counters, the surrogate's fit state), for `state.bin`
     /// checkpoints ([`crate::checkpoint`]).

@@ -6,7 +6,6 @@
 //! updates by thresholded least squares on the whole replay buffer, with no gradient steps
 //! in between.
 
-use lcrl_nn::Mlp;
 use lcrl_physics::BandConstraint;
 
 use super::td3::{ConstraintTerm, Td3Core};
@@ -66,14 +65,6 @@ impl SparseLcTd3 {
         })
     }
 
-    pub fn core(&self) -> &Td3Core {
-        &self.core
-    }
-
-    pub fn core_mut(&mut self) -> &mut Td3Core {
-        &mut self.core
-    }
-
     pub fn surrogate(&self) -> &LibrarySurrogate {
         &self.surrogate
     }
@@ -99,8 +90,12 @@ impl Agent for SparseLcTd3 {
         AgentKind::SparseLcTd3
     }
 
-    fn policy(&self) -> &Mlp {
-        self.core.actor()
+    fn core(&self) -> &Td3Core {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut Td3Core {
+        &mut self.core
     }
 
     fn update(&mut self, batch: &Batch, replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
@@ -153,15 +148,6 @@ impl Agent for SparseLcTd3 {
         )
     }
 
-    fn critic_value(
-        &mut self,
-        states: &[f32],
-        actions: &[f32],
-        rows: usize,
-    ) -> Result<Vec<f32>, AgentError> {
-        self.core.critic_value(states, actions, rows)
-    }
-
     fn equation(&self, exact: Option<(f64, &[f64])>) -> Option<EquationReport> {
         let (intercept, coefs) = exact?;
         let names = self.surrogate.library().term_names();
@@ -192,9 +178,6 @@ impl Agent for SparseLcTd3 {
         out
     }
 
-    fn updates(&self) -> u64 {
-        self.core.updates()
-    }
     fn save_state(&self) -> AgentState {
         let mut state = AgentState::new(AgentKind::SparseLcTd3.name());
         self.core.save_state(&mut state);

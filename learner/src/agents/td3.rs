@@ -29,7 +29,6 @@ use rand_distr::StandardNormal;
 use super::{Agent, AgentError, AgentShape, UpdateStats, named_tensors};
 use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, Td3Config};
-use crate::equation::EquationReport;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::surrogate::{Surrogate, stage_pairs};
 
@@ -747,14 +746,6 @@ impl Td3 {
             y: Vec::with_capacity(cfg.batch_size * shape.reward_dim),
         })
     }
-
-    pub fn core(&self) -> &Td3Core {
-        &self.core
-    }
-
-    pub fn core_mut(&mut self) -> &mut Td3Core {
-        &mut self.core
-    }
 }
 
 impl Agent for Td3 {
@@ -762,8 +753,12 @@ impl Agent for Td3 {
         AgentKind::Td3
     }
 
-    fn policy(&self) -> &Mlp {
-        self.core.actor()
+    fn core(&self) -> &Td3Core {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut Td3Core {
+        &mut self.core
     }
 
     fn update(&mut self, batch: &Batch, _replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
@@ -794,35 +789,10 @@ impl Agent for Td3 {
         })
     }
 
-    fn predict_observable(
-        &mut self,
-        _states: &[f32],
-        _actions: &[f32],
-        _rows: usize,
-    ) -> Option<Vec<f32>> {
-        None
-    }
-
-    fn critic_value(
-        &mut self,
-        states: &[f32],
-        actions: &[f32],
-        rows: usize,
-    ) -> Result<Vec<f32>, AgentError> {
-        self.core.critic_value(states, actions, rows)
-    }
-
-    fn equation(&self, _exact: Option<(f64, &[f64])>) -> Option<EquationReport> {
-        None
-    }
-
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
         self.core.tensors()
     }
 
-    fn updates(&self) -> u64 {
-        self.core.updates()
-    }
     fn save_state(&self) -> AgentState {
         let mut state = AgentState::new(AgentKind::Td3.name());
         self.core.save_state(&mut state);
