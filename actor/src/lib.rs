@@ -4,6 +4,8 @@
 //! env-server across iceoryx2, nor whether the adder writes the replay buffer directly or
 //! publishes to a learner process.
 
+pub mod mailbox;
+pub mod process;
 pub mod remote;
 
 use lcrl_nn::Mlp;
@@ -227,6 +229,20 @@ impl Actor {
         }
     }
 
+    /// Gaussian exploration noise of the current σ, clamped to `[−1, 1]`.
+    fn add_noise(&mut self, action: &mut [f32]) -> Result<(), lcrl_nn::NnError> {
+        let sigma = self.exploration.sigma_at(self.steps);
+        if sigma > 0.0 {
+            let noise = Normal::new(0.0, sigma).map_err(|_| {
+                lcrl_nn::NnError::Layout(format!("exploration sigma {sigma} is not valid"))
+            })?;
+            for a in action {
+                *a = (*a + noise.sample(&mut self.rng)).clamp(-1.0, 1.0);
+            }
+        }
+        Ok(())
+    }
+
     /// Choose an exploratory action, step the environment, hand the transition to `adder`.
     pub fn step<A: Adder>(
         &mut self,
@@ -249,17 +265,13 @@ impl Actor {
             }
         } else {
             let mut action = std::mem::take(&mut self.action);
-            self.greedy(&obs, &mut action)?;
-            let sigma = self.exploration.sigma_at(self.steps);
-            if sigma > 0.0 {
-                let noise = Normal::new(0.0, sigma).map_err(|_| {
-                    lcrl_nn::NnError::Layout(format!("exploration sigma {sigma} is not valid"))
-                })?;
-                for a in &mut action {
-                    *a = (*a + noise.sample(&mut self.rng)).clamp(-1.0, 1.0);
-                }
-            }
+            let acted = self
+                .greedy(&obs, &mut action)
+                .and_then(|()| self.add_noise(&mut action));
+            // The buffer goes back even on failure: the actor must survive a failed step
+            // (an env-server lost mid-reset leaves no observation) and step again.
             self.action = action;
+            acted?;
         }
         let spec = env.spec();
         to_env_units(
@@ -438,6 +450,58 @@ mod tests {
         let mut bad = resumed.state();
         bad.obs = Some(vec![0.0; 5]);
         assert!(resumed.restore_state(bad).is_err());
+    }
+
+    /// A Pendulum whose resets fail (no observation, as from a lost env-server) while
+    /// `failing` is set.
+    struct FlakyReset {
+        inner: PendulumEnv,
+        failing: bool,
+    }
+
+    impl Env for FlakyReset {
+        fn spec(&self) -> &lcrl_physics::EnvSpec {
+            self.inner.spec()
+        }
+        fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+            if self.failing {
+                return Vec::new();
+            }
+            self.inner.reset(seed)
+        }
+        fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
+            self.inner.reset_to(state)
+        }
+        fn step(&mut self, action: &[f64]) -> Result<lcrl_physics::Step, EnvError> {
+            self.inner.step(action)
+        }
+    }
+
+    #[test]
+    fn a_failed_reset_leaves_the_actor_able_to_step_again() {
+        let e = Exploration {
+            warmup: 0,
+            sigma: 0.1,
+            decay: 1.0,
+            decay_every: 1000,
+        };
+        let mut env = FlakyReset {
+            inner: PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum"),
+            failing: true,
+        };
+        let mut actor = pendulum_actor(e);
+        let mut adder = Collect::default();
+        assert!(actor.step(&mut env, &mut adder).is_err());
+        assert!(adder.0.is_empty() && !actor.in_episode() && actor.steps() == 0);
+        // The server is back: the next step starts an episode and publishes normally.
+        env.failing = false;
+        for _ in 0..3 {
+            actor
+                .step(&mut env, &mut adder)
+                .expect("step after the failure");
+        }
+        assert_eq!(adder.0.len(), 3);
+        assert!(adder.0.iter().all(|t| t.1.len() == 1 && t.0.len() == 3));
     }
 
     /// (obs, action, α) of a transition.

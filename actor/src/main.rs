@@ -1,18 +1,30 @@
 //! The actor process (distributed mode): joins a run, waits for the learner's policy, steps
 //! its env-server with exploration noise and publishes every transition to the learner.
 //!
-//! Exit status: 0 when the learner publishes its final policy or on SIGINT/SIGTERM, 2 for a
-//! mismatch (policy layout, env spec) or bad input, 1 for other failures.
+//! Supervision (signals, the policy subscription, a status line) runs on a tokio runtime
+//! on the main thread; the step loop on a thread of its own ([`lcrl_actor::process`]).
+//!
+//! When its env-server is lost (killed, not answering within `--timeout-s`), the actor
+//! publishes nothing for the interrupted step, keeps its policy current and waits for a
+//! server to publish the spec again (by default without limit, see `--env-wait-s`); a
+//! restarted server with the same spec gets a fresh episode and the transitions' sequence
+//! numbers simply continue.
+//!
+//! Exit status:
+//! - 0: the learner published its final policy (also while the env-server was gone), or
+//!   SIGINT/SIGTERM arrived;
+//! - 1: no learner policy or no env-server within `--timeout-s` at start, the env-server
+//!   lost and not back within `--env-wait-s` (at once with `--env-wait-s 0`), or another
+//!   failure (iceoryx2, a refused request);
+//! - 2: a mismatch (policy layout, env spec, also of a restarted env-server; protocol
+//!   version) or bad input.
 
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use clap::Parser;
-use lcrl_actor::remote::{
-    PublishAdder, RemoteEnv, RemoteError, check_hash, latest_policy, wait_for_policy,
-};
-use lcrl_actor::{Actor, ActorError};
-use lcrl_proto::runtime::{self, RuntimeServiceNames, per_actor_seed};
+use lcrl_actor::process::{self, ActorOptions};
+use lcrl_actor::remote::RemoteError;
 use lcrl_proto::{RunId, Termination};
 
 /// lcrl actor: steps an env-server with a copy of the policy and publishes transitions.
@@ -37,9 +49,44 @@ struct Cli {
     /// serial training bit for bit).
     #[arg(long)]
     lockstep: bool,
-    /// Seconds to wait for the learner's first policy and for the env-server.
-    #[arg(long, default_value_t = 60.0)]
+    /// Seconds to wait for the learner's first policy, for the env-server at start, and for
+    /// each env-server round trip (a server silent for longer counts as lost).
+    #[arg(long, default_value_t = 60.0, value_name = "SECONDS")]
     timeout_s: f64,
+    /// When the env-server is lost mid-run (killed, or silent for --timeout-s), wait this
+    /// many seconds for it to restart before exiting with status 1. While waiting the actor
+    /// keeps taking new weights and still exits 0 at the end of training or on
+    /// SIGINT/SIGTERM; a restarted server with the same spec gets a fresh episode. Default:
+    /// wait indefinitely. 0: exit at once.
+    #[arg(long, value_name = "SECONDS")]
+    env_wait_s: Option<f64>,
+    /// Seconds between status lines (steps/s, policy version, env-server state); 0: none.
+    #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
+    status_every_s: f64,
+}
+
+/// A duration from a command-line number of seconds, refusing negative or non-finite ones.
+fn seconds(flag: &str, value: f64) -> Result<Duration, String> {
+    Duration::try_from_secs_f64(value)
+        .map_err(|_| format!("{flag} must be a finite number of seconds ≥ 0, got {value}"))
+}
+
+fn options(cli: &Cli) -> Result<ActorOptions, String> {
+    let run = RunId::new(&cli.run_id).map_err(|e| e.to_string())?;
+    let status_every = seconds("--status-every-s", cli.status_every_s)?;
+    Ok(ActorOptions {
+        run,
+        problem: cli.problem.clone(),
+        actor_id: cli.actor_id,
+        seed: cli.seed,
+        lockstep: cli.lockstep,
+        timeout: seconds("--timeout-s", cli.timeout_s)?,
+        env_wait: cli
+            .env_wait_s
+            .map(|s| seconds("--env-wait-s", s))
+            .transpose()?,
+        status_every: (!status_every.is_zero()).then_some(status_every),
+    })
 }
 
 fn main() -> ExitCode {
@@ -58,16 +105,16 @@ fn main() -> ExitCode {
             return ExitCode::from(1);
         }
     };
-    let run = match RunId::new(&cli.run_id) {
-        Ok(r) => r,
+    let options = match options(&cli) {
+        Ok(o) => o,
         Err(e) => {
             eprintln!("actor: {e}");
             return ExitCode::from(2);
         }
     };
-    let result = run_actor(&cli, &run, termination);
-    RemoteEnv::disconnect();
-    let _ = run.release();
+    // Every node and port of the actor lives inside `run`: gone before the release.
+    let result = process::run(&options, termination);
+    let _ = options.run.release();
     match result {
         Ok(steps) => {
             tracing::info!(actor = cli.actor_id, steps, "actor done");
@@ -76,141 +123,11 @@ fn main() -> ExitCode {
         Err(RemoteError::Interrupted) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("actor {}: {e}", cli.actor_id);
-            if matches!(e, RemoteError::Mismatch(_)) {
+            if e.is_mismatch() {
                 ExitCode::from(2)
             } else {
                 ExitCode::from(1)
             }
-        }
-    }
-}
-
-/// Returns the steps taken.
-fn run_actor(cli: &Cli, run: &RunId, termination: Termination) -> Result<u64, RemoteError> {
-    let timeout = Duration::from_secs_f64(cli.timeout_s.max(0.0));
-    let names = RuntimeServiceNames::new(run);
-    let node = runtime::run_node(run)?;
-    let policy_service = runtime::policy_service(&node, &names)?;
-    let policy_sub = runtime::policy_subscriber(&policy_service)?;
-    let policy_ready = runtime::listener(&node, &names.policy_ready)?;
-
-    let first = wait_for_policy(
-        &policy_sub,
-        &policy_ready,
-        termination,
-        Some(Instant::now() + timeout),
-        |_| true,
-    )?
-    .ok_or_else(|| RemoteError::NoLearner {
-        run: run.to_string(),
-        waited: timeout,
-    })?;
-    if first.is_final() {
-        return Ok(0);
-    }
-    let policy = first.policy()?;
-    let layout = policy.layout().clone();
-    let alpha_dim = if first.header.preferences > 1 {
-        first.header.preferences as usize
-    } else {
-        0
-    };
-    let (actor_base, env_base) = match cli.seed {
-        Some(s) => (s, s),
-        None => (first.header.actor_seed, first.header.env_seed),
-    };
-    let mut env = RemoteEnv::connect(
-        run,
-        &cli.problem,
-        cli.actor_id,
-        timeout,
-        per_actor_seed(env_base, cli.actor_id),
-    )?;
-    {
-        use lcrl_physics::Env;
-        let spec = env.spec();
-        if spec.obs_dim + alpha_dim != layout.input_dim() || spec.action_dim != layout.output_dim()
-        {
-            return Err(RemoteError::Mismatch(format!(
-                "env-server {} has obs_dim {} (+{alpha_dim} preference weights) and action_dim {}, \
-                 the learner's policy ({layout}) takes {} inputs and gives {} outputs",
-                spec.problem,
-                spec.obs_dim,
-                spec.action_dim,
-                layout.input_dim(),
-                layout.output_dim()
-            )));
-        }
-    }
-    let mut actor = Actor::new(
-        policy,
-        first.exploration(),
-        per_actor_seed(actor_base, cli.actor_id),
-    )
-    .with_preferences(first.header.preferences as usize);
-    let transitions = runtime::transition_service(&node, &names)?;
-    let publisher = runtime::transition_publisher(&transitions)?;
-    let notifier = runtime::notifier(&node, &names.transitions_ready)?;
-    let mut adder = PublishAdder::new(publisher, notifier, cli.actor_id);
-    let mut current = first.header;
-    tracing::info!(
-        "actor {} joined run {run} at policy version {} (lockstep: {})",
-        cli.actor_id,
-        current.version,
-        cli.lockstep
-    );
-
-    loop {
-        if termination.requested() {
-            return Ok(actor.steps());
-        }
-        match actor.step(&mut env, &mut adder) {
-            Ok(_) => {}
-            Err(ActorError::Adder(e)) => return Err(e),
-            Err(ActorError::Env(e)) => {
-                return Err(match env.take_failure() {
-                    Some(c) => c.into(),
-                    None => RemoteError::Mismatch(format!("environment: {e}")),
-                });
-            }
-            Err(ActorError::Policy(e)) => return Err(RemoteError::Mismatch(format!("{e}"))),
-        }
-        // No learner took the transition: wait for one (or for the end of training).
-        let mut held = None;
-        while adder.has_pending() {
-            if termination.requested() {
-                return Ok(actor.steps());
-            }
-            if let Some(update) = latest_policy(&policy_sub)? {
-                if update.is_final() {
-                    return Ok(actor.steps());
-                }
-                held = Some(update);
-            }
-            std::thread::sleep(Duration::from_millis(20));
-            adder.retry_pending()?;
-        }
-        let sent = adder.sent;
-        let update = match latest_policy(&policy_sub)?.or(held) {
-            Some(u) if !cli.lockstep || u.header.transitions >= sent || u.is_final() => Some(u),
-            _ if cli.lockstep => {
-                wait_for_policy(&policy_sub, &policy_ready, termination, None, |u| {
-                    u.header.transitions >= sent
-                })?
-            }
-            _ => None,
-        };
-        if let Some(update) = update {
-            if update.is_final() {
-                return Ok(actor.steps());
-            }
-            check_hash(&layout, &update.header)?;
-            if update.header.version != current.version {
-                actor
-                    .load_policy(&update.params)
-                    .map_err(|e| RemoteError::Mismatch(format!("policy weights: {e}")))?;
-            }
-            current = update.header;
         }
     }
 }

@@ -3,18 +3,19 @@
 //! learner, and the policy received from the learner.
 
 use std::cell::RefCell;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use lcrl_nn::{Activation, Layout, Mlp};
 use lcrl_physics::{BandConstraint, Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::publisher::Publisher;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::ipc;
+use lcrl_proto::iceoryx2::prelude::{CallbackProgression, Node, NodeState};
 use lcrl_proto::runtime::{
     ACTIVATION_IDENTITY, ACTIVATION_RELU, ACTIVATION_TANH, MAX_LAYERS, PolicyHeader, RuntimeError,
-    TransitionMsg, TransitionView,
+    TransitionMsg, TransitionView, per_actor_seed,
 };
-use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo, Termination};
+use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo};
 
 use crate::{Adder, Exploration, Transition};
 
@@ -34,17 +35,100 @@ pub enum RemoteError {
     Mismatch(String),
     #[error("no policy from the learner of run {run} within {waited:?}")]
     NoLearner { run: String, waited: Duration },
+    #[error("env-server for {problem} in run {run} gone ({cause}); {outcome}")]
+    EnvServerLost {
+        problem: String,
+        run: String,
+        #[source]
+        cause: Box<ClientError>,
+        /// What the actor did about it: did not wait, or waited how long.
+        outcome: String,
+    },
     #[error("interrupted")]
     Interrupted,
     #[error("the env-server connection is not on this thread")]
     WrongThread,
+    #[error("the actor's {what} failed: {reason}")]
+    Process { what: &'static str, reason: String },
+}
+
+impl RemoteError {
+    /// A mismatch between the processes of a run (policy layout, env spec, protocol) or bad
+    /// input: retrying cannot help (the actor's exit status 2).
+    pub fn is_mismatch(&self) -> bool {
+        match self {
+            Self::Mismatch(_) => true,
+            Self::Client(e) => matches!(
+                e,
+                ClientError::Protocol { .. }
+                    | ClientError::VersionMismatch { .. }
+                    | ClientError::Proto(_)
+            ),
+            Self::Runtime(e) => matches!(
+                e,
+                RuntimeError::Proto(_)
+                    | RuntimeError::TooLarge { .. }
+                    | RuntimeError::Malformed { .. }
+            ),
+            _ => false,
+        }
+    }
+}
+
+/// Whether `error` means the env-server went away (killed, restarting, not answering in
+/// time, its shared memory gone) rather than that it disagrees with this actor.
+pub fn server_lost(error: &ClientError) -> bool {
+    matches!(
+        error,
+        ClientError::Timeout { .. }
+            | ClientError::Disconnected { .. }
+            | ClientError::NoServer { .. }
+            | ClientError::Ipc { .. }
+    )
+}
+
+/// Remove the resources of the run's dead nodes (processes killed with -9); returns how
+/// many there were. A killed env-server's step server stays registered until someone does
+/// this, so a request waiting for it would only end at its timeout; afterwards the request
+/// sees the server gone. Node creation does the same, so this is what a restarted process
+/// would do anyway.
+pub fn reap_dead_nodes(run: &RunId) -> Result<usize, RemoteError> {
+    let config = run.iceoryx_config().map_err(RuntimeError::from)?;
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| RuntimeError::Ipc {
+        during: "listing the run's nodes".into(),
+        reason: format!("{e:?}"),
+    })?;
+    let found = dead.len();
+    for view in dead {
+        // Another process may be cleaning the same node at once: either of us finishes it.
+        let _ = view.try_remove_stale_resources();
+    }
+    Ok(found)
 }
 
 /// One env-server machine, as an [`Env`]. The first reset without a seed reseeds the
 /// server's machine with `first_seed`, so its draws are those of a local environment built
-/// with that seed (the serial mode's).
+/// with that seed (the serial mode's). After the server was lost, [`RemoteEnv::reconnect`]
+/// joins its successor, and the next reset reseeds with a seed of the restart's own.
 pub struct RemoteEnv {
     spec: EnvSpec,
+    /// The spec as the server published it, to compare a restarted server's with.
+    info: SpecInfo,
+    run: RunId,
+    problem: String,
+    actor_id: u64,
+    /// How long one round trip may take.
+    round_trip: Duration,
+    base_seed: u64,
+    /// Reconnections so far.
+    reconnects: u64,
     first_seed: Option<u64>,
     /// The last failure of the connection; [`Env::reset`] cannot return one.
     failure: Option<ClientError>,
@@ -71,7 +155,8 @@ fn spec_from_info(info: &SpecInfo) -> EnvSpec {
 }
 
 impl RemoteEnv {
-    /// Connect on this thread (one remote env per thread).
+    /// Connect on this thread (one remote env per thread), waiting up to `timeout` for the
+    /// server; `timeout` also bounds each round trip.
     pub fn connect(
         run: &RunId,
         problem: &str,
@@ -80,18 +165,72 @@ impl RemoteEnv {
         first_seed: u64,
     ) -> Result<Self, RemoteError> {
         let client = EnvClient::connect(run, problem, actor_id, timeout)?;
-        let spec = spec_from_info(client.spec());
+        let info = client.spec().clone();
         CLIENT.with(|c| *c.borrow_mut() = Some(client));
         Ok(Self {
-            spec,
+            spec: spec_from_info(&info),
+            info,
+            run: run.clone(),
+            problem: problem.to_string(),
+            actor_id,
+            round_trip: timeout,
+            base_seed: first_seed,
+            reconnects: 0,
             first_seed: Some(first_seed),
             failure: None,
         })
     }
 
+    /// The spec the server published (with its instance number).
+    pub fn info(&self) -> &SpecInfo {
+        &self.info
+    }
+
     /// The error behind the last failed reset or step, if any.
     pub fn take_failure(&mut self) -> Option<ClientError> {
         self.failure.take()
+    }
+
+    /// One attempt, of up to `timeout`, to join the env-server again after it was lost:
+    /// `Ok(None)` while none has published its spec. A server whose spec differs from the
+    /// one this actor started with (anything but its instance number and protection
+    /// settings) is refused as a mismatch naming both. On success the next reset starts a
+    /// fresh episode with a seed of this reconnection's own (derived from the first seed),
+    /// so restarts are reproducible and do not replay the first start states.
+    pub fn reconnect(&mut self, timeout: Duration) -> Result<Option<&SpecInfo>, RemoteError> {
+        Self::disconnect();
+        self.failure = None;
+        let mut client = match EnvClient::connect(&self.run, &self.problem, self.actor_id, timeout)
+        {
+            Ok(client) => client,
+            Err(e) if server_lost(&e) => return Ok(None),
+            Err(e) => return Err(e.into()),
+        };
+        client.set_timeout(self.round_trip);
+        let new = client.spec().clone();
+        let before = format!(
+            "env-server {} of run {} before it was lost (instance {:#018x})",
+            self.problem, self.run, self.info.server_instance
+        );
+        let after = format!(
+            "the env-server now serving it (instance {:#018x})",
+            new.server_instance
+        );
+        self.info
+            .check_matches(&before, &new, &after)
+            .map_err(|e| RemoteError::Mismatch(e.to_string()))?;
+        if new.objective != self.info.objective {
+            return Err(RemoteError::Mismatch(format!(
+                "spec mismatch between {before} and {after}:\n  objective: {before} has {}, \
+                 {after} has {}",
+                self.info.objective, new.objective
+            )));
+        }
+        CLIENT.with(|c| *c.borrow_mut() = Some(client));
+        self.reconnects += 1;
+        self.first_seed = Some(per_actor_seed(self.base_seed, self.reconnects));
+        self.info = new;
+        Ok(Some(&self.info))
     }
 
     fn with_client<T>(
@@ -137,6 +276,10 @@ impl Env for RemoteEnv {
     }
 
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        // After a failed reset there is no episode to step: keep that failure for the caller.
+        if self.failure.is_some() {
+            return Err(EnvError::NotReset);
+        }
         let reply = self
             .with_client(|c| c.step(action))
             .ok_or(EnvError::NotReset)?;
@@ -351,39 +494,5 @@ pub fn latest_policy(
                 }));
             }
         }
-    }
-}
-
-/// Wait (blocking on `listener`, in slices) until `accept` takes a received policy.
-pub fn wait_for_policy(
-    subscriber: &lcrl_proto::iceoryx2::port::subscriber::Subscriber<
-        ipc::Service,
-        [f32],
-        PolicyHeader,
-    >,
-    listener: &lcrl_proto::iceoryx2::port::listener::Listener<ipc::Service>,
-    termination: Termination,
-    deadline: Option<Instant>,
-    mut accept: impl FnMut(&PolicyUpdate) -> bool,
-) -> Result<Option<PolicyUpdate>, RemoteError> {
-    loop {
-        if let Some(update) = latest_policy(subscriber)?
-            && (accept(&update) || update.is_final())
-        {
-            return Ok(Some(update));
-        }
-        if termination.requested() {
-            return Err(RemoteError::Interrupted);
-        }
-        if deadline.is_some_and(|d| Instant::now() >= d) {
-            return Ok(None);
-        }
-        // Drain the events so the next wait blocks; a slice bounds a missed notification.
-        listener
-            .timed_wait(|_| {}, Duration::from_millis(10))
-            .map_err(|e| RuntimeError::Ipc {
-                during: "waiting for a policy".into(),
-                reason: format!("{e:?}"),
-            })?;
     }
 }

@@ -10,7 +10,11 @@
 //!   and learning rate, the target-noise generator, the surrogate's fit state;
 //! - the replay buffer and the generator that samples its batches;
 //! - serial mode: the actor ([`ActorSnapshot`]: exploration generator, step count, episode
-//!   in progress, preference weights), and the number of episodes its environment started.
+//!   in progress, preference weights), and the number of episodes its environment started;
+//! - distributed mode ([`RuntimeState`]): the policy version and the transport counts
+//!   ([`TransportStats`]: transitions inserted per actor, each actor's last sequence number,
+//!   gaps, duplicates, …), so a resumed learner publishes the checkpoint's weights under
+//!   the checkpoint's version and tells transitions lost with a killed learner from gaps.
 //!
 //! **The environment's generator** is not stored: the simulators draw from it only when an
 //! episode starts (`reset(None)`), so a fresh environment built from the same seed and reset
@@ -23,7 +27,8 @@
 //! then the payload; a wrong magic, version, length or hash is refused before decoding, and
 //! a resume with a configuration that differs in any key but `steps` is refused, naming the
 //! keys. It is written to a temporary file, synced and renamed, so a crash leaves either the
-//! previous checkpoint or the new one.
+//! previous checkpoint or the new one. Distributed mode encodes the bytes on its training
+//! thread ([`distributed_state_bytes`]) and writes them from another ([`write_files`]).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -36,13 +41,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::agents::{Agent, AgentError};
 use crate::config::TrainConfig;
+use crate::distributed::TransportStats;
 use crate::replay::ReplayBuffer;
 use crate::train::Evaluation;
 
 /// Name of the state file in a run directory.
 pub const STATE_FILE: &str = "state.bin";
-/// Version of the [`TrainingState`] layout; bumped on any change to it.
-pub const FORMAT_VERSION: u32 = 1;
+/// Version of the [`TrainingState`] layout; bumped on any change to it (2: [`RuntimeState`]).
+pub const FORMAT_VERSION: u32 = 2;
 const MAGIC: &[u8; 8] = b"LCRLSTAT";
 /// Magic, version (u32), payload length (u64), payload hash (u64).
 const HEADER_LEN: usize = 8 + 4 + 8 + 8;
@@ -276,6 +282,17 @@ impl From<ActorSnapshot> for ActorState {
     }
 }
 
+/// Distributed mode's part of a checkpoint: what the learner process carries besides the
+/// training state proper.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RuntimeState {
+    /// Version of the policy at the checkpoint (the learner's updates): the version under
+    /// which a resumed learner publishes the checkpoint's weights first.
+    pub policy_version: u64,
+    /// What had arrived from the actors, including each actor's last sequence number.
+    pub transport: TransportStats,
+}
+
 /// Everything in `state.bin`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainingState {
@@ -298,9 +315,11 @@ pub struct TrainingState {
     pub sample_rng: ChaCha8Rng,
     /// Serial mode's actor; `None` in distributed mode, where actors keep their own.
     pub actor: Option<ActorSnapshot>,
-    /// Any further counters of the runtime (distributed mode: sequence numbers, weight
-    /// version), by name.
+    /// Any further counters, by name (none written yet; kept for additions that need no
+    /// format change).
     pub counters: Vec<(String, u64)>,
+    /// Distributed mode's runtime state; `None` in serial mode.
+    pub runtime: Option<RuntimeState>,
 }
 
 /// [`TrainingState`] with the replay buffer borrowed, so a checkpoint does not copy it.
@@ -318,6 +337,7 @@ struct TrainingStateRef<'a> {
     sample_rng: &'a ChaCha8Rng,
     actor: &'a Option<ActorSnapshot>,
     counters: &'a [(String, u64)],
+    runtime: &'a Option<RuntimeState>,
 }
 
 impl<'a> From<&'a TrainingState> for TrainingStateRef<'a> {
@@ -334,6 +354,7 @@ impl<'a> From<&'a TrainingState> for TrainingStateRef<'a> {
             sample_rng: &s.sample_rng,
             actor: &s.actor,
             counters: &s.counters,
+            runtime: &s.runtime,
         }
     }
 }
@@ -423,15 +444,31 @@ pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<TrainingState, Checkpoint
 }
 
 /// Writes `bytes` to `dir/name` atomically: a temporary file in the same directory,
-/// synced, then renamed over the old one.
+/// synced, then renamed over the old one. The temporary name is this process's and
+/// thread's own, so a writer thread and the training thread never share one.
 fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let tmp = dir.join(format!(".{name}.tmp"));
+    let thread = format!("{:?}", std::thread::current().id());
+    let thread: String = thread.chars().filter(char::is_ascii_digit).collect();
+    let tmp = dir.join(format!(".{name}.{}-{thread}.tmp", std::process::id()));
     let path = dir.join(name);
     let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
     f.write_all(bytes).map_err(io_err(&tmp))?;
     f.sync_all().map_err(io_err(&tmp))?;
     drop(f);
     std::fs::rename(&tmp, &path).map_err(io_err(&path))
+}
+
+/// Writes each `(name, bytes)` into `dir` atomically, in order, then syncs the directory so
+/// the renames themselves survive a crash of the machine (a killed process needs only the
+/// renames). A crash between two files leaves the earlier ones new and the later ones old:
+/// put `state.bin`, what a resume reads, last.
+pub fn write_files(dir: &Path, files: &[(&str, &[u8])]) -> Result<(), CheckpointError> {
+    for (name, bytes) in files {
+        write_atomic(dir, name, bytes)?;
+    }
+    std::fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(io_err(dir))
 }
 
 /// Writes `dir/state.bin` atomically.
@@ -559,6 +596,67 @@ pub struct Resumed {
     pub last_eval: Option<Evaluation>,
 }
 
+/// Refuses a state that cannot continue `cfg`: another configuration, or no steps left.
+fn check_resumable(
+    state: &TrainingState,
+    cfg: &TrainConfig,
+    path: &Path,
+) -> Result<(), CheckpointError> {
+    check_config(state, cfg, path)?;
+    if state.step >= cfg.steps {
+        return Err(CheckpointError::Restore(format!(
+            "{}: the checkpoint is at step {} and the run has {} steps: nothing to resume \
+             (pass more --steps to extend it)",
+            path.display(),
+            state.step,
+            cfg.steps
+        )));
+    }
+    Ok(())
+}
+
+/// Moves the learner's part of a state (agent, replay buffer, sampling generator) into the
+/// objects built from the configuration. The replay buffer keeps the capacity it was built
+/// with when that is larger (a run extended with more steps).
+fn restore_learner(
+    state_agent: &AgentState,
+    state_updates: u64,
+    state_replay: ReplayBuffer,
+    state_sample_rng: ChaCha8Rng,
+    path: &Path,
+    parts: DistributedParts<'_>,
+) -> Result<(), CheckpointError> {
+    let DistributedParts {
+        agent,
+        replay,
+        sample_rng,
+    } = parts;
+    if state_replay.shape() != replay.shape() {
+        return Err(CheckpointError::Restore(format!(
+            "{}: replay transitions of shape {:?}, this run stores {:?}",
+            path.display(),
+            state_replay.shape(),
+            replay.shape()
+        )));
+    }
+    agent.load_state(state_agent)?;
+    if agent.updates() != state_updates {
+        return Err(CheckpointError::Restore(format!(
+            "{}: {} updates in the header, {} in the agent state",
+            path.display(),
+            state_updates,
+            agent.updates()
+        )));
+    }
+    let capacity = replay.capacity();
+    *replay = state_replay;
+    if capacity > replay.capacity() {
+        replay.grow(capacity);
+    }
+    *sample_rng = state_sample_rng;
+    Ok(())
+}
+
 /// Restores `dir/state.bin` into serial mode's objects, after checking the configuration.
 /// The replay buffer keeps the capacity `parts.replay` was built with when that is larger
 /// (a run extended with more steps).
@@ -569,19 +667,11 @@ pub fn restore_serial(
 ) -> Result<Resumed, CheckpointError> {
     let path = dir.join(STATE_FILE);
     let state = read_state(dir)?;
-    check_config(&state, cfg, &path)?;
-    if state.step >= cfg.steps {
-        return Err(CheckpointError::Restore(format!(
-            "{}: the checkpoint is at step {} and the run has {} steps: nothing to resume \
-             (pass more --steps to extend it)",
-            path.display(),
-            state.step,
-            cfg.steps
-        )));
-    }
+    check_resumable(&state, cfg, &path)?;
     let actor = state.actor.ok_or_else(|| {
         CheckpointError::Restore(format!(
-            "{}: a distributed run's checkpoint (no actor state); resume it in distributed mode",
+            "{}: a distributed run's checkpoint (no actor state); resume it in distributed mode \
+             (learner train --run-id ID --resume DIR)",
             path.display()
         ))
     })?;
@@ -591,29 +681,18 @@ pub fn restore_serial(
             path.display()
         )));
     }
-    if state.replay.shape() != parts.replay.shape() {
-        return Err(CheckpointError::Restore(format!(
-            "{}: replay transitions of shape {:?}, this run stores {:?}",
-            path.display(),
-            state.replay.shape(),
-            parts.replay.shape()
-        )));
-    }
-    parts.agent.load_state(&state.agent)?;
-    if parts.agent.updates() != state.updates {
-        return Err(CheckpointError::Restore(format!(
-            "{}: {} updates in the header, {} in the agent state",
-            path.display(),
-            state.updates,
-            parts.agent.updates()
-        )));
-    }
-    let capacity = parts.replay.capacity();
-    *parts.replay = state.replay;
-    if capacity > parts.replay.capacity() {
-        parts.replay.grow(capacity);
-    }
-    *parts.sample_rng = state.sample_rng;
+    restore_learner(
+        &state.agent,
+        state.updates,
+        state.replay,
+        state.sample_rng,
+        &path,
+        DistributedParts {
+            agent: &mut *parts.agent,
+            replay: &mut *parts.replay,
+            sample_rng: &mut *parts.sample_rng,
+        },
+    )?;
     parts
         .actor
         .restore_state(actor.into())
@@ -670,8 +749,128 @@ pub fn write_serial(
         sample_rng: view.sample_rng,
         actor: &actor,
         counters: &[],
+        runtime: &None,
     };
     write_atomic(dir, STATE_FILE, &encode_ref(&state)?)
+}
+
+/// What distributed mode restores into the objects it built from the configuration (the
+/// learner's part of serial mode's too).
+pub struct DistributedParts<'a> {
+    pub agent: &'a mut dyn Agent,
+    pub replay: &'a mut ReplayBuffer,
+    pub sample_rng: &'a mut ChaCha8Rng,
+}
+
+/// What a resumed distributed learner continues from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResumedDistributed {
+    /// Transitions inserted (environment steps) at the checkpoint.
+    pub step: u64,
+    pub wall_s: f64,
+    pub last_eval: Option<Evaluation>,
+    /// The checkpoint's policy version (its learner's updates).
+    pub policy_version: u64,
+    pub transport: TransportStats,
+}
+
+/// Restores `dir/state.bin` into distributed mode's objects, after checking the
+/// configuration; refuses a serial run's checkpoint (its actor state would be dropped).
+pub fn restore_distributed(
+    dir: &Path,
+    cfg: &TrainConfig,
+    parts: DistributedParts<'_>,
+) -> Result<ResumedDistributed, CheckpointError> {
+    let path = dir.join(STATE_FILE);
+    let state = read_state(dir)?;
+    check_resumable(&state, cfg, &path)?;
+    let Some(runtime) = state.runtime else {
+        return Err(CheckpointError::Restore(format!(
+            "{}: a serial run's checkpoint (no learner runtime state); resume it in serial mode \
+             (learner train --serial --resume DIR)",
+            path.display()
+        )));
+    };
+    // The counters must agree with each other, or the resumed run would count steps,
+    // updates or sequence numbers from a different point than its buffer and weights.
+    let transport = &runtime.transport;
+    if runtime.policy_version != state.updates
+        || transport.inserted != state.step
+        || state.replay.inserted() != state.step
+    {
+        return Err(CheckpointError::Restore(format!(
+            "{}: inconsistent counters: step {}, updates {}, policy version {}, transitions \
+             inserted {} (transport) and {} (replay buffer)",
+            path.display(),
+            state.step,
+            state.updates,
+            runtime.policy_version,
+            transport.inserted,
+            state.replay.inserted()
+        )));
+    }
+    restore_learner(
+        &state.agent,
+        state.updates,
+        state.replay,
+        state.sample_rng,
+        &path,
+        parts,
+    )?;
+    Ok(ResumedDistributed {
+        step: state.step,
+        wall_s: state.wall_s,
+        last_eval: state.last_eval,
+        policy_version: runtime.policy_version,
+        transport: runtime.transport,
+    })
+}
+
+/// Distributed mode's counters at a checkpoint.
+#[derive(Debug, Clone, Copy)]
+pub struct DistributedCounters {
+    /// Transitions inserted.
+    pub step: u64,
+    pub wall_s: f64,
+}
+
+/// What distributed mode's checkpoint reads.
+pub struct DistributedView<'a> {
+    pub agent: &'a dyn Agent,
+    pub replay: &'a ReplayBuffer,
+    pub sample_rng: &'a ChaCha8Rng,
+    pub transport: &'a TransportStats,
+}
+
+/// The bytes of distributed mode's `state.bin` (the replay buffer is encoded in place, not
+/// copied first), for a writer on another thread ([`write_files`]).
+pub fn distributed_state_bytes(
+    cfg: &TrainConfig,
+    counters: DistributedCounters,
+    last_eval: Option<&Evaluation>,
+    view: DistributedView<'_>,
+) -> Result<Vec<u8>, CheckpointError> {
+    let last_eval = last_eval.cloned();
+    let agent_state = view.agent.save_state();
+    let runtime = Some(RuntimeState {
+        policy_version: view.agent.updates(),
+        transport: view.transport.clone(),
+    });
+    let state = TrainingStateRef {
+        config_toml: &cfg.to_toml(),
+        step: counters.step,
+        updates: view.agent.updates(),
+        episodes: 0,
+        wall_s: counters.wall_s,
+        last_eval: &last_eval,
+        agent: &agent_state,
+        replay: view.replay,
+        sample_rng: view.sample_rng,
+        actor: &None,
+        counters: &[],
+        runtime: &runtime,
+    };
+    encode_ref(&state)
 }
 
 #[cfg(test)]
@@ -740,6 +939,17 @@ mod tests {
                 alpha: vec![],
             }),
             counters: vec![("weights_version".into(), 4)],
+            runtime: Some(RuntimeState {
+                policy_version: 17,
+                transport: TransportStats {
+                    received_per_actor: [(0, 3), (5, 2)].into(),
+                    last_sequence: [(0, 4), (5, 2)].into(),
+                    inserted: 5,
+                    lost_at_restart: 1,
+                    resumed_from: vec![3],
+                    ..Default::default()
+                },
+            }),
         }
     }
 
@@ -756,6 +966,7 @@ mod tests {
         assert_eq!(back.agent.optimisers, state.agent.optimisers);
         assert_eq!(back.agent.rngs, state.agent.rngs);
         assert_eq!(back.counters, state.counters);
+        assert_eq!(back.runtime, state.runtime);
         let nan_bits = |s: &TrainingState| s.agent.f64_arrays[0].1[1].to_bits();
         assert_eq!(nan_bits(&back), nan_bits(&state));
         assert_eq!(to_bytes(&back).expect("encode"), bytes);

@@ -7,7 +7,7 @@
 //! [`crate::train`]'s); scoring uses a local simulator of the same problem, which the
 //! learner builds from the registry: evaluation needs the model, the env-server is only for
 //! the actors. `transport.json` beside it records what arrived from each actor (counts,
-//! sequence gaps, duplicates).
+//! last sequence numbers, gaps, duplicates, transitions lost with a killed learner).
 //!
 //! Lockstep (`lockstep = true`): the policy is published after every inserted transition,
 //! and each actor waits for the weights accounting for its last transition. With one actor
@@ -15,13 +15,32 @@
 //! takes the serial actor's random stream and reseeds its env-server machine with the
 //! serial env's seed (both sent in the policy header), and the learner inserts, samples
 //! and updates in the serial order.
+//!
+//! **Process shape.** [`train_distributed`] runs a tokio runtime on the calling thread for
+//! supervision — signals ([`lcrl_proto::wake::terminated`]), the periodic status line, and
+//! the checkpoint writer — and the training loop on a std thread of its own, which owns
+//! every iceoryx2 port (ipc ports are not `Send`). The training thread encodes each
+//! checkpoint and hands the bytes over; the writer task writes them (temporary file, sync,
+//! rename) while training goes on.
+//!
+//! **Checkpoints and resuming.** Every `checkpoint_every` updates (and at the end, and on
+//! SIGINT/SIGTERM) the learner writes serial mode's pair, `checkpoint.safetensors` and
+//! `state.bin`, the latter with the runtime's counters ([`crate::checkpoint::RuntimeState`]).
+//! `resume` continues the run in `out` from it: same step and update counts, replay buffer,
+//! generators, and the checkpoint's weights published first under the checkpoint's version.
+//! Actors that outlived the killed learner reconnect by themselves; what they had sent it
+//! after its checkpoint died with it, so the first sequence jump of each actor after a
+//! resume is counted as `lost_at_restart`, not as a gap.
 
-use std::collections::BTreeMap;
-use std::path::Path;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
 use lcrl_actor::Transition;
 use lcrl_actor::remote::describe_layout;
+use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::PortFactory as _;
 use lcrl_proto::runtime::{self, PolicyHeader, RuntimeError, RuntimeServiceNames};
@@ -30,11 +49,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents;
+use crate::agents::{self, Agent};
+use crate::checkpoint::{self, CheckpointError, DistributedCounters, DistributedView};
 use crate::config::TrainConfig;
-use crate::replay::Batch;
+use crate::replay::{Batch, ReplayBuffer};
 use crate::train::{
-    Evaluation, Progress, RunEnd, Setup, Summary, TrainError, agent_shape, finish_run, seeds, setup,
+    Evaluation, LogProgress, Progress, RunEnd, Setup, Summary, TrainError, agent_shape,
+    checkpoint_bytes, finish_run, seeds, setup,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -47,8 +68,15 @@ pub enum DistributedError {
     Client(#[from] ClientError),
     #[error("{0}")]
     Mismatch(String),
-    #[error("interrupted")]
-    Interrupted,
+    /// SIGINT/SIGTERM; with checkpoints on, the state at `step` is in `state.bin`.
+    #[error("interrupted at step {step}{}", if *checkpointed { " (checkpoint written: continue with --resume)" } else { "" })]
+    Interrupted { step: u64, checkpointed: bool },
+    /// A checkpoint could not be written; training stops rather than run on unprotected.
+    #[error("writing a checkpoint: {0}")]
+    CheckpointWrite(String),
+    /// The process's own machinery failed (the runtime, the training thread).
+    #[error("learner supervision: {0}")]
+    Supervision(String),
 }
 
 impl From<crate::replay::ReplayError> for DistributedError {
@@ -63,6 +91,12 @@ impl From<agents::AgentError> for DistributedError {
     }
 }
 
+impl From<CheckpointError> for DistributedError {
+    fn from(e: CheckpointError) -> Self {
+        Self::Train(e.into())
+    }
+}
+
 /// How this learner joins its run.
 #[derive(Debug, Clone)]
 pub struct DistributedOptions {
@@ -73,13 +107,39 @@ pub struct DistributedOptions {
     pub publish_every: u64,
     /// How long to wait for the env-server's spec.
     pub timeout: Duration,
+    /// Write a resumable checkpoint every this many updates, at the end and on
+    /// interruption; 0: only the final weights.
+    pub checkpoint_every: u64,
+    /// Continue the run in `out` from its `state.bin` instead of starting one.
+    pub resume: bool,
+    /// Interval of the status line (step, updates/s, policy version, actors, checkpoint).
+    pub status_every: Duration,
 }
 
-/// What arrived from the actors (`transport.json`).
+impl DistributedOptions {
+    /// A fresh run with the defaults: no lockstep, publish after every update, no
+    /// checkpoints, a status line every 10 s.
+    pub fn new(run: RunId) -> Self {
+        Self {
+            run,
+            lockstep: false,
+            publish_every: 1,
+            timeout: Duration::from_secs(60),
+            checkpoint_every: 0,
+            resume: false,
+            status_every: Duration::from_secs(10),
+        }
+    }
+}
+
+/// What arrived from the actors (`transport.json`; also part of every checkpoint).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TransportStats {
     /// Transitions inserted into the replay buffer, per actor id.
     pub received_per_actor: BTreeMap<u64, u64>,
+    /// The last sequence number accepted from each actor (inserted or refused).
+    #[serde(default)]
+    pub last_sequence: BTreeMap<u64, u64>,
     pub inserted: u64,
     /// Sequence numbers skipped (transitions lost between actor and learner).
     pub gaps: u64,
@@ -89,7 +149,181 @@ pub struct TransportStats {
     pub refused: u64,
     /// Transitions that arrived after the run's last step; not inserted.
     pub after_end: u64,
+    /// Sequence numbers an actor used while its learner was dead or restarting: sent to a
+    /// learner killed after its last checkpoint (received after it, or still in its buffer),
+    /// they died with it. The first jump of each actor after a resume.
+    #[serde(default)]
+    pub lost_at_restart: u64,
+    /// The steps of the checkpoints this run was resumed from, in order.
+    #[serde(default)]
+    pub resumed_from: Vec<u64>,
     pub policies_published: u64,
+}
+
+/// The training thread's counters, read by the status line.
+#[derive(Debug, Default)]
+struct LearnerStatus {
+    inserted: AtomicU64,
+    updates: AtomicU64,
+    actors: AtomicU64,
+    /// Step of the last checkpoint on disk, +1 (0: none yet).
+    checkpoint: AtomicU64,
+}
+
+/// One checkpoint, encoded on the training thread.
+struct CheckpointFiles {
+    step: u64,
+    updates: u64,
+    weights: Vec<u8>,
+    state: Vec<u8>,
+}
+
+/// Checkpoints handed from the training thread to the writer task. A checkpoint posted
+/// while an older one still waits replaces it (the newest is the one worth having), so
+/// the training thread never waits for the disk, and at most two encoded checkpoints
+/// (one being written, one waiting) exist besides the live state.
+#[derive(Default)]
+struct Mailbox {
+    slot: Mutex<Slot>,
+    /// Wakes the writer task.
+    posted: tokio::sync::Notify,
+    /// Wakes a training thread waiting for the writer to finish ([`CheckpointSink::flush`]).
+    idle: Condvar,
+}
+
+#[derive(Default)]
+struct Slot {
+    pending: Option<CheckpointFiles>,
+    writing: bool,
+    /// The training thread is done: the writer ends once nothing is pending.
+    closed: bool,
+    failed: Option<String>,
+}
+
+impl Mailbox {
+    fn lock(&self) -> MutexGuard<'_, Slot> {
+        // A panic elsewhere cannot leave the slot inconsistent: it holds plain values.
+        self.slot.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+}
+
+/// The training thread's end of the mailbox; dropping it lets the writer finish.
+struct CheckpointSink(Arc<Mailbox>);
+
+/// Longest wait for the writer at the end of a run.
+const FLUSH_TIMEOUT: Duration = Duration::from_secs(120);
+
+impl CheckpointSink {
+    /// Hand a checkpoint to the writer; fails if an earlier one could not be written.
+    fn post(&self, files: CheckpointFiles) -> Result<(), DistributedError> {
+        let mut slot = self.0.lock();
+        if let Some(e) = &slot.failed {
+            return Err(DistributedError::CheckpointWrite(e.clone()));
+        }
+        slot.pending = Some(files);
+        drop(slot);
+        self.0.posted.notify_one();
+        Ok(())
+    }
+
+    /// Wait until every posted checkpoint is on disk (before the end-of-run files, which
+    /// rewrite `checkpoint.safetensors`, and before reporting success).
+    fn flush(&self) -> Result<(), DistributedError> {
+        let deadline = Instant::now() + FLUSH_TIMEOUT;
+        let mut slot = self.0.lock();
+        while (slot.pending.is_some() || slot.writing) && slot.failed.is_none() {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(DistributedError::CheckpointWrite(format!(
+                    "the checkpoint writer did not finish within {FLUSH_TIMEOUT:?}"
+                )));
+            }
+            slot = self
+                .0
+                .idle
+                .wait_timeout(slot, left)
+                .unwrap_or_else(PoisonError::into_inner)
+                .0;
+        }
+        match &slot.failed {
+            Some(e) => Err(DistributedError::CheckpointWrite(e.clone())),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for CheckpointSink {
+    fn drop(&mut self) {
+        self.0.lock().closed = true;
+        self.0.posted.notify_one();
+    }
+}
+
+/// The writer task: writes each checkpoint taken from the mailbox (weights first, then
+/// `state.bin`, each atomically) on tokio's blocking pool, until the training thread is
+/// done and nothing is left. Ends with the first failure.
+async fn write_checkpoints(
+    mailbox: Arc<Mailbox>,
+    dir: PathBuf,
+    status: Arc<LearnerStatus>,
+) -> Result<u64, String> {
+    let mut written = 0u64;
+    loop {
+        let files = {
+            let mut slot = mailbox.lock();
+            match slot.pending.take() {
+                Some(files) => {
+                    slot.writing = true;
+                    Some(files)
+                }
+                None if slot.closed => return Ok(written),
+                None => None,
+            }
+        };
+        let Some(files) = files else {
+            // A post between the check and this wait left a permit: no wake-up is lost.
+            mailbox.posted.notified().await;
+            continue;
+        };
+        let (step, updates) = (files.step, files.updates);
+        let target = dir.clone();
+        let result = tokio::task::spawn_blocking(move || {
+            checkpoint::write_files(
+                &target,
+                &[
+                    ("checkpoint.safetensors", &files.weights),
+                    (checkpoint::STATE_FILE, &files.state),
+                ],
+            )
+        })
+        .await;
+        let failure = match result {
+            Ok(Ok(())) => None,
+            Ok(Err(e)) => Some(e.to_string()),
+            Err(e) => Some(format!("the writer thread failed: {e}")),
+        };
+        let mut slot = mailbox.lock();
+        slot.writing = false;
+        if let Some(e) = &failure {
+            slot.failed = Some(e.clone());
+            slot.pending = None;
+        }
+        drop(slot);
+        mailbox.idle.notify_all();
+        if let Some(e) = failure {
+            tracing::error!("checkpoint at step {step} not written: {e}");
+            return Err(e);
+        }
+        status.checkpoint.store(step + 1, Ordering::Relaxed);
+        tracing::debug!(step, updates, "checkpoint written");
+        written += 1;
+    }
+}
+
+/// What the training thread shares with the supervision.
+struct TrainingLink {
+    checkpoints: CheckpointSink,
+    status: Arc<LearnerStatus>,
 }
 
 /// Check the env-server's spec against the learner's local model of the problem.
@@ -150,14 +384,249 @@ fn handshake(
     }
 }
 
-/// Train as the learner process of `options.run`. Writes the run directory (and
-/// `transport.json`) and returns the summary and the transport counts.
+/// Train as the learner process of `options.run`: the training loop on a thread of its
+/// own, supervised from a tokio runtime on this thread (see the module docs). Writes the
+/// run directory (and `transport.json`) and returns the summary and the transport counts.
 pub fn train_distributed(
+    cfg: &TrainConfig,
+    out: &Path,
+    options: &DistributedOptions,
+    termination: Termination,
+) -> Result<(Summary, TransportStats), DistributedError> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| DistributedError::Supervision(format!("starting the tokio runtime: {e}")))?;
+    let mailbox = Arc::new(Mailbox::default());
+    let status = Arc::new(LearnerStatus::default());
+    let (done_tx, done_rx) = tokio::sync::oneshot::channel();
+    let link = TrainingLink {
+        checkpoints: CheckpointSink(mailbox.clone()),
+        status: status.clone(),
+    };
+    let (thread_cfg, thread_out, thread_options) =
+        (cfg.clone(), out.to_path_buf(), options.clone());
+    let training = std::thread::Builder::new()
+        .name("training".into())
+        .spawn(move || {
+            let result = train_loop(
+                &thread_cfg,
+                &thread_out,
+                &mut LogProgress,
+                &thread_options,
+                termination,
+                &link,
+            );
+            // The sink goes before the result, so the writer is closing when it is read.
+            drop(link);
+            let _ = done_tx.send(result);
+        })
+        .map_err(|e| DistributedError::Supervision(format!("starting the training thread: {e}")))?;
+    let supervision = Supervision {
+        steps: cfg.steps,
+        status,
+        termination,
+        status_every: options.status_every,
+    };
+    let result = rt.block_on(supervision.run(done_rx, mailbox, out.to_path_buf()));
+    // The thread has sent its result (or died): joining does not block for long.
+    if training.join().is_err() && result.is_ok() {
+        return Err(DistributedError::Supervision(
+            "the training thread panicked".into(),
+        ));
+    }
+    result
+}
+
+/// The tokio side of the learner process.
+struct Supervision {
+    steps: u64,
+    status: Arc<LearnerStatus>,
+    termination: Termination,
+    status_every: Duration,
+}
+
+impl Supervision {
+    async fn run(
+        self,
+        done: tokio::sync::oneshot::Receiver<Result<(Summary, TransportStats), DistributedError>>,
+        mailbox: Arc<Mailbox>,
+        dir: PathBuf,
+    ) -> Result<(Summary, TransportStats), DistributedError> {
+        let writer = tokio::spawn(write_checkpoints(mailbox, dir, self.status.clone()));
+        let signal = lcrl_proto::wake::terminated(self.termination);
+        tokio::pin!(signal, done);
+        let mut status_line =
+            tokio::time::interval(self.status_every.max(Duration::from_millis(100)));
+        status_line.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        status_line.tick().await;
+        let (mut last_updates, mut last_at) = (0u64, Instant::now());
+        let mut signalled = false;
+        let result = loop {
+            tokio::select! {
+                r = &mut done => break r.unwrap_or_else(|_| Err(DistributedError::Supervision(
+                    "the training thread ended without a result (it panicked)".into(),
+                ))),
+                // The training loop reads the same flag between transitions; this only
+                // says so at once.
+                _ = &mut signal, if !signalled => {
+                    signalled = true;
+                    tracing::info!("signal received: the learner stops after its current transition");
+                }
+                _ = status_line.tick() => {
+                    let s = &self.status;
+                    let updates = s.updates.load(Ordering::Relaxed);
+                    let rate = updates.saturating_sub(last_updates) as f64
+                        / last_at.elapsed().as_secs_f64().max(1e-9);
+                    (last_updates, last_at) = (updates, Instant::now());
+                    let checkpoint = match s.checkpoint.load(Ordering::Relaxed) {
+                        0 => "none".to_string(),
+                        k => format!("step {}", k - 1),
+                    };
+                    tracing::info!(
+                        "learner: step {}/{}  {updates} updates ({rate:.0}/s)  {} actors  last checkpoint {checkpoint}",
+                        s.inserted.load(Ordering::Relaxed),
+                        self.steps,
+                        s.actors.load(Ordering::Relaxed),
+                    );
+                }
+            }
+        };
+        // The training thread dropped its sink: the writer finishes what is pending.
+        let written = writer
+            .await
+            .map_err(|e| DistributedError::Supervision(format!("the checkpoint writer: {e}")))?;
+        match (result, written) {
+            (Ok(r), Ok(_)) => Ok(r),
+            (Ok(_), Err(e)) => Err(DistributedError::CheckpointWrite(e)),
+            (Err(e), _) => Err(e),
+        }
+    }
+}
+
+/// The current state as checkpoint files (encoded here, on the training thread).
+fn checkpoint_files(
+    cfg: &TrainConfig,
+    counters: DistributedCounters,
+    last_eval: Option<&Evaluation>,
+    view: DistributedView<'_>,
+) -> Result<CheckpointFiles, DistributedError> {
+    let meta = vec![
+        ("problem".to_string(), cfg.problem.clone()),
+        ("agent".to_string(), cfg.agent.name().to_string()),
+        ("step".to_string(), counters.step.to_string()),
+        ("updates".to_string(), view.agent.updates().to_string()),
+    ];
+    let weights = checkpoint_bytes(view.agent, meta)?;
+    let updates = view.agent.updates();
+    let state = checkpoint::distributed_state_bytes(cfg, counters, last_eval, view)?;
+    Ok(CheckpointFiles {
+        step: counters.step,
+        updates,
+        weights,
+        state,
+    })
+}
+
+/// The learner's state between transitions, for a checkpoint.
+struct Snapshot<'a> {
+    agent: &'a dyn Agent,
+    replay: &'a ReplayBuffer,
+    sample_rng: &'a ChaCha8Rng,
+    stats: &'a TransportStats,
+    last_eval: &'a Evaluation,
+    wall_s: f64,
+}
+
+impl TrainingLink {
+    fn checkpoint(&self, cfg: &TrainConfig, s: Snapshot<'_>) -> Result<(), DistributedError> {
+        let files = checkpoint_files(
+            cfg,
+            DistributedCounters {
+                step: s.stats.inserted,
+                wall_s: s.wall_s,
+            },
+            (s.last_eval.step > 0).then_some(s.last_eval),
+            DistributedView {
+                agent: s.agent,
+                replay: s.replay,
+                sample_rng: s.sample_rng,
+                transport: s.stats,
+            },
+        )?;
+        self.checkpoints.post(files)
+    }
+}
+
+/// Sequence numbers accounted for: each actor's last, summed.
+fn accounted(stats: &TransportStats) -> u64 {
+    stats.last_sequence.values().sum()
+}
+
+/// FNV-1a 64 of parameters' little-endian bytes: names a set of weights in the log.
+pub fn weights_hash(params: &[f32]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in params.iter().flat_map(|x| x.to_le_bytes()) {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// The policy publisher, after the resources of dead nodes (a learner killed with -9 left
+/// its publisher behind, and the service allows one) are gone: node creation removes them,
+/// unless another process was removing them at that moment; then wait for it.
+fn create_policy_publisher(
+    node: &lcrl_proto::iceoryx2::prelude::Node<lcrl_proto::iceoryx2::prelude::ipc::Service>,
+    service: &lcrl_proto::iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        lcrl_proto::iceoryx2::prelude::ipc::Service,
+        [f32],
+        PolicyHeader,
+    >,
+    param_count: usize,
+) -> Result<
+    lcrl_proto::iceoryx2::port::publisher::Publisher<
+        lcrl_proto::iceoryx2::prelude::ipc::Service,
+        [f32],
+        PolicyHeader,
+    >,
+    RuntimeError,
+> {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        match runtime::policy_publisher(service, param_count) {
+            Ok(p) => return Ok(p),
+            Err(e) if Instant::now() >= deadline => return Err(e),
+            Err(e) => {
+                tracing::warn!("{e}; removing dead nodes' resources and retrying");
+                let cleaned = node.blocking_cleanup_dead_nodes(Duration::from_millis(500));
+                let _ = service.blocking_cleanup_dead_nodes(Duration::from_millis(500));
+                tracing::info!(
+                    cleanups = cleaned.cleanups,
+                    failed = cleaned.failed_cleanups,
+                    "dead nodes"
+                );
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    }
+}
+
+/// The training loop, on the training thread: it owns every iceoryx2 port.
+///
+/// It waits for transitions in the listener's own blocking `timed_wait`, not through
+/// [`lcrl_proto::wake::AsyncListener`] on the runtime: the subscriber that the wake-up is
+/// for must live on this thread (ipc ports are not `Send`), so an async wait would have to
+/// cross threads on every wake-up — once per transition in lockstep — for nothing gained;
+/// the blocking wait sleeps in the kernel on the same file descriptor (no spin), and its
+/// slice bounds how late the loop sees a signal or refreshes late joiners' history.
+fn train_loop(
     cfg: &TrainConfig,
     out: &Path,
     progress: &mut dyn Progress,
     options: &DistributedOptions,
     termination: Termination,
+    link: &TrainingLink,
 ) -> Result<(Summary, TransportStats), DistributedError> {
     cfg.validate().map_err(TrainError::from)?;
     let Setup {
@@ -173,15 +642,59 @@ pub fn train_distributed(
     let mut replay = crate::train::replay_buffer(&spec, &shape, cfg);
     let mut sample_rng = ChaCha8Rng::seed_from_u64(seeds::stream(cfg.seed, seeds::REPLAY));
     let (mut rows, mut batch) = (Vec::new(), Batch::default());
-    let mut run = crate::train::RunDir::create(out, cfg)?;
+
+    let resumed = match options.resume {
+        true => Some(checkpoint::restore_distributed(
+            out,
+            cfg,
+            checkpoint::DistributedParts {
+                agent: agent.as_mut(),
+                replay: &mut replay,
+                sample_rng: &mut sample_rng,
+            },
+        )?),
+        false => None,
+    };
+    let mut run = match &resumed {
+        Some(r) => crate::train::RunDir::reopen(out, cfg, r.step)?,
+        None => crate::train::RunDir::create(out, cfg)?,
+    };
+    let wall_before = resumed.as_ref().map_or(0.0, |r| r.wall_s);
+    let mut stats = TransportStats::default();
+    let mut last_eval = Evaluation::default();
+    if let Some(r) = resumed {
+        tracing::info!(
+            "resumed from {} at step {}: {} updates, policy version {}, {} actors known",
+            out.display(),
+            r.step,
+            agent.updates(),
+            r.policy_version,
+            r.transport.last_sequence.len()
+        );
+        stats = r.transport;
+        stats.resumed_from.push(r.step);
+        last_eval = r.last_eval.unwrap_or_default();
+    }
+    let resuming = options.resume;
 
     let names = RuntimeServiceNames::new(&options.run);
     let node = runtime::run_node(&options.run)?;
+    // A killed learner's ports: removed when the node was created, unless another process
+    // was removing them at that moment; wait for that here.
+    let cleaned = node.blocking_cleanup_dead_nodes(Duration::from_secs(1));
+    if cleaned.cleanups + cleaned.failed_cleanups > 0 {
+        tracing::info!(
+            removed = cleaned.cleanups,
+            failed = cleaned.failed_cleanups,
+            "resources of dead nodes of the run"
+        );
+    }
     let transitions = runtime::transition_service(&node, &names)?;
     let transition_sub = runtime::transition_subscriber(&transitions)?;
     let transitions_ready = runtime::listener(&node, &names.transitions_ready)?;
     let policy_service = runtime::policy_service(&node, &names)?;
-    let policy_pub = runtime::policy_publisher(&policy_service, agent.policy().params().len())?;
+    let policy_pub =
+        create_policy_publisher(&node, &policy_service, agent.policy().params().len())?;
     let policy_ready = runtime::notifier(&node, &names.policy_ready)?;
 
     let mut header = PolicyHeader {
@@ -195,34 +708,93 @@ pub fn train_distributed(
         ..Default::default()
     };
     describe_layout(agent.policy().layout(), &mut header)?;
-    let mut stats = TransportStats::default();
+    // `transitions` of a publication: the sequence numbers it accounts for, summed over
+    // actors (inserted, and refused or lost ones: a lockstep actor waiting for weights
+    // that account for its transition must not wait for one that will never be inserted).
+    // Without losses, refusals or duplicates it is the number inserted.
     let publish = |header: &mut PolicyHeader,
                    stats: &mut TransportStats,
                    params: &[f32],
                    version: u64,
-                   inserted: u64|
+                   accounted: u64|
      -> Result<(), DistributedError> {
         header.version = version;
-        header.transitions = inserted;
+        header.transitions = accounted;
         runtime::publish_policy(&policy_pub, header, params)?;
         stats.policies_published += 1;
         // A missed wake-up only delays an actor to its next wait slice.
         let _ = policy_ready.notify();
         Ok(())
     };
-    publish(&mut header, &mut stats, agent.policy().params(), 0, 0)?;
-    tracing::info!(run = %options.run, lockstep = options.lockstep, "learner waiting for actors");
+    // A resumed run's first policy is the checkpoint's, under the checkpoint's version. A
+    // lockstep actor that outlived the killed learner waits for weights accounting for a
+    // transition that died with it: this first policy accounts for everything sent before
+    // it (what the checkpoint lacks is lost), which lets such an actor go on.
+    let mut inserted = stats.inserted;
+    let first_accounted = match resuming {
+        true => u64::MAX,
+        false => accounted(&stats),
+    };
+    publish(
+        &mut header,
+        &mut stats,
+        agent.policy().params(),
+        agent.updates(),
+        first_accounted,
+    )?;
+    // The weights' hash lets a reader of the log tell which weights went out first (a
+    // resumed run's must be its checkpoint's).
+    tracing::info!(
+        "run {}: first policy published: version {}, step {}, weights FNV-1a {:#018x} \
+         (lockstep: {}); waiting for actors",
+        options.run,
+        agent.updates(),
+        inserted,
+        weights_hash(agent.policy().params()),
+        options.lockstep
+    );
 
     let publish_every = options.publish_every.max(1);
-    let mut last_sequence: BTreeMap<u64, u64> = BTreeMap::new();
+    let every = options.checkpoint_every;
+    let mut next_checkpoint = match every {
+        0 => u64::MAX,
+        _ => (agent.updates() / every + 1) * every,
+    };
+    // Actors heard from since this process started: after a resume, an actor's first jump
+    // in sequence numbers is what died with the previous learner.
+    let mut heard: BTreeSet<u64> = BTreeSet::new();
     let started = Instant::now();
-    let mut scorer = crate::train::Scorer::new(eval_env, &spec, pareto, Evaluation::default());
+    let mut scorer = crate::train::Scorer::new(eval_env, &spec, pareto, last_eval);
     let mut since_publish = 0u64;
     let mut last_refresh = Instant::now();
-    let mut inserted = 0u64;
+    let status = &link.status;
+    status.inserted.store(inserted, Ordering::Relaxed);
+    status.updates.store(agent.updates(), Ordering::Relaxed);
+    status
+        .actors
+        .store(stats.last_sequence.len() as u64, Ordering::Relaxed);
     while inserted < cfg.steps {
         if termination.requested() {
-            return Err(DistributedError::Interrupted);
+            // Between transitions the state is whole: keep it for a resume.
+            if every > 0 {
+                link.checkpoint(
+                    cfg,
+                    Snapshot {
+                        agent: agent.as_ref(),
+                        replay: &replay,
+                        sample_rng: &sample_rng,
+                        stats: &stats,
+                        last_eval: &scorer.last_eval,
+                        wall_s: wall_before + started.elapsed().as_secs_f64(),
+                    },
+                )?;
+                link.checkpoints.flush()?;
+                tracing::info!("interrupted at step {inserted}: checkpoint written");
+            }
+            return Err(DistributedError::Interrupted {
+                step: inserted,
+                checkpointed: every > 0,
+            });
         }
         // Late joiners get the history sample only when the publisher looks for them.
         if last_refresh.elapsed() >= Duration::from_millis(20) {
@@ -232,12 +804,17 @@ pub fn train_distributed(
         let sample = match transition_sub.receive() {
             Ok(Some(sample)) => sample,
             Ok(None) => {
-                transitions_ready
-                    .timed_wait(|_| {}, Duration::from_millis(10))
-                    .map_err(|e| RuntimeError::Ipc {
-                        during: "waiting for transitions".into(),
-                        reason: format!("{e:?}"),
-                    })?;
+                match transitions_ready.timed_wait(|_| {}, Duration::from_millis(10)) {
+                    // A signal cut the wait short: the loop's top reads the termination.
+                    Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                    Err(e) => {
+                        return Err(RuntimeError::Ipc {
+                            during: "waiting for transitions".into(),
+                            reason: format!("{e:?}"),
+                        }
+                        .into());
+                    }
+                }
                 continue;
             }
             Err(e) => {
@@ -249,27 +826,44 @@ pub fn train_distributed(
             }
         };
         let msg = sample.payload();
-        let last = last_sequence.entry(msg.actor_id).or_insert(0);
-        if msg.sequence <= *last {
+        let last = stats.last_sequence.get(&msg.actor_id).copied().unwrap_or(0);
+        if msg.sequence <= last {
             stats.duplicates += 1;
             tracing::warn!(
                 actor = msg.actor_id,
                 sequence = msg.sequence,
-                last = *last,
+                last,
                 "duplicate transition"
             );
             continue;
         }
-        if msg.sequence > *last + 1 {
-            stats.gaps += msg.sequence - *last - 1;
-            tracing::warn!(
-                actor = msg.actor_id,
-                from = *last + 1,
-                to = msg.sequence - 1,
-                "transitions missing"
-            );
+        let first_heard = heard.insert(msg.actor_id);
+        if msg.sequence > last + 1 {
+            let missing = msg.sequence - last - 1;
+            if resuming && first_heard {
+                stats.lost_at_restart += missing;
+                tracing::info!(
+                    actor = msg.actor_id,
+                    from = last + 1,
+                    to = msg.sequence - 1,
+                    "transitions sent to the previous learner after its checkpoint are lost"
+                );
+            } else {
+                stats.gaps += missing;
+                tracing::warn!(
+                    actor = msg.actor_id,
+                    from = last + 1,
+                    to = msg.sequence - 1,
+                    "transitions missing"
+                );
+            }
         }
-        *last = msg.sequence;
+        stats.last_sequence.insert(msg.actor_id, msg.sequence);
+        if first_heard {
+            status
+                .actors
+                .store(stats.last_sequence.len() as u64, Ordering::Relaxed);
+        }
         let pushed = msg.view().map_err(DistributedError::from).and_then(|v| {
             replay
                 .push(&Transition {
@@ -302,30 +896,50 @@ pub fn train_distributed(
                 since_publish += 1;
             }
         }
+        status.inserted.store(inserted, Ordering::Relaxed);
+        status.updates.store(agent.updates(), Ordering::Relaxed);
         // The last step's weights go out with the final flag below.
         if inserted < cfg.steps && (options.lockstep || since_publish >= publish_every) {
+            let accounted = accounted(&stats);
             publish(
                 &mut header,
                 &mut stats,
                 agent.policy().params(),
                 agent.updates(),
-                inserted,
+                accounted,
             )?;
             since_publish = 0;
         }
         scorer.maybe_score(step, cfg, agent.as_mut(), &mut run, progress)?;
+        // After the step's evaluation, as in serial mode: a resume keeps metrics rows up to
+        // the checkpoint's step and the checkpoint's latest evaluation is that row.
+        if every > 0 && (agent.updates() >= next_checkpoint || step == cfg.steps) {
+            link.checkpoint(
+                cfg,
+                Snapshot {
+                    agent: agent.as_ref(),
+                    replay: &replay,
+                    sample_rng: &sample_rng,
+                    stats: &stats,
+                    last_eval: &scorer.last_eval,
+                    wall_s: wall_before + started.elapsed().as_secs_f64(),
+                },
+            )?;
+            next_checkpoint = (agent.updates() / every + 1) * every;
+        }
     }
     progress.finish();
 
     // The final policy tells actors to stop; dropping the subscriber releases any actor
     // blocked in a retrying send.
     header.final_flag = 1;
+    let accounted = accounted(&stats);
     publish(
         &mut header,
         &mut stats,
         agent.policy().params(),
         agent.updates(),
-        inserted,
+        accounted,
     )?;
     while let Ok(Some(sample)) = transition_sub.receive() {
         stats.after_end += 1;
@@ -343,10 +957,14 @@ pub fn train_distributed(
         duplicates = stats.duplicates,
         refused = stats.refused,
         after_end = stats.after_end,
+        lost_at_restart = stats.lost_at_restart,
         per_actor = ?stats.received_per_actor,
         "transport"
     );
 
+    // The last checkpoint is on disk before the end-of-run files (which rewrite
+    // `checkpoint.safetensors` with the same final weights) and before success is reported.
+    link.checkpoints.flush()?;
     let summary = finish_run(RunEnd {
         cfg,
         run: &run,
@@ -356,7 +974,7 @@ pub fn train_distributed(
         last_front: scorer.last_front,
         last_eval: &scorer.last_eval,
         started,
-        wall_before: 0.0,
+        wall_before,
     })?;
     let json =
         serde_json::to_vec_pretty(&stats).map_err(|e| TrainError::Checkpoint(e.to_string()))?;

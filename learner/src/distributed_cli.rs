@@ -1,14 +1,52 @@
 //! `learner train --run-id ID …`: the learner process of a distributed run.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::Context;
+use lcrl_learner::checkpoint::{self, CheckpointError};
+use lcrl_learner::config::TrainConfig;
 use lcrl_learner::distributed::{DistributedError, DistributedOptions, train_distributed};
-use lcrl_learner::train::LogProgress;
+use lcrl_learner::train::TrainError;
 use lcrl_proto::{RunId, Termination};
 
 use super::{BadInput, TrainArgs, resolve};
+
+/// Seconds between the learner's status lines.
+const STATUS_EVERY: Duration = Duration::from_secs(5);
+
+/// The configuration to resume `dir` with: the checkpoint's, `--steps` extending it, and
+/// any other setting given on the command line laid over it, so that the resume refuses a
+/// setting that differs from the checkpoint's (naming it) instead of ignoring it.
+/// (`--problem` and `--agent` have defaults, so a given one cannot be told from the
+/// default; the env-server's handshake catches another problem.)
+fn resume_config(args: &TrainArgs, dir: &Path) -> anyhow::Result<TrainConfig> {
+    let mut cfg =
+        checkpoint::resume_config(dir, args.steps).map_err(|e| BadInput(e.to_string()))?;
+    if let Some(t) = &args.table {
+        cfg.table = Some(t.clone());
+    }
+    if let Some(o) = args.objective {
+        cfg.objective = o;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    if let Some(b) = args.beta {
+        cfg.constraint.beta = b;
+    }
+    if let Some(m) = args.margin {
+        cfg.constraint.margin = m;
+    }
+    if let Some(f) = args.library_fit {
+        cfg.constraint.library_fit = f;
+    }
+    if let Some(t) = args.tmax {
+        cfg.constraint.tmax = t;
+    }
+    cfg.validate().map_err(|e| BadInput(e.to_string()))?;
+    Ok(cfg)
+}
 
 pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let Some(run_id) = &args.run_id else {
@@ -20,37 +58,54 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
     };
     let run = RunId::new(run_id).map_err(|e| BadInput(e.to_string()))?;
     let termination = Termination::install()?;
-    let cfg = resolve(args)?;
-    let out = args.out.clone().unwrap_or_else(|| {
-        PathBuf::from("runs").join(format!(
-            "{}-{}-{}-s{}-{run}",
-            cfg.problem,
-            cfg.agent.name(),
-            cfg.objective.name(),
-            cfg.seed
-        ))
-    });
+    let (cfg, out) = match &args.resume {
+        Some(dir) => (resume_config(args, dir)?, dir.clone()),
+        None => {
+            let cfg = resolve(args)?;
+            let out = args.out.clone().unwrap_or_else(|| {
+                PathBuf::from("runs").join(format!(
+                    "{}-{}-{}-s{}-{run}",
+                    cfg.problem,
+                    cfg.agent.name(),
+                    cfg.objective.name(),
+                    cfg.seed
+                ))
+            });
+            (cfg, out)
+        }
+    };
     let options = DistributedOptions {
-        run: run.clone(),
         lockstep: args.lockstep,
         publish_every: args.publish_every,
-        timeout: Duration::from_secs(60),
+        checkpoint_every: args.checkpoint_every,
+        resume: args.resume.is_some(),
+        status_every: STATUS_EVERY,
+        ..DistributedOptions::new(run.clone())
     };
-    let result = train_distributed(&cfg, &out, &mut LogProgress, &options, termination);
+    let result = train_distributed(&cfg, &out, &options, termination);
     // Every node of this process is dropped by now.
     let _ = run.release();
     let (summary, stats) = match result {
         Ok(r) => r,
         Err(DistributedError::Mismatch(m)) => return Err(BadInput(m).into()),
+        // A checkpoint that cannot continue this run (another configuration, nothing left,
+        // a serial run's) is the user's choice of directory or flags.
+        Err(DistributedError::Train(TrainError::State(
+            e @ (CheckpointError::ConfigMismatch { .. } | CheckpointError::Restore(_)),
+        ))) if options.resume => return Err(BadInput(e.to_string()).into()),
         Err(e) => {
             return Err(e)
                 .with_context(|| format!("training {} on {}", cfg.agent.name(), cfg.problem));
         }
     };
     let e = &summary.final_eval;
+    let lost = match stats.lost_at_restart {
+        0 => String::new(),
+        n => format!(", {n} lost with a restarted learner"),
+    };
     println!(
         "{} {} {}: heat {:.3} W, trip {:.4} /h, energy {:.3} MeV, in band {:.0}%, converged {}; \
-         {} transitions from {} actors, {} gaps, {} duplicates",
+         {} transitions from {} actors, {} gaps, {} duplicates{lost}",
         summary.problem,
         summary.agent,
         summary.objective,

@@ -19,6 +19,8 @@
 //! streams. An actor with id `k` uses [`per_actor_seed`]`(base, k)`, which is `base` itself
 //! for actor 0, so a one-actor run draws exactly the serial run's numbers.
 
+use std::time::Duration;
+
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -326,13 +328,28 @@ pub fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, RuntimeEr
         .map_err(|e| ipc(format!("creating a listener on {name}"), e))
 }
 
+/// How long a blocked transition publisher sleeps before it looks again.
+fn backpressure_backoff(waited: Duration) -> Duration {
+    (waited / 4).clamp(Duration::from_micros(20), Duration::from_millis(1))
+}
+
 /// An actor's transition publisher: retries until delivered, never drops.
+///
+/// A full learner buffer is the normal state of a run (the learner is the slow side), and
+/// iceoryx2's own retry yields the CPU some ten thousand times before it sleeps: an actor
+/// burned most of a core in `sched_yield` that way. The handler backs off instead, sleeping
+/// a quarter of the time waited so far (20 µs to 1 ms), so a blocked actor costs little
+/// and still resumes within about a millisecond of the learner draining its buffer.
 pub fn transition_publisher(
     service: &PubSubFactory<Ipc, TransitionMsg, ()>,
 ) -> Result<Publisher<Ipc, TransitionMsg, ()>, RuntimeError> {
     service
         .publisher_builder()
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .set_backpressure_handler(|info: &iceoryx2::port::BackpressureInfo| {
+            std::thread::sleep(backpressure_backoff(info.elapsed_time));
+            iceoryx2::port::BackpressureAction::Retry
+        })
         .max_loaned_samples(2)
         .create()
         .map_err(|e| ipc("creating the transition publisher", e))
@@ -435,6 +452,115 @@ impl TransitionMsg {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn thread_cpu_time() -> Duration {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: a valid timespec to fill, and a clock every Linux has.
+        let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+        assert_eq!(rc, 0);
+        Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
+    }
+
+    /// An actor blocked on a full learner buffer sleeps rather than spins, and its
+    /// transition goes through once the learner takes one: nothing is dropped.
+    #[test]
+    fn a_publisher_blocked_on_a_full_buffer_waits_without_spinning_and_delivers() {
+        let run = RunId::new(&format!("bp{}", std::process::id())).expect("run id");
+        let names = RuntimeServiceNames::new(&run);
+        let node = run_node(&run).expect("node");
+        let service = transition_service(&node, &names).expect("service");
+        let subscriber = transition_subscriber(&service).expect("subscriber");
+        let view = TransitionView {
+            obs: &[1.0],
+            action: &[0.5],
+            reward: &[-1.0],
+            next_obs: &[2.0],
+            done: 0.0,
+            observables: &[],
+            alpha: &[],
+        };
+        let blocked = Duration::from_millis(400);
+        let (filled_tx, filled) = std::sync::mpsc::channel();
+        let (connected_tx, connected) = std::sync::mpsc::channel::<()>();
+        // The actor keeps its publisher until the learner has read everything: a dropped
+        // publisher takes its undelivered samples with it.
+        let (drained_tx, drained) = std::sync::mpsc::channel::<()>();
+        let actor = {
+            let run = run.clone();
+            std::thread::spawn(move || {
+                let names = RuntimeServiceNames::new(&run);
+                let node = run_node(&run).expect("node");
+                let service = transition_service(&node, &names).expect("service");
+                let publisher = transition_publisher(&service).expect("publisher");
+                // Wait until the publisher sees the learner's subscriber.
+                let deadline = std::time::Instant::now() + Duration::from_secs(5);
+                while service.dynamic_config().number_of_subscribers() == 0 {
+                    assert!(std::time::Instant::now() < deadline, "no subscriber");
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                let _ = iceoryx2::port::update_connections::UpdateConnections::update_connections(
+                    &publisher,
+                );
+                // The learner's side connects too (its receive loop does this in a run).
+                filled_tx.send(()).expect("tell the learner");
+                connected
+                    .recv_timeout(Duration::from_secs(10))
+                    .expect("the learner connected");
+                for sequence in 1..=TRANSITION_BUFFER as u64 {
+                    let delivered = publish_transition(&publisher, 0, sequence, &view);
+                    assert_eq!(delivered.expect("fill"), 1);
+                }
+                filled_tx.send(()).expect("tell the learner");
+                // The buffer is full: this send blocks until the learner takes one.
+                let (cpu, wall) = (thread_cpu_time(), std::time::Instant::now());
+                let delivered =
+                    publish_transition(&publisher, 0, TRANSITION_BUFFER as u64 + 1, &view)
+                        .expect("blocked send");
+                let result = (delivered, thread_cpu_time() - cpu, wall.elapsed());
+                filled_tx.send(()).expect("tell the learner");
+                let _ = drained.recv_timeout(Duration::from_secs(10));
+                result
+            })
+        };
+        filled
+            .recv_timeout(Duration::from_secs(10))
+            .expect("the actor's publisher exists");
+        assert!(subscriber.receive().expect("receive").is_none());
+        connected_tx.send(()).expect("tell the actor");
+        // Let the actor fill the buffer and block, then take one transition.
+        filled
+            .recv_timeout(Duration::from_secs(10))
+            .expect("the actor filled the buffer");
+        std::thread::sleep(blocked);
+        let first = subscriber
+            .receive()
+            .expect("receive")
+            .map(|s| s.payload().sequence);
+        filled
+            .recv_timeout(Duration::from_secs(10))
+            .expect("the blocked send returned");
+        let mut sequences = Vec::new();
+        while let Some(sample) = subscriber.receive().expect("receive") {
+            sequences.push(sample.payload().sequence);
+        }
+        drained_tx.send(()).expect("tell the actor");
+        let (delivered, cpu, wall) = actor.join().expect("actor thread");
+        let expected: Vec<u64> = (2..=TRANSITION_BUFFER as u64 + 1).collect();
+        assert_eq!(sequences, expected);
+        assert_eq!(first, Some(1));
+        assert_eq!(delivered, 1, "the blocked transition reached the learner");
+        assert!(wall >= blocked / 2, "the send did not block ({wall:?})");
+        // Spinning costs about one CPU second per second blocked; backing off, a few ms.
+        assert!(
+            cpu.as_secs_f64() < 0.2 * wall.as_secs_f64(),
+            "blocked for {wall:?} using {cpu:?} of CPU"
+        );
+        drop((subscriber, service, node));
+        let _ = run.release();
+    }
 
     #[test]
     fn layouts_have_no_implicit_padding() {

@@ -1,0 +1,568 @@
+//! The actor process: supervision on a current-thread tokio runtime on the main thread, the
+//! step loop on a thread of its own.
+//!
+//! - The main thread's tasks: SIGINT/SIGTERM ([`terminated`]); the policy subscription,
+//!   which awaits `policy-ready` through an [`AsyncListener`], drains to the newest policy
+//!   and posts it to the [`Mailbox`]; a periodic status line; and, while an env-server round
+//!   trip hangs, the removal of dead nodes, so a killed env-server is noticed within a
+//!   fraction of a second instead of at the round-trip timeout.
+//! - The step thread: env-server round trips, transitions to the learner (one that no
+//!   learner took is retried, never dropped), lockstep waits, and the wait for a lost
+//!   env-server to come back. It blocks on the mailbox, never spins.
+//!
+//! iceoryx2 ports are not `Send`: each thread has its own node and creates the ports it
+//! uses there.
+
+use std::pin::pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use lcrl_nn::Layout;
+use lcrl_proto::runtime::{self, PolicyHeader, RuntimeServiceNames, per_actor_seed};
+use lcrl_proto::wake::{AsyncListener, terminated};
+use lcrl_proto::{ClientError, RunId, Termination};
+use tracing::{debug, error, info, warn};
+
+use crate::mailbox::{Mailbox, Stop, Wake};
+use crate::remote::{
+    PolicyUpdate, PublishAdder, RemoteEnv, RemoteError, check_hash, latest_policy, reap_dead_nodes,
+    server_lost,
+};
+use crate::{Actor, ActorError};
+
+/// Longest wait on `policy-ready` before looking at the subscriber anyway: the current
+/// policy reaches a late joiner from the history, without a notification.
+const POLICY_SLICE: Duration = Duration::from_millis(50);
+/// How often the supervision looks for a hanging round trip.
+const REAP_EVERY: Duration = Duration::from_millis(100);
+/// A round trip in flight this long makes the supervision remove dead nodes (an
+/// env-server answers in microseconds; one that takes this long may have been killed).
+const REAP_AFTER: Duration = Duration::from_millis(200);
+/// One attempt to find a restarted env-server's spec.
+const RECONNECT_SLICE: Duration = Duration::from_millis(500);
+/// Pause before retrying a transition that no learner took.
+const RETRY_PENDING: Duration = Duration::from_millis(20);
+
+/// What an actor process is asked to do.
+#[derive(Debug, Clone)]
+pub struct ActorOptions {
+    pub run: RunId,
+    pub problem: String,
+    pub actor_id: u64,
+    /// Base seed of the exploration and env streams (by default the learner's).
+    pub seed: Option<u64>,
+    /// After each transition, wait for weights that account for it.
+    pub lockstep: bool,
+    /// Wait for the learner's first policy, for the env-server at start, and for each
+    /// round trip.
+    pub timeout: Duration,
+    /// How long to wait for a lost env-server to come back: `None` without limit, zero
+    /// not at all.
+    pub env_wait: Option<Duration>,
+    /// Period of the status line (`None`: no status line).
+    pub status_every: Option<Duration>,
+}
+
+/// The env-server's state as the status line reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum EnvState {
+    Connecting = 0,
+    Connected = 1,
+    Waiting = 2,
+}
+
+/// What the step thread shares with the supervision, for the status line and the reaper.
+struct Progress {
+    origin: Instant,
+    steps: AtomicU64,
+    sent: AtomicU64,
+    version: AtomicU64,
+    restarts: AtomicU64,
+    env: AtomicU8,
+    /// When `env` last changed (µs since `origin`).
+    env_since: AtomicU64,
+    /// When the round trip in flight began (µs since `origin`, plus one; 0 when none is).
+    round_trip: AtomicU64,
+}
+
+impl Progress {
+    fn new(version: u64) -> Self {
+        Self {
+            origin: Instant::now(),
+            steps: AtomicU64::new(0),
+            sent: AtomicU64::new(0),
+            version: AtomicU64::new(version),
+            restarts: AtomicU64::new(0),
+            env: AtomicU8::new(EnvState::Connecting as u8),
+            env_since: AtomicU64::new(0),
+            round_trip: AtomicU64::new(0),
+        }
+    }
+
+    fn now_us(&self) -> u64 {
+        self.origin.elapsed().as_micros() as u64
+    }
+
+    fn set_env(&self, state: EnvState) {
+        self.env_since.store(self.now_us(), Ordering::Relaxed);
+        self.env.store(state as u8, Ordering::Relaxed);
+    }
+
+    fn env(&self) -> (EnvState, Duration) {
+        let state = match self.env.load(Ordering::Relaxed) {
+            1 => EnvState::Connected,
+            2 => EnvState::Waiting,
+            _ => EnvState::Connecting,
+        };
+        let since = self.env_since.load(Ordering::Relaxed);
+        (
+            state,
+            Duration::from_micros(self.now_us().saturating_sub(since)),
+        )
+    }
+
+    fn begin_round_trip(&self) {
+        self.round_trip.store(self.now_us() + 1, Ordering::Relaxed);
+    }
+
+    fn end_round_trip(&self) {
+        self.round_trip.store(0, Ordering::Relaxed);
+    }
+
+    /// Whether a round trip has been in flight for longer than `limit`.
+    fn round_trip_longer_than(&self, limit: Duration) -> bool {
+        match self.round_trip.load(Ordering::Relaxed) {
+            0 => false,
+            began => self.now_us().saturating_sub(began - 1) > limit.as_micros() as u64,
+        }
+    }
+}
+
+/// Run the actor until the learner's final policy or a signal; returns the steps taken.
+pub fn run(options: &ActorOptions, termination: Termination) -> Result<u64, RemoteError> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| RemoteError::Process {
+            what: "supervision runtime",
+            reason: e.to_string(),
+        })?;
+    runtime.block_on(supervise(options, termination))
+}
+
+/// The newest policy, waiting up to `timeout` for the first.
+async fn first_policy(
+    subscriber: &PolicySubscriber,
+    ready: &AsyncListener,
+    timeout: Duration,
+) -> Result<Option<PolicyUpdate>, RemoteError> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(update) = latest_policy(subscriber)? {
+            return Ok(Some(update));
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(None);
+        }
+        ready.wait_timeout(left.min(POLICY_SLICE)).await?;
+    }
+}
+
+type PolicySubscriber = lcrl_proto::iceoryx2::port::subscriber::Subscriber<
+    lcrl_proto::iceoryx2::prelude::ipc::Service,
+    [f32],
+    PolicyHeader,
+>;
+
+/// Post every new policy to the mailbox until the learner's final one.
+async fn forward_policies(
+    subscriber: &PolicySubscriber,
+    ready: &AsyncListener,
+    mailbox: &Mailbox,
+) -> Result<(), RemoteError> {
+    loop {
+        if let Some(update) = latest_policy(subscriber)? {
+            let last = update.is_final();
+            mailbox.post(update);
+            if last {
+                return Ok(());
+            }
+        }
+        ready.wait_timeout(POLICY_SLICE).await?;
+    }
+}
+
+/// Waits for the next tick of `interval`, or forever without one.
+async fn tick(interval: &mut Option<tokio::time::Interval>) {
+    match interval {
+        Some(i) => {
+            i.tick().await;
+        }
+        None => std::future::pending().await,
+    }
+}
+
+async fn supervise(options: &ActorOptions, termination: Termination) -> Result<u64, RemoteError> {
+    let run = &options.run;
+    let names = RuntimeServiceNames::new(run);
+    // The supervision's node: the policy subscription lives on this thread.
+    let node = runtime::run_node(run)?;
+    let policy_service = runtime::policy_service(&node, &names)?;
+    let policy_sub = runtime::policy_subscriber(&policy_service)?;
+    let policy_ready = AsyncListener::new(runtime::listener(&node, &names.policy_ready)?)?;
+
+    let first = tokio::select! {
+        first = first_policy(&policy_sub, &policy_ready, options.timeout) => first?,
+        () = terminated(termination) => return Ok(0),
+    };
+    let first = first.ok_or_else(|| RemoteError::NoLearner {
+        run: run.to_string(),
+        waited: options.timeout,
+    })?;
+    if first.is_final() {
+        return Ok(0);
+    }
+
+    let mailbox = Mailbox::new();
+    let progress = Arc::new(Progress::new(first.header.version));
+    let (done_tx, mut done) = tokio::sync::oneshot::channel();
+    let step_thread = {
+        let (options, mailbox, progress) = (options.clone(), mailbox.clone(), progress.clone());
+        std::thread::Builder::new()
+            .name(format!("actor-{}-steps", options.actor_id))
+            .spawn(move || {
+                let result = step_loop(&options, &first, &mailbox, &progress, termination);
+                // The env-server connection lives in this thread's storage: drop it here.
+                RemoteEnv::disconnect();
+                let _ = done_tx.send(result);
+            })
+            .map_err(|e| RemoteError::Process {
+                what: "step thread",
+                reason: e.to_string(),
+            })?
+    };
+
+    let mut forward = pin!(forward_policies(&policy_sub, &policy_ready, &mailbox));
+    let mut signal = pin!(terminated(termination));
+    let (mut forwarding, mut signalled) = (true, false);
+    let mut failure = None;
+    let mut status = options
+        .status_every
+        .map(|period| tokio::time::interval_at(tokio::time::Instant::now() + period, period));
+    let mut last_status = (Instant::now(), 0u64);
+    let mut reaper = tokio::time::interval(REAP_EVERY);
+    reaper.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+
+    let outcome = loop {
+        tokio::select! {
+            result = &mut done => {
+                break result.unwrap_or_else(|_| Err(RemoteError::Process {
+                    what: "step loop",
+                    reason: "it ended without a result".into(),
+                }));
+            }
+            result = &mut forward, if forwarding => {
+                forwarding = false;
+                if let Err(e) = result {
+                    error!("actor {}: the policy subscription failed: {e}", options.actor_id);
+                    failure = Some(e);
+                    mailbox.stop(Stop::Failed);
+                }
+            }
+            () = &mut signal, if !signalled => {
+                signalled = true;
+                info!("actor {}: termination requested, stopping", options.actor_id);
+                mailbox.stop(Stop::Interrupted);
+            }
+            () = tick(&mut status) => log_status(options, &progress, &mut last_status),
+            _ = reaper.tick() => {
+                if progress.round_trip_longer_than(REAP_AFTER) {
+                    match reap_dead_nodes(run) {
+                        Ok(0) => {}
+                        Ok(n) => debug!("removed {n} dead node(s) of run {run}"),
+                        Err(e) => debug!("looking for dead nodes: {e}"),
+                    }
+                }
+            }
+        }
+    };
+    if step_thread.join().is_err() {
+        error!("actor {}: the step thread panicked", options.actor_id);
+    }
+    match failure {
+        Some(e) => Err(e),
+        None => outcome,
+    }
+}
+
+fn log_status(options: &ActorOptions, progress: &Progress, last: &mut (Instant, u64)) {
+    let steps = progress.steps.load(Ordering::Relaxed);
+    let now = Instant::now();
+    let rate = (steps - last.1.min(steps)) as f64 / now.duration_since(last.0).as_secs_f64();
+    *last = (now, steps);
+    let env = match progress.env() {
+        (EnvState::Connecting, _) => "connecting".to_string(),
+        (EnvState::Connected, _) => match progress.restarts.load(Ordering::Relaxed) {
+            0 => "connected".to_string(),
+            n => format!("connected ({n} restart(s) survived)"),
+        },
+        (EnvState::Waiting, since) => {
+            format!(
+                "gone for {:.1} s, waiting for a restart",
+                since.as_secs_f64()
+            )
+        }
+    };
+    info!(
+        "actor {}: {steps} steps ({rate:.0} steps/s), {} transitions sent, policy version {}, \
+         env-server {env}",
+        options.actor_id,
+        progress.sent.load(Ordering::Relaxed),
+        progress.version.load(Ordering::Relaxed)
+    );
+}
+
+/// Swap in `update`'s weights if they are new; false for the learner's final policy.
+fn swap_in(
+    actor: &mut Actor,
+    layout: &Layout,
+    current: &mut PolicyHeader,
+    update: &PolicyUpdate,
+    progress: &Progress,
+) -> Result<bool, RemoteError> {
+    if update.is_final() {
+        return Ok(false);
+    }
+    check_hash(layout, &update.header)?;
+    if update.header.version != current.version {
+        actor
+            .load_policy(&update.params)
+            .map_err(|e| RemoteError::Mismatch(format!("policy weights: {e}")))?;
+    }
+    *current = update.header;
+    progress.version.store(current.version, Ordering::Relaxed);
+    Ok(true)
+}
+
+/// How a wait for the env-server ended.
+enum Resume {
+    /// It is back; the next step starts a fresh episode.
+    Resumed,
+    /// Training ended or a stop was requested while waiting.
+    Ended,
+}
+
+/// The step thread: connects to the env-server, then steps and publishes until the
+/// learner's final policy or a stop. Returns the steps taken.
+fn step_loop(
+    o: &ActorOptions,
+    first: &PolicyUpdate,
+    mailbox: &Mailbox,
+    progress: &Progress,
+    termination: Termination,
+) -> Result<u64, RemoteError> {
+    let run = &o.run;
+    let policy = first.policy()?;
+    let layout = policy.layout().clone();
+    let alpha_dim = if first.header.preferences > 1 {
+        first.header.preferences as usize
+    } else {
+        0
+    };
+    let (actor_base, env_base) = match o.seed {
+        Some(s) => (s, s),
+        None => (first.header.actor_seed, first.header.env_seed),
+    };
+    let mut env = RemoteEnv::connect(
+        run,
+        &o.problem,
+        o.actor_id,
+        o.timeout,
+        per_actor_seed(env_base, o.actor_id),
+    )?;
+    progress.set_env(EnvState::Connected);
+    {
+        use lcrl_physics::Env;
+        let spec = env.spec();
+        if spec.obs_dim + alpha_dim != layout.input_dim() || spec.action_dim != layout.output_dim()
+        {
+            return Err(RemoteError::Mismatch(format!(
+                "env-server {} has obs_dim {} (+{alpha_dim} preference weights) and action_dim {}, \
+                 the learner's policy ({layout}) takes {} inputs and gives {} outputs",
+                spec.problem,
+                spec.obs_dim,
+                spec.action_dim,
+                layout.input_dim(),
+                layout.output_dim()
+            )));
+        }
+    }
+    let mut actor = Actor::new(
+        policy,
+        first.exploration(),
+        per_actor_seed(actor_base, o.actor_id),
+    )
+    .with_preferences(first.header.preferences as usize);
+    // This thread's own node for the transition ports.
+    let names = RuntimeServiceNames::new(run);
+    let node = runtime::run_node(run)?;
+    let transitions = runtime::transition_service(&node, &names)?;
+    let publisher = runtime::transition_publisher(&transitions)?;
+    let notifier = runtime::notifier(&node, &names.transitions_ready)?;
+    let mut adder = PublishAdder::new(publisher, notifier, o.actor_id);
+    let mut current = first.header;
+    info!(
+        "actor {} joined run {run} at policy version {} (lockstep: {})",
+        o.actor_id, current.version, o.lockstep
+    );
+
+    loop {
+        if termination.requested() || mailbox.stopped().is_some() {
+            return Ok(actor.steps());
+        }
+        progress.begin_round_trip();
+        let stepped = actor.step(&mut env, &mut adder);
+        progress.end_round_trip();
+        if let Err(e) = stepped {
+            // A failed round trip surfaces as whatever the step tripped over next (a
+            // missing observation, say): the connection's own error says what happened.
+            let cause = env.take_failure();
+            match (e, cause) {
+                (ActorError::Adder(e), _) => return Err(e),
+                (_, Some(cause)) if server_lost(&cause) => {
+                    match wait_for_env_server(
+                        o,
+                        &mut env,
+                        cause,
+                        (&mut actor, &layout, &mut current),
+                        adder.sent,
+                        mailbox,
+                        progress,
+                        termination,
+                    )? {
+                        Resume::Resumed => continue,
+                        Resume::Ended => return Ok(actor.steps()),
+                    }
+                }
+                (_, Some(cause)) => return Err(cause.into()),
+                (ActorError::Env(e), None) => {
+                    return Err(RemoteError::Mismatch(format!("environment: {e}")));
+                }
+                (ActorError::Policy(e), None) => return Err(RemoteError::Mismatch(e.to_string())),
+            }
+        }
+        progress.steps.store(actor.steps(), Ordering::Relaxed);
+        // No learner took the transition (none yet, restarting, or finished): retry it until
+        // one does, or until the end of training.
+        while adder.has_pending() {
+            match mailbox.wait_for(Some(RETRY_PENDING), |_| false) {
+                // Only a final policy is accepted here.
+                Wake::Stop(_) | Wake::Policy(_) => return Ok(actor.steps()),
+                Wake::TimedOut => {}
+            }
+            adder.retry_pending()?;
+        }
+        progress.sent.store(adder.sent, Ordering::Relaxed);
+        let sent = adder.sent;
+        let update = if o.lockstep {
+            match mailbox.wait_for(None, |u| u.header.transitions >= sent) {
+                Wake::Policy(u) => Some(u),
+                Wake::Stop(_) => return Ok(actor.steps()),
+                Wake::TimedOut => None,
+            }
+        } else {
+            mailbox.take()
+        };
+        if let Some(update) = update
+            && !swap_in(&mut actor, &layout, &mut current, &update, progress)?
+        {
+            return Ok(actor.steps());
+        }
+    }
+}
+
+/// The env-server was lost: publish nothing for the interrupted step, keep the policy
+/// current, and look for the server's spec until it is back (then check that it is the
+/// same machine), the wait limit passes, training ends or a stop is requested.
+#[allow(clippy::too_many_arguments)]
+fn wait_for_env_server(
+    o: &ActorOptions,
+    env: &mut RemoteEnv,
+    cause: ClientError,
+    (actor, layout, current): (&mut Actor, &Layout, &mut PolicyHeader),
+    sent: u64,
+    mailbox: &Mailbox,
+    progress: &Progress,
+    termination: Termination,
+) -> Result<Resume, RemoteError> {
+    let lost = |cause, outcome: String| RemoteError::EnvServerLost {
+        problem: o.problem.clone(),
+        run: o.run.to_string(),
+        cause: Box::new(cause),
+        outcome,
+    };
+    if o.env_wait == Some(Duration::ZERO) {
+        return Err(lost(
+            cause,
+            "not waiting for a restart (--env-wait-s 0)".into(),
+        ));
+    }
+    warn!(
+        "env-server for {} in run {} gone; waiting for it to restart (actor {}, {sent} \
+         transitions sent; {cause})",
+        o.problem, o.run, o.actor_id
+    );
+    progress.set_env(EnvState::Waiting);
+    let since = Instant::now();
+    loop {
+        if termination.requested() || mailbox.stopped().is_some() {
+            return Ok(Resume::Ended);
+        }
+        if let Some(update) = mailbox.take()
+            && !swap_in(actor, layout, current, &update, progress)?
+        {
+            info!(
+                "actor {}: training ended while the env-server was gone",
+                o.actor_id
+            );
+            return Ok(Resume::Ended);
+        }
+        let waited = since.elapsed();
+        let mut slice = RECONNECT_SLICE;
+        if let Some(limit) = o.env_wait {
+            if waited >= limit {
+                return Err(lost(
+                    cause,
+                    format!("no env-server came back within {limit:?} (--env-wait-s)"),
+                ));
+            }
+            slice = slice.min(limit - waited);
+        }
+        let attempt = Instant::now();
+        if let Some(spec) = env.reconnect(slice)? {
+            info!(
+                "env-server for {} in run {} back after {:.1} s (server instance {:#018x}); \
+                 actor {} starts a fresh episode",
+                o.problem,
+                o.run,
+                since.elapsed().as_secs_f64(),
+                spec.server_instance,
+                o.actor_id
+            );
+            progress.restarts.fetch_add(1, Ordering::Relaxed);
+            progress.set_env(EnvState::Connected);
+            return Ok(Resume::Resumed);
+        }
+        // An attempt that gave up early (an iceoryx2 error, say) must not make this a spin:
+        // sleep out the slice, waking for a stop or the final policy.
+        let rest = slice.saturating_sub(attempt.elapsed());
+        if !rest.is_zero() {
+            match mailbox.wait_for(Some(rest), |_| false) {
+                Wake::Stop(_) | Wake::Policy(_) => return Ok(Resume::Ended),
+                Wake::TimedOut => {}
+            }
+        }
+    }
+}

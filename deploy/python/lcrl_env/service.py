@@ -1,0 +1,457 @@
+"""The request logic of an env-server without IPC, as ``EnvService`` in
+``env-server/src/serve.rs``: one environment per actor, the protocol's rules in the
+documented order, machine protection ahead of the environment, the watchdog, counters.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from . import layout as L
+from .adapters import Band, ObservablesFn, StateAccess
+from .layout import Envelope, EnvRequest, EnvResponse, RequestKind, Status
+from .protection import Protection
+
+log = logging.getLogger("lcrl_env.service")
+
+ACTOR_IDLE_EVICTION_S = 60.0
+
+
+@dataclass
+class Spec:
+    """What the server publishes (the decoded ``EnvSpecMsg``)."""
+
+    problem: str
+    objective: str
+    obs_dim: int
+    action_dim: int
+    state_dim: int
+    observable_names: list[str]
+    objective_names: list[str]
+    action_low: list[float]
+    action_high: list[float]
+    episode_len: int
+    band: Band
+    table_hash: int
+    server_instance: int
+    action_tolerance: float
+    max_step_change: Optional[float]
+    watchdog_s: Optional[float]
+
+    def encode(self) -> L.EnvSpecMsg:
+        """The fixed layout; refuses anything that does not fit (``LayoutError``)."""
+        for what, n, cap in [
+            ("obs_dim", self.obs_dim, L.MAX_DIM),
+            ("action_dim", self.action_dim, L.MAX_DIM),
+            ("state_dim", self.state_dim, L.MAX_DIM),
+            ("observables", len(self.observable_names), L.MAX_OBSERVABLES),
+            ("objectives", len(self.objective_names), L.MAX_OBJECTIVES),
+        ]:
+            if n > cap:
+                raise L.LayoutError(
+                    f"problem {self.problem} has {what} = {n}, more than the lcrl protocol carries ({cap})"
+                )
+        if not 0 <= self.band.observable < len(self.observable_names):
+            raise L.LayoutError(
+                f"constraint on observable {self.band.observable} of {len(self.observable_names)}"
+            )
+        msg = L.EnvSpecMsg()
+        msg.protocol_version = L.PROTOCOL_VERSION
+        msg.obs_dim = self.obs_dim
+        msg.action_dim = self.action_dim
+        msg.state_dim = self.state_dim
+        msg.observables_len = len(self.observable_names)
+        msg.objectives_len = len(self.objective_names)
+        msg.episode_len = self.episode_len
+        msg.constraint_observable = self.band.observable
+        msg.constraint_lower = self.band.lower
+        msg.constraint_upper = self.band.upper
+        msg.constraint_weight = self.band.weight
+        msg.table_hash = self.table_hash & 0xFFFFFFFFFFFFFFFF
+        msg.server_instance = self.server_instance
+        msg.action_tolerance = self.action_tolerance
+        msg.max_step_change = math.inf if self.max_step_change is None else self.max_step_change
+        msg.watchdog_ms = 0 if self.watchdog_s is None else max(1, round(self.watchdog_s * 1000))
+        L.write_name(msg.problem, "problem", self.problem)
+        L.write_name(msg.objective, "objective", self.objective)
+        for i, name in enumerate(self.observable_names):
+            L.write_name(msg.observable_names[i], "observable name", name)
+        for i, name in enumerate(self.objective_names):
+            L.write_name(msg.objective_names[i], "objective name", name)
+        L.fill(msg.action_low, self.action_low)
+        L.fill(msg.action_high, self.action_high)
+        return msg
+
+
+@dataclass
+class Counters:
+    """The numbers published on ``…/status``."""
+
+    resets_served: int = 0
+    steps_served: int = 0
+    watchdog_restores: int = 0
+    responses: list[int] = field(default_factory=lambda: [0] * L.STATUS_SLOTS)
+
+    def snapshot(self) -> tuple:
+        return (self.resets_served, self.steps_served, self.watchdog_restores, tuple(self.responses))
+
+
+@dataclass
+class Machine:
+    """One actor's environment and what the server remembers about it."""
+
+    env: Any
+    # The seed of the actor's first reset without one (then None: the stream goes on).
+    first_seed: Optional[int]
+    episode: Optional[int] = None
+    done: bool = False
+    last_sequence: int = 0
+    # Current setting in action units: the change limit's reference.
+    setting: Optional[list[float]] = None
+    last_activity: float = 0.0
+    safe_state: Optional[list[float]] = None
+    # Activity since the last restore: a silent machine is restored once, not every tick.
+    armed: bool = False
+    # The watchdog restored the machine since the last reset: the episode is void.
+    voided: bool = False
+    obs: Any = None
+
+
+def actor_seed(seed: int, actor_id: int) -> int:
+    """splitmix64 of the server seed and the actor id, as the Rust server mixes them."""
+    m = 0xFFFFFFFFFFFFFFFF
+    z = (seed ^ (actor_id * 0x9E3779B97F4A7C15)) & m
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & m
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & m
+    return z ^ (z >> 31)
+
+
+def _floats(x: Any) -> list[float]:
+    return [float(v) for v in np.ravel(np.asarray(x, dtype=np.float64))]
+
+
+class EnvService:
+    """Answers requests; never raises on any request content."""
+
+    def __init__(
+        self,
+        make_env: Callable[[], Any],
+        spec: Spec,
+        protection: Protection,
+        observables: ObservablesFn,
+        flatten_obs: Callable[[Any], list[float]],
+        state: Optional[Callable[[Any], StateAccess]],
+        seed: int = 0,
+        max_actors: int = 1024,
+        action_dtype: Any = np.float64,
+    ) -> None:
+        self.make_env = make_env
+        self.spec = spec
+        self.protection = protection
+        self.observables = observables
+        self.flatten_obs = flatten_obs
+        self.state_factory = state
+        self.state: Optional[StateAccess] = None
+        self.seed = seed
+        self.max_actors = max_actors
+        self.action_dtype = action_dtype
+        self.machines: dict[int, Machine] = {}
+        self.counters = Counters()
+        self.started = time.monotonic()
+        self.prefix = f"env-server {spec.problem}"
+
+    # --- bookkeeping -------------------------------------------------------------------
+
+    def handle(self, request: EnvRequest, now: float) -> EnvResponse:
+        """Answer one request and count it."""
+        try:
+            response = self._answer(request, now)
+        except Exception as e:  # a user environment may raise anything: report, never die
+            log.exception("environment failed", extra={"actor": request.envelope.actor_id})
+            machine = self.machines.get(request.envelope.actor_id)
+            if machine is not None:
+                machine.done = True
+            response = self._refuse(request.envelope, Status.MACHINE_FAULT, f"{type(e).__name__}: {e}")
+        status = Status(response.status)  # always one of ours
+        self.counters.responses[int(status)] += 1
+        count = self.counters.responses[int(status)]
+        if status == Status.OK:
+            if request.envelope.kind == RequestKind.STEP:
+                self.counters.steps_served += 1
+            else:
+                self.counters.resets_served += 1
+        else:
+            # Every refusal at debug; at warning the 1st, 2nd, 4th, 8th, … of each kind.
+            level = logging.WARNING if count & (count - 1) == 0 else logging.DEBUG
+            log.log(
+                level,
+                "refused: %s",
+                L.read_text(response.message),
+                extra={"actor": request.envelope.actor_id, "status": status.label, "count": count},
+            )
+        return response
+
+    def _refuse(self, envelope: Envelope, status: Status, reason: str) -> EnvResponse:
+        return L.refusal(envelope, status, f"{self.prefix}: {reason}")
+
+    def status_msg(self, now: float) -> L.EnvStatusMsg:
+        msg = L.EnvStatusMsg()
+        msg.protocol_version = L.PROTOCOL_VERSION
+        msg.actors = min(len(self.machines), 0xFFFFFFFF)
+        msg.server_instance = self.spec.server_instance
+        msg.uptime_ms = int((now - self.started) * 1000)
+        msg.resets_served = self.counters.resets_served
+        msg.steps_served = self.counters.steps_served
+        msg.watchdog_restores = self.counters.watchdog_restores
+        msg.responses[:] = self.counters.responses
+        return msg
+
+    # --- the rules, in the order of docs/env-server-protocol.md section 5 -----------------
+
+    def _answer(self, request: EnvRequest, now: float) -> EnvResponse:
+        e = request.envelope
+        if e.protocol_version != L.PROTOCOL_VERSION:
+            return self._refuse(
+                e,
+                Status.VERSION_MISMATCH,
+                f"speaks lcrl protocol v{L.PROTOCOL_VERSION}, the request v{e.protocol_version}",
+            )
+        if e.kind not in (RequestKind.RESET, RequestKind.RESET_TO, RequestKind.STEP):
+            return self._refuse(e, Status.UNKNOWN_REQUEST, f"unknown request kind {e.kind}")
+        if request.len > L.MAX_DIM:
+            return self._refuse(
+                e,
+                Status.WRONG_DIMENSION,
+                f"request claims {request.len} values, a request holds at most {L.MAX_DIM}",
+            )
+        values = list(request.values[: request.len])
+        machine = self.machines.get(e.actor_id)
+        if machine is None:
+            refused = self._make_room(e, now)
+            if refused is not None:
+                return refused
+            machine = self._new_machine(e.actor_id, now)
+        kind = RequestKind(e.kind)
+        if kind == RequestKind.STEP and e.sequence <= machine.last_sequence:
+            return self._refuse(
+                e,
+                Status.OUT_OF_ORDER,
+                f"sequence {e.sequence} is not above the actor's previous {machine.last_sequence}",
+            )
+        machine.last_sequence = e.sequence
+        machine.last_activity = now
+        machine.armed = True
+        if kind == RequestKind.STEP:
+            return self._step(request, machine, values)
+        return self._reset(request, machine, kind, values)
+
+    def _make_room(self, e: Envelope, now: float) -> Optional[EnvResponse]:
+        if len(self.machines) < self.max_actors:
+            return None
+        idlest = min(self.machines.items(), key=lambda kv: kv[1].last_activity, default=None)
+        if idlest is not None and now - idlest[1].last_activity >= ACTOR_IDLE_EVICTION_S:
+            log.info("dropping the machine of an idle actor to make room", extra={"actor": idlest[0]})
+            self._close(self.machines.pop(idlest[0]))
+            return None
+        return self._refuse(
+            e, Status.TOO_MANY_ACTORS, f"already keeps machines for {len(self.machines)} actors"
+        )
+
+    def _new_machine(self, actor_id: int, now: float) -> Machine:
+        env = self.make_env()
+        machine = Machine(env=env, first_seed=actor_seed(self.seed, actor_id), last_activity=now)
+        self.machines[actor_id] = machine
+        log.info("new actor", extra={"actor": actor_id})
+        return machine
+
+    @staticmethod
+    def _close(machine: Machine) -> None:
+        try:
+            machine.env.close()
+        except Exception as e:  # closing is best effort
+            log.warning("closing an environment: %s", e)
+
+    def _state_access(self, env: Any) -> Optional[StateAccess]:
+        if self.state_factory is None:
+            return None
+        if self.state is None:
+            self.state = self.state_factory(env)
+        return self.state
+
+    def _setting_after_reset(self, env: Any, obs: Any) -> Optional[list[float]]:
+        access = self._state_access(env)
+        hook = getattr(access, "setting_after_reset", None)
+        if hook is None:
+            return None
+        setting = hook(env, obs)
+        return None if setting is None else _floats(setting)
+
+    def _reset(
+        self, request: EnvRequest, machine: Machine, kind: RequestKind, values: list[float]
+    ) -> EnvResponse:
+        e = request.envelope
+        env = machine.env
+        if kind == RequestKind.RESET:
+            if request.has_seed:
+                seed: Optional[int] = int(request.seed)
+            elif machine.first_seed is not None:
+                # The first reset of an actor draws from its own reproducible stream.
+                seed = machine.first_seed
+            else:
+                seed = None
+            machine.first_seed = None
+            obs, _info = env.reset(seed=seed)
+        else:
+            access = self._state_access(env)
+            if access is None:
+                return self._refuse(
+                    e,
+                    Status.INVALID_STATE,
+                    "this server has no state access (--state) so it cannot reset to a state; "
+                    "nothing applied",
+                )
+            if len(values) != self.spec.state_dim:
+                return self._refuse(
+                    e,
+                    Status.WRONG_DIMENSION,
+                    f"the state has {len(values)} components, this machine's has {self.spec.state_dim}",
+                )
+            if not all(math.isfinite(v) for v in values):
+                return self._refuse(e, Status.INVALID_STATE, "the state is not finite; nothing applied")
+            try:
+                obs = access.set_state(env, values)
+            except ValueError as err:
+                return self._refuse(e, Status.INVALID_STATE, f"{err}; nothing applied")
+        flat = self.flatten_obs(obs)
+        machine.obs = obs
+        machine.episode = e.episode_id
+        machine.done = False
+        machine.voided = False
+        machine.setting = self._setting_after_reset(env, obs)
+        access = self._state_access(env)
+        if access is not None:
+            # The start of an episode is the operator's configuration: safe by definition.
+            machine.safe_state = _floats(access.get_state(env))
+        response = L.answer(e, Status.OK)
+        response.obs_len = L.fill(response.obs, flat)
+        return response
+
+    def _step(self, request: EnvRequest, machine: Machine, values: list[float]) -> EnvResponse:
+        e = request.envelope
+        if machine.voided:
+            return self._refuse(
+                e,
+                Status.WATCHDOG_RESTORED,
+                "the watchdog returned this machine to its last safe settings after a silence; "
+                "reset to start a new episode",
+            )
+        if machine.episode is None:
+            return self._refuse(e, Status.NOT_RESET, "no episode running; reset first")
+        if e.episode_id != machine.episode:
+            return self._refuse(
+                e,
+                Status.WRONG_EPISODE,
+                f"step for episode {e.episode_id}, the actor's current episode is {machine.episode}",
+            )
+        checked = self.protection.check(values, machine.setting)
+        if not isinstance(checked, list):
+            return self._refuse(e, checked.status, checked.message)
+        if machine.done:
+            return self._refuse(e, Status.NOT_RESET, "the episode is over; reset first")
+        # Protection passed: only now does the machine move.
+        action = np.asarray(checked, dtype=self.action_dtype)
+        next_obs, reward, terminated, truncated, info = machine.env.step(action)
+        machine.setting = checked
+        machine.done = bool(terminated or truncated)
+        observables = [float(o) for o in self.observables(machine.obs, action, next_obs, info)]
+        machine.obs = next_obs
+        if len(observables) != len(self.spec.observable_names):
+            machine.done = True
+            return self._refuse(
+                e,
+                Status.MACHINE_FAULT,
+                f"the step was applied but the observables function returned {len(observables)} "
+                f"values for {len(self.spec.observable_names)} names; reset first",
+            )
+        rewards = _floats(reward)
+        if len(rewards) != len(self.spec.objective_names):
+            machine.done = True
+            return self._refuse(
+                e,
+                Status.MACHINE_FAULT,
+                f"the step was applied but the environment returned {len(rewards)} rewards for "
+                f"the objectives {self.spec.objective_names}; reset first",
+            )
+        flat = self.flatten_obs(next_obs)
+        if self.spec.band.contains(observables):
+            access = self._state_access(machine.env)
+            if access is not None:
+                machine.safe_state = _floats(access.get_state(machine.env))
+        response = L.answer(e, Status.OK)
+        response.obs_len = L.fill(response.obs, flat)
+        response.reward_len = L.fill(response.reward, rewards)
+        response.observables_len = L.fill(response.observables, observables)
+        response.constraint = self.spec.band.penalty(observables)
+        response.terminated = int(bool(terminated))
+        response.truncated = int(bool(truncated))
+        return response
+
+    def watchdog(self, now: float) -> int:
+        """Return every machine silent for the watchdog's time to its last safe settings."""
+        silence = self.spec.watchdog_s
+        if silence is None:
+            return 0
+        restored = 0
+        for actor, machine in self.machines.items():
+            if not (machine.armed and now - machine.last_activity >= silence):
+                continue
+            machine.armed = False
+            if machine.safe_state is None or machine.episode is None:
+                continue  # never reset: this actor never moved the machine
+            access = self._state_access(machine.env)
+            if access is None:
+                continue
+            try:
+                obs = access.set_state(machine.env, machine.safe_state)
+            except Exception as err:  # a real machine may refuse; say so loudly
+                log.error(
+                    "watchdog: restoring the last safe settings failed: %s", err, extra={"actor": actor}
+                )
+                continue
+            machine.obs = obs
+            machine.setting = self._setting_after_reset(machine.env, obs)
+            machine.voided = True
+            machine.done = False
+            restored += 1
+            self.counters.watchdog_restores += 1
+            log.warning(
+                "watchdog: actor silent; its machine is back at its last safe settings",
+                extra={
+                    "actor": actor,
+                    "idle_s": round(now - machine.last_activity, 3),
+                    "restores": self.counters.watchdog_restores,
+                },
+            )
+        return restored
+
+    def close(self) -> None:
+        for machine in self.machines.values():
+            self._close(machine)
+        self.machines.clear()
+
+    def summary(self) -> dict[str, Any]:
+        refusals = {Status(i).label: n for i, n in enumerate(self.counters.responses) if i != 0 and n > 0}
+        return {
+            "steps": self.counters.steps_served,
+            "resets": self.counters.resets_served,
+            "actors": len(self.machines),
+            "watchdog_restores": self.counters.watchdog_restores,
+            "refusals": sum(refusals.values()),
+            "by_kind": refusals,
+        }
