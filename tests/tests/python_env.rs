@@ -3,13 +3,14 @@
 //! without applying them, and a short TD3 training runs through it (`deploy/run_local.sh
 //! --env-cmd`). Each stops cleanly on SIGTERM and leaves no file of its run.
 //!
-//! The interpreter is `$LCRL_PYTHON`, else `target/python-venv/bin/python` (made by
-//! `deploy/python/setup_venv.sh`). Without either the tests fail under CI (`$CI` set) and
-//! otherwise print a SKIP line and pass.
+//! The interpreter is `$LCRL_PYTHON`, else `target/python-venv/bin/python`, made (or
+//! checked) by running `deploy/python/setup_venv.sh` (pip, from PyPI). If that fails the
+//! tests fail under CI (`$CI` set) and otherwise print a SKIP line and pass.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::OnceLock;
 use std::time::Duration;
 
 use lcrl_proto::{ClientError, EnvClient, RunId, Status};
@@ -19,20 +20,41 @@ use lcrl_tests::{Processes, bin, log_of, run_id, workspace_root};
 const CONNECT: Duration = Duration::from_secs(30);
 
 /// The Python interpreter with `lcrl_env`'s requirements, or `None` (after a SKIP line)
-/// when there is none outside CI.
+/// when there is none and none can be made outside CI.
 fn python(test: &str) -> Option<PathBuf> {
     if let Some(path) = std::env::var_os("LCRL_PYTHON") {
         return Some(PathBuf::from(path));
     }
-    let venv = workspace_root().join("target/python-venv/bin/python");
-    if venv.exists() {
-        return Some(venv);
+    // The README's test command alone sets the venv up (once for all tests of this file):
+    // setup_venv.sh is quick when the venv is already there.
+    static VENV: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    let venv = VENV.get_or_init(|| {
+        let root = workspace_root();
+        let out = Command::new("bash")
+            .arg(root.join("deploy/python/setup_venv.sh"))
+            .output()
+            .map_err(|e| format!("running deploy/python/setup_venv.sh: {e}"))?;
+        let python = root.join("target/python-venv/bin/python");
+        if out.status.success() && python.exists() {
+            Ok(python)
+        } else {
+            Err(format!(
+                "deploy/python/setup_venv.sh failed ({}): {}{}",
+                out.status,
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            ))
+        }
+    });
+    match venv {
+        Ok(python) => Some(python.clone()),
+        Err(why) => {
+            assert!(std::env::var_os("CI").is_none(), "{test}: {why}");
+            // Straight to stderr, past the test harness's capture, so the skip is seen.
+            let _ = writeln!(std::io::stderr(), "SKIP {test}: {why}");
+            None
+        }
     }
-    let why = "no Python for lcrl_env: run deploy/python/setup_venv.sh or set LCRL_PYTHON";
-    assert!(std::env::var_os("CI").is_none(), "{test}: {why}");
-    // Straight to stderr, past the test harness's capture, so the skip is seen.
-    let _ = writeln!(std::io::stderr(), "SKIP {test}: {why}");
-    None
 }
 
 /// `python -m lcrl_env …` with the package on the path even for a foreign interpreter.
