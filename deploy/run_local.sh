@@ -21,16 +21,35 @@ Options:
   --actors K      number of actor processes                         (default 2)
   --seed S        seed of every random stream                       (default 0)
   --run-dir DIR   the run directory                                 (default runs/<problem>-<agent>-<objective>-s<seed>-<time>)
-  --config FILE   TOML overriding defaults (keys as in a run's config.toml)
-  --serial        run environment, actor and learner in one process instead (no IPC)
+  --config FILE   TOML overriding the defaults, with the keys of a run's config.toml (any
+                  subset, e.g. deploy/configs/quick-8d.toml); the flags above win over it
+  --serial        run environment, actor and learner in one process instead (no IPC, no
+                  progress line: the learner logs each evaluation)
+  --env-cmd CMD   start CMD as the env-server instead of `env-server serve`, run as
+                  bash -c "exec CMD --run-id RUN_ID" with LCRL_RUN_ID exported; e.g.
+                  --env-cmd "target/python-venv/bin/python -m lcrl_env Pendulum-v1"
+                  (docs/python-env-server.md). It must serve --problem.
   -h, --help      this text
 
-Environment: CARGO (default cargo), RUST_LOG (default info for the learner, warn otherwise).
-Exit status: the learner's (0 on success), 2 for bad options, 130 after Ctrl-C.
+A short run that converges (5000 steps; about 20 s of training on 2 cores):
+  deploy/run_local.sh --config deploy/configs/quick-8d.toml
+
+Progress, after each evaluation (every eval.every steps): step, learner updates per second,
+mean heat (W), trip rate (/h) and energy gain (MeV) of the deterministic policy over the
+evaluation configurations, and the share of them inside the energy band (Pendulum: the
+return). Logs of every process are in RUN_DIR/logs/.
+
+Environment: CARGO (default cargo; the build step runs "$CARGO build --release"),
+CARGO_TARGET_DIR (default target/; the binaries are taken from its release/),
+RUST_LOG (default info for the learner, warn otherwise).
+Exit status: 0 when training ended and nothing of the run was left; the learner's status
+when it failed; 1 when the build failed; 2 for bad options; 3 when training ended but a
+process or shared-memory file of the run was left; 130 after Ctrl-C (143 after SIGTERM).
 USAGE
 }
 
 problem=8d agent=sparse-lc-td3 objective="" steps="" actors=2 seed=0 run_dir="" config="" serial=0
+env_cmd=""
 need() { [ $# -ge 2 ] || { echo "run_local.sh: $1 needs a value" >&2; usage >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -44,15 +63,25 @@ while [ $# -gt 0 ]; do
         --run-dir) need "$@"; run_dir="$2"; shift 2 ;;
         --config) need "$@"; config="$2"; shift 2 ;;
         --serial) serial=1; shift ;;
+        --env-cmd) need "$@"; env_cmd="$2"; shift 2 ;;
         *) echo "run_local.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
     esac
 done
 case "$actors" in ''|*[!0-9]*|0) echo "run_local.sh: --actors must be a positive integer, got '$actors'" >&2; exit 2 ;; esac
+case "$steps" in *[!0-9]*|0) echo "run_local.sh: --steps must be a positive integer, got '$steps'" >&2; exit 2 ;; esac
+case "$seed" in ''|*[!0-9]*) echo "run_local.sh: --seed must be a non-negative integer, got '$seed'" >&2; exit 2 ;; esac
+if [ -n "$config" ] && [ ! -r "$config" ]; then
+    echo "run_local.sh: --config $config: no such readable file" >&2
+    exit 2
+fi
 
 root="$(cd "$(dirname "$0")/.." && pwd)"
-"${CARGO:-cargo}" build --release --quiet --manifest-path "$root/Cargo.toml" \
-    -p lcrl-learner -p lcrl-actor -p lcrl-env-server
-bin="$root/target/release"
+if ! "${CARGO:-cargo}" build --release --quiet --manifest-path "$root/Cargo.toml" \
+    -p lcrl-learner -p lcrl-actor -p lcrl-env-server; then
+    echo "run_local.sh: the build failed" >&2
+    exit 1
+fi
+bin="${CARGO_TARGET_DIR:-$root/target}/release"
 
 # A run id of its own (at most 16 characters: iceoryx2's socket paths are short).
 run_id="r$(date +%s | tail -c 7)$$"
@@ -73,32 +102,74 @@ mkdir -p "$run_dir"
 logs="$run_dir/logs"
 mkdir -p "$logs"
 pids=()
+# The processes in the order they are started below: env-server, learner, actors.
+name_of() {
+    case "$1" in
+        0) echo env-server ;;
+        1) echo learner ;;
+        *) echo "actor-$(($1 - 2))" ;;
+    esac
+}
+# The last lines of a process's log, indented, on stderr.
+log_tail() { tail -n "${2:-10}" "$logs/$(name_of "$1").log" 2>/dev/null | sed 's/^/    /' >&2 || true; }
+# Stop every process of the run (SIGTERM; SIGKILL after 5 s), then check that none is left
+# and that the run left no file in /dev/shm or under its iceoryx2 root (the run's last
+# process removes them when it exits cleanly). Returns 1 if anything is left.
 cleanup() {
-    local pid
+    local i pid alive left=0 files
     for pid in "${pids[@]}"; do kill -TERM "$pid" 2>/dev/null || true; done
     for _ in $(seq 50); do
-        local alive=0
-        for pid in "${pids[@]}"; do kill -0 "$pid" 2>/dev/null && alive=1; done
-        [ $alive = 0 ] && break
+        alive=0
+        for pid in "${pids[@]}"; do
+            if kill -0 "$pid" 2>/dev/null; then alive=1; fi
+        done
+        if [ $alive = 0 ]; then break; fi
         sleep 0.1
     done
-    for pid in "${pids[@]}"; do
-        if kill -0 "$pid" 2>/dev/null; then
-            echo "run_local.sh: process $pid did not stop; killing it" >&2
-            kill -KILL "$pid" 2>/dev/null || true
+    for i in "${!pids[@]}"; do
+        if kill -0 "${pids[$i]}" 2>/dev/null; then
+            echo "run_local.sh: $(name_of "$i") (pid ${pids[$i]}) did not stop within 5 s; killing it" >&2
+            kill -KILL "${pids[$i]}" 2>/dev/null || true
         fi
     done
     wait 2>/dev/null || true
-    local left
-    left=$(ls /dev/shm 2>/dev/null | grep -c "^lcrl_${run_id}\." || true)
-    if [ "$left" != 0 ]; then
-        echo "run_local.sh: warning: $left shared-memory files of run $run_id remain in /dev/shm" >&2
+    for i in "${!pids[@]}"; do
+        if kill -0 "${pids[$i]}" 2>/dev/null; then
+            echo "run_local.sh: $(name_of "$i") (pid ${pids[$i]}) is still running" >&2
+            left=1
+        fi
+    done
+    files=$({ ls -d "/dev/shm/lcrl_${run_id}."* 2>/dev/null || true
+              find "/tmp/iceoryx2/lcrl_${run_id}" ! -type d 2>/dev/null || true; } | wc -l)
+    if [ "$files" != 0 ]; then
+        echo "run_local.sh: $files files of run $run_id are left in /dev/shm/lcrl_${run_id}.* or /tmp/iceoryx2/lcrl_${run_id}/" >&2
+        left=1
     fi
+    if [ $left = 0 ]; then
+        echo "run $run_id: all ${#pids[@]} processes stopped; no process and no shared-memory file left"
+    fi
+    return $left
 }
-interrupted() { echo; echo "run_local.sh: interrupted; stopping run $run_id" >&2; cleanup; exit 130; }
-trap interrupted INT TERM
+stopped() {
+    trap - INT TERM HUP
+    # Stop the processes even if a message cannot be written (a closed terminal).
+    set +e
+    echo
+    echo "run_local.sh: $1; stopping run $run_id" >&2
+    cleanup || true
+    echo "partial results and logs: $run_dir" >&2
+    exit "$2"
+}
+trap 'stopped interrupted 130' INT
+trap 'stopped terminated 143' TERM
+trap 'stopped "hung up" 129' HUP
 
 echo "run $run_id: $problem, $agent, ${objective:-default objective}, $actors actors; logs in $logs"
+# Each process in a process group of its own (job control on while they start): a
+# terminal's Ctrl-C then reaches this script only, which stops each process with one
+# SIGTERM. Had they got the SIGINT too, that SIGTERM would be their second signal, on which
+# an lcrl process exits at once, without removing its shared memory.
+set -m
 # The env-server serves the reward the learner trains on (pareto agents: the vector).
 server_args=(--problem "$problem" --run-id "$run_id")
 case "$objective" in
@@ -106,7 +177,13 @@ case "$objective" in
     pareto) server_args+=(--objective vector) ;;
     *) server_args+=(--objective "$objective") ;;
 esac
-RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" > "$logs/env-server.log" 2>&1 &
+if [ -n "$env_cmd" ]; then
+    # exec: the PID cleanup signals is the user's server itself, not a shell around it.
+    LCRL_RUN_ID="$run_id" RUST_LOG="${RUST_LOG:-warn}" bash -c "exec $env_cmd --run-id $run_id" \
+        > "$logs/env-server.log" 2>&1 &
+else
+    RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" > "$logs/env-server.log" 2>&1 &
+fi
 pids+=($!)
 RUST_LOG="${RUST_LOG:-info}" "$bin/learner" train --run-id "$run_id" "${train_args[@]}" \
     > "$logs/learner.log" 2>&1 &
@@ -117,30 +194,63 @@ for k in $(seq 0 $((actors - 1))); do
         > "$logs/actor-$k.log" 2>&1 &
     pids+=($!)
 done
+set +m
 
-# Live progress: the latest evaluation row of metrics.csv.
-show() {
+# Live progress: the latest evaluation row of metrics.csv
+# (step,reward,heat,trip,energy,in_band,surrogate_error,updates_per_s,nh).
+progress() {
     local row
     row=$(tail -n 1 "$run_dir/metrics.csv" 2>/dev/null || true)
     case "$row" in
-        step*|"") printf '\rwaiting for the first evaluation...' ;;
-        *) IFS=, read -r s _r h t e b _se u _ <<<"$row"
-           printf '\rstep %s  %s updates/s  heat %s  trip %s  energy %s  in-band %s   ' "$s" "$u" "$h" "$t" "$e" "$b" ;;
+        step*|"") echo "waiting for the first evaluation..." ;;
+        *) awk -F, -v total="$steps" '{
+               step = (total == "") ? $1 : $1 "/" total
+               if ($3 == "")   # Pendulum: no heat, trip or energy
+                   printf "step %s  %.0f updates/s  return %.1f  in-band %.0f%%", step, $8, $2, 100 * $6
+               else
+                   printf "step %s  %.0f updates/s  heat %.3f W  trip %.4f /h  energy %.3f MeV  in-band %.0f%%",
+                       step, $8, $3, $4, $5, 100 * $6
+           }' <<<"$row" ;;
     esac
 }
+# On a terminal the line is rewritten in place; otherwise each new line is printed once.
+show() {
+    if [ -t 1 ]; then printf '\r%s   ' "$1"; else echo "$1"; fi
+}
+last="" reported=()
 while kill -0 "$learner" 2>/dev/null; do
-    show
-    sleep 1
+    line=$(progress)
+    if [ "$line" != "$last" ]; then show "$line"; last=$line; fi
+    # Another process that ended with an error: say which, once, with its log. Training goes
+    # on (a killed actor is a fault the run survives); the learner decides the outcome.
+    for i in "${!pids[@]}"; do
+        [ "$i" = 1 ] && continue
+        [[ " ${reported[*]} " == *" $i "* ]] && continue
+        kill -0 "${pids[$i]}" 2>/dev/null && continue
+        code=0
+        wait "${pids[$i]}" || code=$?
+        if [ "$code" != 0 ]; then
+            [ -t 1 ] && echo
+            echo "run_local.sh: $(name_of "$i") (pid ${pids[$i]}) exited with status $code; the end of $logs/$(name_of "$i").log:" >&2
+            log_tail "$i" 5
+        fi
+        reported+=("$i")
+    done
+    sleep 0.5
 done
-show; echo
+line=$(progress)
+if [ "$line" != "$last" ]; then show "$line"; fi
+[ -t 1 ] && echo
 status=0
 wait "$learner" || status=$?
-trap - INT TERM
-cleanup
+trap - INT TERM HUP
+clean=0
+cleanup || clean=1
 if [ "$status" != 0 ]; then
-    echo "run_local.sh: the learner failed (exit $status); see $logs/learner.log" >&2
-    tail -n 5 "$logs/learner.log" >&2 || true
+    echo "run_local.sh: the learner (pid $learner) failed with status $status; the end of $logs/learner.log:" >&2
+    log_tail 1 20
     exit "$status"
 fi
 grep -E "^(8d|16d|32d|north-linac|pendulum) " "$logs/learner.log" | tail -n 1 || true
-echo "results: $run_dir"
+echo "results: $(cd "$run_dir" && pwd)"
+if [ $clean != 0 ]; then exit 3; fi

@@ -140,8 +140,9 @@ impl RunId {
     /// Call when a process of the run has dropped its node(s). Removes the resources of the
     /// run's dead nodes (processes killed with -9); then, if no live node is left, removes the
     /// run's node-counter segment (`…node….global_mgmt`, which iceoryx2 keeps for as long
-    /// as its domain may be used) and the empty root directories. After the last process of
-    /// a run has called this, the run leaves no file behind. Returns the live nodes left.
+    /// as its domain may be used), whatever dead nodes left under `nodes/` and the empty
+    /// root directories. After the last process of a run has called this, the run leaves no
+    /// file behind. Returns the live nodes left.
     pub fn release(&self) -> Result<usize, ProtoError> {
         let config = self.iceoryx_config()?;
         let mut alive = 0usize;
@@ -168,9 +169,40 @@ impl RunId {
             // run recreates (ids also carry the process id and creation time).
             let _ =
                 unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&config) };
+            self.remove_dead_node_files();
             self.remove_empty_root();
         }
         Ok(alive)
+    }
+
+    /// Remove every node directory (`nodes/<node id>/`) and node-monitor file
+    /// (`nodes/<prefix><node id>.node_monitor…`) of the run. Only for when no node of the run
+    /// is alive: then they are what iceoryx2's cleanup of a dead node left when it stopped
+    /// half-way. That cleanup removes the node's monitor as soon as it gives up (say, one
+    /// of its services could not be read at that moment), so iceoryx2 no longer lists the
+    /// node and never retries; its directory of details and port tags stays. Like the
+    /// node-counter segment above, this would hurt a process of the run being born at this
+    /// very moment (it writes its details before its monitor); a run's last process ends
+    /// after the others have started, so that does not happen within a run.
+    fn remove_dead_node_files(&self) {
+        let nodes = self.root_dir().join("nodes");
+        let prefix = self.file_prefix();
+        let is_node_id = |name: &str| !name.is_empty() && name.parse::<u128>().is_ok();
+        for entry in std::fs::read_dir(&nodes).into_iter().flatten().flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let path = entry.path();
+            if entry.file_type().is_ok_and(|t| t.is_dir()) {
+                if is_node_id(&name) {
+                    let _ = std::fs::remove_dir_all(&path);
+                }
+            } else if let Some((id, _)) = name
+                .strip_prefix(&prefix)
+                .and_then(|rest| rest.split_once(".node_monitor"))
+                && is_node_id(id)
+            {
+                let _ = std::fs::remove_file(&path);
+            }
+        }
     }
 
     /// Remove the run's root directory if nothing but empty directories is left in it
@@ -328,6 +360,188 @@ mod tests {
             run.leftover_files()
         );
         assert!(!run.root_dir().exists());
+    }
+
+    /// The environment variable that makes [`a_node_held_until_killed`] a child process.
+    const CHILD_RUN: &str = "LCRL_PROTO_TEST_CHILD_RUN";
+    /// What the child prints once its node and ports exist.
+    const CHILD_READY: &str = "lcrl-child-ready";
+
+    /// A node with an actor's ports (transitions, policy, an event listener) that it holds
+    /// until it is killed. Only [`kill_a_child_node`]'s child process runs it.
+    #[test]
+    #[ignore = "the child process of the tests that SIGKILL a node"]
+    fn a_node_held_until_killed() {
+        use std::io::Write;
+        let Ok(id) = std::env::var(CHILD_RUN) else {
+            return;
+        };
+        let run = RunId::new(&id).unwrap();
+        let names = crate::runtime::RuntimeServiceNames::new(&run);
+        let node = crate::runtime::run_node(&run).unwrap();
+        let transitions = crate::runtime::transition_service(&node, &names).unwrap();
+        let _publisher = crate::runtime::transition_publisher(&transitions).unwrap();
+        let policy = crate::runtime::policy_service(&node, &names).unwrap();
+        let _subscriber = crate::runtime::policy_subscriber(&policy).unwrap();
+        let _listener = crate::runtime::listener(&node, &names.policy_ready).unwrap();
+        println!("{CHILD_READY}");
+        std::io::stdout().flush().unwrap();
+        loop {
+            std::thread::sleep(std::time::Duration::from_secs(1));
+        }
+    }
+
+    type TransitionSubscriber =
+        iceoryx2::port::subscriber::Subscriber<ipc::Service, crate::runtime::TransitionMsg, ()>;
+    type PolicyPublisher =
+        iceoryx2::port::publisher::Publisher<ipc::Service, [f32], crate::runtime::PolicyHeader>;
+
+    /// A surviving process's node on the actor's services, as the learner's is when an
+    /// actor is killed: the dead node must also be taken out of the services it shared.
+    /// (Ports before the node: fields drop in order.)
+    struct Survivor {
+        _transitions: TransitionSubscriber,
+        _policy: PolicyPublisher,
+        _policy_ready: iceoryx2::port::notifier::Notifier<ipc::Service>,
+        node: Node<ipc::Service>,
+    }
+
+    fn survivor(run: &RunId) -> Survivor {
+        let names = crate::runtime::RuntimeServiceNames::new(run);
+        let node = crate::runtime::run_node(run).unwrap();
+        let transitions = crate::runtime::transition_service(&node, &names).unwrap();
+        let policy = crate::runtime::policy_service(&node, &names).unwrap();
+        Survivor {
+            _transitions: crate::runtime::transition_subscriber(&transitions).unwrap(),
+            _policy: crate::runtime::policy_publisher(&policy, 4).unwrap(),
+            _policy_ready: crate::runtime::notifier(&node, &names.policy_ready).unwrap(),
+            node,
+        }
+    }
+
+    /// Start [`a_node_held_until_killed`] in a child process, wait for its node, SIGKILL it.
+    fn kill_a_child_node(run: &RunId) {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--ignored",
+                "--exact",
+                "run::tests::a_node_held_until_killed",
+            ])
+            .args(["--nocapture", "--test-threads=1"])
+            .env(CHILD_RUN, run.as_str())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        // The test harness prints "test … ... " before the child's own line; a thread reads
+        // so that a child that hangs fails the test instead of blocking it.
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let ready = std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+                .any(|line| line.ends_with(CHILD_READY));
+            let _ = tx.send(ready);
+        });
+        let ready = rx
+            .recv_timeout(std::time::Duration::from_secs(30))
+            .unwrap_or(false);
+        // The child may already have exited (it failed); then there is nothing to kill.
+        let _ = child.kill();
+        child.wait().unwrap();
+        assert!(ready, "the child never created its node");
+    }
+
+    /// The node directories under the run's `nodes/`.
+    fn node_dirs(run: &RunId) -> Vec<String> {
+        let mut dirs: Vec<String> = std::fs::read_dir(run.root_dir().join("nodes"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        dirs.sort();
+        dirs
+    }
+
+    fn assert_nothing_left(run: &RunId) {
+        assert!(
+            run.leftover_files().is_empty(),
+            "{:?}",
+            run.leftover_files()
+        );
+        assert!(!run.root_dir().exists());
+    }
+
+    #[test]
+    fn release_removes_every_file_of_a_node_killed_with_sigkill() {
+        let run = RunId::new(&format!("k{}", std::process::id())).unwrap();
+        let survivor = survivor(&run);
+        kill_a_child_node(&run);
+        // The kill left the child's node directory (and its ports' files) behind.
+        assert_eq!(node_dirs(&run).len(), 2, "{:?}", run.leftover_files());
+
+        // While a node lives, release keeps the run and cleans only the dead node.
+        assert_eq!(run.release().unwrap(), 1);
+        let own = survivor.node.id().value().to_string();
+        assert_eq!(node_dirs(&run), vec![own], "{:?}", run.leftover_files());
+        drop(survivor);
+        assert_eq!(run.release().unwrap(), 0);
+        assert_nothing_left(&run);
+    }
+
+    #[test]
+    fn the_last_release_removes_what_a_half_finished_cleanup_of_a_dead_node_left() {
+        let run = RunId::new(&format!("h{}", std::process::id())).unwrap();
+        let survivor = survivor(&run);
+        kill_a_child_node(&run);
+        let own = survivor.node.id().value().to_string();
+        let dead: Vec<String> = node_dirs(&run).into_iter().filter(|d| *d != own).collect();
+        assert_eq!(dead.len(), 1, "{:?}", run.leftover_files());
+        // What iceoryx2 leaves when its cleanup of a dead node gives up after taking the
+        // node out of its services: the node's directory without its monitor, which
+        // iceoryx2 then no longer lists. Made here by keeping a copy of the directory
+        // through a full cleanup and putting it back.
+        let nodes = run.root_dir().join("nodes");
+        let saved = std::env::temp_dir().join(format!("lcrl-proto-test-{}", run.as_str()));
+        let _ = std::fs::remove_dir_all(&saved);
+        std::fs::create_dir_all(&saved).unwrap();
+        let files: Vec<std::path::PathBuf> = std::fs::read_dir(nodes.join(&dead[0]))
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .collect();
+        assert!(!files.is_empty());
+        for f in &files {
+            std::fs::copy(f, saved.join(f.file_name().unwrap())).unwrap();
+        }
+        assert_eq!(run.release().unwrap(), 1);
+        assert_eq!(node_dirs(&run), vec![own.clone()]);
+        std::fs::create_dir(nodes.join(&dead[0])).unwrap();
+        for f in &files {
+            std::fs::copy(saved.join(f.file_name().unwrap()), f).unwrap();
+        }
+        std::fs::remove_dir_all(&saved).unwrap();
+        let mut listed = 0;
+        Node::<ipc::Service>::list(&run.iceoryx_config().unwrap(), |_| {
+            listed += 1;
+            CallbackProgression::Continue
+        })
+        .unwrap();
+        assert_eq!(listed, 1, "iceoryx2 lists only the survivor");
+
+        // A release while the survivor lives leaves the stale directory alone …
+        assert_eq!(run.release().unwrap(), 1);
+        let mut both = vec![dead[0].clone(), own];
+        both.sort();
+        assert_eq!(node_dirs(&run), both);
+        // … and the run's last one removes it.
+        drop(survivor);
+        assert_eq!(run.release().unwrap(), 0);
+        assert_nothing_left(&run);
     }
 
     #[test]

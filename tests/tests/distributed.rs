@@ -240,17 +240,11 @@ fn a_killed_actor_does_not_stop_training_and_a_new_one_gets_current_weights() {
         assert_eq!(procs.wait(name, Duration::from_secs(10)), 0, "{name}");
     }
     stop_env_server(&mut procs, &run);
-    // No shared memory is left. The killed actor's node-monitor files under the run's
-    // root may remain (iceoryx2's cleanup of a dead node sometimes stops half-way); they
-    // are the only thing allowed, and removed here.
+    // Nothing is left, not even the killed actor's node files: the run's last release also
+    // removes what iceoryx2's cleanup of a dead node leaves when it stops half-way.
     let leftovers = run.leftover_files();
-    assert!(
-        leftovers
-            .iter()
-            .all(|p| p.starts_with(run.root_dir().join("nodes"))),
-        "left behind: {leftovers:?}"
-    );
-    let _ = std::fs::remove_dir_all(run.root_dir());
+    assert!(leftovers.is_empty(), "left behind: {leftovers:?}");
+    assert!(!run.root_dir().exists(), "{}", run.root_dir().display());
 
     let t = transport(&out);
     assert_eq!(t.inserted, steps);

@@ -1,0 +1,397 @@
+//! `deploy/run_local.sh` end to end: a short 8d run that converges, Ctrl-C mid-run, a
+//! learner that fails, and bad options. Each run must leave no process and no file behind.
+//!
+//! The script's build step is made a no-op (`CARGO=true`): the binaries are built first by
+//! the README's test command, and a nested cargo would wait on the lock this test's cargo
+//! holds. `CARGO_TARGET_DIR` points the script at the binaries this test was built with.
+
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use lcrl_proto::RunId;
+use lcrl_tests::{bin, log_of, wait_until, workspace_root};
+
+/// The quick 8d setting (Sparse-LC-TD3, heat, 5000 steps, a 0.2 MeV training margin).
+const QUICK: &str = "deploy/configs/quick-8d.toml";
+const QUICK_STEPS: u64 = 5000;
+
+/// Largest heat gap to the reference optimum accepted for the quick run, in %. Measured
+/// through this script with 2 actors, seeds 0-6: 3.9-4.8 % at step 5000 (the margin costs
+/// 2-3 points against the defaults' 1.5-2.2 % after 8000 steps).
+const MAX_GAP_PCT: f64 = 8.0;
+
+/// One run of the script in a process group of its own, so that the test can signal it as a
+/// terminal's Ctrl-C does, and kill everything it started on every exit path.
+struct Script {
+    child: Child,
+    stdout: PathBuf,
+    stderr: PathBuf,
+    /// Once known: the script starts each process of the run in a group of its own.
+    run: Option<RunId>,
+}
+
+impl Script {
+    fn start(args: &[&str], logs: &Path) -> Self {
+        let stdout = logs.join("script.out");
+        let stderr = logs.join("script.err");
+        // <target>/release/learner → <target>
+        let target = bin("learner")
+            .parent()
+            .and_then(Path::parent)
+            .expect("binaries lie in <target>/release")
+            .to_path_buf();
+        let child = Command::new(workspace_root().join("deploy/run_local.sh"))
+            .args(args)
+            .current_dir(workspace_root())
+            .env("CARGO", "true")
+            .env("CARGO_TARGET_DIR", target)
+            .env_remove("RUST_LOG")
+            .process_group(0)
+            .stdin(Stdio::null())
+            .stdout(std::fs::File::create(&stdout).expect("stdout file"))
+            .stderr(std::fs::File::create(&stderr).expect("stderr file"))
+            .spawn()
+            .expect("starting deploy/run_local.sh");
+        Self {
+            child,
+            stdout,
+            stderr,
+            run: None,
+        }
+    }
+
+    fn out(&self) -> String {
+        log_of(&self.stdout)
+    }
+
+    fn err(&self) -> String {
+        log_of(&self.stderr)
+    }
+
+    /// The run id the script printed first ("run <id>: …").
+    fn run_id(&mut self) -> RunId {
+        let mut id = None;
+        wait_until("the script names its run", Duration::from_secs(30), || {
+            id = self.out().lines().find_map(|l| {
+                l.strip_prefix("run ")?
+                    .split_once(':')
+                    .map(|(r, _)| r.to_string())
+            });
+            id.is_some()
+        });
+        let run = RunId::new(&id.expect("run id")).expect("a valid run id");
+        self.run = Some(run.clone());
+        run
+    }
+
+    /// Send `signal` ("-INT", …) to the script's process group, as a terminal's Ctrl-C does.
+    fn signal_group(&self, signal: &str) {
+        let group = format!("-{}", self.child.id());
+        let status = Command::new("kill")
+            .args([signal, "--", &group])
+            .status()
+            .expect("kill");
+        assert!(status.success(), "kill {signal} -- {group}");
+    }
+
+    /// The script's exit status (-1 when killed by a signal).
+    fn wait(&mut self, timeout: Duration) -> i32 {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                return status.code().unwrap_or(-1);
+            }
+            assert!(
+                Instant::now() < deadline,
+                "deploy/run_local.sh did not end within {timeout:?}\nstdout:\n{}\nstderr:\n{}",
+                self.out(),
+                self.err()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Script {
+    fn drop(&mut self) {
+        // Nothing to do after a clean end; on a failure path, the script and then the
+        // processes it started (the ones whose command line holds the run id).
+        if self.child.try_wait().ok().flatten().is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+        if let Some(run) = &self.run {
+            for pid in processes_of(run).iter().filter_map(|p| p.split(':').next()) {
+                let _ = Command::new("kill")
+                    .args(["-KILL", pid])
+                    .stderr(Stdio::null())
+                    .status();
+            }
+            // After they are gone: the run's files (the dead nodes' resources).
+            std::thread::sleep(Duration::from_millis(100));
+            let _ = run.release();
+        }
+    }
+}
+
+/// Processes whose command line holds the run id (the script passes it to all of them).
+fn processes_of(run: &RunId) -> Vec<String> {
+    let needle = run.as_str().as_bytes();
+    std::fs::read_dir("/proc")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().parse::<u32>().is_ok())
+        .filter_map(|e| {
+            let cmdline = std::fs::read(e.path().join("cmdline")).ok()?;
+            cmdline.windows(needle.len()).any(|w| w == needle).then(|| {
+                format!(
+                    "{}: {}",
+                    e.file_name().to_string_lossy(),
+                    String::from_utf8_lossy(&cmdline).replace('\0', " ")
+                )
+            })
+        })
+        .collect()
+}
+
+/// Nothing of the run is left: the script's own check passed and the test's agrees.
+fn assert_nothing_left(script: &Script, run: &RunId) {
+    let left = processes_of(run);
+    assert!(left.is_empty(), "processes of run {run} left: {left:?}");
+    let files = run.leftover_files();
+    assert!(
+        files.is_empty(),
+        "{} files of run {run} left, e.g. {:?}\nstdout:\n{}\nstderr:\n{}",
+        files.len(),
+        &files[..files.len().min(5)],
+        script.out(),
+        script.err()
+    );
+    assert!(
+        !run.root_dir().exists(),
+        "{} is left",
+        run.root_dir().display()
+    );
+    let clean = format!("run {run}: all ");
+    assert!(
+        script
+            .out()
+            .lines()
+            .any(|l| l.starts_with(&clean)
+                && l.ends_with("no process and no shared-memory file left")),
+        "the script did not report a clean end:\n{}\n{}",
+        script.out(),
+        script.err()
+    );
+}
+
+#[derive(serde::Deserialize)]
+struct FinalEval {
+    in_band: f64,
+}
+
+#[derive(serde::Deserialize)]
+struct Summary {
+    steps: u64,
+    converged: bool,
+    gap_pct: Option<f64>,
+    final_eval: FinalEval,
+}
+
+#[test]
+fn the_quick_8d_run_converges_and_leaves_nothing_behind() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run_dir = dir.path().join("run");
+    let config = workspace_root().join(QUICK);
+    let mut script = Script::start(
+        &[
+            "--config",
+            config.to_str().expect("utf-8 path"),
+            "--seed",
+            "0",
+            "--run-dir",
+            run_dir.to_str().expect("utf-8 path"),
+        ],
+        dir.path(),
+    );
+    let run = script.run_id();
+    let code = script.wait(Duration::from_secs(240));
+    assert_eq!(
+        code,
+        0,
+        "stdout:\n{}\nstderr:\n{}",
+        script.out(),
+        script.err()
+    );
+
+    let results = format!(
+        "results: {}",
+        run_dir.canonicalize().expect("run dir").display()
+    );
+    assert!(
+        script.out().lines().any(|l| l == results),
+        "no {results:?} in\n{}",
+        script.out()
+    );
+    // The progress line names every quantity.
+    let progress = script
+        .out()
+        .lines()
+        .find(|l| l.starts_with(&format!("step {QUICK_STEPS} ")))
+        .map(str::to_string)
+        .unwrap_or_else(|| panic!("no progress line for the last step in\n{}", script.out()));
+    for part in ["updates/s", "heat ", "trip ", "energy ", "in-band 100%"] {
+        assert!(progress.contains(part), "{part:?} not in {progress:?}");
+    }
+
+    let text = std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json");
+    let summary: Summary = serde_json::from_str(&text).expect("summary.json parses");
+    assert_eq!(summary.steps, QUICK_STEPS);
+    assert!(summary.converged, "not converged: {text}");
+    assert_eq!(summary.final_eval.in_band, 1.0);
+    let gap = summary
+        .gap_pct
+        .expect("a heat run has a gap to the optimum");
+    assert!(
+        (0.0..MAX_GAP_PCT).contains(&gap),
+        "gap {gap:.2} % outside [0, {MAX_GAP_PCT}) %"
+    );
+    assert_nothing_left(&script, &run);
+}
+
+/// Start a long run, wait until it trains (its first evaluation is written), interrupt it.
+fn interrupt_mid_run(signal_the_group: bool) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run_dir = dir.path().join("run");
+    let config = workspace_root().join(QUICK);
+    let mut script = Script::start(
+        &[
+            "--config",
+            config.to_str().expect("utf-8 path"),
+            "--steps",
+            "100000",
+            "--run-dir",
+            run_dir.to_str().expect("utf-8 path"),
+        ],
+        dir.path(),
+    );
+    let run = script.run_id();
+    wait_until("the first evaluation", Duration::from_secs(120), || {
+        log_of(&run_dir.join("metrics.csv")).lines().count() >= 2
+    });
+    assert!(
+        !processes_of(&run).is_empty(),
+        "the run's processes are running"
+    );
+    if signal_the_group {
+        script.signal_group("-INT");
+    } else {
+        let status = Command::new("kill")
+            .args(["-INT", &script.child.id().to_string()])
+            .status()
+            .expect("kill");
+        assert!(status.success());
+    }
+    let code = script.wait(Duration::from_secs(30));
+    assert_eq!(
+        code,
+        130,
+        "stdout:\n{}\nstderr:\n{}",
+        script.out(),
+        script.err()
+    );
+    assert!(
+        script.err().contains("interrupted; stopping run"),
+        "{}",
+        script.err()
+    );
+    assert!(!script.out().contains("results: "), "{}", script.out());
+    assert_nothing_left(&script, &run);
+}
+
+#[test]
+fn ctrl_c_mid_run_stops_every_process_and_exits_130() {
+    interrupt_mid_run(true);
+}
+
+#[test]
+fn sigint_to_the_script_alone_stops_every_process_and_exits_130() {
+    interrupt_mid_run(false);
+}
+
+#[test]
+fn a_failing_learner_fails_the_script_and_is_named_with_its_log() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("bad.toml");
+    std::fs::write(&config, "[td3]\nbatch_size = 0\n").expect("config");
+    let run_dir = dir.path().join("run");
+    let mut script = Script::start(
+        &[
+            "--config",
+            config.to_str().expect("utf-8 path"),
+            "--run-dir",
+            run_dir.to_str().expect("utf-8 path"),
+        ],
+        dir.path(),
+    );
+    let run = script.run_id();
+    let code = script.wait(Duration::from_secs(60));
+    // The script exits with the learner's status (here that of an invalid configuration).
+    assert_ne!(code, 0, "{}", script.err());
+    let err = script.err();
+    assert!(
+        err.contains("the learner (pid ") && err.contains(&format!("failed with status {code}")),
+        "{err}"
+    );
+    // The tail of the learner's log: its reason.
+    assert!(err.contains("td3.batch_size must be at least 1"), "{err}");
+    assert!(!script.out().contains("results: "), "{}", script.out());
+    assert_nothing_left(&script, &run);
+}
+
+#[test]
+fn a_bad_option_exits_2_with_the_usage_naming_it() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for (args, says) in [
+        (&["--stepz", "10"][..], "unknown option --stepz"),
+        (&["--steps"][..], "--steps needs a value"),
+        (
+            &["--actors", "0"][..],
+            "--actors must be a positive integer",
+        ),
+    ] {
+        let mut script = Script::start(args, dir.path());
+        assert_eq!(script.wait(Duration::from_secs(10)), 2, "{args:?}");
+        let err = script.err();
+        assert!(err.contains(says), "{args:?}: {err}");
+        assert!(script.out().is_empty(), "{args:?}: {}", script.out());
+    }
+    let mut script = Script::start(&["--stepz"], dir.path());
+    assert_eq!(script.wait(Duration::from_secs(10)), 2);
+    let err = script.err();
+    // The usage text explains every flag: a line that starts with it and goes on to say more.
+    for flag in [
+        "--problem",
+        "--agent",
+        "--objective",
+        "--steps",
+        "--actors",
+        "--seed",
+        "--run-dir",
+        "--config",
+        "--serial",
+        "-h, --help",
+    ] {
+        assert!(
+            err.lines().any(|l| l
+                .trim_start()
+                .strip_prefix(flag)
+                .is_some_and(|rest| rest.starts_with(' ') && rest.trim().len() >= 8)),
+            "{flag} is not explained in the usage:\n{err}"
+        );
+    }
+    assert!(err.contains("Usage: deploy/run_local.sh"), "{err}");
+}
