@@ -1,6 +1,7 @@
 //! Support for the cross-process tests in `tests/tests/`: finding the workspace's release
-//! binaries, starting processes that are killed on every exit path, and waiting on files
-//! and logs with deadlines.
+//! binaries, starting processes that are killed on every exit path, the commands of a small
+//! 8d run (env-server, learner, actors), reading what a run wrote, and waiting on files and
+//! logs with deadlines.
 //!
 //! The binaries must be built first (`cargo build --release --workspace`, as the README's
 //! test command does): a test crate cannot ask cargo for another package's binaries.
@@ -9,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+pub use lcrl_learner::distributed::TransportStats;
 use lcrl_proto::RunId;
 
 /// The workspace root (where `deploy/` and `target/` are).
@@ -136,4 +138,78 @@ pub fn wait_until(what: &str, timeout: Duration, mut ready: impl FnMut() -> bool
         assert!(Instant::now() < deadline, "{what} within {timeout:?}");
         std::thread::sleep(Duration::from_millis(10));
     }
+}
+
+/// A small, fast training configuration for the cross-process tests: short warm-up, small
+/// networks and batches, an evaluation every 500 steps (metrics.csv grows mid-run).
+pub const SMALL_CONFIG: &str = "[td3]\nwarmup = 100\nbatch_size = 64\nhidden = [64, 64]\n\n\
+                                [eval]\nevery = 500\nconfigurations = 10\n";
+
+/// Write [`SMALL_CONFIG`] to `dir/config.toml`; its path.
+pub fn small_config(dir: &Path) -> PathBuf {
+    let path = dir.join("config.toml");
+    std::fs::write(&path, SMALL_CONFIG).expect("writing the config");
+    path
+}
+
+/// `env-server serve` of the 8d problem in `run`.
+pub fn env_server(run: &RunId) -> Command {
+    let mut c = Command::new(bin("env-server"));
+    c.args(["serve", "--problem", "8d", "--run-id", run.as_str()]);
+    c
+}
+
+/// `learner train` of Sparse-LC-TD3 on 8d: distributed in `run`, or `--serial` for `None`.
+pub fn learner(run: Option<&RunId>, steps: u64, seed: u64, config: &Path, out: &Path) -> Command {
+    let mut c = Command::new(bin("learner"));
+    c.args(["train", "--problem", "8d", "--agent", "sparse-lc-td3"]);
+    c.args(["--steps", &steps.to_string(), "--seed", &seed.to_string()]);
+    c.arg("--config").arg(config).arg("--out").arg(out);
+    match run {
+        Some(run) => c.args(["--run-id", run.as_str()]),
+        None => c.arg("--serial"),
+    };
+    c
+}
+
+/// An actor of the 8d env-server in `run`.
+pub fn actor(run: &RunId, id: u64) -> Command {
+    let mut c = Command::new(bin("actor"));
+    c.args(["--run-id", run.as_str(), "--problem", "8d"]);
+    c.args(["--actor-id", &id.to_string()]);
+    c
+}
+
+/// The run directory's `transport.json`: what reached the learner from each actor.
+pub fn transport(out: &Path) -> TransportStats {
+    let text = std::fs::read_to_string(out.join("transport.json")).expect("transport.json");
+    serde_json::from_str(&text).expect("transport.json parses")
+}
+
+/// Evaluations written to the run directory's `metrics.csv` so far (rows after its header).
+pub fn evaluations(out: &Path) -> usize {
+    log_of(&out.join("metrics.csv"))
+        .lines()
+        .count()
+        .saturating_sub(1)
+}
+
+/// SIGTERM the process named "env-server": it must exit 0, and (as the run's last
+/// process) release the run.
+pub fn stop_env_server(procs: &mut Processes, run: &RunId) {
+    procs.signal("env-server", "-TERM");
+    assert_eq!(procs.wait("env-server", Duration::from_secs(10)), 0);
+    let _ = run.release();
+}
+
+/// Nothing of the run is left: no shared-memory file and no root directory, even after a
+/// process of the run was killed (the last release removes a dead node's files).
+pub fn assert_nothing_left(run: &RunId) {
+    let leftovers = run.leftover_files();
+    assert!(leftovers.is_empty(), "left behind: {leftovers:?}");
+    assert!(
+        !run.root_dir().exists(),
+        "{} remains",
+        run.root_dir().display()
+    );
 }

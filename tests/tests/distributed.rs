@@ -3,67 +3,19 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use lcrl_proto::RunId;
-use lcrl_tests::{Processes, bin, log_of, run_id};
-
-const CONFIG: &str = "[td3]\nwarmup = 100\nbatch_size = 64\nhidden = [64, 64]\n\n[eval]\nevery = 500\nconfigurations = 10\n";
-
-fn env_server(run: &RunId) -> Command {
-    let mut c = Command::new(bin("env-server"));
-    c.args(["serve", "--problem", "8d", "--run-id", run.as_str()]);
-    c
-}
-
-fn learner(run: Option<&RunId>, steps: u64, seed: u64, config: &Path, out: &Path) -> Command {
-    let mut c = Command::new(bin("learner"));
-    c.args(["train", "--problem", "8d", "--agent", "sparse-lc-td3"]);
-    c.args(["--steps", &steps.to_string(), "--seed", &seed.to_string()]);
-    c.arg("--config").arg(config).arg("--out").arg(out);
-    match run {
-        Some(run) => c.args(["--run-id", run.as_str()]),
-        None => c.arg("--serial"),
-    };
-    c
-}
-
-fn actor(run: &RunId, id: u64) -> Command {
-    let mut c = Command::new(bin("actor"));
-    c.args(["--run-id", run.as_str(), "--problem", "8d"]);
-    c.args(["--actor-id", &id.to_string()]);
-    c
-}
+use lcrl_tests::{
+    Processes, actor, assert_nothing_left, env_server, evaluations, learner, log_of, run_id,
+    small_config, stop_env_server, transport,
+};
 
 /// Stop the env-server cleanly and check that the run left no file behind.
 fn finish(procs: &mut Processes, run: &RunId) {
     stop_env_server(procs, run);
-    assert!(
-        run.leftover_files().is_empty(),
-        "left behind: {:?}",
-        run.leftover_files()
-    );
-}
-
-fn stop_env_server(procs: &mut Processes, run: &RunId) {
-    procs.signal("env-server", "-TERM");
-    assert_eq!(procs.wait("env-server", Duration::from_secs(10)), 0);
-    let _ = run.release();
-}
-
-#[derive(serde::Deserialize)]
-struct Transport {
-    received_per_actor: BTreeMap<u64, u64>,
-    inserted: u64,
-    gaps: u64,
-    duplicates: u64,
-    refused: u64,
-}
-
-fn transport(out: &Path) -> Transport {
-    let text = std::fs::read_to_string(out.join("transport.json")).expect("transport.json");
-    serde_json::from_str(&text).expect("transport.json parses")
+    assert_nothing_left(run);
 }
 
 fn tensors(path: &Path) -> BTreeMap<String, Vec<u8>> {
@@ -78,8 +30,7 @@ fn tensors(path: &Path) -> BTreeMap<String, Vec<u8>> {
 #[test]
 fn lockstep_with_one_actor_reproduces_the_serial_weights_bit_for_bit() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("config.toml");
-    std::fs::write(&config, CONFIG).expect("config");
+    let config = small_config(dir.path());
     let (steps, seed) = (600, 11);
     let run = run_id("ls");
     let mut procs = Processes::new(&run);
@@ -150,8 +101,7 @@ fn lockstep_with_one_actor_reproduces_the_serial_weights_bit_for_bit() {
 #[test]
 fn two_actors_lose_and_duplicate_no_transition() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("config.toml");
-    std::fs::write(&config, CONFIG).expect("config");
+    let config = small_config(dir.path());
     let steps = 1500;
     let run = run_id("tw");
     let mut procs = Processes::new(&run);
@@ -199,8 +149,7 @@ fn two_actors_lose_and_duplicate_no_transition() {
 #[test]
 fn a_killed_actor_does_not_stop_training_and_a_new_one_gets_current_weights() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("config.toml");
-    std::fs::write(&config, CONFIG).expect("config");
+    let config = small_config(dir.path());
     // Long enough that the late actor normally joins mid-run (a few seconds of training).
     let steps = 12_000;
     let run = run_id("kl");
@@ -225,7 +174,7 @@ fn a_killed_actor_does_not_stop_training_and_a_new_one_gets_current_weights() {
     }
     // Mid-run: after the first evaluation (step 500) is in metrics.csv.
     let deadline = Instant::now() + Duration::from_secs(60);
-    while log_of(&out.join("metrics.csv")).lines().count() < 2 {
+    while evaluations(&out) < 1 {
         assert!(Instant::now() < deadline, "no evaluation within a minute");
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -242,9 +191,7 @@ fn a_killed_actor_does_not_stop_training_and_a_new_one_gets_current_weights() {
     stop_env_server(&mut procs, &run);
     // Nothing is left, not even the killed actor's node files: the run's last release also
     // removes what iceoryx2's cleanup of a dead node leaves when it stops half-way.
-    let leftovers = run.leftover_files();
-    assert!(leftovers.is_empty(), "left behind: {leftovers:?}");
-    assert!(!run.root_dir().exists(), "{}", run.root_dir().display());
+    assert_nothing_left(&run);
 
     let t = transport(&out);
     assert_eq!(t.inserted, steps);

@@ -3,64 +3,22 @@
 //! exactly once; `--env-wait-s 0` keeps the old exit, and a restarted server with another
 //! spec is refused. The release binaries must be built first (see tests/src/lib.rs).
 
-use std::collections::BTreeMap;
 use std::path::Path;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
-use lcrl_proto::RunId;
-use lcrl_tests::{Processes, bin, log_of, run_id, wait_until};
-
-const CONFIG: &str = "[td3]\nwarmup = 100\nbatch_size = 64\nhidden = [64, 64]\n\n[eval]\nevery = 500\nconfigurations = 10\n";
+use lcrl_tests::{
+    Processes, actor, assert_nothing_left, env_server, evaluations, learner, log_of, run_id,
+    small_config, stop_env_server, transport, wait_until,
+};
 
 /// What an actor logs once when it loses its env-server, and once when it is back.
 const LOST: &str = "gone; waiting for it to restart";
 const BACK: &str = "back after";
 
-fn env_server(run: &RunId) -> Command {
-    let mut c = Command::new(bin("env-server"));
-    c.args(["serve", "--problem", "8d", "--run-id", run.as_str()]);
-    c
-}
-
-fn learner(run: &RunId, steps: u64, seed: u64, config: &Path, out: &Path) -> Command {
-    let mut c = Command::new(bin("learner"));
-    c.args(["train", "--problem", "8d", "--agent", "sparse-lc-td3"]);
-    c.args(["--steps", &steps.to_string(), "--seed", &seed.to_string()]);
-    c.arg("--config").arg(config).arg("--out").arg(out);
-    c.args(["--run-id", run.as_str()]);
-    c
-}
-
-fn actor(run: &RunId, id: u64) -> Command {
-    let mut c = Command::new(bin("actor"));
-    c.args(["--run-id", run.as_str(), "--problem", "8d"]);
-    c.args(["--actor-id", &id.to_string()]);
-    c
-}
-
-#[derive(serde::Deserialize)]
-struct Transport {
-    received_per_actor: BTreeMap<u64, u64>,
-    inserted: u64,
-    gaps: u64,
-    duplicates: u64,
-}
-
-fn transport(out: &Path) -> Transport {
-    let text = std::fs::read_to_string(out.join("transport.json")).expect("transport.json");
-    serde_json::from_str(&text).expect("transport.json parses")
-}
-
-/// Lines of metrics.csv (its header and one per evaluation).
-fn metrics_lines(out: &Path) -> usize {
-    log_of(&out.join("metrics.csv")).lines().count()
-}
-
 /// Wait for the first evaluation (step 500) to be in metrics.csv: the run is under way.
 fn wait_for_first_evaluation(out: &Path) {
     wait_until("the first evaluation", Duration::from_secs(60), || {
-        metrics_lines(out) >= 2
+        evaluations(out) >= 1
     });
 }
 
@@ -77,26 +35,10 @@ fn sent_at_loss(log: &str) -> u64 {
         .unwrap_or_else(|| panic!("no count of transitions sent in {line:?}"))
 }
 
-/// After the run: no shared memory left. A killed process's node-monitor files under the
-/// run's root may remain (iceoryx2's cleanup of a dead node sometimes stops half-way); they
-/// are the only thing allowed, and removed here.
-fn assert_clean(run: &RunId) {
-    let _ = run.release();
-    let leftovers = run.leftover_files();
-    assert!(
-        leftovers
-            .iter()
-            .all(|p| p.starts_with(run.root_dir().join("nodes"))),
-        "left behind: {leftovers:?}"
-    );
-    let _ = std::fs::remove_dir_all(run.root_dir());
-}
-
 #[test]
 fn actors_wait_for_a_killed_env_server_and_resume_when_it_restarts() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("config.toml");
-    std::fs::write(&config, CONFIG).expect("config");
+    let config = small_config(dir.path());
     let steps = 5000;
     let run = run_id("er");
     let mut procs = Processes::new(&run);
@@ -108,7 +50,7 @@ fn actors_wait_for_a_killed_env_server_and_resume_when_it_restarts() {
     );
     procs.spawn(
         "learner",
-        &mut learner(&run, steps, 5, &config, &out),
+        &mut learner(Some(&run), steps, 5, &config, &out),
         &dir.path().join("learner.log"),
     );
     let logs: Vec<_> = (0..2)
@@ -136,9 +78,9 @@ fn actors_wait_for_a_killed_env_server_and_resume_when_it_restarts() {
     }
     // Without transitions the learner makes no progress (transitions already in flight
     // have had time to land).
-    let evaluations = metrics_lines(&out);
+    let evaluated = evaluations(&out);
     std::thread::sleep(Duration::from_millis(700));
-    assert_eq!(metrics_lines(&out), evaluations, "the learner went on");
+    assert_eq!(evaluations(&out), evaluated, "the learner went on");
     assert!(procs.running("learner"));
     assert!(
         !out.join("summary.json").exists(),
@@ -160,9 +102,8 @@ fn actors_wait_for_a_killed_env_server_and_resume_when_it_restarts() {
             log_of(log)
         );
     }
-    procs.signal("env-server", "-TERM");
-    assert_eq!(procs.wait("env-server", Duration::from_secs(10)), 0);
-    assert_clean(&run);
+    stop_env_server(&mut procs, &run);
+    assert_nothing_left(&run);
 
     let t = transport(&out);
     assert_eq!(t.inserted, steps);
@@ -190,8 +131,7 @@ fn actors_wait_for_a_killed_env_server_and_resume_when_it_restarts() {
 #[test]
 fn no_wait_exits_at_once_and_a_restarted_server_with_another_spec_is_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("config.toml");
-    std::fs::write(&config, CONFIG).expect("config");
+    let config = small_config(dir.path());
     let run = run_id("ew");
     let mut procs = Processes::new(&run);
     let out = dir.path().join("run");
@@ -203,7 +143,7 @@ fn no_wait_exits_at_once_and_a_restarted_server_with_another_spec_is_refused() {
     // Long enough never to end here: the test stops it.
     procs.spawn(
         "learner",
-        &mut learner(&run, 1_000_000, 6, &config, &out),
+        &mut learner(Some(&run), 1_000_000, 6, &config, &out),
         &dir.path().join("learner.log"),
     );
     let log = |id: u64| dir.path().join(format!("actor{id}.log"));
@@ -253,7 +193,6 @@ fn no_wait_exits_at_once_and_a_restarted_server_with_another_spec_is_refused() {
 
     procs.signal("learner", "-TERM");
     procs.wait("learner", Duration::from_secs(10));
-    procs.signal("env-server", "-TERM");
-    assert_eq!(procs.wait("env-server", Duration::from_secs(10)), 0);
-    assert_clean(&run);
+    stop_env_server(&mut procs, &run);
+    assert_nothing_left(&run);
 }
