@@ -10,6 +10,12 @@
 //! restarted server with the same spec gets a fresh episode and the transitions' sequence
 //! numbers simply continue.
 //!
+//! Each start of the process is an incarnation of its own, carried in every transition: an
+//! actor restarted under the same `--actor-id` (after kill -9, say) counts its sequence
+//! numbers from 1 again, and the learner counts a restart, not duplicates. A signal that
+//! interrupts a blocked transition send (SIGSTOP/SIGCONT, Ctrl-Z and `fg`) only delays it:
+//! the transition is kept and sent again.
+//!
 //! Exit status:
 //! - 0: the learner published its final policy (also while the env-server was gone), or
 //!   SIGINT/SIGTERM arrived;
@@ -78,6 +84,7 @@ fn options(cli: &Cli) -> Result<ActorOptions, String> {
         run,
         problem: cli.problem.clone(),
         actor_id: cli.actor_id,
+        incarnation: lcrl_proto::runtime::incarnation(),
         seed: cli.seed,
         lockstep: cli.lockstep,
         timeout: seconds("--timeout-s", cli.timeout_s)?,

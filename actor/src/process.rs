@@ -41,7 +41,8 @@ const REAP_EVERY: Duration = Duration::from_millis(100);
 const REAP_AFTER: Duration = Duration::from_millis(200);
 /// One attempt to find a restarted env-server's spec.
 const RECONNECT_SLICE: Duration = Duration::from_millis(500);
-/// Pause before retrying a transition that no learner took.
+/// Pause before retrying a transition that no learner took, or whose send a signal cut
+/// short: a backoff, so neither case spins.
 const RETRY_PENDING: Duration = Duration::from_millis(20);
 
 /// What an actor process is asked to do.
@@ -50,6 +51,9 @@ pub struct ActorOptions {
     pub run: RunId,
     pub problem: String,
     pub actor_id: u64,
+    /// This start of the actor process ([`runtime::incarnation`]): a restart under the same
+    /// id counts its sequence numbers from 1 again, and the learner tells it apart by this.
+    pub incarnation: u64,
     /// Base seed of the exploration and env streams (by default the learner's).
     pub seed: Option<u64>,
     /// After each transition, wait for weights that account for it.
@@ -77,6 +81,8 @@ struct Progress {
     origin: Instant,
     steps: AtomicU64,
     sent: AtomicU64,
+    /// Transition sends a signal interrupted (each retried).
+    interrupted: AtomicU64,
     version: AtomicU64,
     restarts: AtomicU64,
     env: AtomicU8,
@@ -92,6 +98,7 @@ impl Progress {
             origin: Instant::now(),
             steps: AtomicU64::new(0),
             sent: AtomicU64::new(0),
+            interrupted: AtomicU64::new(0),
             version: AtomicU64::new(version),
             restarts: AtomicU64::new(0),
             env: AtomicU8::new(EnvState::Connecting as u8),
@@ -291,6 +298,10 @@ async fn supervise(options: &ActorOptions, termination: Termination) -> Result<u
     if step_thread.join().is_err() {
         error!("actor {}: the step thread panicked", options.actor_id);
     }
+    // A last status line: what this incarnation took and delivered in all.
+    if options.status_every.is_some() {
+        log_status(options, &progress, &mut last_status);
+    }
     match failure {
         Some(e) => Err(e),
         None => outcome,
@@ -315,9 +326,13 @@ fn log_status(options: &ActorOptions, progress: &Progress, last: &mut (Instant, 
             )
         }
     };
+    let interrupted = match progress.interrupted.load(Ordering::Relaxed) {
+        0 => String::new(),
+        n => format!(" ({n} sends interrupted by signals, retried)"),
+    };
     info!(
-        "actor {}: {steps} steps ({rate:.0} steps/s), {} transitions sent, policy version {}, \
-         env-server {env}",
+        "actor {}: {steps} steps ({rate:.0} steps/s), {} transitions sent{interrupted}, policy \
+         version {}, env-server {env}",
         options.actor_id,
         progress.sent.load(Ordering::Relaxed),
         progress.version.load(Ordering::Relaxed)
@@ -411,11 +426,11 @@ fn step_loop(
     let transitions = runtime::transition_service(&node, &names)?;
     let publisher = runtime::transition_publisher(&transitions)?;
     let notifier = runtime::notifier(&node, &names.transitions_ready)?;
-    let mut adder = PublishAdder::new(publisher, notifier, o.actor_id);
+    let mut adder = PublishAdder::new(publisher, notifier, o.actor_id, o.incarnation);
     let mut current = first.header;
     info!(
-        "actor {} joined run {run} at policy version {} (lockstep: {})",
-        o.actor_id, current.version, o.lockstep
+        "actor {} (incarnation {:#018x}) joined run {run} at policy version {} (lockstep: {})",
+        o.actor_id, o.incarnation, current.version, o.lockstep
     );
 
     loop {
@@ -454,9 +469,24 @@ fn step_loop(
             }
         }
         progress.steps.store(actor.steps(), Ordering::Relaxed);
-        // No learner took the transition (none yet, restarting, or finished): retry it until
-        // one does, or until the end of training.
+        // No learner took the transition (none yet, restarting, or finished), or a signal
+        // interrupted its send (SIGSTOP/SIGCONT, say): retry it until one does, until the
+        // end of training or until SIGINT/SIGTERM.
         while adder.has_pending() {
+            let before = progress
+                .interrupted
+                .swap(adder.interrupted, Ordering::Relaxed);
+            if before == 0 && adder.interrupted > 0 {
+                info!(
+                    "actor {}: a signal interrupted sending transition {}; retrying it (the \
+                     status line counts further ones)",
+                    o.actor_id,
+                    adder.sent + 1
+                );
+            }
+            if termination.requested() {
+                return Ok(actor.steps());
+            }
             match mailbox.wait_for(Some(RETRY_PENDING), |_| false) {
                 // Only a final policy is accepted here.
                 Wake::Stop(_) | Wake::Policy(_) => return Ok(actor.steps()),

@@ -294,17 +294,22 @@ impl Env for RemoteEnv {
     }
 }
 
-/// Publishes each transition with the actor's id and the next sequence number. A
-/// transition that reached no learner (none connected: not yet, restarting, or finished)
-/// is kept as pending; the caller retries it with [`PublishAdder::retry_pending`] before
-/// stepping again, so nothing is lost and nothing is sent twice.
+/// Publishes each transition with the actor's id, this process's incarnation and the next
+/// sequence number. A transition that reached no learner (none connected: not yet,
+/// restarting, or finished), or whose send a signal interrupted
+/// ([`lcrl_proto::runtime::send_retryable`]), is kept as pending; the caller retries it
+/// with [`PublishAdder::retry_pending`] before stepping again, so nothing is lost and
+/// nothing is sent twice.
 pub struct PublishAdder {
     publisher: Publisher<ipc::Service, TransitionMsg, ()>,
     notifier: lcrl_proto::iceoryx2::port::notifier::Notifier<ipc::Service>,
     actor_id: u64,
+    incarnation: u64,
     /// Sequence number of the last transition delivered (the first is 1).
     pub sent: u64,
     pending: Option<Box<TransitionMsg>>,
+    /// Sends cut short by a signal so far (each retried).
+    pub interrupted: u64,
 }
 
 impl PublishAdder {
@@ -312,13 +317,16 @@ impl PublishAdder {
         publisher: Publisher<ipc::Service, TransitionMsg, ()>,
         notifier: lcrl_proto::iceoryx2::port::notifier::Notifier<ipc::Service>,
         actor_id: u64,
+        incarnation: u64,
     ) -> Self {
         Self {
             publisher,
             notifier,
             actor_id,
+            incarnation,
             sent: 0,
             pending: None,
+            interrupted: 0,
         }
     }
 
@@ -338,13 +346,27 @@ impl PublishAdder {
 
     fn deliver(&mut self, msg: Box<TransitionMsg>) -> Result<bool, RemoteError> {
         // Blocks (retrying) while the learner's buffer is full.
-        let receivers = self
-            .publisher
-            .send_copy(*msg)
-            .map_err(|e| RuntimeError::Ipc {
-                during: "sending a transition".into(),
-                reason: format!("{e:?}"),
-            })?;
+        let receivers = match self.publisher.send_copy(*msg) {
+            Ok(n) => n,
+            Err(e) if lcrl_proto::runtime::send_retryable(&e) => {
+                // A signal cut the wait for room short: the transition did not go out.
+                self.interrupted += 1;
+                tracing::debug!(
+                    actor = self.actor_id,
+                    sequence = msg.sequence,
+                    "transition send interrupted ({e:?}); retrying"
+                );
+                self.pending = Some(msg);
+                return Ok(false);
+            }
+            Err(e) => {
+                return Err(RuntimeError::Ipc {
+                    during: "sending a transition".into(),
+                    reason: format!("{e:?}"),
+                }
+                .into());
+            }
+        };
         if receivers == 0 {
             self.pending = Some(msg);
             return Ok(false);
@@ -369,6 +391,7 @@ impl Adder for PublishAdder {
             alpha: t.alpha,
         };
         let mut msg = Box::new(TransitionMsg::zeroed());
+        msg.incarnation = self.incarnation;
         msg.fill(self.actor_id, self.sent + 1, &view)?;
         self.deliver(msg)?;
         Ok(())

@@ -12,9 +12,10 @@
 //! - serial mode: the actor ([`ActorSnapshot`]: exploration generator, step count, episode
 //!   in progress, preference weights), and the number of episodes its environment started;
 //! - distributed mode ([`RuntimeState`]): the policy version and the transport counts
-//!   ([`TransportStats`]: transitions inserted per actor, each actor's last sequence number,
-//!   gaps, duplicates, …), so a resumed learner publishes the checkpoint's weights under
-//!   the checkpoint's version and tells transitions lost with a killed learner from gaps.
+//!   ([`TransportStats`]: transitions inserted per actor, each actor's incarnation and last
+//!   sequence number, gaps, duplicates, restarts, …), so a resumed learner publishes the
+//!   checkpoint's weights under the checkpoint's version, tells transitions lost with a
+//!   killed learner from gaps, and an actor that outlived it from a restarted one.
 //!
 //! **The environment's generator** is not stored: the simulators draw from it only when an
 //! episode starts (`reset(None)`), so a fresh environment built from the same seed and reset
@@ -47,8 +48,9 @@ use crate::train::Evaluation;
 
 /// Name of the state file in a run directory.
 pub const STATE_FILE: &str = "state.bin";
-/// Version of the [`TrainingState`] layout; bumped on any change to it (2: [`RuntimeState`]).
-pub const FORMAT_VERSION: u32 = 2;
+/// Version of the [`TrainingState`] layout; bumped on any change to it (2: [`RuntimeState`];
+/// 3: actors' incarnations and restarts in [`TransportStats`]).
+pub const FORMAT_VERSION: u32 = 3;
 const MAGIC: &[u8; 8] = b"LCRLSTAT";
 /// Magic, version (u32), payload length (u64), payload hash (u64).
 const HEADER_LEN: usize = 8 + 4 + 8 + 8;
@@ -944,6 +946,9 @@ mod tests {
                 transport: TransportStats {
                     received_per_actor: [(0, 3), (5, 2)].into(),
                     last_sequence: [(0, 4), (5, 2)].into(),
+                    incarnation: [(0, 0x1234_0000_0042), (5, 7)].into(),
+                    previous_incarnation: [(0, (0x1000_0000_0041, 9))].into(),
+                    restarts: 1,
                     inserted: 5,
                     lost_at_restart: 1,
                     resumed_from: vec![3],

@@ -7,7 +7,9 @@
 //! [`crate::train`]'s); scoring uses a local simulator of the same problem, which the
 //! learner builds from the registry: evaluation needs the model, the env-server is only for
 //! the actors. `transport.json` beside it records what arrived from each actor (counts,
-//! last sequence numbers, gaps, duplicates, transitions lost with a killed learner).
+//! incarnations and last sequence numbers, gaps, duplicates, restarts, transitions lost
+//! with a killed learner). An actor restarted under its id is a later incarnation whose
+//! sequence numbers start afresh ([`TransportStats::arrival`]).
 //!
 //! Lockstep (`lockstep = true`): the policy is published after every inserted transition,
 //! and each actor waits for the weights accounting for its last transition. With one actor
@@ -137,9 +139,24 @@ impl DistributedOptions {
 pub struct TransportStats {
     /// Transitions inserted into the replay buffer, per actor id.
     pub received_per_actor: BTreeMap<u64, u64>,
-    /// The last sequence number accepted from each actor (inserted or refused).
+    /// The last sequence number accepted from each actor's current incarnation (inserted
+    /// or refused).
     #[serde(default)]
     pub last_sequence: BTreeMap<u64, u64>,
+    /// Each actor's current incarnation (the process start its transitions carry). A
+    /// checkpoint keeps it, so an actor that outlived a killed learner is the same
+    /// incarnation to the resumed one.
+    #[serde(default)]
+    pub incarnation: BTreeMap<u64, u64>,
+    /// Per actor, the incarnation before the current one and its last sequence number:
+    /// its transitions still in the learner's buffer when the restarted actor's first one
+    /// arrived are checked against it (not gaps or duplicates of the new incarnation).
+    #[serde(default)]
+    pub previous_incarnation: BTreeMap<u64, (u64, u64)>,
+    /// Actors restarted under the same id (a later incarnation appeared): each one resets
+    /// that actor's sequence numbers, and is neither a gap nor a duplicate.
+    #[serde(default)]
+    pub restarts: u64,
     pub inserted: u64,
     /// Sequence numbers skipped (transitions lost between actor and learner).
     pub gaps: u64,
@@ -158,6 +175,114 @@ pub struct TransportStats {
     #[serde(default)]
     pub resumed_from: Vec<u64>,
     pub policies_published: u64,
+}
+
+/// What to do with an arriving transition.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arrival {
+    /// New: insert it.
+    Insert,
+    /// Seen already (its sender's incarnation had a sequence number at least as high).
+    Duplicate,
+}
+
+impl TransportStats {
+    /// Account for a transition from `actor`'s `incarnation` with `sequence`: a later
+    /// incarnation than the current one is a restart (its sequence numbers start afresh),
+    /// a transition of the one before is checked against that one's own sequence numbers,
+    /// and within an incarnation a repeated number is a duplicate and a skipped one a gap.
+    /// `first_since_resume`: this is the actor's first transition to a resumed learner, so
+    /// a jump is what died with the previous learner (`lost_at_restart`), not a gap.
+    pub fn arrival(
+        &mut self,
+        actor: u64,
+        incarnation: u64,
+        sequence: u64,
+        first_since_resume: bool,
+    ) -> Arrival {
+        match self.incarnation.get(&actor).copied() {
+            None => {
+                self.incarnation.insert(actor, incarnation);
+            }
+            Some(current) if incarnation > current => {
+                let last = self.last_sequence.insert(actor, 0).unwrap_or(0);
+                self.previous_incarnation.insert(actor, (current, last));
+                self.incarnation.insert(actor, incarnation);
+                self.restarts += 1;
+                tracing::info!(
+                    "actor {actor} restarted: incarnation {current:#018x} (last sequence \
+                     {last}) replaced by {incarnation:#018x}, whose sequence numbers start afresh"
+                );
+            }
+            Some(current) if incarnation < current => {
+                return self.late_arrival(actor, incarnation, sequence);
+            }
+            Some(_) => {}
+        }
+        let last = self.last_sequence.get(&actor).copied().unwrap_or(0);
+        if sequence <= last {
+            self.duplicates += 1;
+            tracing::warn!(actor, sequence, last, "duplicate transition");
+            return Arrival::Duplicate;
+        }
+        if sequence > last + 1 {
+            let missing = sequence - last - 1;
+            if first_since_resume {
+                self.lost_at_restart += missing;
+                tracing::info!(
+                    actor,
+                    from = last + 1,
+                    to = sequence - 1,
+                    "transitions sent to the previous learner after its checkpoint are lost"
+                );
+            } else {
+                self.gaps += missing;
+                tracing::warn!(
+                    actor,
+                    from = last + 1,
+                    to = sequence - 1,
+                    "transitions missing"
+                );
+            }
+        }
+        self.last_sequence.insert(actor, sequence);
+        Arrival::Insert
+    }
+
+    /// A transition of an incarnation older than `actor`'s current one, still in the buffer
+    /// when the restarted actor's first transition was taken: real, and inserted, unless
+    /// the previous incarnation had sent that number already.
+    fn late_arrival(&mut self, actor: u64, incarnation: u64, sequence: u64) -> Arrival {
+        let Some(&(previous, last)) = self.previous_incarnation.get(&actor) else {
+            return Arrival::Insert;
+        };
+        if previous != incarnation {
+            // Older still (two restarts within one buffer's drain): nothing to check against.
+            return Arrival::Insert;
+        }
+        if sequence <= last {
+            self.duplicates += 1;
+            tracing::warn!(
+                actor,
+                sequence,
+                last,
+                "duplicate transition of a previous incarnation"
+            );
+            return Arrival::Duplicate;
+        }
+        if sequence > last + 1 {
+            self.gaps += sequence - last - 1;
+            tracing::warn!(
+                actor,
+                from = last + 1,
+                to = sequence - 1,
+                "transitions of a previous incarnation missing"
+            );
+        }
+        self.previous_incarnation
+            .insert(actor, (previous, sequence));
+        Arrival::Insert
+    }
 }
 
 /// The training thread's counters, read by the status line.
@@ -826,40 +951,17 @@ fn train_loop(
             }
         };
         let msg = sample.payload();
-        let last = stats.last_sequence.get(&msg.actor_id).copied().unwrap_or(0);
-        if msg.sequence <= last {
-            stats.duplicates += 1;
-            tracing::warn!(
-                actor = msg.actor_id,
-                sequence = msg.sequence,
-                last,
-                "duplicate transition"
-            );
+        let first_since_resume = resuming && !heard.contains(&msg.actor_id);
+        if stats.arrival(
+            msg.actor_id,
+            msg.incarnation,
+            msg.sequence,
+            first_since_resume,
+        ) == Arrival::Duplicate
+        {
             continue;
         }
-        let first_heard = heard.insert(msg.actor_id);
-        if msg.sequence > last + 1 {
-            let missing = msg.sequence - last - 1;
-            if resuming && first_heard {
-                stats.lost_at_restart += missing;
-                tracing::info!(
-                    actor = msg.actor_id,
-                    from = last + 1,
-                    to = msg.sequence - 1,
-                    "transitions sent to the previous learner after its checkpoint are lost"
-                );
-            } else {
-                stats.gaps += missing;
-                tracing::warn!(
-                    actor = msg.actor_id,
-                    from = last + 1,
-                    to = msg.sequence - 1,
-                    "transitions missing"
-                );
-            }
-        }
-        stats.last_sequence.insert(msg.actor_id, msg.sequence);
-        if first_heard {
+        if heard.insert(msg.actor_id) {
             status
                 .actors
                 .store(stats.last_sequence.len() as u64, Ordering::Relaxed);
@@ -958,6 +1060,7 @@ fn train_loop(
         refused = stats.refused,
         after_end = stats.after_end,
         lost_at_restart = stats.lost_at_restart,
+        restarts = stats.restarts,
         per_actor = ?stats.received_per_actor,
         "transport"
     );
@@ -980,4 +1083,49 @@ fn train_loop(
         serde_json::to_vec_pretty(&stats).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
     run.write("transport.json", &json)?;
     Ok((summary, stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_restarted_actor_counts_afresh_and_its_late_old_transitions_are_checked_apart() {
+        let mut s = TransportStats::default();
+        for seq in 1..=5 {
+            assert_eq!(s.arrival(0, 100, seq, false), Arrival::Insert);
+        }
+        assert_eq!(s.arrival(1, 50, 1, false), Arrival::Insert);
+        // Restart of actor 0 under a later incarnation: sequence 1 again is new.
+        assert_eq!(s.arrival(0, 200, 1, false), Arrival::Insert);
+        assert_eq!(s.restarts, 1);
+        assert_eq!(s.last_sequence[&0], 1);
+        // The old incarnation's transitions still in the buffer: new, then a repeat.
+        assert_eq!(s.arrival(0, 100, 6, false), Arrival::Insert);
+        assert_eq!(s.arrival(0, 100, 6, false), Arrival::Duplicate);
+        assert_eq!(s.arrival(0, 200, 2, false), Arrival::Insert);
+        assert_eq!(s.arrival(0, 200, 2, false), Arrival::Duplicate);
+        assert_eq!((s.gaps, s.duplicates, s.restarts), (0, 2, 1));
+        assert_eq!(s.incarnation[&0], 200);
+        assert_eq!(s.previous_incarnation[&0], (100, 6));
+        // Sum of the current incarnations' last sequence numbers.
+        assert_eq!(accounted(&s), 2 + 1);
+    }
+
+    #[test]
+    fn after_a_resume_a_kept_incarnation_jumps_as_lost_and_a_later_one_as_a_restart() {
+        let mut s = TransportStats::default();
+        for seq in 1..=3 {
+            s.arrival(0, 100, seq, false);
+            s.arrival(1, 300, seq, false);
+        }
+        // Actor 0 outlived the learner: same incarnation, a jump lost with the learner.
+        assert_eq!(s.arrival(0, 100, 8, true), Arrival::Insert);
+        // Actor 1 was restarted meanwhile: a restart, no loss, no gap.
+        assert_eq!(s.arrival(1, 400, 1, true), Arrival::Insert);
+        assert_eq!((s.lost_at_restart, s.gaps, s.restarts), (4, 0, 1));
+        // Within an incarnation a skipped number is a gap.
+        assert_eq!(s.arrival(1, 400, 3, false), Arrival::Insert);
+        assert_eq!(s.gaps, 1);
+    }
 }

@@ -1,7 +1,14 @@
 //! `learner`: trains TD3, LC-TD3 or Sparse-LC-TD3 agents.
 //!
-//! Exit status: 0 on success, 2 for bad input (unknown problem, bad config or table),
-//! 1 for failures during training.
+//! Exit status (every subcommand; `learner train --help` says the same):
+//! - 0: success;
+//! - 1: a failure during training (an env-server or iceoryx2 failure, a checkpoint that
+//!   could not be written, a damaged state file, …);
+//! - 2: bad input (unknown problem, bad config, table or flags, a spec mismatch with the
+//!   env-server, a checkpoint that cannot continue this run);
+//! - 130: interrupted by SIGINT or SIGTERM (`train`, serial and distributed), after writing
+//!   a checkpoint when `--checkpoint-every` is on; stderr says "interrupted at step S" and
+//!   whether a checkpoint was written. A second signal exits at once, also with 130.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -10,7 +17,10 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
-use lcrl_learner::train::{Evaluation, LogProgress, Progress, SerialOptions, train_serial_with};
+use lcrl_learner::distributed::DistributedError;
+use lcrl_learner::train::{
+    Evaluation, LogProgress, Progress, SerialOptions, TrainError, train_serial_interruptible,
+};
 use lcrl_physics::Objective;
 use lcrl_physics::registry::{Choice, load_linac};
 
@@ -32,6 +42,7 @@ struct Cli {
 enum Command {
     /// Train an agent and write a run directory (config.toml, metrics.csv, summary.json,
     /// equation.txt for sparse agents, checkpoint.safetensors).
+    #[command(after_help = TRAIN_EXIT_STATUS)]
     Train(TrainArgs),
     /// Normalised hypervolume (NH) of heat,trip points in a CSV file; points outside the box
     /// are clipped to it (see --help).
@@ -107,6 +118,31 @@ struct TrainArgs {
     /// Pendulum: kinetic-energy bound T_max of the constraint.
     #[arg(long)]
     tmax: Option<f64>,
+}
+
+const TRAIN_EXIT_STATUS: &str = "\
+Exit status:
+  0    training ended and the run directory is complete
+  1    a failure during training (env-server, iceoryx2, writing a checkpoint, a damaged
+       state file)
+  2    bad input: unknown problem, bad config, table or flags, a spec mismatch with the
+       env-server, a checkpoint that cannot continue this run
+  130  interrupted by SIGINT or SIGTERM (serial and distributed), after writing a
+       checkpoint when --checkpoint-every is on (serial mode: at the end of the episode
+       in progress); continue with --resume DIR. A second signal exits at once (130).";
+
+/// Exit status of an interrupted training run.
+const INTERRUPTED: u8 = 130;
+
+/// Whether `e` is a training run stopped by SIGINT/SIGTERM.
+fn interrupted(e: &anyhow::Error) -> bool {
+    matches!(
+        e.downcast_ref::<DistributedError>(),
+        Some(DistributedError::Interrupted { .. })
+    ) || matches!(
+        e.downcast_ref::<TrainError>(),
+        Some(TrainError::Interrupted { .. })
+    )
 }
 
 /// Marks errors that are the user's (exit status 2).
@@ -232,7 +268,8 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     } else {
         Box::new(LogProgress)
     };
-    let summary = train_serial_with(&cfg, &out, progress.as_mut(), &options)
+    let termination = lcrl_proto::Termination::install()?;
+    let summary = train_serial_interruptible(&cfg, &out, progress.as_mut(), &options, termination)
         .with_context(|| format!("training {} on {}", cfg.agent.name(), cfg.problem))?;
     let e = &summary.final_eval;
     println!(
@@ -275,6 +312,8 @@ fn main() -> ExitCode {
             eprintln!("learner: {e:#}");
             if e.downcast_ref::<BadInput>().is_some() {
                 ExitCode::from(2)
+            } else if interrupted(&e) {
+                ExitCode::from(INTERRUPTED)
             } else {
                 ExitCode::from(1)
             }

@@ -58,6 +58,10 @@ pub enum TrainError {
     Checkpoint(String),
     #[error(transparent)]
     State(#[from] crate::checkpoint::CheckpointError),
+    /// SIGINT/SIGTERM (serial mode); with checkpoints on, the state at `step` is in
+    /// `state.bin`.
+    #[error("interrupted at step {step}{}", if *checkpointed { " (checkpoint written: continue with --resume)" } else { "" })]
+    Interrupted { step: u64, checkpointed: bool },
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -660,6 +664,29 @@ pub fn train_serial_with(
     progress: &mut dyn Progress,
     options: &SerialOptions,
 ) -> Result<Summary, TrainError> {
+    serial(cfg, out, progress, options, None)
+}
+
+/// [`train_serial_with`], stopping on SIGINT/SIGTERM (`termination`): at the end of the
+/// episode in progress (at once on CEBAF, whose episodes are one step), after writing a
+/// checkpoint there when checkpoints are on; then [`TrainError::Interrupted`].
+pub fn train_serial_interruptible(
+    cfg: &TrainConfig,
+    out: &Path,
+    progress: &mut dyn Progress,
+    options: &SerialOptions,
+    termination: lcrl_proto::Termination,
+) -> Result<Summary, TrainError> {
+    serial(cfg, out, progress, options, Some(termination))
+}
+
+fn serial(
+    cfg: &TrainConfig,
+    out: &Path,
+    progress: &mut dyn Progress,
+    options: &SerialOptions,
+    termination: Option<lcrl_proto::Termination>,
+) -> Result<Summary, TrainError> {
     cfg.validate()?;
     let Setup {
         mut env,
@@ -737,10 +764,12 @@ pub fn train_serial_with(
             actor.load_policy(agent.policy().params())?;
         }
         scorer.maybe_score(step, cfg, agent.as_mut(), &mut run, progress)?;
+        // A stop waits for the episode's end, where the state can be checkpointed.
+        let stopping = termination.is_some_and(|t| t.requested()) && !actor.in_episode();
         // Between episodes only: the env's generator is restored by replaying its resets.
         if every > 0
             && !actor.in_episode()
-            && (agent.updates() >= next_checkpoint || step == cfg.steps)
+            && (agent.updates() >= next_checkpoint || step == cfg.steps || stopping)
         {
             let counters = crate::checkpoint::SerialCounters {
                 step,
@@ -766,6 +795,12 @@ pub fn train_serial_with(
                 &checkpoint_bytes(agent.as_ref(), meta)?,
             )?;
             next_checkpoint = (agent.updates() / every + 1) * every;
+        }
+        if stopping && step < cfg.steps {
+            return Err(TrainError::Interrupted {
+                step,
+                checkpointed: every > 0,
+            });
         }
     }
     progress.finish();

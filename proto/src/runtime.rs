@@ -71,14 +71,19 @@ fn ipc(during: impl Into<String>, e: impl std::fmt::Debug) -> RuntimeError {
 }
 
 /// One transition `(s, a, r, s', d, o)` and the episode's preference weights α, with the
-/// actor's id and its sequence number (1, 2, … per actor) so the learner can see a gap or
-/// a duplicate. Values are `f32`, the replay buffer's type; only the first `*_len` entries
-/// of each array are meaningful.
+/// actor's id, the actor process's incarnation and its sequence number (1, 2, … per
+/// incarnation) so the learner can see a gap or a duplicate, and tell an actor restarted
+/// under the same id (a new incarnation, counting from 1 again) from a replay of old
+/// sequence numbers. Values are `f32`, the replay buffer's type; only the first `*_len`
+/// entries of each array are meaningful.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("lcrl::Transition")]
 pub struct TransitionMsg {
     pub actor_id: u64,
+    /// Which start of the actor process sent it ([`incarnation`]): unique per start, and
+    /// larger for a later start on the same clock.
+    pub incarnation: u64,
     pub sequence: u64,
     pub protocol_version: u32,
     pub obs_len: u32,
@@ -137,6 +142,7 @@ fn get<'a>(what: &'static str, src: &'a [f32], len: u32) -> Result<&'a [f32], Ru
 
 impl TransitionMsg {
     /// Fill `self` (e.g. a loaned sample) with `t`; refuses fields beyond the capacities.
+    /// `incarnation` is left as it is: it is the sender's, set once (0 in [`Self::zeroed`]).
     pub fn fill(
         &mut self,
         actor_id: u64,
@@ -194,8 +200,14 @@ impl TransitionMsg {
 pub struct PolicyHeader {
     /// Updates the learner had made when it published these weights.
     pub version: u64,
-    /// Transitions the learner had inserted into its replay buffer: a lockstep actor that
-    /// sent its n-th transition waits for weights with `transitions ≥ n`.
+    /// The sequence numbers the learner had accounted for when it published these weights:
+    /// each actor's last accepted sequence number (of its current incarnation; inserted,
+    /// refused or lost ones alike), summed over actors. Without gaps, refusals, duplicates
+    /// or restarts it is the number of transitions inserted. A lockstep actor whose n-th
+    /// transition went out waits for weights with `transitions ≥ n`, which its own term of
+    /// the sum guarantees once the learner took it. A resumed learner's first publication
+    /// carries `u64::MAX`: what actors sent its killed predecessor after the checkpoint is
+    /// lost, and an actor waiting for weights accounting for it must go on.
     pub transitions: u64,
     /// `Layout::hash` of the network (FNV-1a of its text form): an actor refuses weights
     /// of another layout.
@@ -328,6 +340,27 @@ pub fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>, RuntimeEr
         .map_err(|e| ipc(format!("creating a listener on {name}"), e))
 }
 
+/// A new incarnation number for this process: `CLOCK_REALTIME` nanoseconds with the low 16
+/// bits replaced by the process id's. Unique per start (two starts of one actor id are
+/// milliseconds apart, and processes started within the same 65 µs have different pids),
+/// and ordered by start time, so the learner can tell a late transition of an earlier
+/// incarnation from one of a later.
+pub fn incarnation() -> u64 {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    (nanos & !0xFFFF) | (u64::from(std::process::id()) & 0xFFFF)
+}
+
+/// Whether a failed transition send may simply be retried: a signal (SIGSTOP/SIGCONT, a
+/// job-control stop, any handled signal) interrupted iceoryx2's wait for room in the
+/// learner's buffer, which it reports as `InternalError` (EINTR in its adaptive wait). With
+/// the one learner subscriber the transition was not delivered, so retrying loses nothing;
+/// a second subscriber that did get it sees a duplicate and drops it.
+pub fn send_retryable(e: &iceoryx2::port::SendError) -> bool {
+    matches!(e, iceoryx2::port::SendError::InternalError)
+}
+
 /// How long a blocked transition publisher sleeps before it looks again.
 fn backpressure_backoff(waited: Duration) -> Duration {
     (waited / 4).clamp(Duration::from_micros(20), Duration::from_millis(1))
@@ -340,6 +373,9 @@ fn backpressure_backoff(waited: Duration) -> Duration {
 /// burned most of a core in `sched_yield` that way. The handler backs off instead, sleeping
 /// a quarter of the time waited so far (20 µs to 1 ms), so a blocked actor costs little
 /// and still resumes within about a millisecond of the learner draining its buffer.
+/// After some 10 000 retries iceoryx2's own wait sleeps in `clock_nanosleep`, which a
+/// signal interrupts: the send then fails with an error [`send_retryable`] accepts, and
+/// the caller keeps the transition and sends it again.
 pub fn transition_publisher(
     service: &PubSubFactory<Ipc, TransitionMsg, ()>,
 ) -> Result<Publisher<Ipc, TransitionMsg, ()>, RuntimeError> {
@@ -430,6 +466,7 @@ impl TransitionMsg {
     pub fn zeroed() -> Self {
         Self {
             actor_id: 0,
+            incarnation: 0,
             sequence: 0,
             protocol_version: PROTOCOL_VERSION,
             obs_len: 0,
@@ -567,7 +604,7 @@ mod tests {
         let t = std::mem::size_of::<TransitionMsg>();
         assert_eq!(
             t,
-            8 * 2 + 4 * 8 + 4 * (3 * MAX_DIM + 2 * MAX_OBJECTIVES + MAX_OBSERVABLES)
+            8 * 3 + 4 * 8 + 4 * (3 * MAX_DIM + 2 * MAX_OBJECTIVES + MAX_OBSERVABLES)
         );
         let h = std::mem::size_of::<PolicyHeader>();
         assert_eq!(h, 8 * 8 + 4 * 6 + 4 * (2 * MAX_LAYERS + 1) + 4);
@@ -603,6 +640,28 @@ mod tests {
         assert!(msg.fill(0, 1, &too_big).is_err());
         msg.obs_len = MAX_DIM as u32 + 1;
         assert!(msg.view().is_err());
+    }
+
+    #[test]
+    fn incarnations_differ_per_start_and_grow_with_time() {
+        let first = incarnation();
+        std::thread::sleep(Duration::from_millis(1));
+        let second = incarnation();
+        assert!(second > first, "{first:#x} then {second:#x}");
+        assert_eq!(first & 0xFFFF, u64::from(std::process::id()) & 0xFFFF);
+        let mut msg = TransitionMsg::zeroed();
+        msg.incarnation = first;
+        let view = TransitionView {
+            obs: &[1.0],
+            action: &[0.0],
+            reward: &[0.0],
+            next_obs: &[1.0],
+            done: 0.0,
+            observables: &[],
+            alpha: &[],
+        };
+        msg.fill(3, 9, &view).unwrap();
+        assert_eq!((msg.actor_id, msg.incarnation, msg.sequence), (3, first, 9));
     }
 
     #[test]

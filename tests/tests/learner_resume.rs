@@ -308,7 +308,7 @@ fn an_interrupted_learner_checkpoints_where_it_stopped_and_resumes_there() {
     procs.signal("learner", "-TERM");
     let status = procs.wait("learner", Duration::from_secs(30));
     let first_log = log_of(&log("learner1"));
-    assert_eq!(status, 1, "interrupted learner: {first_log}");
+    assert_eq!(status, 130, "interrupted learner: {first_log}");
     // The checkpoint is the state where the learner stopped, not the last periodic one.
     let stopped: u64 = first_log
         .split("interrupted at step ")
