@@ -54,6 +54,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{self, Agent};
 use crate::checkpoint::{self, CheckpointError, DistributedCounters, DistributedView};
 use crate::config::TrainConfig;
+use crate::intake::Intake;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::train::{
     Evaluation, LogProgress, Progress, RunEnd, Setup, Summary, TrainError, agent_shape,
@@ -816,6 +817,7 @@ fn train_loop(
     }
     let transitions = runtime::transition_service(&node, &names)?;
     let transition_sub = runtime::transition_subscriber(&transitions)?;
+    let mut intake = Intake::new();
     let transitions_ready = runtime::listener(&node, &names.transitions_ready)?;
     let policy_service = runtime::policy_service(&node, &names)?;
     let policy_pub =
@@ -926,9 +928,27 @@ fn train_loop(
             let _ = policy_pub.update_connections();
             last_refresh = Instant::now();
         }
-        let sample = match transition_sub.receive() {
-            Ok(Some(sample)) => sample,
-            Ok(None) => {
+        // Everything waiting goes into the intake when it runs dry; it hands transitions
+        // out taking turns over the actors (see [`Intake`]).
+        let Some(msg) = intake.pop() else {
+            let mut took = 0usize;
+            loop {
+                match transition_sub.receive() {
+                    Ok(Some(sample)) => {
+                        intake.push(*sample.payload());
+                        took += 1;
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        return Err(RuntimeError::Ipc {
+                            during: "receiving transitions".into(),
+                            reason: format!("{e:?}"),
+                        }
+                        .into());
+                    }
+                }
+            }
+            if took == 0 {
                 match transitions_ready.timed_wait(|_| {}, Duration::from_millis(10)) {
                     // A signal cut the wait short: the loop's top reads the termination.
                     Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
@@ -940,17 +960,9 @@ fn train_loop(
                         .into());
                     }
                 }
-                continue;
             }
-            Err(e) => {
-                return Err(RuntimeError::Ipc {
-                    during: "receiving transitions".into(),
-                    reason: format!("{e:?}"),
-                }
-                .into());
-            }
+            continue;
         };
-        let msg = sample.payload();
         let first_since_resume = resuming && !heard.contains(&msg.actor_id);
         if stats.arrival(
             msg.actor_id,
@@ -985,7 +997,6 @@ fn train_loop(
             continue;
         }
         *stats.received_per_actor.entry(msg.actor_id).or_insert(0) += 1;
-        drop(sample);
         inserted += 1;
         stats.inserted = inserted;
 
@@ -1043,6 +1054,7 @@ fn train_loop(
         agent.updates(),
         accounted,
     )?;
+    stats.after_end += intake.len() as u64;
     while let Ok(Some(sample)) = transition_sub.receive() {
         stats.after_end += 1;
         drop(sample);

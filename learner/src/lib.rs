@@ -7,6 +7,7 @@ pub mod config;
 pub mod distributed;
 pub mod equation;
 pub mod hypervolume;
+pub mod intake;
 pub mod library;
 pub mod pareto;
 pub mod plots;

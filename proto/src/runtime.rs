@@ -37,9 +37,11 @@ type Ipc = ipc::Service;
 pub const MAX_LAYERS: usize = 8;
 /// Most actors (publishers of transitions, subscribers of the policy) in one run.
 pub const MAX_ACTORS: usize = 64;
-/// Subscriber buffer of the learner's transition subscriber: below ~64, retrying
-/// publishers sleep and throughput collapses.
-pub const TRANSITION_BUFFER: usize = 256;
+/// Subscriber buffer of the learner's transition subscriber, per actor: how far an actor
+/// may run ahead of the learner (the learner's intake can hold as many again). 128 and 256
+/// moved about a million transitions per second alike (`cargo bench -p lcrl-proto --bench
+/// transport`); the smaller one keeps actors closer to the current policy.
+pub const TRANSITION_BUFFER: usize = 128;
 
 /// Activation codes of [`PolicyHeader::activations`].
 pub const ACTIVATION_IDENTITY: u32 = 0;
@@ -506,6 +508,14 @@ mod tests {
     #[test]
     fn a_publisher_blocked_on_a_full_buffer_waits_without_spinning_and_delivers() {
         let run = RunId::new(&format!("bp{}", std::process::id())).expect("run id");
+        // Released on every exit path, a failed assertion included.
+        struct Release(RunId);
+        impl Drop for Release {
+            fn drop(&mut self) {
+                let _ = self.0.release();
+            }
+        }
+        let _release = Release(run.clone());
         let names = RuntimeServiceNames::new(&run);
         let node = run_node(&run).expect("node");
         let service = transition_service(&node, &names).expect("service");
@@ -596,7 +606,6 @@ mod tests {
             "blocked for {wall:?} using {cpu:?} of CPU"
         );
         drop((subscriber, service, node));
-        let _ = run.release();
     }
 
     #[test]

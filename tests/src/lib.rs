@@ -194,6 +194,36 @@ pub fn evaluations(out: &Path) -> usize {
         .saturating_sub(1)
 }
 
+/// Wait (up to a minute) for the first evaluation in the run directory's `metrics.csv`:
+/// the run is under way.
+pub fn wait_for_first_evaluation(out: &Path) {
+    wait_until("the first evaluation", Duration::from_secs(60), || {
+        evaluations(out) >= 1
+    });
+}
+
+/// The processes whose command line holds `run`'s id (scripts pass it to every process of
+/// a run), each as "pid: command line".
+pub fn processes_of(run: &RunId) -> Vec<String> {
+    let needle = run.as_str().as_bytes();
+    std::fs::read_dir("/proc")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().parse::<u32>().is_ok())
+        .filter_map(|e| {
+            let cmdline = std::fs::read(e.path().join("cmdline")).ok()?;
+            cmdline.windows(needle.len()).any(|w| w == needle).then(|| {
+                format!(
+                    "{}: {}",
+                    e.file_name().to_string_lossy(),
+                    String::from_utf8_lossy(&cmdline).replace('\0', " ")
+                )
+            })
+        })
+        .collect()
+}
+
 /// SIGTERM the process named "env-server": it must exit 0, and (as the run's last
 /// process) release the run.
 pub fn stop_env_server(procs: &mut Processes, run: &RunId) {

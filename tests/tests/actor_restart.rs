@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 use lcrl_proto::RunId;
 use lcrl_proto::runtime::TRANSITION_BUFFER;
 use lcrl_tests::{
-    Processes, assert_nothing_left, env_server, evaluations, learner, log_of, run_id, small_config,
-    stop_env_server, transport, wait_until,
+    Processes, assert_nothing_left, env_server, learner, log_of, run_id, small_config,
+    stop_env_server, transport, wait_for_first_evaluation, wait_until,
 };
 
 /// An actor with a status line every half second (the tests read it).
@@ -66,9 +66,7 @@ fn an_actor_restarted_under_its_id_contributes_again_without_gaps_or_duplicates(
         );
     }
     // Mid-run: after the first evaluation (step 500).
-    wait_until("the first evaluation", Duration::from_secs(60), || {
-        evaluations(&out) >= 1
-    });
+    wait_for_first_evaluation(&out);
     let first = joined_incarnation(&log_of(&log("actor0")));
     // Actor 1 pauses, so that the run cannot end before the restarted actor 0 is in it.
     procs.signal("actor1", "-STOP");
@@ -134,9 +132,7 @@ fn an_actor_stopped_and_continued_mid_send_goes_on_and_loses_nothing() {
             &log(&format!("actor{id}")),
         );
     }
-    wait_until("the first evaluation", Duration::from_secs(60), || {
-        evaluations(&out) >= 1
-    });
+    wait_for_first_evaluation(&out);
     // A stopped learner fills its buffer and blocks the actors' sends. After some 10 000
     // retries (about 10 s with the publisher's backoff) iceoryx2's wait sleeps in
     // `clock_nanosleep`, which a signal interrupts (reported as an internal error): stop
@@ -225,9 +221,7 @@ fn an_interrupted_serial_learner_checkpoints_and_exits_130() {
         learner(None, 50_000, 7, &config, &out).args(["--checkpoint-every", "1000000"]),
         &log,
     );
-    wait_until("the first evaluation", Duration::from_secs(60), || {
-        evaluations(&out) >= 1
-    });
+    wait_for_first_evaluation(&out);
     assert!(procs.running("learner"), "the run ended before SIGINT");
     procs.signal("learner", "-INT");
     let status = procs.wait("learner", Duration::from_secs(30));

@@ -102,7 +102,8 @@ fn lockstep_with_one_actor_reproduces_the_serial_weights_bit_for_bit() {
 fn two_actors_lose_and_duplicate_no_transition() {
     let dir = tempfile::tempdir().expect("tempdir");
     let config = small_config(dir.path());
-    let steps = 1500;
+    // Long enough that the learner, not the actors, sets the pace for most of the run.
+    let steps = 12_000;
     let run = run_id("tw");
     let mut procs = Processes::new(&run);
     let out = dir.path().join("run");
@@ -141,7 +142,13 @@ fn two_actors_lose_and_duplicate_no_transition() {
         t.received_per_actor.keys().copied().collect::<Vec<_>>(),
         vec![0, 1]
     );
-    assert!(t.received_per_actor.values().all(|&n| n > 0));
+    // The learner takes turns over its actors: each one's share is near a half. (Taking
+    // them as iceoryx2 serves them, the first publisher with data, gave 8718 and 3282.)
+    assert!(
+        t.received_per_actor.values().all(|&n| n >= steps * 2 / 5),
+        "unfair shares: {:?}",
+        t.received_per_actor
+    );
     assert!(out.join("summary.json").exists());
     assert!(out.join("checkpoint.safetensors").exists());
 }

@@ -3,24 +3,16 @@
 //! exactly once; `--env-wait-s 0` keeps the old exit, and a restarted server with another
 //! spec is refused. The release binaries must be built first (see tests/src/lib.rs).
 
-use std::path::Path;
 use std::time::{Duration, Instant};
 
 use lcrl_tests::{
     Processes, actor, assert_nothing_left, env_server, evaluations, learner, log_of, run_id,
-    small_config, stop_env_server, transport, wait_until,
+    small_config, stop_env_server, transport, wait_for_first_evaluation, wait_until,
 };
 
 /// What an actor logs once when it loses its env-server, and once when it is back.
 const LOST: &str = "gone; waiting for it to restart";
 const BACK: &str = "back after";
-
-/// Wait for the first evaluation (step 500) to be in metrics.csv: the run is under way.
-fn wait_for_first_evaluation(out: &Path) {
-    wait_until("the first evaluation", Duration::from_secs(60), || {
-        evaluations(out) >= 1
-    });
-}
 
 /// Transitions an actor had sent when it lost the env-server, from its warning.
 fn sent_at_loss(log: &str) -> u64 {

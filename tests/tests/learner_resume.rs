@@ -11,35 +11,21 @@ use std::time::Duration;
 
 use lcrl_learner::checkpoint;
 use lcrl_proto::RunId;
-use lcrl_tests::{Processes, bin, log_of, run_id, wait_until};
+use lcrl_tests::{
+    Processes, actor, assert_nothing_left, bin, env_server, log_of, run_id, small_config,
+    stop_env_server, transport, wait_for_first_evaluation, wait_until,
+};
 
-const CONFIG: &str = "[td3]\nwarmup = 100\nbatch_size = 64\nhidden = [64, 64]\n\n[eval]\nevery = 500\nconfigurations = 10\n";
 const STEPS: u64 = 8000;
+/// The small configuration's warm-up and evaluation period (see `SMALL_CONFIG`).
 const WARMUP: u64 = 100;
 const EVAL_EVERY: u64 = 500;
 const CHECKPOINT_EVERY: &str = "500";
 
-fn env_server(run: &RunId) -> Command {
-    let mut c = Command::new(bin("env-server"));
-    c.args(["serve", "--problem", "8d", "--run-id", run.as_str()]);
-    c
-}
-
-fn actor(run: &RunId, id: u64) -> Command {
-    let mut c = Command::new(bin("actor"));
-    c.args(["--run-id", run.as_str(), "--problem", "8d"]);
-    c.args(["--actor-id", &id.to_string()]);
-    c
-}
-
-/// A fresh learner of the run, checkpointing every [`CHECKPOINT_EVERY`] updates.
+/// A fresh learner of the run (seed 5), checkpointing every [`CHECKPOINT_EVERY`] updates.
 fn learner(run: &RunId, steps: u64, config: &Path, out: &Path) -> Command {
-    let mut c = Command::new(bin("learner"));
-    c.args(["train", "--problem", "8d", "--agent", "sparse-lc-td3"]);
-    c.args(["--steps", &steps.to_string(), "--seed", "5"]);
+    let mut c = lcrl_tests::learner(Some(run), steps, 5, config, out);
     c.args(["--checkpoint-every", CHECKPOINT_EVERY]);
-    c.arg("--config").arg(config).arg("--out").arg(out);
-    c.args(["--run-id", run.as_str()]);
     c
 }
 
@@ -50,25 +36,6 @@ fn resumed_learner(run: &RunId, out: &Path) -> Command {
     c.arg("--resume").arg(out);
     c.args(["--checkpoint-every", CHECKPOINT_EVERY]);
     c
-}
-
-/// `transport.json`, parsed and as text.
-fn transport(out: &Path) -> (Transport, String) {
-    let text = std::fs::read_to_string(out.join("transport.json")).expect("transport.json");
-    let t = serde_json::from_str(&text).expect("transport.json parses");
-    (t, text)
-}
-
-#[derive(serde::Deserialize)]
-struct Transport {
-    received_per_actor: BTreeMap<u64, u64>,
-    last_sequence: BTreeMap<u64, u64>,
-    inserted: u64,
-    gaps: u64,
-    duplicates: u64,
-    refused: u64,
-    lost_at_restart: u64,
-    resumed_from: Vec<u64>,
 }
 
 /// The `step` column of `metrics.csv`, and its rows by step.
@@ -125,8 +92,7 @@ fn first_policy(log: &str) -> (u64, u64, u64) {
 #[test]
 fn a_killed_learner_resumes_from_its_checkpoint_with_its_weights_and_counts() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("config.toml");
-    std::fs::write(&config, CONFIG).expect("config");
+    let config = small_config(dir.path());
     let run = run_id("rs");
     let mut procs = Processes::new(&run);
     let out = dir.path().join("run");
@@ -225,23 +191,14 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_its_weights_and_counts() {
             log_of(&log(&name))
         );
     }
-    procs.signal("env-server", "-TERM");
-    assert_eq!(procs.wait("env-server", Duration::from_secs(10)), 0);
-    let _ = run.release();
-    // No shared memory is left; the killed learner's node-monitor files under the run's
-    // root may remain (iceoryx2's cleanup of a dead node sometimes stops half-way).
-    let leftovers = run.leftover_files();
-    assert!(
-        leftovers
-            .iter()
-            .all(|p| p.starts_with(run.root_dir().join("nodes"))),
-        "left behind: {leftovers:?}"
-    );
-    let _ = std::fs::remove_dir_all(run.root_dir());
+    stop_env_server(&mut procs, &run);
+    // Nothing is left, not even the killed learner's node files: the run's last release
+    // also removes what iceoryx2's cleanup of a dead node leaves when it stops half-way.
+    assert_nothing_left(&run);
 
     // Every step inserted once; every sequence number either inserted or lost with the
     // killed learner; the resume recorded at the checkpoint's step.
-    let (t, text) = transport(&out);
+    let t = transport(&out);
     assert_eq!(t.inserted, STEPS);
     assert_eq!((t.gaps, t.duplicates, t.refused), (0, 0, 0));
     assert_eq!(t.resumed_from, vec![state.step]);
@@ -253,7 +210,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_its_weights_and_counts() {
     assert_eq!(
         t.last_sequence.values().sum::<u64>(),
         t.inserted + t.lost_at_restart,
-        "{text}"
+        "{t:?}"
     );
     assert_eq!(t.received_per_actor.keys().count(), 2);
     eprintln!(
@@ -286,8 +243,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_its_weights_and_counts() {
 #[test]
 fn an_interrupted_learner_checkpoints_where_it_stopped_and_resumes_there() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("config.toml");
-    std::fs::write(&config, CONFIG).expect("config");
+    let config = small_config(dir.path());
     let steps = 6000;
     let run = run_id("it");
     let mut procs = Processes::new(&run);
@@ -301,9 +257,7 @@ fn an_interrupted_learner_checkpoints_where_it_stopped_and_resumes_there() {
     );
     procs.spawn("actor0", &mut actor(&run, 0), &log("actor0"));
 
-    wait_until("the first evaluation", Duration::from_secs(60), || {
-        !metrics(&out).0.is_empty()
-    });
+    wait_for_first_evaluation(&out);
     assert!(procs.running("learner"), "the run ended before SIGTERM");
     procs.signal("learner", "-TERM");
     let status = procs.wait("learner", Duration::from_secs(30));
@@ -339,24 +293,18 @@ fn an_interrupted_learner_checkpoints_where_it_stopped_and_resumes_there() {
         "{}",
         log_of(&log("actor0"))
     );
-    procs.signal("env-server", "-TERM");
-    assert_eq!(procs.wait("env-server", Duration::from_secs(10)), 0);
-    let _ = run.release();
+    stop_env_server(&mut procs, &run);
     // Every process ended cleanly: nothing at all is left.
-    assert!(
-        run.leftover_files().is_empty(),
-        "left behind: {:?}",
-        run.leftover_files()
-    );
+    assert_nothing_left(&run);
 
-    let (t, text) = transport(&out);
+    let t = transport(&out);
     assert_eq!(t.inserted, steps);
     assert_eq!((t.gaps, t.duplicates, t.refused), (0, 0, 0));
     assert_eq!(t.resumed_from, vec![stopped]);
     assert_eq!(
         t.last_sequence.values().sum::<u64>(),
         t.inserted + t.lost_at_restart,
-        "{text}"
+        "{t:?}"
     );
     let expected: Vec<u64> = (1..=steps / EVAL_EVERY).map(|k| k * EVAL_EVERY).collect();
     assert_eq!(metrics(&out).0, expected);
@@ -365,8 +313,7 @@ fn an_interrupted_learner_checkpoints_where_it_stopped_and_resumes_there() {
 #[test]
 fn a_lockstep_actor_that_outlived_its_learner_goes_on_with_the_resumed_one() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("config.toml");
-    std::fs::write(&config, CONFIG).expect("config");
+    let config = small_config(dir.path());
     let steps = 3000;
     let run = run_id("lk");
     let mut procs = Processes::new(&run);
@@ -403,18 +350,12 @@ fn a_lockstep_actor_that_outlived_its_learner_goes_on_with_the_resumed_one() {
         "{}",
         log_of(&log("actor0"))
     );
-    procs.signal("env-server", "-TERM");
-    assert_eq!(procs.wait("env-server", Duration::from_secs(10)), 0);
-    let _ = run.release();
-    let _ = std::fs::remove_dir_all(run.root_dir());
+    stop_env_server(&mut procs, &run);
+    assert_nothing_left(&run);
 
-    let (t, text) = transport(&out);
+    let t = transport(&out);
     assert_eq!(t.inserted, steps);
-    assert_eq!((t.gaps, t.duplicates, t.refused), (0, 0, 0), "{text}");
+    assert_eq!((t.gaps, t.duplicates, t.refused), (0, 0, 0), "{t:?}");
     assert_eq!(t.resumed_from, vec![at]);
-    assert_eq!(
-        t.last_sequence[&0],
-        t.inserted + t.lost_at_restart,
-        "{text}"
-    );
+    assert_eq!(t.last_sequence[&0], t.inserted + t.lost_at_restart, "{t:?}");
 }

@@ -14,7 +14,9 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 use lcrl_proto::{ClientError, EnvClient, RunId, Status};
-use lcrl_tests::{Processes, bin, log_of, run_id, workspace_root};
+use lcrl_tests::{
+    Processes, assert_nothing_left, bin, log_of, processes_of, run_id, transport, workspace_root,
+};
 
 /// Python start-up (numpy, gymnasium, iceoryx2 imports) takes a second or two here.
 const CONNECT: Duration = Duration::from_secs(30);
@@ -83,17 +85,8 @@ fn stop(procs: &mut Processes, run: &RunId, log: &Path) {
     procs.signal("env-server", "-TERM");
     let code = procs.wait("env-server", Duration::from_secs(10));
     assert_eq!(code, 0, "exit status on SIGTERM\n{}", log_of(log));
-    assert!(
-        run.leftover_files().is_empty(),
-        "left behind: {:?}\n{}",
-        run.leftover_files(),
-        log_of(log)
-    );
-    assert!(
-        !run.root_dir().exists(),
-        "{} remains",
-        run.root_dir().display()
-    );
+    // No release by the test: the server itself must have left nothing.
+    assert_nothing_left(run);
 }
 
 #[test]
@@ -331,15 +324,9 @@ fn td3_trains_through_the_python_server_with_run_local() {
             .is_some_and(f64::is_finite),
         "{summary}"
     );
-    let transport: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(run_dir.join("transport.json")).expect("transport.json"),
-    )
-    .expect("transport.json parses");
-    assert_eq!(transport["inserted"], steps);
-    assert_eq!(
-        (transport["gaps"].as_u64(), transport["duplicates"].as_u64()),
-        (Some(0), Some(0))
-    );
+    let t = transport(&run_dir);
+    assert_eq!(t.inserted, steps);
+    assert_eq!((t.gaps, t.duplicates), (0, 0));
 
     // The transitions came from the Python server (it counted them), which then stopped on
     // run_local's SIGTERM and released the run.
@@ -364,19 +351,10 @@ fn td3_trains_through_the_python_server_with_run_local() {
         .find_map(|l| l.strip_prefix("run ")?.split(':').next())
         .and_then(|id| RunId::new(id).ok())
         .unwrap_or_else(|| panic!("no run id in {text}"));
+    assert_nothing_left(&run);
+    let left = processes_of(&run);
     assert!(
-        run.leftover_files().is_empty(),
-        "left behind: {:?}",
-        run.leftover_files()
-    );
-    let pattern = format!("--run-id {run}");
-    let left = Command::new("pgrep")
-        .args(["-f", "--", &pattern])
-        .output()
-        .expect("pgrep");
-    assert!(
-        left.stdout.is_empty(),
-        "processes of run {run} still running: {}",
-        String::from_utf8_lossy(&left.stdout)
+        left.is_empty(),
+        "processes of run {run} still running: {left:?}"
     );
 }

@@ -11,7 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use lcrl_proto::RunId;
-use lcrl_tests::{bin, log_of, wait_until, workspace_root};
+use lcrl_tests::{bin, log_of, processes_of, wait_until, workspace_root};
 
 /// The quick 8d setting (Sparse-LC-TD3, heat, 5000 steps, a 0.2 MeV training margin).
 const QUICK: &str = "deploy/configs/quick-8d.toml";
@@ -60,6 +60,18 @@ impl Script {
             stderr,
             run: None,
         }
+    }
+
+    /// A run of `config` into `run_dir`, with `extra` options.
+    fn run(config: &Path, run_dir: &Path, extra: &[&str], logs: &Path) -> Self {
+        let mut args = vec![
+            "--config",
+            config.to_str().expect("utf-8 path"),
+            "--run-dir",
+            run_dir.to_str().expect("utf-8 path"),
+        ];
+        args.extend_from_slice(extra);
+        Self::start(&args, logs)
     }
 
     fn out(&self) -> String {
@@ -136,27 +148,6 @@ impl Drop for Script {
     }
 }
 
-/// Processes whose command line holds the run id (the script passes it to all of them).
-fn processes_of(run: &RunId) -> Vec<String> {
-    let needle = run.as_str().as_bytes();
-    std::fs::read_dir("/proc")
-        .into_iter()
-        .flatten()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().parse::<u32>().is_ok())
-        .filter_map(|e| {
-            let cmdline = std::fs::read(e.path().join("cmdline")).ok()?;
-            cmdline.windows(needle.len()).any(|w| w == needle).then(|| {
-                format!(
-                    "{}: {}",
-                    e.file_name().to_string_lossy(),
-                    String::from_utf8_lossy(&cmdline).replace('\0', " ")
-                )
-            })
-        })
-        .collect()
-}
-
 /// Nothing of the run is left: the script's own check passed and the test's agrees.
 fn assert_nothing_left(script: &Script, run: &RunId) {
     let left = processes_of(run);
@@ -206,17 +197,7 @@ fn the_quick_8d_run_converges_and_leaves_nothing_behind() {
     let dir = tempfile::tempdir().expect("tempdir");
     let run_dir = dir.path().join("run");
     let config = workspace_root().join(QUICK);
-    let mut script = Script::start(
-        &[
-            "--config",
-            config.to_str().expect("utf-8 path"),
-            "--seed",
-            "0",
-            "--run-dir",
-            run_dir.to_str().expect("utf-8 path"),
-        ],
-        dir.path(),
-    );
+    let mut script = Script::run(&config, &run_dir, &["--seed", "0"], dir.path());
     let run = script.run_id();
     let code = script.wait(Duration::from_secs(240));
     assert_eq!(
@@ -267,17 +248,7 @@ fn interrupt_mid_run(signal_the_group: bool) {
     let dir = tempfile::tempdir().expect("tempdir");
     let run_dir = dir.path().join("run");
     let config = workspace_root().join(QUICK);
-    let mut script = Script::start(
-        &[
-            "--config",
-            config.to_str().expect("utf-8 path"),
-            "--steps",
-            "100000",
-            "--run-dir",
-            run_dir.to_str().expect("utf-8 path"),
-        ],
-        dir.path(),
-    );
+    let mut script = Script::run(&config, &run_dir, &["--steps", "100000"], dir.path());
     let run = script.run_id();
     wait_until("the first evaluation", Duration::from_secs(120), || {
         log_of(&run_dir.join("metrics.csv")).lines().count() >= 2
@@ -328,15 +299,7 @@ fn a_failing_learner_fails_the_script_and_is_named_with_its_log() {
     let config = dir.path().join("bad.toml");
     std::fs::write(&config, "[td3]\nbatch_size = 0\n").expect("config");
     let run_dir = dir.path().join("run");
-    let mut script = Script::start(
-        &[
-            "--config",
-            config.to_str().expect("utf-8 path"),
-            "--run-dir",
-            run_dir.to_str().expect("utf-8 path"),
-        ],
-        dir.path(),
-    );
+    let mut script = Script::run(&config, &run_dir, &[], dir.path());
     let run = script.run_id();
     let code = script.wait(Duration::from_secs(60));
     // The script exits with the learner's status (here that of an invalid configuration).
