@@ -1,52 +1,18 @@
 //! `learner train --run-id ID …`: the learner process of a distributed run.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use lcrl_learner::checkpoint::{self, CheckpointError};
-use lcrl_learner::config::TrainConfig;
+use lcrl_learner::checkpoint::CheckpointError;
 use lcrl_learner::distributed::{DistributedError, DistributedOptions, train_distributed};
 use lcrl_learner::train::TrainError;
 use lcrl_proto::{RunId, Termination};
 
-use super::{BadInput, TrainArgs, resolve};
+use super::{BadInput, TrainArgs, resolve, resume_config};
 
 /// Seconds between the learner's status lines.
 const STATUS_EVERY: Duration = Duration::from_secs(5);
-
-/// The configuration to resume `dir` with: the checkpoint's, `--steps` extending it, and
-/// any other setting given on the command line laid over it, so that the resume refuses a
-/// setting that differs from the checkpoint's (naming it) instead of ignoring it.
-/// (`--problem` and `--agent` have defaults, so a given one cannot be told from the
-/// default; the env-server's handshake catches another problem.)
-fn resume_config(args: &TrainArgs, dir: &Path) -> anyhow::Result<TrainConfig> {
-    let mut cfg =
-        checkpoint::resume_config(dir, args.steps).map_err(|e| BadInput(e.to_string()))?;
-    if let Some(t) = &args.table {
-        cfg.table = Some(t.clone());
-    }
-    if let Some(o) = args.objective {
-        cfg.objective = o;
-    }
-    if let Some(s) = args.seed {
-        cfg.seed = s;
-    }
-    if let Some(b) = args.beta {
-        cfg.constraint.beta = b;
-    }
-    if let Some(m) = args.margin {
-        cfg.constraint.margin = m;
-    }
-    if let Some(f) = args.library_fit {
-        cfg.constraint.library_fit = f;
-    }
-    if let Some(t) = args.tmax {
-        cfg.constraint.tmax = t;
-    }
-    cfg.validate().map_err(|e| BadInput(e.to_string()))?;
-    Ok(cfg)
-}
 
 pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let Some(run_id) = &args.run_id else {

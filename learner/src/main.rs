@@ -11,11 +11,12 @@
 //!   whether a checkpoint was written. A second signal exits at once, also with 130.
 
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
+use lcrl_learner::checkpoint::CheckpointError;
 use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
 use lcrl_learner::distributed::DistributedError;
 use lcrl_learner::train::{
@@ -150,6 +151,45 @@ fn interrupted(e: &anyhow::Error) -> bool {
 #[error("{0}")]
 pub(crate) struct BadInput(pub(crate) String);
 
+/// The command line's settings over `cfg`: all but the problem, the agent and `--steps`,
+/// which a new run and a resumed one take differently.
+fn apply_overrides(args: &TrainArgs, cfg: &mut TrainConfig) {
+    if let Some(t) = &args.table {
+        cfg.table = Some(t.clone());
+    }
+    if let Some(o) = args.objective {
+        cfg.objective = o;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    if let Some(b) = args.beta {
+        cfg.constraint.beta = b;
+    }
+    if let Some(m) = args.margin {
+        cfg.constraint.margin = m;
+    }
+    if let Some(f) = args.library_fit {
+        cfg.constraint.library_fit = f;
+    }
+    if let Some(t) = args.tmax {
+        cfg.constraint.tmax = t;
+    }
+}
+
+/// The configuration to resume `dir` with (serial or distributed): the checkpoint's,
+/// `--steps` extending it, and any other setting given on the command line laid over it,
+/// so that the resume refuses a setting that differs from the checkpoint's (naming it)
+/// instead of ignoring it. (`--problem` and `--agent` have defaults, so a given one cannot
+/// be told from the default; the env-server's handshake catches another problem.)
+pub(crate) fn resume_config(args: &TrainArgs, dir: &Path) -> anyhow::Result<TrainConfig> {
+    let mut cfg = lcrl_learner::checkpoint::resume_config(dir, args.steps)
+        .map_err(|e| BadInput(e.to_string()))?;
+    apply_overrides(args, &mut cfg);
+    cfg.validate().map_err(|e| BadInput(e.to_string()))?;
+    Ok(cfg)
+}
+
 fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     let mut cfg = match &args.config {
         Some(path) => {
@@ -167,30 +207,10 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     };
     cfg.problem = args.problem.clone();
     cfg.agent = args.agent;
-    if let Some(t) = &args.table {
-        cfg.table = Some(t.clone());
-    }
-    if let Some(o) = args.objective {
-        cfg.objective = o;
-    }
     if let Some(s) = args.steps {
         cfg.steps = s;
     }
-    if let Some(s) = args.seed {
-        cfg.seed = s;
-    }
-    if let Some(b) = args.beta {
-        cfg.constraint.beta = b;
-    }
-    if let Some(m) = args.margin {
-        cfg.constraint.margin = m;
-    }
-    if let Some(f) = args.library_fit {
-        cfg.constraint.library_fit = f;
-    }
-    if let Some(t) = args.tmax {
-        cfg.constraint.tmax = t;
-    }
+    apply_overrides(args, &mut cfg);
     cfg.validate().map_err(|e| BadInput(e.to_string()))?;
     // Refuse an unknown problem or a bad table now, with exit status 2, not mid-run.
     if let Choice::Cebaf(problem) =
@@ -243,11 +263,7 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         return distributed_cli::train(args);
     }
     let (cfg, out) = match &args.resume {
-        Some(dir) => {
-            let cfg = lcrl_learner::checkpoint::resume_config(dir, args.steps)
-                .map_err(|e| BadInput(e.to_string()))?;
-            (cfg, dir.clone())
-        }
+        Some(dir) => (resume_config(args, dir)?, dir.clone()),
         None => {
             let cfg = resolve(args)?;
             let out = default_out(args, &cfg);
@@ -269,8 +285,19 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         Box::new(LogProgress)
     };
     let termination = lcrl_proto::Termination::install()?;
-    let summary = train_serial_interruptible(&cfg, &out, progress.as_mut(), &options, termination)
-        .with_context(|| format!("training {} on {}", cfg.agent.name(), cfg.problem))?;
+    let summary =
+        match train_serial_interruptible(&cfg, &out, progress.as_mut(), &options, termination) {
+            Ok(summary) => summary,
+            // A checkpoint that cannot continue this run (another configuration, nothing
+            // left) is the user's choice of directory or flags, as in distributed mode.
+            Err(TrainError::State(
+                e @ (CheckpointError::ConfigMismatch { .. } | CheckpointError::Restore(_)),
+            )) if options.resume => return Err(BadInput(e.to_string()).into()),
+            Err(e) => {
+                return Err(e)
+                    .with_context(|| format!("training {} on {}", cfg.agent.name(), cfg.problem));
+            }
+        };
     let e = &summary.final_eval;
     println!(
         "{} {} {}: heat {:.3} W, trip {:.4} /h, energy {:.3} MeV, in band {:.0}%, converged {}, gap {}",

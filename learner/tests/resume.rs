@@ -256,3 +256,62 @@ fn damaged_or_foreign_checkpoints_are_refused_with_the_reason() {
     std::fs::write(&state_path, &good).expect("write");
     train_serial_with(&cfg, &dir, &mut CrashAt(None), &options(100, true)).expect("resume");
 }
+
+/// The command line: a flag given with `--resume` is laid over the checkpoint's
+/// configuration, so one that differs is refused (exit 2, naming it), not ignored.
+#[test]
+fn a_resume_with_a_different_flag_is_refused_naming_it() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let config = tmp.path().join("config.toml");
+    std::fs::write(
+        &config,
+        "[td3]\nwarmup = 100\nbatch_size = 64\nhidden = [64, 64]\n\n[eval]\nevery = 100\nconfigurations = 4\n",
+    )
+    .expect("config");
+    let dir = tmp.path().join("run");
+    let learner = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_learner"))
+            .args(["train", "--serial"])
+            .args(args)
+            .output()
+            .expect("learner")
+    };
+    let dir_arg = dir.to_str().expect("utf-8 path");
+    let config_arg = config.to_str().expect("utf-8 path");
+    let first = learner(&[
+        "--problem",
+        "8d",
+        "--agent",
+        "td3",
+        "--steps",
+        "200",
+        "--seed",
+        "3",
+        "--checkpoint-every",
+        "50",
+        "--config",
+        config_arg,
+        "--out",
+        dir_arg,
+    ]);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+
+    let other_seed = learner(&["--resume", dir_arg, "--steps", "300", "--seed", "4"]);
+    let stderr = String::from_utf8_lossy(&other_seed.stderr);
+    assert_eq!(other_seed.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("seed: 3 → 4"), "{stderr}");
+    // Nothing was changed by the refused resume: the same flags (or none) continue it.
+    let same = learner(&["--resume", dir_arg, "--steps", "300", "--seed", "3"]);
+    assert!(
+        same.status.success(),
+        "{}",
+        String::from_utf8_lossy(&same.stderr)
+    );
+    let summary = std::fs::read_to_string(dir.join("summary.json")).expect("summary");
+    let summary: serde_json::Value = serde_json::from_str(&summary).expect("json");
+    assert_eq!(summary["steps"], 300, "{summary}");
+}
