@@ -219,13 +219,6 @@ impl RemoteEnv {
         self.info
             .check_matches(&before, &new, &after)
             .map_err(|e| RemoteError::Mismatch(e.to_string()))?;
-        if new.objective != self.info.objective {
-            return Err(RemoteError::Mismatch(format!(
-                "spec mismatch between {before} and {after}:\n  objective: {before} has {}, \
-                 {after} has {}",
-                self.info.objective, new.objective
-            )));
-        }
         CLIENT.with(|c| *c.borrow_mut() = Some(client));
         self.reconnects += 1;
         self.first_seed = Some(per_actor_seed(self.base_seed, self.reconnects));

@@ -46,7 +46,7 @@ use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::PortFactory as _;
 use lcrl_proto::runtime::{self, PolicyHeader, RuntimeError, RuntimeServiceNames};
-use lcrl_proto::{ClientError, EnvClient, RunId, Termination};
+use lcrl_proto::{ClientError, EnvClient, ModelSpec, RunId, Termination};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -461,53 +461,22 @@ fn handshake(
     // An actor id no actor uses: the server keeps no machine until a request arrives.
     let client = EnvClient::connect(&options.run, &cfg.problem, u64::MAX, options.timeout)?;
     let remote = client.spec();
-    let mut diff = String::new();
-    let mut field = |name: &str, server: String, learner: String| {
-        if server != learner {
-            diff.push_str(&format!(
-                "\n  {name}: env-server has {server}, learner has {learner}"
-            ));
-        }
+    let model = ModelSpec {
+        problem: &local.problem,
+        objective: cfg.objective.name(),
+        obs_dim: local.obs_dim,
+        action_dim: local.action_dim,
+        observable_names: &local.observable_names,
+        objective_names: &local.objective_names,
+        table_hash: local.table_hash,
     };
-    field("problem", remote.problem.clone(), local.problem.clone());
-    field(
-        "objective",
-        remote.objective.clone(),
-        cfg.objective.name().to_string(),
-    );
-    field(
-        "obs_dim",
-        remote.obs_dim.to_string(),
-        local.obs_dim.to_string(),
-    );
-    field(
-        "action_dim",
-        remote.action_dim.to_string(),
-        local.action_dim.to_string(),
-    );
-    field(
-        "objectives",
-        remote.objective_names.join(","),
-        local.objective_names.join(","),
-    );
-    field(
-        "observables",
-        remote.observable_names.join(","),
-        local.observable_names.join(","),
-    );
-    field(
-        "table hash",
-        format!("{:#018x}", remote.table_hash),
-        format!("{:#018x}", local.table_hash),
-    );
-    if diff.is_empty() {
-        Ok(())
-    } else {
-        Err(DistributedError::Mismatch(format!(
-            "spec mismatch between env-server {} and learner {}:{diff}",
-            remote.problem, cfg.problem
-        )))
-    }
+    remote
+        .check_model(
+            &format!("env-server {}", remote.problem),
+            &model,
+            &format!("learner {}", cfg.problem),
+        )
+        .map_err(|e| DistributedError::Mismatch(e.to_string()))
 }
 
 /// Train as the learner process of `options.run`: the training loop on a thread of its

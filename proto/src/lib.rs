@@ -54,7 +54,7 @@ pub use layout::{
 };
 pub use run::{EnvServiceNames, RunId};
 pub use signals::Termination;
-pub use spec::{Band, ProtectionInfo, SpecInfo, StatusInfo};
+pub use spec::{Band, ModelSpec, ProtectionInfo, SpecInfo, StatusInfo};
 
 use std::time::Duration;
 

@@ -227,78 +227,147 @@ impl SpecInfo {
         })
     }
 
-    /// Refuse `other` unless it describes the same machine: the handshake of actors and the
-    /// learner. The error lists every difference with both sides' values, labelled with
-    /// `self_side` and `other_side` (e.g. "env-server 8d" and "learner").
+    /// The part of this spec a learner's own model of the problem also knows.
+    pub fn model(&self) -> ModelSpec<'_> {
+        ModelSpec {
+            problem: &self.problem,
+            objective: &self.objective,
+            obs_dim: self.obs_dim,
+            action_dim: self.action_dim,
+            observable_names: &self.observable_names,
+            objective_names: &self.objective_names,
+            table_hash: self.table_hash,
+        }
+    }
+
+    /// Refuse `other` unless it describes the same machine: the handshake of actors (and
+    /// of an actor whose env-server restarted). The error lists every difference with both
+    /// sides' values, labelled with `self_side` and `other_side` (e.g. "env-server 8d" and
+    /// "learner").
     pub fn check_matches(
         &self,
         self_side: &str,
         other: &SpecInfo,
         other_side: &str,
     ) -> Result<(), ProtoError> {
-        let mut diff = String::new();
-        let mut field = |name: &str, a: String, b: String| {
-            if a != b {
-                let _ = write!(
-                    diff,
-                    "\n  {name}: {self_side} has {a}, {other_side} has {b}"
-                );
-            }
-        };
-        field(
+        let mut diff = Differences::new(self_side, other_side);
+        diff.field(
             "protocol version",
             self.protocol_version.to_string(),
             other.protocol_version.to_string(),
         );
-        field("problem", self.problem.clone(), other.problem.clone());
-        field(
-            "obs_dim",
-            self.obs_dim.to_string(),
-            other.obs_dim.to_string(),
-        );
-        field(
-            "action_dim",
-            self.action_dim.to_string(),
-            other.action_dim.to_string(),
-        );
-        field(
+        diff.model(&self.model(), &other.model());
+        diff.field(
             "state_dim",
             self.state_dim.to_string(),
             other.state_dim.to_string(),
         );
-        field(
-            "observables",
-            format!("{:?}", self.observable_names),
-            format!("{:?}", other.observable_names),
-        );
-        field(
-            "objectives",
-            format!("{:?}", self.objective_names),
-            format!("{:?}", other.objective_names),
-        );
-        field(
+        diff.field(
             "episode_len",
             self.episode_len.to_string(),
             other.episode_len.to_string(),
         );
-        field("action bounds", bounds(self), bounds(other));
-        field(
+        diff.field("action bounds", bounds(self), bounds(other));
+        diff.field(
             "constraint",
             format!("{:?}", self.constraint),
             format!("{:?}", other.constraint),
         );
-        field(
-            "table hash",
-            format!("{:016x}", self.table_hash),
-            format!("{:016x}", other.table_hash),
+        diff.finish()
+    }
+
+    /// Refuse this spec unless it is the machine `model` describes: the learner's
+    /// handshake, against its own model of the problem (which has no state or bounds to
+    /// compare). Differences are listed as in [`Self::check_matches`].
+    pub fn check_model(
+        &self,
+        self_side: &str,
+        model: &ModelSpec<'_>,
+        model_side: &str,
+    ) -> Result<(), ProtoError> {
+        let mut diff = Differences::new(self_side, model_side);
+        diff.model(&self.model(), model);
+        diff.finish()
+    }
+}
+
+/// What both an env-server's spec and a learner's local model of the problem say of a
+/// machine: [`SpecInfo::check_model`] compares these.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelSpec<'a> {
+    pub problem: &'a str,
+    pub objective: &'a str,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    pub observable_names: &'a [String],
+    pub objective_names: &'a [String],
+    pub table_hash: u64,
+}
+
+/// The differences found by a handshake, one line each with both sides' values.
+struct Differences<'a> {
+    self_side: &'a str,
+    other_side: &'a str,
+    text: String,
+}
+
+impl<'a> Differences<'a> {
+    fn new(self_side: &'a str, other_side: &'a str) -> Self {
+        Self {
+            self_side,
+            other_side,
+            text: String::new(),
+        }
+    }
+
+    fn field(&mut self, name: &str, a: String, b: String) {
+        if a != b {
+            let _ = write!(
+                self.text,
+                "\n  {name}: {} has {a}, {} has {b}",
+                self.self_side, self.other_side
+            );
+        }
+    }
+
+    fn model(&mut self, a: &ModelSpec<'_>, b: &ModelSpec<'_>) {
+        self.field("problem", a.problem.to_string(), b.problem.to_string());
+        self.field(
+            "objective",
+            a.objective.to_string(),
+            b.objective.to_string(),
         );
-        if diff.is_empty() {
+        self.field("obs_dim", a.obs_dim.to_string(), b.obs_dim.to_string());
+        self.field(
+            "action_dim",
+            a.action_dim.to_string(),
+            b.action_dim.to_string(),
+        );
+        self.field(
+            "observables",
+            format!("{:?}", a.observable_names),
+            format!("{:?}", b.observable_names),
+        );
+        self.field(
+            "objectives",
+            format!("{:?}", a.objective_names),
+            format!("{:?}", b.objective_names),
+        );
+        self.field(
+            "table hash",
+            format!("{:016x}", a.table_hash),
+            format!("{:016x}", b.table_hash),
+        );
+    }
+
+    fn finish(self) -> Result<(), ProtoError> {
+        if self.text.is_empty() {
             Ok(())
         } else {
             Err(ProtoError::SpecMismatch {
-                self_side: self_side.to_string(),
-                other_side: other_side.to_string(),
-                differences: diff,
+                self_side: self.self_side.to_string(),
+                other_side: self.other_side.to_string(),
+                differences: self.text,
             })
         }
     }
@@ -499,6 +568,71 @@ mod tests {
             assert!(text.contains(needle), "missing {needle:?} in {text}");
         }
         assert!(!text.contains("objectives"), "{text}");
+    }
+
+    #[test]
+    fn another_objective_is_another_machine() {
+        let a = spec(8);
+        let mut b = a.clone();
+        b.objective = "trip".into();
+        let text = a
+            .check_matches("before", &b, "after")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            text.contains(&format!(
+                "objective: before has {}, after has trip",
+                a.objective
+            )),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_model_is_checked_on_what_it_knows_only() {
+        let served = spec(8);
+        let names = served.observable_names.clone();
+        let objectives = served.objective_names.clone();
+        let model = ModelSpec {
+            problem: &served.problem,
+            objective: &served.objective,
+            obs_dim: served.obs_dim,
+            action_dim: served.action_dim,
+            observable_names: &names,
+            objective_names: &objectives,
+            table_hash: served.table_hash,
+        };
+        assert!(served.check_model("env-server", &model, "learner").is_ok());
+        // State, bounds and episode length are not the model's to check.
+        let mut other_state = served.clone();
+        other_state.state_dim += 1;
+        other_state.episode_len += 1;
+        other_state.action_high[0] += 1.0;
+        assert!(
+            other_state
+                .check_model("env-server", &model, "learner")
+                .is_ok()
+        );
+        // What the model knows is compared, every difference named with both values.
+        let other = ModelSpec {
+            obs_dim: served.obs_dim + 1,
+            table_hash: served.table_hash ^ 1,
+            objective: "trip",
+            ..model
+        };
+        let text = served
+            .check_model("env-server 8d", &other, "learner 8d")
+            .unwrap_err()
+            .to_string();
+        let obs = format!(
+            "obs_dim: env-server 8d has {}, learner 8d has {}",
+            served.obs_dim,
+            served.obs_dim + 1
+        );
+        for needle in [obs.as_str(), "table hash", "objective: env-server 8d has"] {
+            assert!(text.contains(needle), "missing {needle:?} in {text}");
+        }
+        assert!(!text.contains("action_dim"), "{text}");
     }
 
     #[test]

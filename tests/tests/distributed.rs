@@ -216,3 +216,30 @@ fn a_killed_actor_does_not_stop_training_and_a_new_one_gets_current_weights() {
         .unwrap_or_else(|| panic!("no join line in {log}"));
     assert!(version > 0, "the late actor joined at version {version}");
 }
+
+#[test]
+fn a_learner_refuses_an_env_server_of_another_machine_naming_the_difference() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = small_config(dir.path());
+    let run = run_id("hs");
+    let mut procs = Processes::new(&run);
+    // The server minimises the trip rate; the learner is asked for heat.
+    procs.spawn(
+        "env-server",
+        env_server(&run).args(["--objective", "trip"]),
+        &dir.path().join("es.log"),
+    );
+    let log = dir.path().join("learner.log");
+    procs.spawn(
+        "learner",
+        &mut learner(Some(&run), 500, 1, &config, &dir.path().join("run")),
+        &log,
+    );
+    assert_eq!(procs.wait("learner", Duration::from_secs(60)), 2);
+    let text = log_of(&log);
+    assert!(
+        text.contains("objective: env-server 8d has trip, learner 8d has heat"),
+        "{text}"
+    );
+    finish(&mut procs, &run);
+}
