@@ -14,19 +14,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-/// One transition, borrowed. Actions are in the policy's normalised units `[−1, 1]`.
-#[derive(Debug, Clone, Copy)]
-pub struct Transition<'a> {
-    pub obs: &'a [f32],
-    pub action: &'a [f32],
-    pub reward: &'a [f32],
-    pub next_obs: &'a [f32],
-    /// 1.0 when the next state is terminal (no bootstrapping from it), else 0.0.
-    pub done: f32,
-    pub observables: &'a [f32],
-    /// Preference weights of the episode (empty for single-objective agents).
-    pub alpha: &'a [f32],
-}
+/// One transition, borrowed: the same view an actor publishes and the learner receives
+/// ([`lcrl_proto::runtime::TransitionView`]), so serial and distributed mode hand the
+/// replay buffer the same thing.
+pub use lcrl_proto::runtime::TransitionView as Transition;
 
 /// Where an actor's transitions go.
 pub trait Adder {

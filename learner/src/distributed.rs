@@ -40,7 +40,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
-use lcrl_actor::Transition;
 use lcrl_actor::remote::describe_layout;
 use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
@@ -947,19 +946,10 @@ fn train_loop(
                 .actors
                 .store(stats.last_sequence.len() as u64, Ordering::Relaxed);
         }
-        let pushed = msg.view().map_err(DistributedError::from).and_then(|v| {
-            replay
-                .push(&Transition {
-                    obs: v.obs,
-                    action: v.action,
-                    reward: v.reward,
-                    next_obs: v.next_obs,
-                    done: v.done,
-                    observables: v.observables,
-                    alpha: v.alpha,
-                })
-                .map_err(DistributedError::from)
-        });
+        let pushed = msg
+            .view()
+            .map_err(DistributedError::from)
+            .and_then(|v| replay.push(&v).map_err(DistributedError::from));
         if let Err(e) = pushed {
             stats.refused += 1;
             tracing::warn!(actor = msg.actor_id, "transition refused: {e}");

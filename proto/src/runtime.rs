@@ -104,15 +104,19 @@ pub struct TransitionMsg {
     pub alpha: [f32; MAX_OBJECTIVES],
 }
 
-/// The borrowed fields of a [`TransitionMsg`].
+/// One transition, borrowed: the fields of a [`TransitionMsg`], and what an actor hands its
+/// adder and the learner its replay buffer. Actions are in the policy's normalised units
+/// `[−1, 1]`.
 #[derive(Debug, Clone, Copy)]
 pub struct TransitionView<'a> {
     pub obs: &'a [f32],
     pub action: &'a [f32],
     pub reward: &'a [f32],
     pub next_obs: &'a [f32],
+    /// 1.0 when the next state is terminal (no bootstrapping from it), else 0.0.
     pub done: f32,
     pub observables: &'a [f32],
+    /// Preference weights of the episode (empty for single-objective agents).
     pub alpha: &'a [f32],
 }
 
