@@ -26,8 +26,7 @@ use tracing::{debug, error, info, warn};
 
 use crate::mailbox::{Mailbox, Stop, Wake};
 use crate::remote::{
-    PolicyUpdate, PublishAdder, RemoteEnv, RemoteError, check_hash, latest_policy, reap_dead_nodes,
-    server_lost,
+    PolicyUpdate, PublishAdder, RemoteEnv, RemoteError, check_hash, latest_policy, server_lost,
 };
 use crate::{Actor, ActorError};
 
@@ -286,7 +285,9 @@ async fn supervise(options: &ActorOptions, termination: Termination) -> Result<u
             () = tick(&mut status) => log_status(options, &progress, &mut last_status),
             _ = reaper.tick() => {
                 if progress.round_trip_longer_than(REAP_AFTER) {
-                    match reap_dead_nodes(run) {
+                    // A killed env-server's step server stays registered until its node is
+                    // reaped; then the hanging request sees the server gone.
+                    match run.reap_dead_nodes().map(|n| n.dead) {
                         Ok(0) => {}
                         Ok(n) => debug!("removed {n} dead node(s) of run {run}"),
                         Err(e) => debug!("looking for dead nodes: {e}"),

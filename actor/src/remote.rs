@@ -10,10 +10,9 @@ use lcrl_physics::{BandConstraint, Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::publisher::Publisher;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::ipc;
-use lcrl_proto::iceoryx2::prelude::{CallbackProgression, Node, NodeState};
 use lcrl_proto::runtime::{
     ACTIVATION_IDENTITY, ACTIVATION_RELU, ACTIVATION_TANH, MAX_LAYERS, PolicyHeader, RuntimeError,
-    TransitionMsg, TransitionView, per_actor_seed,
+    TransitionMsg, per_actor_seed,
 };
 use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo};
 
@@ -85,32 +84,6 @@ pub fn server_lost(error: &ClientError) -> bool {
             | ClientError::NoServer { .. }
             | ClientError::Ipc { .. }
     )
-}
-
-/// Remove the resources of the run's dead nodes (processes killed with -9); returns how
-/// many there were. A killed env-server's step server stays registered until someone does
-/// this, so a request waiting for it would only end at its timeout; afterwards the request
-/// sees the server gone. Node creation does the same, so this is what a restarted process
-/// would do anyway.
-pub fn reap_dead_nodes(run: &RunId) -> Result<usize, RemoteError> {
-    let config = run.iceoryx_config().map_err(RuntimeError::from)?;
-    let mut dead = Vec::new();
-    Node::<ipc::Service>::list(&config, |state| {
-        if let NodeState::Dead(view) = state {
-            dead.push(view);
-        }
-        CallbackProgression::Continue
-    })
-    .map_err(|e| RuntimeError::Ipc {
-        during: "listing the run's nodes".into(),
-        reason: format!("{e:?}"),
-    })?;
-    let found = dead.len();
-    for view in dead {
-        // Another process may be cleaning the same node at once: either of us finishes it.
-        let _ = view.try_remove_stale_resources();
-    }
-    Ok(found)
 }
 
 /// One env-server machine, as an [`Env`]. The first reset without a seed reseeds the
@@ -374,18 +347,9 @@ impl PublishAdder {
 impl Adder for PublishAdder {
     type Error = RemoteError;
     fn add(&mut self, t: &Transition<'_>) -> Result<(), RemoteError> {
-        let view = TransitionView {
-            obs: t.obs,
-            action: t.action,
-            reward: t.reward,
-            next_obs: t.next_obs,
-            done: t.done,
-            observables: t.observables,
-            alpha: t.alpha,
-        };
         let mut msg = Box::new(TransitionMsg::zeroed());
         msg.incarnation = self.incarnation;
-        msg.fill(self.actor_id, self.sent + 1, &view)?;
+        msg.fill(self.actor_id, self.sent + 1, t)?;
         self.deliver(msg)?;
         Ok(())
     }

@@ -52,7 +52,7 @@ pub use layout::{
     EnvRequest, EnvResponse, EnvSpecMsg, EnvStatusMsg, Envelope, MAX_DIM, MAX_OBJECTIVES,
     MAX_OBSERVABLES, MESSAGE_LEN, NAME_LEN, PROTOCOL_VERSION, RequestKind, STATUS_SLOTS, Status,
 };
-pub use run::{EnvServiceNames, RunId};
+pub use run::{EnvServiceNames, NodeCount, RunId};
 pub use signals::Termination;
 pub use spec::{Band, ModelSpec, ProtectionInfo, SpecInfo, StatusInfo};
 

@@ -41,6 +41,15 @@ pub const IPC_BASE_DIR: &str = "/tmp/iceoryx2";
 /// Where iceoryx2 keeps shared-memory files on Linux.
 pub const SHM_DIR: &str = "/dev/shm";
 
+/// The nodes of a run found by [`RunId::reap_dead_nodes`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NodeCount {
+    /// Dead nodes, whose resources were removed.
+    pub dead: usize,
+    /// Nodes that may be alive (alive, or not yet readable: a process being born).
+    pub alive: usize,
+}
+
 /// A validated run id: 1 to [`RUN_ID_MAX_LEN`] characters of `[A-Za-z0-9_-]`.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct RunId(String);
@@ -137,6 +146,33 @@ impl RunId {
         found
     }
 
+    /// Remove the resources of the run's dead nodes (processes killed with -9). Node
+    /// creation does this too; a process calls it to see a killed peer's ports go at once
+    /// (an actor whose env-server died mid-request, [`Self::release`]).
+    pub fn reap_dead_nodes(&self) -> Result<NodeCount, ProtoError> {
+        let config = self.iceoryx_config()?;
+        let mut count = NodeCount::default();
+        let mut dead = Vec::new();
+        Node::<ipc::Service>::list(&config, |state| {
+            match state {
+                NodeState::Dead(view) => dead.push(view),
+                // Undefined or inaccessible nodes may belong to a process being born: keep
+                // the run's shared files for them.
+                _ => count.alive += 1,
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| ProtoError::Config {
+            reason: format!("listing the run's nodes: {e:?}"),
+        })?;
+        count.dead = dead.len();
+        for view in dead {
+            // Another process may be cleaning the same node: that is fine, it gets done.
+            let _ = view.try_remove_stale_resources();
+        }
+        Ok(count)
+    }
+
     /// Call when a process of the run has dropped its node(s). Removes the resources of the
     /// run's dead nodes (processes killed with -9); then, if no live node is left, removes the
     /// run's node-counter segment (`…node….global_mgmt`, which iceoryx2 keeps for as long
@@ -145,24 +181,7 @@ impl RunId {
     /// file behind. Returns the live nodes left.
     pub fn release(&self) -> Result<usize, ProtoError> {
         let config = self.iceoryx_config()?;
-        let mut alive = 0usize;
-        let mut dead = Vec::new();
-        Node::<ipc::Service>::list(&config, |state| {
-            match state {
-                NodeState::Dead(view) => dead.push(view),
-                // Undefined or inaccessible nodes may belong to a process being born: keep
-                // the run's shared files for them.
-                _ => alive += 1,
-            }
-            CallbackProgression::Continue
-        })
-        .map_err(|e| ProtoError::Config {
-            reason: format!("listing the run's nodes: {e:?}"),
-        })?;
-        for view in dead {
-            // Another process may be cleaning the same node: that is fine, it gets done.
-            let _ = view.try_remove_stale_resources();
-        }
+        let NodeCount { alive, .. } = self.reap_dead_nodes()?;
         if alive == 0 {
             // SAFETY: no node of this run is alive, so no process of the run uses the
             // segment; it only holds the counter of node ids, which a later process of the
