@@ -4,12 +4,10 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use lcrl_learner::checkpoint::CheckpointError;
 use lcrl_learner::distributed::{DistributedError, DistributedOptions, train_distributed};
-use lcrl_learner::train::TrainError;
 use lcrl_proto::{RunId, Termination};
 
-use super::{BadInput, TrainArgs, resolve, resume_config};
+use super::{BadInput, TrainArgs, outcome, refused_resume, resolve, resume_config};
 
 /// Seconds between the learner's status lines.
 const STATUS_EVERY: Duration = Duration::from_secs(5);
@@ -54,32 +52,24 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let (summary, stats) = match result {
         Ok(r) => r,
         Err(DistributedError::Mismatch(m)) => return Err(BadInput(m).into()),
-        // A checkpoint that cannot continue this run (another configuration, nothing left,
-        // a serial run's) is the user's choice of directory or flags.
-        Err(DistributedError::Train(TrainError::State(
-            e @ (CheckpointError::ConfigMismatch { .. } | CheckpointError::Restore(_)),
-        ))) if options.resume => return Err(BadInput(e.to_string()).into()),
         Err(e) => {
+            if options.resume
+                && let DistributedError::Train(t) = &e
+                && let Some(why) = refused_resume(t)
+            {
+                return Err(BadInput(why).into());
+            }
             return Err(e)
                 .with_context(|| format!("training {} on {}", cfg.agent.name(), cfg.problem));
         }
     };
-    let e = &summary.final_eval;
     let lost = match stats.lost_at_restart {
         0 => String::new(),
         n => format!(", {n} lost with a restarted learner"),
     };
     println!(
-        "{} {} {}: heat {:.3} W, trip {:.4} /h, energy {:.3} MeV, in band {:.0}%, converged {}; \
-         {} transitions from {} actors, {} gaps, {} duplicates{lost}",
-        summary.problem,
-        summary.agent,
-        summary.objective,
-        e.heat,
-        e.trip,
-        e.energy,
-        100.0 * e.in_band,
-        summary.converged,
+        "{}; {} transitions from {} actors, {} gaps, {} duplicates{lost}",
+        outcome(&summary),
         stats.inserted,
         stats.received_per_actor.len(),
         stats.gaps,

@@ -20,7 +20,8 @@ use lcrl_learner::checkpoint::CheckpointError;
 use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
 use lcrl_learner::distributed::DistributedError;
 use lcrl_learner::train::{
-    Evaluation, LogProgress, Progress, SerialOptions, TrainError, train_serial_interruptible,
+    Evaluation, LogProgress, Progress, SerialOptions, Summary, TrainError,
+    train_serial_interruptible,
 };
 use lcrl_physics::Objective;
 use lcrl_physics::registry::{Choice, load_linac};
@@ -143,6 +144,34 @@ fn interrupted(e: &anyhow::Error) -> bool {
     ) || matches!(
         e.downcast_ref::<TrainError>(),
         Some(TrainError::Interrupted { .. })
+    )
+}
+
+/// Why a checkpoint cannot continue this run (another configuration, nothing left to
+/// resume, a serial run's), when that is the failure: the user's choice of directory or
+/// flags, so bad input (exit 2), in serial and distributed mode alike.
+pub(crate) fn refused_resume(e: &TrainError) -> Option<String> {
+    match e {
+        TrainError::State(
+            e @ (CheckpointError::ConfigMismatch { .. } | CheckpointError::Restore(_)),
+        ) => Some(e.to_string()),
+        _ => None,
+    }
+}
+
+/// A finished run's final evaluation: the first line of what `train` prints.
+pub(crate) fn outcome(summary: &Summary) -> String {
+    let e = &summary.final_eval;
+    format!(
+        "{} {} {}: heat {:.3} W, trip {:.4} /h, energy {:.3} MeV, in band {:.0}%, converged {}",
+        summary.problem,
+        summary.agent,
+        summary.objective,
+        e.heat,
+        e.trip,
+        e.energy,
+        100.0 * e.in_band,
+        summary.converged,
     )
 }
 
@@ -288,27 +317,19 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let summary =
         match train_serial_interruptible(&cfg, &out, progress.as_mut(), &options, termination) {
             Ok(summary) => summary,
-            // A checkpoint that cannot continue this run (another configuration, nothing
-            // left) is the user's choice of directory or flags, as in distributed mode.
-            Err(TrainError::State(
-                e @ (CheckpointError::ConfigMismatch { .. } | CheckpointError::Restore(_)),
-            )) if options.resume => return Err(BadInput(e.to_string()).into()),
             Err(e) => {
+                if options.resume
+                    && let Some(why) = refused_resume(&e)
+                {
+                    return Err(BadInput(why).into());
+                }
                 return Err(e)
                     .with_context(|| format!("training {} on {}", cfg.agent.name(), cfg.problem));
             }
         };
-    let e = &summary.final_eval;
     println!(
-        "{} {} {}: heat {:.3} W, trip {:.4} /h, energy {:.3} MeV, in band {:.0}%, converged {}, gap {}",
-        summary.problem,
-        summary.agent,
-        summary.objective,
-        e.heat,
-        e.trip,
-        e.energy,
-        100.0 * e.in_band,
-        summary.converged,
+        "{}, gap {}",
+        outcome(&summary),
         summary
             .gap_pct
             .map_or("n/a".to_string(), |g| format!("{g:.2}%"))
