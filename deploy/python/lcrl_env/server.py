@@ -90,30 +90,23 @@ class Ports:
             if "ExceedsMaxSupportedServers" in repr(e) or "ExceedsMaxSupportedServers" in str(type(e)):
                 raise ServeError(f"another env-server already serves problem {problem} in run {run}") from e
             raise
-        self.status_publisher = (
-            node.service_builder(_service_name(names.status))
-            .publish_subscribe(L.EnvStatusMsg)
-            .history_size(1)
-            .subscriber_max_buffer_size(2)
-            .max_publishers(1)
-            .max_subscribers(MAX_CLIENTS)
-            .max_nodes(MAX_CLIENTS + 2)
-            .open_or_create()
-            .publisher_builder()
-            .create()
-        )
-        self.spec_publisher = (
-            node.service_builder(_service_name(names.spec))
-            .publish_subscribe(L.EnvSpecMsg)
-            .history_size(1)
-            .subscriber_max_buffer_size(2)
-            .max_publishers(1)
-            .max_subscribers(MAX_CLIENTS)
-            .max_nodes(MAX_CLIENTS + 2)
-            .open_or_create()
-            .publisher_builder()
-            .create()
-        )
+        def latest_value(name: str, payload: Any) -> Any:
+            """A publisher whose last message a late subscriber still gets (history 1)."""
+            return (
+                node.service_builder(_service_name(name))
+                .publish_subscribe(payload)
+                .history_size(1)
+                .subscriber_max_buffer_size(2)
+                .max_publishers(1)
+                .max_subscribers(MAX_CLIENTS)
+                .max_nodes(MAX_CLIENTS + 2)
+                .open_or_create()
+                .publisher_builder()
+                .create()
+            )
+
+        self.status_publisher = latest_value(names.status, L.EnvStatusMsg)
+        self.spec_publisher = latest_value(names.spec, L.EnvSpecMsg)
 
         def event(name: str) -> Any:
             return (
