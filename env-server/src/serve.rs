@@ -13,7 +13,6 @@ use std::time::{Duration, Instant};
 use lcrl_physics::{Env, EnvError, Objective};
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::*;
-use lcrl_proto::iceoryx2::waitset::WaitSetRunResult;
 use lcrl_proto::run::service_name;
 use lcrl_proto::{
     Band, EnvRequest, EnvResponse, EnvServiceNames, EnvSpecMsg, EnvStatusMsg, Envelope,
@@ -706,9 +705,9 @@ fn serve_on(
             tick,
         );
         match woke {
-            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
-                break "termination signal";
-            }
+            // Any signal cuts the wait short (SIGCONT after the server was stopped, for
+            // one); only the termination flag below ends the loop, since SIGINT and SIGTERM
+            // are taken over by it.
             Ok(_) => {}
             Err(e) => {
                 error!("wait set: {e:?}");

@@ -1,6 +1,7 @@
 //! `env-server serve` as a separate process, talked to from this test process over iceoryx2:
 //! round trips for every problem (compared bit for bit with the simulator run here),
-//! concurrent clients, mismatch answers, kill -9 and restart, parallel runs, clean shutdown.
+//! concurrent clients, mismatch answers, kill -9 and restart, parallel runs, clean shutdown,
+//! stop and continue (Ctrl-Z, fg) of a server and of a client while a reply is awaited.
 //! Every test has its own run id; every server is killed by its PID when the test ends.
 
 mod common;
@@ -13,7 +14,7 @@ use lcrl_env_server::simulator::Simulator;
 use lcrl_physics::Env;
 use lcrl_physics::registry::known_problems;
 use lcrl_proto::{
-    ClientError, EnvClient, EnvRequest, PROTOCOL_VERSION, RequestKind, SpecInfo, Status,
+    ClientError, EnvClient, EnvRequest, PROTOCOL_VERSION, RequestKind, RunId, SpecInfo, Status,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -432,4 +433,108 @@ fn a_flood_of_bad_requests_is_refused_counted_and_the_server_survives() {
         server.log_text().contains("non_finite_action"),
         "refusals are logged"
     );
+}
+
+/// The environment variable that makes [`child_client_waiting_through_stops`] run: it holds
+/// the run id of the server to step.
+const CHILD_RUN: &str = "LCRL_SERVE_IPC_CHILD_RUN";
+
+/// Ctrl-Z and `fg` while a reply is awaited, on both sides: the server is stopped, so the
+/// reply is held back; the client, waiting for it, is stopped and continued three times
+/// (after which Linux fails its timed wait with EINTR); then the server goes on. Both
+/// used to take the continue as an ending: the server stopped serving, and the client
+/// called the server gone.
+#[test]
+fn stopped_and_continued_processes_go_on_with_the_request_in_flight() {
+    use std::io::{BufRead, BufReader, Write};
+    use std::process::{Command, Stdio};
+
+    let run = Run::new("stop");
+    let server = Server::start(&run, "8d", &[]);
+    let mut child = Command::new(std::env::current_exe().expect("the test executable"))
+        .args([
+            "--exact",
+            "child_client_waiting_through_stops",
+            "--ignored",
+            "--nocapture",
+            "--test-threads",
+            "1",
+        ])
+        .env(CHILD_RUN, run.as_str())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("starting the child client");
+    // Killed by its PID whatever happens below.
+    struct KillOnDrop(u32);
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            let _ = Command::new("kill")
+                .args(["-KILL", &self.0.to_string()])
+                .status();
+        }
+    }
+    let pid = child.id();
+    let _kill = KillOnDrop(pid);
+    let child_signal = |signal: &str| {
+        let ok = Command::new("kill")
+            .args([signal, &pid.to_string()])
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "kill {signal} the child client");
+    };
+    let mut lines = BufReader::new(child.stdout.take().expect("piped stdout")).lines();
+    // The harness may print "test NAME ... " on the same line, before the child's word.
+    let ready = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .any(|l| l.ends_with("ready"));
+    assert!(ready, "the child client did not get ready");
+
+    server.signal("-STOP");
+    let mut go = child.stdin.take().expect("piped stdin");
+    writeln!(go, "go").expect("telling the child to step");
+    drop(go);
+    std::thread::sleep(Duration::from_millis(200));
+    for _ in 0..3 {
+        child_signal("-STOP");
+        std::thread::sleep(Duration::from_millis(100));
+        child_signal("-CONT");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    server.signal("-CONT");
+
+    let said: Vec<String> = lines.map_while(Result::ok).collect();
+    let status = child.wait().expect("waiting for the child client");
+    assert!(
+        status.success() && said.iter().any(|l| l.contains("stepped twice")),
+        "child client: {status}\n{}\nserver log:\n{}",
+        said.join("\n"),
+        server.log_text()
+    );
+    // The server still serves.
+    let mut client = server.connect(2);
+    client.reset(Some(2)).expect("the server still serves");
+}
+
+#[test]
+#[ignore = "the child process of stopped_and_continued_processes_go_on_with_the_request_in_flight"]
+fn child_client_waiting_through_stops() {
+    let run = RunId::new(&std::env::var(CHILD_RUN).expect(CHILD_RUN)).expect("a run id");
+    let mut client = EnvClient::connect(&run, "8d", 1, TIMEOUT).expect("connecting");
+    client.reset(Some(1)).expect("reset");
+    let spec = client.spec();
+    let action: Vec<f64> = (spec.action_low.iter().zip(&spec.action_high))
+        .map(|(lo, hi)| 0.5 * (lo + hi))
+        .collect();
+    println!("ready");
+    let mut go = String::new();
+    std::io::stdin().read_line(&mut go).expect("reading stdin");
+    // `step` is Ok only for a reply with status Ok.
+    client
+        .step(&action)
+        .expect("the step awaited through the stops");
+    client.step(&action).expect("the next step");
+    println!("stepped twice");
 }

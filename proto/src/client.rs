@@ -10,7 +10,7 @@
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::client::Client;
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -351,11 +351,12 @@ impl EnvClient {
             }
             let slice = WAIT_SLICE.min(deadline - now);
             match &self.response_ready {
-                Some(listener) => {
-                    listener
-                        .timed_wait(|_| {}, slice)
-                        .map_err(|e| ipc_error("waiting for a response", e))?;
-                }
+                // A signal (SIGCONT after a stop, for one) only cuts the wait short: the
+                // response is still on its way, so wait on.
+                Some(listener) => match listener.timed_wait(|_| {}, slice) {
+                    Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                    Err(e) => return Err(ipc_error("waiting for a response", e)),
+                },
                 // No events offered: poll, briefly.
                 None => std::thread::sleep(slice.min(Duration::from_micros(50))),
             }
