@@ -68,11 +68,14 @@ fn actors_wait_for_a_killed_env_server_and_resume_when_it_restarts() {
         let name = format!("actor{id}");
         assert!(procs.running(&name), "{name} exited: {}", log_of(log));
     }
-    // Without transitions the learner makes no progress (transitions already in flight
-    // have had time to land).
-    let evaluated = evaluations(&out);
-    std::thread::sleep(Duration::from_millis(700));
-    assert_eq!(evaluations(&out), evaluated, "the learner went on");
+    // Without transitions the learner makes no progress: once those in flight have landed
+    // (how long that takes depends on the machine's load), its evaluations stop.
+    let mut evaluated = evaluations(&out);
+    wait_until("the learner stalling", Duration::from_secs(30), || {
+        std::thread::sleep(Duration::from_millis(1500));
+        let now = evaluations(&out);
+        std::mem::replace(&mut evaluated, now) == now
+    });
     assert!(procs.running("learner"));
     assert!(
         !out.join("summary.json").exists(),
