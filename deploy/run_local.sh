@@ -25,6 +25,9 @@ Options:
                   subset, e.g. deploy/configs/quick-8d.toml); the flags above win over it
   --serial        run environment, actor and learner in one process instead (no IPC, no
                   progress line: the learner logs each evaluation)
+  --evaluate-on W model or env-server: where the learner scores its evaluations (default
+                  model; env-server, as a real machine needs, costs machine time: see
+                  learner train --help). Refused with --serial
   --env-cmd CMD   start CMD as the env-server instead of `env-server serve`, run as
                   bash -c "exec CMD --run-id RUN_ID" with LCRL_RUN_ID exported; e.g.
                   --env-cmd "target/python-venv/bin/python -m lcrl_env Pendulum-v1"
@@ -49,7 +52,7 @@ USAGE
 }
 
 problem=8d agent=sparse-lc-td3 objective="" steps="" actors=2 seed=0 run_dir="" config="" serial=0
-env_cmd=""
+env_cmd="" evaluate_on=""
 need() { [ $# -ge 2 ] || { echo "run_local.sh: $1 needs a value" >&2; usage >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -64,6 +67,7 @@ while [ $# -gt 0 ]; do
         --config) need "$@"; config="$2"; shift 2 ;;
         --serial) serial=1; shift ;;
         --env-cmd) need "$@"; env_cmd="$2"; shift 2 ;;
+        --evaluate-on) need "$@"; evaluate_on="$2"; shift 2 ;;
         *) echo "run_local.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
     esac
 done
@@ -93,6 +97,7 @@ train_args=(--problem "$problem" --agent "$agent" --seed "$seed" --out "$run_dir
 [ -n "$objective" ] && train_args+=(--objective "$objective")
 [ -n "$steps" ] && train_args+=(--steps "$steps")
 [ -n "$config" ] && train_args+=(--config "$config")
+[ -n "$evaluate_on" ] && train_args+=(--evaluate-on "$evaluate_on")
 
 if [ "$serial" = 1 ]; then
     exec "$bin/learner" train --serial "${train_args[@]}"

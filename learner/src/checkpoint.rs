@@ -317,8 +317,8 @@ pub struct TrainingState {
     pub sample_rng: ChaCha8Rng,
     /// Serial mode's actor; `None` in distributed mode, where actors keep their own.
     pub actor: Option<ActorSnapshot>,
-    /// Any further counters, by name (none written yet; kept for additions that need no
-    /// format change).
+    /// Any further counters, by name (additions that need no format change): distributed
+    /// mode writes [`EVALUATE_ON_ENV_SERVER`].
     pub counters: Vec<(String, u64)>,
     /// Distributed mode's runtime state; `None` in serial mode.
     pub runtime: Option<RuntimeState>,
@@ -774,7 +774,16 @@ pub struct ResumedDistributed {
     /// The checkpoint's policy version (its learner's updates).
     pub policy_version: u64,
     pub transport: TransportStats,
+    /// The run scored its evaluations on its env-server (`--evaluate-on env-server`), as
+    /// recorded under [`EVALUATE_ON_ENV_SERVER`]; false for a checkpoint from before the
+    /// option.
+    pub evaluate_on_env_server: bool,
 }
+
+/// The `counters` entry of a distributed checkpoint recording where the run scores its
+/// evaluations (1: its env-server, 0: the learner's model), so a resume can refuse another
+/// choice. A counter, not a `config.toml` key: it changes no result against the simulator.
+pub const EVALUATE_ON_ENV_SERVER: &str = "evaluate_on_env_server";
 
 /// Restores `dir/state.bin` into distributed mode's objects, after checking the
 /// configuration; refuses a serial run's checkpoint (its actor state would be dropped).
@@ -819,12 +828,17 @@ pub fn restore_distributed(
         &path,
         parts,
     )?;
+    let evaluate_on_env_server = state
+        .counters
+        .iter()
+        .any(|(name, value)| name == EVALUATE_ON_ENV_SERVER && *value != 0);
     Ok(ResumedDistributed {
         step: state.step,
         wall_s: state.wall_s,
         last_eval: state.last_eval,
         policy_version: runtime.policy_version,
         transport: runtime.transport,
+        evaluate_on_env_server,
     })
 }
 
@@ -834,6 +848,8 @@ pub struct DistributedCounters {
     /// Transitions inserted.
     pub step: u64,
     pub wall_s: f64,
+    /// Evaluations are scored on the env-server ([`EVALUATE_ON_ENV_SERVER`]).
+    pub evaluate_on_env_server: bool,
 }
 
 /// What distributed mode's checkpoint reads.
@@ -869,7 +885,10 @@ pub fn distributed_state_bytes(
         replay: view.replay,
         sample_rng: view.sample_rng,
         actor: &None,
-        counters: &[],
+        counters: &[(
+            EVALUATE_ON_ENV_SERVER.to_string(),
+            u64::from(counters.evaluate_on_env_server),
+        )],
         runtime: &runtime,
     };
     encode_ref(&state)

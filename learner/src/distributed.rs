@@ -4,12 +4,15 @@
 //! transition after the warm-up, as in serial mode) and broadcasts the policy.
 //!
 //! The same run directory as serial mode is written (the end of a run is shared code,
-//! [`crate::train`]'s); scoring uses a local simulator of the same problem, which the
-//! learner builds from the registry: evaluation needs the model, the env-server is only for
-//! the actors. `transport.json` beside it records what arrived from each actor (counts,
-//! incarnations and last sequence numbers, gaps, duplicates, restarts, transitions lost
-//! with a killed learner). An actor restarted under its id is a later incarnation whose
-//! sequence numbers start afresh ([`TransportStats::arrival`]).
+//! [`crate::train`]'s). The periodic evaluations are scored where [`EvaluateOn`] says: on a
+//! local simulator of the same problem, which the learner builds from the registry (the
+//! default: free, and the same numbers as the simulator's env-server), or on the run's
+//! env-server through a machine of its own ([`EVALUATION_ACTOR_ID`]), as a real machine
+//! needs. Either way the reference optimum and the gap come from the model, so a problem
+//! lcrl has no model of cannot be trained. `transport.json` beside it records what arrived
+//! from each actor (counts, incarnations and last sequence numbers, gaps, duplicates,
+//! restarts, transitions lost with a killed learner). An actor restarted under its id is a
+//! later incarnation whose sequence numbers start afresh ([`TransportStats::arrival`]).
 //!
 //! Lockstep (`lockstep = true`): the policy is published after every inserted transition,
 //! and each actor waits for the weights accounting for its last transition. With one actor
@@ -40,12 +43,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
-use lcrl_actor::remote::describe_layout;
+use lcrl_actor::remote::{RemoteEnv, RemoteError, describe_layout, server_lost};
+use lcrl_physics::{Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::PortFactory as _;
 use lcrl_proto::runtime::{self, PolicyHeader, RuntimeError, RuntimeServiceNames};
-use lcrl_proto::{ClientError, EnvClient, ModelSpec, RunId, Termination};
+use lcrl_proto::{ClientError, EnvClient, ModelSpec, RunId, Status, Termination};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -79,7 +83,73 @@ pub enum DistributedError {
     /// The process's own machinery failed (the runtime, the training thread).
     #[error("learner supervision: {0}")]
     Supervision(String),
+    /// `--evaluate-on env-server`: the env-server could not serve the evaluation due at
+    /// `step`; `cause` is the evaluation connection's last failure (a refusal by the
+    /// server's machine protection, or the lost server's), `outcome` what the learner did.
+    #[error(
+        "evaluation at step {step} on env-server {problem} of run {run} failed: {cause}; {outcome}"
+    )]
+    Evaluation {
+        step: u64,
+        problem: String,
+        run: String,
+        cause: Box<ClientError>,
+        outcome: String,
+    },
 }
+
+impl From<RemoteError> for DistributedError {
+    fn from(e: RemoteError) -> Self {
+        match e {
+            RemoteError::Client(e) => Self::Client(e),
+            RemoteError::Runtime(e) => Self::Runtime(e),
+            RemoteError::Mismatch(m) => Self::Mismatch(m),
+            other => Self::Supervision(other.to_string()),
+        }
+    }
+}
+
+/// Where the learner scores its periodic evaluations (metrics.csv, the summary's final
+/// evaluation, the gap to the reference optimum).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum EvaluateOn {
+    // The variants' doc lines are `--help` text (clap's possible values).
+    /// The learner's own model of the problem: free, and for lcrl's simulator the same
+    /// numbers the env-server would give
+    #[default]
+    Model,
+    /// The run's env-server, on a machine of its own (actor id 2^64 - 2): what a real
+    /// machine needs, the policy being judged where it will run
+    EnvServer,
+}
+
+impl EvaluateOn {
+    /// The command line's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Model => "model",
+            Self::EnvServer => "env-server",
+        }
+    }
+}
+
+/// The actor id of the learner's handshake with the env-server: it sends no request, so the
+/// server keeps no machine for it.
+pub const HANDSHAKE_ACTOR_ID: u64 = u64::MAX;
+
+/// The actor id under which the learner evaluates on the env-server (`--evaluate-on
+/// env-server`). The server keeps one machine per actor id: actors number from 0 and the
+/// handshake has [`HANDSHAKE_ACTOR_ID`], so this machine is the evaluation's alone, and the
+/// actors' episodes and protection state are not disturbed by it.
+pub const EVALUATION_ACTOR_ID: u64 = u64::MAX - 1;
+
+/// Evaluations restarted after a lost env-server (or a watchdog-voided episode), at most,
+/// before the run fails: a server that keeps going away mid-evaluation is none to score on.
+const EVALUATION_RESTARTS: u32 = 3;
+
+/// Longest single attempt to rejoin a lost env-server (between attempts the loop reads the
+/// termination flag).
+const RECONNECT_SLICE: Duration = Duration::from_secs(1);
 
 impl From<crate::replay::ReplayError> for DistributedError {
     fn from(e: crate::replay::ReplayError) -> Self {
@@ -116,6 +186,9 @@ pub struct DistributedOptions {
     pub resume: bool,
     /// Interval of the status line (step, updates/s, policy version, actors, checkpoint).
     pub status_every: Duration,
+    /// Where evaluations are scored; `None`: the model for a new run, the checkpoint's
+    /// choice for a resumed one (a given choice that differs from it is refused).
+    pub evaluate_on: Option<EvaluateOn>,
 }
 
 impl DistributedOptions {
@@ -130,6 +203,7 @@ impl DistributedOptions {
             checkpoint_every: 0,
             resume: false,
             status_every: Duration::from_secs(10),
+            evaluate_on: None,
         }
     }
 }
@@ -457,8 +531,12 @@ fn handshake(
     cfg: &TrainConfig,
     local: &lcrl_physics::EnvSpec,
 ) -> Result<(), DistributedError> {
-    // An actor id no actor uses: the server keeps no machine until a request arrives.
-    let client = EnvClient::connect(&options.run, &cfg.problem, u64::MAX, options.timeout)?;
+    let client = EnvClient::connect(
+        &options.run,
+        &cfg.problem,
+        HANDSHAKE_ACTOR_ID,
+        options.timeout,
+    )?;
     let remote = client.spec();
     let model = ModelSpec {
         problem: &local.problem,
@@ -630,6 +708,7 @@ struct Snapshot<'a> {
     stats: &'a TransportStats,
     last_eval: &'a Evaluation,
     wall_s: f64,
+    evaluate_on: EvaluateOn,
 }
 
 impl TrainingLink {
@@ -639,6 +718,7 @@ impl TrainingLink {
             DistributedCounters {
                 step: s.stats.inserted,
                 wall_s: s.wall_s,
+                evaluate_on_env_server: s.evaluate_on == EvaluateOn::EnvServer,
             },
             (s.last_eval.step > 0).then_some(s.last_eval),
             DistributedView {
@@ -749,6 +829,12 @@ fn train_loop(
         )?),
         false => None,
     };
+    // Before the run directory is reopened: a refused resume leaves it as it was.
+    let evaluate_on = choose_evaluate_on(
+        options.evaluate_on,
+        resumed.as_ref().map(|r| r.evaluate_on_env_server),
+        out,
+    )?;
     let mut run = match &resumed {
         Some(r) => crate::train::RunDir::reopen(out, cfg, r.step)?,
         None => crate::train::RunDir::create(out, cfg)?,
@@ -859,6 +945,21 @@ fn train_loop(
     // in sequence numbers is what died with the previous learner.
     let mut heard: BTreeSet<u64> = BTreeSet::new();
     let started = Instant::now();
+    // Connected here, on the training thread: the connection is thread-local.
+    let (eval_env, served): (Box<dyn Env>, _) = match evaluate_on {
+        EvaluateOn::Model => (eval_env, None),
+        EvaluateOn::EnvServer => {
+            let served = ServedEvaluation::connect(options, cfg)?;
+            tracing::info!(
+                "evaluations every {} steps on env-server {} of run {} (actor id {:#x})",
+                cfg.eval.every,
+                cfg.problem,
+                options.run,
+                EVALUATION_ACTOR_ID
+            );
+            (Box::new(served.clone()), Some(served))
+        }
+    };
     let mut scorer = crate::train::Scorer::new(eval_env, &spec, pareto, last_eval);
     let mut since_publish = 0u64;
     let mut last_refresh = Instant::now();
@@ -881,6 +982,7 @@ fn train_loop(
                         stats: &stats,
                         last_eval: &scorer.last_eval,
                         wall_s: wall_before + started.elapsed().as_secs_f64(),
+                        evaluate_on,
                     },
                 )?;
                 link.checkpoints.flush()?;
@@ -982,7 +1084,15 @@ fn train_loop(
             )?;
             since_publish = 0;
         }
-        scorer.maybe_score(step, cfg, agent.as_mut(), &mut run, progress)?;
+        let mut restarts = 0;
+        while let Err(e) = scorer.maybe_score(step, cfg, agent.as_mut(), &mut run, progress) {
+            match &served {
+                Some(served) => {
+                    served.recover(e, step, &mut restarts, options, cfg, termination)?;
+                }
+                None => return Err(e.into()),
+            }
+        }
         // After the step's evaluation, as in serial mode: a resume keeps metrics rows up to
         // the checkpoint's step and the checkpoint's latest evaluation is that row.
         if every > 0 && (agent.updates() >= next_checkpoint || step == cfg.steps) {
@@ -995,6 +1105,7 @@ fn train_loop(
                     stats: &stats,
                     last_eval: &scorer.last_eval,
                     wall_s: wall_before + started.elapsed().as_secs_f64(),
+                    evaluate_on,
                 },
             )?;
             next_checkpoint = (agent.updates() / every + 1) * every;
@@ -1053,12 +1164,218 @@ fn train_loop(
     let json =
         serde_json::to_vec_pretty(&stats).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
     run.write("transport.json", &json)?;
+    if served.is_some() {
+        RemoteEnv::disconnect();
+    }
     Ok((summary, stats))
+}
+
+/// Where this run scores its evaluations: the given choice, else a resumed run's
+/// checkpoint's, else the model. A resume given another choice than its checkpoint's is
+/// refused as a differing configuration (exit status 2, like any other differing setting).
+fn choose_evaluate_on(
+    given: Option<EvaluateOn>,
+    checkpoint_env_server: Option<bool>,
+    out: &Path,
+) -> Result<EvaluateOn, DistributedError> {
+    let saved = checkpoint_env_server.map(|on| match on {
+        true => EvaluateOn::EnvServer,
+        false => EvaluateOn::Model,
+    });
+    match (given, saved) {
+        (Some(given), Some(saved)) if given != saved => Err(CheckpointError::ConfigMismatch {
+            path: out.join(checkpoint::STATE_FILE),
+            differences: vec![format!("evaluate-on: {} → {}", saved.name(), given.name())],
+        }
+        .into()),
+        (Some(choice), _) | (None, Some(choice)) => Ok(choice),
+        (None, None) => Ok(EvaluateOn::Model),
+    }
+}
+
+/// The evaluation's env-server machine (`--evaluate-on env-server`), shared by the scorer,
+/// which resets and steps it as its [`Env`], and the training loop, which recovers it after
+/// a failure. Both are on the training thread, which holds the connection ([`RemoteEnv`]
+/// keeps it thread-local); the mutex only makes the shared handle `Send`, as `Env` must be.
+#[derive(Clone)]
+struct ServedEvaluation {
+    env: Arc<Mutex<RemoteEnv>>,
+    /// The server's spec, checked against the model by the handshake (and again against a
+    /// restarted server's by [`RemoteEnv::reconnect`]).
+    spec: EnvSpec,
+}
+
+impl ServedEvaluation {
+    fn connect(options: &DistributedOptions, cfg: &TrainConfig) -> Result<Self, DistributedError> {
+        // Every evaluation resets with its own seeds (`eval.seed + i`, as on the model), so
+        // the first seed is never used; the evaluation's is the natural one.
+        let env = RemoteEnv::connect(
+            &options.run,
+            &cfg.problem,
+            EVALUATION_ACTOR_ID,
+            options.timeout,
+            cfg.eval.seed,
+        )?;
+        Ok(Self {
+            spec: env.spec().clone(),
+            env: Arc::new(Mutex::new(env)),
+        })
+    }
+
+    fn lock(&self) -> MutexGuard<'_, RemoteEnv> {
+        // A panic elsewhere cannot leave the connection half-changed for a caller here.
+        self.env.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// After the evaluation at `step` failed with `error`: `Ok(())` to score it again from
+    /// its first configuration, or the error to end the run with.
+    ///
+    /// - No failure of the connection behind it: `error` is the learner's own.
+    /// - A lost env-server (killed, restarting, not answering): wait for it to come back,
+    ///   as actors do, for up to the learner's timeout, then run the whole evaluation again:
+    ///   a half-scored evaluation is no evaluation, and against a simulator the restarted
+    ///   one gives the same numbers (the seeds are the evaluation's own). An episode voided
+    ///   by the server's watchdog is restarted the same way. (A request in flight to a
+    ///   server killed outright is given up only after the round-trip timeout, the
+    ///   learner's timeout too; a stopped server is noticed at once.) At most
+    ///   [`EVALUATION_RESTARTS`] restarts per evaluation; then [`DistributedError::Evaluation`].
+    /// - Any other refusal (machine protection refused the policy's action, a protocol
+    ///   error): the machine's answer to this policy, which a retry would only repeat, so
+    ///   [`DistributedError::Evaluation`] at once. The run's checkpoints remain for a resume.
+    /// - SIGINT/SIGTERM while waiting: [`DistributedError::Interrupted`], without a
+    ///   checkpoint of this step (its evaluation is missing; the previous one is on disk).
+    fn recover(
+        &self,
+        error: TrainError,
+        step: u64,
+        restarts: &mut u32,
+        options: &DistributedOptions,
+        cfg: &TrainConfig,
+        termination: Termination,
+    ) -> Result<(), DistributedError> {
+        let mut env = self.lock();
+        let Some(cause) = env.take_failure() else {
+            return Err(error.into());
+        };
+        let failed = |cause: ClientError, outcome: String| DistributedError::Evaluation {
+            step,
+            problem: cfg.problem.clone(),
+            run: options.run.to_string(),
+            cause: Box::new(cause),
+            outcome,
+        };
+        let voided = matches!(
+            &cause,
+            ClientError::Refused {
+                status: Status::WatchdogRestored,
+                ..
+            }
+        );
+        if !server_lost(&cause) && !voided {
+            return Err(failed(
+                cause,
+                "not retried: the server refused the policy's own request".into(),
+            ));
+        }
+        if *restarts >= EVALUATION_RESTARTS {
+            return Err(failed(
+                cause,
+                format!("given up after restarting the evaluation {EVALUATION_RESTARTS} times"),
+            ));
+        }
+        *restarts += 1;
+        if voided {
+            tracing::warn!("evaluation at step {step}: {cause}; scoring it again");
+            return Ok(());
+        }
+        tracing::warn!(
+            "evaluation at step {step}: env-server {} of run {} lost ({cause}); waiting up to \
+             {:?} for it to come back",
+            cfg.problem,
+            options.run,
+            options.timeout
+        );
+        let since = Instant::now();
+        loop {
+            if termination.requested() {
+                return Err(DistributedError::Interrupted {
+                    step,
+                    checkpointed: false,
+                });
+            }
+            let waited = since.elapsed();
+            if waited >= options.timeout {
+                return Err(failed(
+                    cause,
+                    format!(
+                        "no env-server came back within {:?} (the learner's timeout)",
+                        options.timeout
+                    ),
+                ));
+            }
+            let slice = RECONNECT_SLICE.min(options.timeout - waited);
+            let attempt = Instant::now();
+            if let Some(spec) = env.reconnect(slice)? {
+                tracing::info!(
+                    "env-server {} of run {} back after {:.1} s (server instance {:#018x}); \
+                     scoring the evaluation at step {step} again",
+                    cfg.problem,
+                    options.run,
+                    since.elapsed().as_secs_f64(),
+                    spec.server_instance
+                );
+                return Ok(());
+            }
+            // An attempt that gave up early must not make this a spin.
+            std::thread::sleep(slice.saturating_sub(attempt.elapsed()));
+        }
+    }
+}
+
+impl Env for ServedEvaluation {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+        self.lock().reset(seed)
+    }
+
+    fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
+        self.lock().reset_to(state)
+    }
+
+    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        self.lock().step(action)
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_resume_keeps_its_checkpoints_evaluation_target_and_refuses_another() {
+        use EvaluateOn::{EnvServer, Model};
+        let out = Path::new("run");
+        let choose = |given, saved| choose_evaluate_on(given, saved, out);
+        assert_eq!(choose(None, None).ok(), Some(Model));
+        assert_eq!(choose(Some(EnvServer), None).ok(), Some(EnvServer));
+        assert_eq!(choose(None, Some(true)).ok(), Some(EnvServer));
+        assert_eq!(choose(None, Some(false)).ok(), Some(Model));
+        assert_eq!(choose(Some(EnvServer), Some(true)).ok(), Some(EnvServer));
+        for (given, saved, line) in [
+            (Model, true, "evaluate-on: env-server → model"),
+            (EnvServer, false, "evaluate-on: model → env-server"),
+        ] {
+            match choose(Some(given), Some(saved)) {
+                Err(DistributedError::Train(TrainError::State(
+                    CheckpointError::ConfigMismatch { differences, .. },
+                ))) => assert_eq!(differences, vec![line.to_string()]),
+                other => panic!("{given:?} over {saved}: {other:?}"),
+            }
+        }
+    }
 
     #[test]
     fn a_restarted_actor_counts_afresh_and_its_late_old_transitions_are_checked_apart() {

@@ -44,6 +44,7 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
         checkpoint_every: args.checkpoint_every,
         resume: args.resume.is_some(),
         status_every: STATUS_EVERY,
+        evaluate_on: args.evaluate_on,
         ..DistributedOptions::new(run.clone())
     };
     let result = train_distributed(&cfg, &out, &options, termination);

@@ -74,6 +74,14 @@ struct TrainArgs {
     /// Distributed mode: publish the policy every this many updates.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     publish_every: u64,
+    /// Distributed mode: where the periodic evaluations (metrics.csv, the summary, the gap
+    /// to the reference optimum) are scored [default: model; a resumed run keeps its
+    /// checkpoint's choice]. env-server costs machine time: each evaluation (every
+    /// eval.every steps and at the end) takes eval.configurations resets and one-step
+    /// episodes on CEBAF (32 by default; eval.preferences with --objective pareto), and
+    /// eval.episodes episodes of up to 200 steps on pendulum. Refused with --serial.
+    #[arg(long, value_enum, value_name = "WHERE")]
+    evaluate_on: Option<lcrl_learner::distributed::EvaluateOn>,
     /// Write a resumable checkpoint (state.bin: weights, optimiser state, replay buffer, RNG
     /// states, counters) every this many updates; 0 turns it off.
     #[arg(long, default_value_t = 0, value_name = "M")]
@@ -290,6 +298,14 @@ fn default_out(args: &TrainArgs, cfg: &TrainConfig) -> PathBuf {
 fn train(args: &TrainArgs) -> anyhow::Result<()> {
     if !args.serial {
         return distributed_cli::train(args);
+    }
+    if args.evaluate_on == Some(lcrl_learner::distributed::EvaluateOn::EnvServer) {
+        return Err(BadInput(
+            "--evaluate-on env-server needs a distributed run (--run-id ID): a serial run has \
+             no env-server to evaluate on"
+                .into(),
+        )
+        .into());
     }
     let (cfg, out) = match &args.resume {
         Some(dir) => (resume_config(args, dir)?, dir.clone()),

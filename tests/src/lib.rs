@@ -46,7 +46,8 @@ pub fn run_id(tag: &str) -> RunId {
 /// The processes a test started: killed (SIGKILL) on every exit path that did not stop
 /// them itself, after which the run's files of dead nodes are removed.
 pub struct Processes {
-    children: Vec<(String, Child)>,
+    /// Each process's name, handle and log file.
+    children: Vec<(String, Child, PathBuf)>,
     run: RunId,
 }
 
@@ -68,8 +69,9 @@ impl Processes {
             .unwrap_or_else(|e| panic!("starting {name}: {e}"));
         let pid = child.id();
         // A restarted process takes the name of the one it replaces.
-        self.children.retain(|(n, _)| n != name);
-        self.children.push((name.to_string(), child));
+        self.children.retain(|(n, ..)| n != name);
+        self.children
+            .push((name.to_string(), child, log.to_path_buf()));
         pid
     }
 
@@ -77,9 +79,27 @@ impl Processes {
         &mut self
             .children
             .iter_mut()
-            .find(|(n, _)| n == name)
+            .find(|(n, ..)| n == name)
             .unwrap_or_else(|| panic!("no process {name}"))
             .1
+    }
+
+    /// The last lines of every process's log, for a failure message: a test that timed out
+    /// waiting shows what each process was doing (their temporary directory is gone after).
+    pub fn log_tails(&self) -> String {
+        const LINES: usize = 25;
+        let mut text = String::new();
+        for (name, _, log) in &self.children {
+            let all = log_of(log);
+            let lines: Vec<&str> = all.lines().collect();
+            let tail = &lines[lines.len().saturating_sub(LINES)..];
+            text.push_str(&format!(
+                "--- {name} ({}):\n{}\n",
+                log.display(),
+                tail.join("\n")
+            ));
+        }
+        text
     }
 
     /// Whether `name` is still running.
@@ -90,14 +110,14 @@ impl Processes {
     /// Wait for `name` to exit; its exit status code (-1 when killed by a signal).
     pub fn wait(&mut self, name: &str, timeout: Duration) -> i32 {
         let deadline = Instant::now() + timeout;
-        let child = self.child(name);
         loop {
-            if let Some(status) = child.try_wait().expect("try_wait") {
+            if let Some(status) = self.child(name).try_wait().expect("try_wait") {
                 return status.code().unwrap_or(-1);
             }
             assert!(
                 Instant::now() < deadline,
-                "{name} did not exit within {timeout:?}"
+                "{name} did not exit within {timeout:?}\n{}",
+                self.log_tails()
             );
             std::thread::sleep(Duration::from_millis(20));
         }
@@ -116,7 +136,7 @@ impl Processes {
 
 impl Drop for Processes {
     fn drop(&mut self) {
-        for (_, child) in &mut self.children {
+        for (_, child, _) in &mut self.children {
             if child.try_wait().ok().flatten().is_none() {
                 let _ = child.kill();
                 let _ = child.wait();
