@@ -43,6 +43,8 @@ const RECONNECT_SLICE: Duration = Duration::from_millis(500);
 /// Pause before retrying a transition that no learner took, or whose send a signal cut
 /// short: a backoff, so neither case spins.
 const RETRY_PENDING: Duration = Duration::from_millis(20);
+/// The status line says what holds the step thread once it has been held this long.
+const HELD_AFTER: Duration = Duration::from_secs(1);
 
 /// What an actor process is asked to do.
 #[derive(Debug, Clone)]
@@ -88,7 +90,12 @@ struct Progress {
     /// When `env` last changed (µs since `origin`).
     env_since: AtomicU64,
     /// When the round trip in flight began (µs since `origin`, plus one; 0 when none is).
+    /// It includes publishing the step's transition, which the learner's full buffer holds.
     round_trip: AtomicU64,
+    /// When the step thread began waiting for a lockstep policy (same encoding).
+    lockstep_wait: AtomicU64,
+    /// When the pending transition began waiting for a learner to take it (same encoding).
+    pending: AtomicU64,
 }
 
 impl Progress {
@@ -103,6 +110,8 @@ impl Progress {
             env: AtomicU8::new(EnvState::Connecting as u8),
             env_since: AtomicU64::new(0),
             round_trip: AtomicU64::new(0),
+            lockstep_wait: AtomicU64::new(0),
+            pending: AtomicU64::new(0),
         }
     }
 
@@ -128,20 +137,27 @@ impl Progress {
         )
     }
 
-    fn begin_round_trip(&self) {
-        self.round_trip.store(self.now_us() + 1, Ordering::Relaxed);
+    fn begin(&self, what: &AtomicU64) {
+        what.store(self.now_us() + 1, Ordering::Relaxed);
     }
 
-    fn end_round_trip(&self) {
-        self.round_trip.store(0, Ordering::Relaxed);
+    fn end(&self, what: &AtomicU64) {
+        what.store(0, Ordering::Relaxed);
+    }
+
+    /// How long `what` (begun with [`Self::begin`]) has lasted; `None` when it is not under way.
+    fn lasting(&self, what: &AtomicU64) -> Option<Duration> {
+        match what.load(Ordering::Relaxed) {
+            0 => None,
+            began => Some(Duration::from_micros(
+                self.now_us().saturating_sub(began - 1),
+            )),
+        }
     }
 
     /// Whether a round trip has been in flight for longer than `limit`.
     fn round_trip_longer_than(&self, limit: Duration) -> bool {
-        match self.round_trip.load(Ordering::Relaxed) {
-            0 => false,
-            began => self.now_us().saturating_sub(began - 1) > limit.as_micros() as u64,
-        }
+        self.lasting(&self.round_trip).is_some_and(|d| d > limit)
     }
 }
 
@@ -331,11 +347,35 @@ fn log_status(options: &ActorOptions, progress: &Progress, last: &mut (Instant, 
         0 => String::new(),
         n => format!(" ({n} sends interrupted by signals, retried)"),
     };
+    let sent = progress.sent.load(Ordering::Relaxed);
+    // What a stalled actor is held by, once it has been held for a while: what an operator
+    // (or a failed test's log) needs to tell a slow learner from a lost one.
+    let long = |what: &AtomicU64| progress.lasting(what).filter(|d| *d >= HELD_AFTER);
+    let held = if let Some(d) = long(&progress.round_trip) {
+        format!(
+            "; step {} in flight for {:.1} s (its env-server round trip, or its transition held \
+             by the learner's full buffer)",
+            steps + 1,
+            d.as_secs_f64()
+        )
+    } else if let Some(d) = long(&progress.pending) {
+        format!(
+            "; transition {} waiting {:.1} s for a learner to take it",
+            sent + 1,
+            d.as_secs_f64()
+        )
+    } else if let Some(d) = long(&progress.lockstep_wait) {
+        format!(
+            "; waiting {:.1} s for the lockstep policy accounting for transition {sent}",
+            d.as_secs_f64()
+        )
+    } else {
+        String::new()
+    };
     info!(
-        "actor {}: {steps} steps ({rate:.0} steps/s), {} transitions sent{interrupted}, policy \
-         version {}, env-server {env}",
+        "actor {}: {steps} steps ({rate:.0} steps/s), {sent} transitions sent{interrupted}, \
+         policy version {}, env-server {env}{held}",
         options.actor_id,
-        progress.sent.load(Ordering::Relaxed),
         progress.version.load(Ordering::Relaxed)
     );
 }
@@ -438,9 +478,9 @@ fn step_loop(
         if termination.requested() || mailbox.stopped().is_some() {
             return Ok(actor.steps());
         }
-        progress.begin_round_trip();
+        progress.begin(&progress.round_trip);
         let stepped = actor.step(&mut env, &mut adder);
-        progress.end_round_trip();
+        progress.end(&progress.round_trip);
         if let Err(e) = stepped {
             // A failed round trip surfaces as whatever the step tripped over next (a
             // missing observation, say): the connection's own error says what happened.
@@ -473,6 +513,9 @@ fn step_loop(
         // No learner took the transition (none yet, restarting, or finished), or a signal
         // interrupted its send (SIGSTOP/SIGCONT, say): retry it until one does, until the
         // end of training or until SIGINT/SIGTERM.
+        if adder.has_pending() {
+            progress.begin(&progress.pending);
+        }
         while adder.has_pending() {
             let before = progress
                 .interrupted
@@ -495,10 +538,14 @@ fn step_loop(
             }
             adder.retry_pending()?;
         }
+        progress.end(&progress.pending);
         progress.sent.store(adder.sent, Ordering::Relaxed);
         let sent = adder.sent;
         let update = if o.lockstep {
-            match mailbox.wait_for(None, |u| u.header.transitions >= sent) {
+            progress.begin(&progress.lockstep_wait);
+            let wake = mailbox.wait_for(None, |u| u.header.transitions >= sent);
+            progress.end(&progress.lockstep_wait);
+            match wake {
                 Wake::Policy(u) => Some(u),
                 Wake::Stop(_) => return Ok(actor.steps()),
                 Wake::TimedOut => None,

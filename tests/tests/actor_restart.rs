@@ -158,6 +158,12 @@ fn an_actor_stopped_and_continued_mid_send_goes_on_and_loses_nothing() {
             after += 1;
         }
     }
+    // Its status line said what held it.
+    let held = log_of(&log("actor0"));
+    assert!(
+        held.contains("in flight for") && held.contains("held by the learner's full buffer"),
+        "{held}"
+    );
     let interrupted: u64 = log_of(&log("actor0"))
         .split(INTERRUPTED)
         .nth(1)
