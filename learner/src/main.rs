@@ -170,14 +170,20 @@ pub(crate) fn refused_resume(e: &TrainError) -> Option<String> {
 /// A finished run's final evaluation: the first line of what `train` prints.
 pub(crate) fn outcome(summary: &Summary) -> String {
     let e = &summary.final_eval;
+    // Episodic problems (Pendulum) have no linac observables: their score is the return.
+    let score = if e.heat.is_nan() && e.trip.is_nan() && e.energy.is_nan() {
+        format!("mean return {:.1}", e.reward)
+    } else {
+        format!(
+            "heat {:.3} W, trip {:.4} /h, energy {:.3} MeV",
+            e.heat, e.trip, e.energy
+        )
+    };
     format!(
-        "{} {} {}: heat {:.3} W, trip {:.4} /h, energy {:.3} MeV, in band {:.0}%, converged {}",
+        "{} {} {}: {score}, in band {:.0}%, converged {}",
         summary.problem,
         summary.agent,
         summary.objective,
-        e.heat,
-        e.trip,
-        e.energy,
         100.0 * e.in_band,
         summary.converged,
     )
