@@ -137,14 +137,20 @@ fn an_actor_stopped_and_continued_mid_send_goes_on_and_loses_nothing() {
     // retries (about 10 s with the publisher's backoff) iceoryx2's wait sleeps in
     // `clock_nanosleep`, which a signal interrupts (reported as an internal error): stop
     // and continue actor 0 until that has happened, and once more, then let the learner
-    // go on.
+    // go on. On a loaded machine the backoff's sleeps overrun and the 10 000 retries take
+    // longer: the loop allows for several times the usual 10 s.
     const INTERRUPTED: &str = "a signal interrupted sending transition ";
+    const WITHIN: Duration = Duration::from_secs(90);
     procs.signal("learner", "-STOP");
     std::thread::sleep(Duration::from_secs(10));
-    let deadline = Instant::now() + Duration::from_secs(20);
+    let deadline = Instant::now() + WITHIN;
     let mut after = 0;
     while after < 2 {
-        assert!(Instant::now() < deadline, "no send interrupted within 30 s");
+        assert!(
+            Instant::now() < deadline,
+            "no send interrupted within {WITHIN:?} after the first 10 s\n{}",
+            procs.log_tails()
+        );
         procs.signal("actor0", "-STOP");
         std::thread::sleep(Duration::from_millis(100));
         procs.signal("actor0", "-CONT");
