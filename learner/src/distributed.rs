@@ -961,6 +961,21 @@ fn train_loop(
         }
     };
     let mut scorer = crate::train::Scorer::new(eval_env, &spec, pareto, last_eval);
+    // What a checkpoint reads of the loop's state, now. A macro rather than a closure: the
+    // loop mutates what the snapshot borrows between checkpoints.
+    macro_rules! snapshot {
+        () => {
+            Snapshot {
+                agent: agent.as_ref(),
+                replay: &replay,
+                sample_rng: &sample_rng,
+                stats: &stats,
+                last_eval: &scorer.last_eval,
+                wall_s: wall_before + started.elapsed().as_secs_f64(),
+                evaluate_on,
+            }
+        };
+    }
     let mut since_publish = 0u64;
     let mut last_refresh = Instant::now();
     let status = &link.status;
@@ -973,18 +988,7 @@ fn train_loop(
         if termination.requested() {
             // Between transitions the state is whole: keep it for a resume.
             if every > 0 {
-                link.checkpoint(
-                    cfg,
-                    Snapshot {
-                        agent: agent.as_ref(),
-                        replay: &replay,
-                        sample_rng: &sample_rng,
-                        stats: &stats,
-                        last_eval: &scorer.last_eval,
-                        wall_s: wall_before + started.elapsed().as_secs_f64(),
-                        evaluate_on,
-                    },
-                )?;
+                link.checkpoint(cfg, snapshot!())?;
                 link.checkpoints.flush()?;
                 tracing::info!("interrupted at step {inserted}: checkpoint written");
             }
@@ -1096,18 +1100,7 @@ fn train_loop(
         // After the step's evaluation, as in serial mode: a resume keeps metrics rows up to
         // the checkpoint's step and the checkpoint's latest evaluation is that row.
         if every > 0 && (agent.updates() >= next_checkpoint || step == cfg.steps) {
-            link.checkpoint(
-                cfg,
-                Snapshot {
-                    agent: agent.as_ref(),
-                    replay: &replay,
-                    sample_rng: &sample_rng,
-                    stats: &stats,
-                    last_eval: &scorer.last_eval,
-                    wall_s: wall_before + started.elapsed().as_secs_f64(),
-                    evaluate_on,
-                },
-            )?;
+            link.checkpoint(cfg, snapshot!())?;
             next_checkpoint = (agent.updates() / every + 1) * every;
         }
     }
