@@ -26,7 +26,8 @@ use tracing::{debug, error, info, warn};
 
 use crate::mailbox::{Mailbox, Stop, Wake};
 use crate::remote::{
-    PolicyUpdate, PublishAdder, RemoteEnv, RemoteError, check_hash, latest_policy, server_lost,
+    PolicyUpdate, PublishAdder, Rejoin, RemoteEnv, RemoteError, check_hash, latest_policy,
+    server_lost,
 };
 use crate::{Actor, ActorError};
 
@@ -593,54 +594,51 @@ fn wait_for_env_server(
         o.problem, o.run, o.actor_id
     );
     progress.set_env(EnvState::Waiting);
-    let since = Instant::now();
-    loop {
-        if termination.requested() || mailbox.stopped().is_some() {
-            return Ok(Resume::Ended);
-        }
-        if let Some(update) = mailbox.take()
-            && !swap_in(actor, layout, current, &update, progress)?
-        {
-            info!(
-                "actor {}: training ended while the env-server was gone",
-                o.actor_id
-            );
-            return Ok(Resume::Ended);
-        }
-        let waited = since.elapsed();
-        let mut slice = RECONNECT_SLICE;
-        if let Some(limit) = o.env_wait {
-            if waited >= limit {
-                return Err(lost(
-                    cause,
-                    format!("no env-server came back within {limit:?} (--env-wait-s)"),
-                ));
+    let rejoined = env.rejoin(
+        o.env_wait,
+        RECONNECT_SLICE,
+        || {
+            if termination.requested() || mailbox.stopped().is_some() {
+                return Ok(false);
             }
-            slice = slice.min(limit - waited);
-        }
-        let attempt = Instant::now();
-        if let Some(spec) = env.reconnect(slice)? {
+            if let Some(update) = mailbox.take()
+                && !swap_in(actor, layout, current, &update, progress)?
+            {
+                info!(
+                    "actor {}: training ended while the env-server was gone",
+                    o.actor_id
+                );
+                return Ok(false);
+            }
+            Ok(true)
+        },
+        // Woken for a stop or the final policy.
+        |rest| matches!(mailbox.wait_for(Some(rest), |_| false), Wake::TimedOut),
+    )?;
+    match rejoined {
+        Rejoin::Back {
+            server_instance,
+            after,
+        } => {
             info!(
-                "env-server for {} in run {} back after {:.1} s (server instance {:#018x}); \
-                 actor {} starts a fresh episode",
+                "env-server for {} in run {} back after {:.1} s (server instance \
+                 {server_instance:#018x}); actor {} starts a fresh episode",
                 o.problem,
                 o.run,
-                since.elapsed().as_secs_f64(),
-                spec.server_instance,
+                after.as_secs_f64(),
                 o.actor_id
             );
             progress.restarts.fetch_add(1, Ordering::Relaxed);
             progress.set_env(EnvState::Connected);
-            return Ok(Resume::Resumed);
+            Ok(Resume::Resumed)
         }
-        // An attempt that gave up early (an iceoryx2 error, say) must not make this a spin:
-        // sleep out the slice, waking for a stop or the final policy.
-        let rest = slice.saturating_sub(attempt.elapsed());
-        if !rest.is_zero() {
-            match mailbox.wait_for(Some(rest), |_| false) {
-                Wake::Stop(_) | Wake::Policy(_) => return Ok(Resume::Ended),
-                Wake::TimedOut => {}
-            }
-        }
+        Rejoin::GaveUp => Err(lost(
+            cause,
+            format!(
+                "no env-server came back within {:?} (--env-wait-s)",
+                o.env_wait.unwrap_or_default()
+            ),
+        )),
+        Rejoin::Stopped => Ok(Resume::Ended),
     }
 }

@@ -3,7 +3,7 @@
 //! learner, and the policy received from the learner.
 
 use std::cell::RefCell;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use lcrl_nn::{Activation, Layout, Mlp};
 use lcrl_physics::{BandConstraint, Env, EnvError, EnvSpec, Step};
@@ -84,6 +84,20 @@ pub fn server_lost(error: &ClientError) -> bool {
             | ClientError::NoServer { .. }
             | ClientError::Ipc { .. }
     )
+}
+
+/// How a [`RemoteEnv::rejoin`] ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rejoin {
+    /// A server with the same spec is back (its instance number), `after` this long.
+    Back {
+        server_instance: u64,
+        after: Duration,
+    },
+    /// The wait's limit passed.
+    GaveUp,
+    /// The caller's `keep_waiting` or `pause` said stop.
+    Stopped,
 }
 
 /// One env-server machine, as an [`Env`]. The first reset without a seed reseeds the
@@ -197,6 +211,45 @@ impl RemoteEnv {
         self.first_seed = Some(per_actor_seed(self.base_seed, self.reconnects));
         self.info = new;
         Ok(Some(&self.info))
+    }
+
+    /// Wait for a lost env-server to come back, in attempts of at most `slice`
+    /// ([`Self::reconnect`]) for at most `limit` (`None`: without limit). Before each attempt
+    /// `keep_waiting()` says whether to go on; an attempt that gave up early is followed by
+    /// `pause(rest)` for the rest of its slice, so the wait never spins (false: stop
+    /// waiting). The caller decides what a stop and a timeout mean.
+    pub fn rejoin(
+        &mut self,
+        limit: Option<Duration>,
+        slice: Duration,
+        mut keep_waiting: impl FnMut() -> Result<bool, RemoteError>,
+        mut pause: impl FnMut(Duration) -> bool,
+    ) -> Result<Rejoin, RemoteError> {
+        let since = Instant::now();
+        loop {
+            if !keep_waiting()? {
+                return Ok(Rejoin::Stopped);
+            }
+            let waited = since.elapsed();
+            let mut this_slice = slice;
+            if let Some(limit) = limit {
+                if waited >= limit {
+                    return Ok(Rejoin::GaveUp);
+                }
+                this_slice = this_slice.min(limit - waited);
+            }
+            let attempt = Instant::now();
+            if let Some(spec) = self.reconnect(this_slice)? {
+                return Ok(Rejoin::Back {
+                    server_instance: spec.server_instance,
+                    after: since.elapsed(),
+                });
+            }
+            let rest = this_slice.saturating_sub(attempt.elapsed());
+            if !rest.is_zero() && !pause(rest) {
+                return Ok(Rejoin::Stopped);
+            }
+        }
     }
 
     fn with_client<T>(

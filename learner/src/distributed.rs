@@ -43,7 +43,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
-use lcrl_actor::remote::{RemoteEnv, RemoteError, describe_layout, server_lost};
+use lcrl_actor::remote::{Rejoin, RemoteEnv, RemoteError, describe_layout, server_lost};
 use lcrl_physics::{Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
@@ -1288,39 +1288,40 @@ impl ServedEvaluation {
             options.run,
             options.timeout
         );
-        let since = Instant::now();
-        loop {
-            if termination.requested() {
-                return Err(DistributedError::Interrupted {
-                    step,
-                    checkpointed: false,
-                });
-            }
-            let waited = since.elapsed();
-            if waited >= options.timeout {
-                return Err(failed(
-                    cause,
-                    format!(
-                        "no env-server came back within {:?} (the learner's timeout)",
-                        options.timeout
-                    ),
-                ));
-            }
-            let slice = RECONNECT_SLICE.min(options.timeout - waited);
-            let attempt = Instant::now();
-            if let Some(spec) = env.reconnect(slice)? {
+        let rejoined = env.rejoin(
+            Some(options.timeout),
+            RECONNECT_SLICE,
+            || Ok(!termination.requested()),
+            |rest| {
+                std::thread::sleep(rest);
+                true
+            },
+        )?;
+        match rejoined {
+            Rejoin::Back {
+                server_instance,
+                after,
+            } => {
                 tracing::info!(
-                    "env-server {} of run {} back after {:.1} s (server instance {:#018x}); \
-                     scoring the evaluation at step {step} again",
+                    "env-server {} of run {} back after {:.1} s (server instance \
+                     {server_instance:#018x}); scoring the evaluation at step {step} again",
                     cfg.problem,
                     options.run,
-                    since.elapsed().as_secs_f64(),
-                    spec.server_instance
+                    after.as_secs_f64(),
                 );
-                return Ok(());
+                Ok(())
             }
-            // An attempt that gave up early must not make this a spin.
-            std::thread::sleep(slice.saturating_sub(attempt.elapsed()));
+            Rejoin::GaveUp => Err(failed(
+                cause,
+                format!(
+                    "no env-server came back within {:?} (the learner's timeout)",
+                    options.timeout
+                ),
+            )),
+            Rejoin::Stopped => Err(DistributedError::Interrupted {
+                step,
+                checkpointed: false,
+            }),
         }
     }
 }
