@@ -111,6 +111,10 @@ pub struct Td3Config {
     pub exploration_decay_every: u64,
     /// Gradient updates per inserted transition (the rate limiter's ratio).
     pub updates_per_step: u32,
+    /// Ours: c in the actor's loss term `c · mean Σ z²` over its tanh pre-activations z.
+    /// Without it an output pushed into saturation (|a| → 1) loses its gradient and stays
+    /// there, right or wrong; 0 turns it off.
+    pub preactivation_penalty: f32,
     pub replay_capacity: usize,
 }
 
@@ -134,6 +138,7 @@ impl Default for Td3Config {
             exploration_decay: 0.95,
             exploration_decay_every: 1000,
             updates_per_step: 1,
+            preactivation_penalty: 0.0,
             replay_capacity: 1_000_000,
         }
     }
@@ -145,6 +150,8 @@ impl Default for Td3Config {
 pub struct ConstraintConfig {
     /// β: weight of the constraint term in the LC agents' actor objective.
     pub beta: f32,
+    /// κ: weight of the penalty in TD3's reward, `r + κ C(o)` (the paper's TD3 has κ = 1).
+    pub penalty_weight: f64,
     /// Training-only narrowing of the constrained band on each side (MeV for CEBAF):
     /// agents aim just inside the edge instead of straddling it; evaluation uses the true band.
     pub margin: f64,
@@ -167,6 +174,7 @@ impl Default for ConstraintConfig {
     fn default() -> Self {
         Self {
             beta: 20.0,
+            penalty_weight: 1.0,
             margin: 0.05,
             surrogate_hidden: vec![256, 256],
             surrogate_lr: 1e-3,
@@ -210,6 +218,69 @@ impl Default for EvalConfig {
             preferences: crate::pareto::DEFAULT_PREFERENCES,
             optimum_front_points: 500,
         }
+    }
+}
+
+/// Our defaults for the CEBAF problems larger than 8D, where the toolkit's settings end far
+/// from the optimum (docs/tuning.md has the runs that chose each value). 8D keeps the
+/// toolkit's settings, which reach about 1 % of its optimum.
+///
+/// - **Constant exploration and learning rates.** The toolkit's decays (×0.95 per 1,000)
+///   leave σ and the rates at a tenth of their start by 45,000 steps; the larger problems
+///   are still improving long after that, and the critic needs the wider view that a
+///   constant σ gives it.
+/// - **The constraint's weight follows the problem's heat price.** At the optimum the heat
+///   objective rises by λ per MeV of energy (the band edge's shadow price): λ = 1.63 per MeV
+///   on 8D, 0.36 on 16D, 0.21 on 32D and 0.015 on the north linac, in the normalised units
+///   of the reward. A penalty slope well above λ already holds the band; far above it, the
+///   constraint's gradient swamps the heat's in the actor's Adam steps and the policy creeps
+///   along the band edge. β (LC agents) and κ (TD3's penalty weight) are scaled down with λ.
+/// - **The pre-activation penalty** keeps tanh outputs out of saturation: on 32D 12 of 32
+///   cavities, and on the north linac 88 of 197, sit at their maximum in the optimum, and a
+///   cavity driven to the wrong end early in training otherwise stays there.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LargeLinacTuning {
+    exploration_noise: f32,
+    preactivation_penalty: f32,
+    /// β of LC-TD3 and Sparse-LC-TD3.
+    beta: f32,
+    /// κ of TD3.
+    penalty_weight: f64,
+    /// The training margin, MeV: an eighth of the band's half-width, as 0.05 is on 8D.
+    margin: f64,
+}
+
+impl LargeLinacTuning {
+    fn for_problem(problem: &str, agent: AgentKind) -> Option<Self> {
+        // TD3 explores less: its critic also fits the penalty's kink, and wider noise puts
+        // more of its samples past the band edge.
+        let exploration_noise = match agent {
+            AgentKind::Td3 => 0.05,
+            AgentKind::LcTd3 | AgentKind::SparseLcTd3 => 0.1,
+        };
+        let tuning = |beta, penalty_weight, margin| Self {
+            exploration_noise,
+            preactivation_penalty: 1e-5,
+            beta,
+            penalty_weight,
+            margin,
+        };
+        match problem {
+            "16d" => Some(tuning(5.0, 0.25, 0.075)),
+            "32d" => Some(tuning(5.0, 0.15, 0.1)),
+            "north-linac" => Some(tuning(0.4, 0.05, 0.25)),
+            _ => None,
+        }
+    }
+
+    fn apply(self, cfg: &mut TrainConfig) {
+        cfg.td3.exploration_noise = self.exploration_noise;
+        cfg.td3.exploration_decay = 1.0;
+        cfg.td3.lr_decay = 1.0;
+        cfg.td3.preactivation_penalty = self.preactivation_penalty;
+        cfg.constraint.beta = self.beta;
+        cfg.constraint.penalty_weight = self.penalty_weight;
+        cfg.constraint.margin = self.margin;
     }
 }
 
@@ -281,6 +352,8 @@ impl TrainConfig {
             cfg.td3.critic_lr = 1e-3;
             cfg.constraint.margin = 0.0;
             cfg.eval.every = 2000;
+        } else if let Some(tuning) = LargeLinacTuning::for_problem(problem, agent) {
+            tuning.apply(&mut cfg);
         }
         cfg
     }
@@ -327,6 +400,18 @@ impl TrainConfig {
             return bad(format!(
                 "td3.tau ({}) and td3.gamma ({}) must lie in [0, 1]",
                 t.tau, t.gamma
+            ));
+        }
+        if !(t.preactivation_penalty.is_finite() && t.preactivation_penalty >= 0.0) {
+            return bad(format!(
+                "td3.preactivation_penalty must be ≥ 0, got {}",
+                t.preactivation_penalty
+            ));
+        }
+        if !(self.constraint.penalty_weight.is_finite() && self.constraint.penalty_weight > 0.0) {
+            return bad(format!(
+                "constraint.penalty_weight must be a positive number, got {}",
+                self.constraint.penalty_weight
             ));
         }
         if t.policy_delay == 0 || t.updates_per_step == 0 {

@@ -23,7 +23,7 @@ use lcrl_physics::PROBLEMS;
 use lcrl_physics::registry::Choice;
 
 use crate::config::AgentKind;
-use crate::report::data::{RunSummary, front_nh, read_points_csv};
+use crate::report::data::{Metrics, RunSummary, front_nh, read_points_csv};
 use crate::train::OptimumSummary;
 
 /// Objectives a sweep accepts (the CLI's names; `pareto` is the multi-objective agents').
@@ -535,6 +535,43 @@ pub struct TrialRecord {
     /// NH of the trial's in-band front (`front.csv`), and of the optimiser's.
     pub nh: Option<f64>,
     pub optimum_nh: Option<f64>,
+    /// [`steps_to_convergence`] of its `metrics.csv` (finished single-objective trials).
+    pub steps_to_convergence: Option<u64>,
+}
+
+/// The step of the first evaluation from which every later one has all its configurations
+/// in band and the trained objective's value within 2 % of the final one: what a machine
+/// pays in steps before the policy has settled. `rows` are `(step, in-band fraction,
+/// value)` in order; `None` when the final evaluation is not in band.
+pub fn steps_to_convergence(rows: &[(u64, f64, f64)]) -> Option<u64> {
+    let &(_, _, last) = rows.last()?;
+    let settled = |&(_, in_band, value): &(u64, f64, f64)| {
+        in_band >= 1.0 && (value - last).abs() <= 0.02 * last.abs()
+    };
+    let unsettled_tail = rows.iter().rev().take_while(|r| settled(r)).count();
+    (unsettled_tail > 0).then(|| rows[rows.len() - unsettled_tail].0)
+}
+
+/// `metrics.csv`'s rows as [`steps_to_convergence`] reads them, for the objectives with one
+/// value (heat, trip; the multi objective's cost is minus the reward).
+fn convergence_rows(objective: &str, metrics: &Metrics) -> Option<Vec<(u64, f64, f64)>> {
+    let (column, sign) = match objective {
+        "heat" => ("heat", 1.0),
+        "trip" => ("trip", 1.0),
+        "multi" => ("reward", -1.0),
+        _ => return None,
+    };
+    let steps = metrics.column("step")?;
+    let in_band = metrics.column("in_band")?;
+    let values = metrics.column(column)?;
+    Some(
+        steps
+            .iter()
+            .zip(&in_band)
+            .zip(&values)
+            .map(|((&step, &b), &v)| (step as u64, b, sign * v))
+            .collect(),
+    )
 }
 
 fn subdirs(dir: &Path) -> Result<Vec<(String, PathBuf)>, SweepError> {
@@ -574,6 +611,13 @@ impl TrialRecord {
             }
             Ok(front_nh(problem, &read_points_csv(&p)?))
         };
+        let metrics = dir.join("metrics.csv");
+        let steps_to_convergence = if summary.is_some() && metrics.is_file() {
+            convergence_rows(objective, &Metrics::read(&metrics)?)
+                .and_then(|rows| steps_to_convergence(&rows))
+        } else {
+            None
+        };
         Ok(Self {
             problem: problem.to_string(),
             objective: objective.to_string(),
@@ -582,6 +626,7 @@ impl TrialRecord {
             dir: dir.to_path_buf(),
             nh: nh_of("front.csv")?,
             optimum_nh: nh_of("optimum_front.csv")?,
+            steps_to_convergence,
             summary,
         })
     }
@@ -699,6 +744,8 @@ pub struct GroupRow {
     /// Gap of the trained objective to the reference optimum, %.
     pub gap: Stat,
     pub nh: Stat,
+    /// [`steps_to_convergence`] of the trials that have one.
+    pub steps_to_convergence: Stat,
 }
 
 /// The reference optimiser's numbers for a problem, as the trials recorded them.
@@ -745,6 +792,11 @@ impl SweepSummary {
                 },
                 gap: Stat::of(done.iter().filter_map(|s| s.gap_pct)),
                 nh: Stat::of(trials.iter().filter_map(|t| t.nh)),
+                steps_to_convergence: Stat::of(
+                    trials
+                        .iter()
+                        .filter_map(|t| t.steps_to_convergence.map(|n| n as f64)),
+                ),
             });
             for t in trials.iter().filter(|t| t.summary.is_none()) {
                 summary.unfinished.push((
@@ -782,18 +834,18 @@ impl SweepSummary {
             "Mean (standard deviation) over each row's finished trials. Heat and trip: the \
              final evaluation's means over its start states. Convergence: the share of \
              finished trials whose evaluation configurations all lie in the energy band. Gap: \
-             the trained objective's distance to the reference optimiser's, %. NH: normalised \
-             hypervolume of the in-band Pareto front (Pareto runs).\n",
+             the trained objective's distance to the reference optimiser's, %. Steps to \
+             convergence: the first evaluation from which every later one has all its \
+             configurations in band and the objective within 2 % of its final value. NH: \
+             normalised hypervolume of the in-band Pareto front (Pareto runs).\n",
         );
         for p in &self.problems {
             let _ = write!(s, "\n## {}\n\n", p.name);
             if let Some(line) = optimum_line(p) {
                 let _ = writeln!(s, "{line}\n");
             }
-            s.push_str(
-                "| Objective | Agent | Heat (W) | Trip (/h) | Convergence | Gap to optimum (%) | NH | Trials |\n",
-            );
-            s.push_str("|---|---|---|---|---|---|---|---|\n");
+            let _ = writeln!(s, "| {} |", TABLE_HEADER.join(" | "));
+            let _ = writeln!(s, "|{}", "---|".repeat(TABLE_HEADER.len()));
             for r in self.rows.iter().filter(|r| r.problem == p.name) {
                 let c = row_cells(r);
                 let _ = writeln!(s, "| {} |", c.join(" | "));
@@ -808,7 +860,7 @@ impl SweepSummary {
         s
     }
 
-    pub const CSV_HEADER: &'static str = "problem,objective,agent,finished,unfinished,heat_mean,heat_std,trip_mean,trip_std,converged_pct,gap_mean_pct,gap_std_pct,nh_mean,nh_std,optimum_min_heat,optimum_min_trip,optimum_nh";
+    pub const CSV_HEADER: &'static str = "problem,objective,agent,finished,unfinished,heat_mean,heat_std,trip_mean,trip_std,converged_pct,gap_mean_pct,gap_std_pct,nh_mean,nh_std,steps_to_convergence_mean,steps_to_convergence_std,optimum_min_heat,optimum_min_trip,optimum_nh";
 
     pub fn to_csv(&self) -> String {
         let f = |x: f64| {
@@ -824,7 +876,7 @@ impl SweepSummary {
             let opt = p.and_then(|p| p.optimum.as_ref());
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 r.problem,
                 r.objective,
                 r.agent,
@@ -839,6 +891,8 @@ impl SweepSummary {
                 f(r.gap.std),
                 f(r.nh.mean),
                 f(r.nh.std),
+                f(r.steps_to_convergence.mean),
+                f(r.steps_to_convergence.std),
                 f(opt.map_or(f64::NAN, |o| o.min_heat)),
                 f(opt.map_or(f64::NAN, |o| o.min_trip)),
                 f(p.and_then(|p| p.optimum_nh).unwrap_or(f64::NAN)),
@@ -883,6 +937,19 @@ fn two_decimals(s: &Stat) -> String {
     }
 }
 
+/// The summary tables' columns (Markdown and HTML share them), in [`row_cells`]' order.
+pub const TABLE_HEADER: [&str; 9] = [
+    "Objective",
+    "Agent",
+    "Heat (W)",
+    "Trip (/h)",
+    "Convergence",
+    "Gap to optimum (%)",
+    "Steps to convergence",
+    "NH",
+    "Trials",
+];
+
 /// A row's table cells (Markdown and HTML share them).
 pub fn row_cells(r: &GroupRow) -> Vec<String> {
     let trials = if r.unfinished == 0 {
@@ -902,6 +969,7 @@ pub fn row_cells(r: &GroupRow) -> Vec<String> {
         },
         // Gaps and NH are percentages: two decimals read better than significant digits.
         two_decimals(&r.gap),
+        mean_std_text(&r.steps_to_convergence, 2),
         two_decimals(&r.nh),
         trials,
     ]
@@ -1025,6 +1093,28 @@ mod tests {
         // Every #SBATCH line precedes the first command (Slurm stops reading them there).
         let first_command = script.find("set -euo").unwrap();
         assert!(script.rfind("#SBATCH").unwrap() < first_command);
+    }
+
+    #[test]
+    fn steps_to_convergence_is_the_start_of_the_settled_tail() {
+        // In band from 2000 on, but 3000's value is 5 % off the final 100: settled from 4000.
+        let rows = [
+            (1000, 0.9, 130.0),
+            (2000, 1.0, 110.0),
+            (3000, 1.0, 105.0),
+            (4000, 1.0, 101.5),
+            (5000, 1.0, 99.0),
+            (6000, 1.0, 100.0),
+        ];
+        assert_eq!(steps_to_convergence(&rows), Some(4000));
+        // A late evaluation out of band resets it.
+        let mut late = rows;
+        late[4].1 = 31.0 / 32.0;
+        assert_eq!(steps_to_convergence(&late), Some(6000));
+        // Not in band at the end: never converged.
+        late[5].1 = 0.5;
+        assert_eq!(steps_to_convergence(&late), None);
+        assert_eq!(steps_to_convergence(&[]), None);
     }
 
     #[test]

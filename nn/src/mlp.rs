@@ -300,7 +300,32 @@ impl Mlp {
             Some(&mut self.grads),
             (self.id, self.generation),
             ws,
-            d_output,
+            OutputGrad::plain(d_output),
+            None,
+        )
+    }
+
+    /// As [`Mlp::backward`], for the loss `L + weight · Σ z²`, where z are the output layer's
+    /// pre-activations of the last forward pass (summed over rows and outputs). For a tanh
+    /// output this keeps saturated units from losing their gradient: `L`'s gradient vanishes
+    /// as `1 − tanh²(z)` there, the penalty's grows with `|z|` and pulls them back. z is
+    /// recomputed from the last hidden layer (the workspace keeps activations only).
+    pub fn backward_with_preactivation_penalty(
+        &mut self,
+        ws: &mut Workspace,
+        d_output: &[f32],
+        weight: f32,
+    ) -> Result<(), NnError> {
+        backprop(
+            &self.layout,
+            &self.params,
+            Some(&mut self.grads),
+            (self.id, self.generation),
+            ws,
+            OutputGrad {
+                d_output,
+                preactivation_penalty: weight,
+            },
             None,
         )
     }
@@ -320,7 +345,7 @@ impl Mlp {
             Some(&mut self.grads),
             (self.id, self.generation),
             ws,
-            d_output,
+            OutputGrad::plain(d_output),
             Some(cols),
         )?;
         Ok(&ws.d_input[..ws_batch(ws) * n])
@@ -343,7 +368,7 @@ impl Mlp {
             None,
             (self.id, self.generation),
             ws,
-            d_output,
+            OutputGrad::plain(d_output),
             Some(cols),
         )?;
         Ok(&ws.d_input[..ws_batch(ws) * n])
@@ -417,15 +442,35 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), NnEr
 }
 
 /// The shared backward pass; `grads: None` computes only the input gradient.
+/// What a backward pass starts from: dL/d(output), and the weight of an optional
+/// `Σ z²` penalty on the output layer's pre-activations (0: none).
+struct OutputGrad<'a> {
+    d_output: &'a [f32],
+    preactivation_penalty: f32,
+}
+
+impl<'a> OutputGrad<'a> {
+    fn plain(d_output: &'a [f32]) -> Self {
+        Self {
+            d_output,
+            preactivation_penalty: 0.0,
+        }
+    }
+}
+
 fn backprop(
     layout: &Layout,
     params: &[f32],
     mut grads: Option<&mut Vec<f32>>,
     who: (u64, u64),
     ws: &mut Workspace,
-    d_output: &[f32],
+    upstream: OutputGrad<'_>,
     cols: Option<Range<usize>>,
 ) -> Result<(), NnError> {
+    let OutputGrad {
+        d_output,
+        preactivation_penalty,
+    } = upstream;
     if ws.sizes != layout.sizes() {
         return Err(NnError::WorkspaceMismatch);
     }
@@ -459,6 +504,31 @@ fn backprop(
         &ws.acts[last + 1][..d_output.len()],
         out_shape.activation,
     );
+    if preactivation_penalty != 0.0 {
+        // delta += 2 · weight · z, z = h Wᵀ + b from the last hidden layer's output h.
+        let (w, b) = layer_params(layout, params, last);
+        let z = &mut ws.scratch[..d_output.len()];
+        gemm(
+            1.0,
+            View::row_major(
+                &ws.acts[last][..batch * out_shape.inputs],
+                batch,
+                out_shape.inputs,
+            ),
+            View::row_major(w, out_shape.outputs, out_shape.inputs).t(),
+            0.0,
+            z,
+        );
+        let two_w = 2.0 * preactivation_penalty;
+        for (row_d, row_z) in ws.delta[..d_output.len()]
+            .chunks_exact_mut(out_shape.outputs)
+            .zip(z.chunks_exact(out_shape.outputs))
+        {
+            for ((d, &zv), &bv) in row_d.iter_mut().zip(row_z).zip(b) {
+                *d += two_w * (zv + bv);
+            }
+        }
+    }
 
     for l in (0..=last).rev() {
         let s = layout.layer(l);

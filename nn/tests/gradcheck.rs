@@ -340,3 +340,61 @@ fn misuse_is_reported() {
     assert_eq!(copy.layout_hash(), net.layout_hash());
     assert!(Mlp::from_params(Layout::mlp(3, &[4], 2, Activation::Tanh).unwrap(), &p[1..]).is_err());
 }
+
+/// `L = Σ c ⊙ net(x) + w Σ z²` over the output layer's pre-activations z: the penalty's
+/// gradient against central differences of an f64 reference, including rows whose tanh
+/// outputs are saturated (where only the penalty's part is left).
+#[test]
+fn preactivation_penalty_gradient() {
+    let layout = Layout::mlp(4, &[7, 6], 3, Activation::Tanh).unwrap();
+    let batch = 5;
+    let mut net = Mlp::with_init(layout.clone(), Init::PyTorch, 31);
+    // Scale the output layer up so that some rows saturate (|z| of several units).
+    let last = layout.num_layers() - 1;
+    let off = layout.layer_offset(last);
+    let n_last = layout.layer(last).param_count();
+    let mut p = net.params().to_vec();
+    p[off..off + n_last].iter_mut().for_each(|v| *v *= 12.0);
+    net.load_params(&p).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(32);
+    let x = random_vec(&mut rng, batch * layout.input_dim(), 1.5);
+    let c = random_vec(&mut rng, batch * layout.output_dim(), 1.0);
+    let w = 0.05;
+    let mut ws = net.workspace(batch);
+    let y = net.forward(&mut ws, &x, batch).unwrap().to_vec();
+    assert!(
+        y.iter().any(|v| v.abs() > 0.99),
+        "no saturated output: {y:?}"
+    );
+    net.zero_grad();
+    net.backward_with_preactivation_penalty(&mut ws, &c, w)
+        .unwrap();
+    let grads = net.grads().to_vec();
+
+    // The reference pre-activations: the network with an identity output layer.
+    let mut acts = layout.activations().to_vec();
+    *acts.last_mut().unwrap() = Activation::Identity;
+    let linear = Layout::new(layout.sizes().to_vec(), acts).unwrap();
+    let (c64, x64) = (to_f64(&c), to_f64(&x));
+    let loss = |p: &[f64]| -> f64 {
+        reference_forward(&linear, p, &x64, batch)
+            .iter()
+            .zip(&c64)
+            .map(|(z, c)| c * z.tanh() + f64::from(w) * z * z)
+            .sum()
+    };
+    let mut p64 = to_f64(net.params());
+    let numeric: Vec<f64> = (0..p64.len())
+        .map(|i| central_diff(&mut p64, i, 1e-6, &loss))
+        .collect();
+    assert_close("penalised params", &grads, &numeric, 1e-3);
+
+    // Weight 0 is the plain backward pass, bit for bit.
+    net.zero_grad();
+    net.backward_with_preactivation_penalty(&mut ws, &c, 0.0)
+        .unwrap();
+    let plain_penalty = net.grads().to_vec();
+    net.zero_grad();
+    net.backward(&mut ws, &c).unwrap();
+    assert_eq!(net.grads(), &plain_penalty[..]);
+}

@@ -132,7 +132,12 @@ pub trait Agent: Send {
 /// ([`td3`]): α in the actor's and critics' inputs, `α · Q1` in the actor's objective.
 pub fn build(cfg: &TrainConfig, shape: &AgentShape) -> Result<Box<dyn Agent>, AgentError> {
     Ok(match cfg.agent {
-        AgentKind::Td3 => Box::new(Td3::new(&cfg.td3, shape, cfg.seed)?),
+        AgentKind::Td3 => Box::new(Td3::new(
+            &cfg.td3,
+            shape,
+            cfg.constraint.penalty_weight,
+            cfg.seed,
+        )?),
         AgentKind::LcTd3 => Box::new(LcTd3::new(&cfg.td3, &cfg.constraint, shape, cfg.seed)?),
         AgentKind::SparseLcTd3 => Box::new(SparseLcTd3::new(
             &cfg.td3,

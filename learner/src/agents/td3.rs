@@ -550,7 +550,12 @@ impl Td3Core {
         self.actions = actions;
         let objective = objective?;
         self.actor.zero_grad();
-        self.actor.backward(&mut self.actor_ws, &self.d_actions)?;
+        // Ours: + c · mean_b Σ_i z_bi² on the tanh pre-activations (0 turns it off).
+        self.actor.backward_with_preactivation_penalty(
+            &mut self.actor_ws,
+            &self.d_actions,
+            self.cfg.preactivation_penalty / b as f32,
+        )?;
         let (params, grads) = self.actor.params_and_grads_mut();
         self.actor_adam.step(params, grads)?;
         Ok(-objective)
@@ -736,11 +741,27 @@ pub struct Td3 {
 }
 
 impl Td3 {
-    pub fn new(cfg: &Td3Config, shape: &AgentShape, seed: u64) -> Result<Self, AgentError> {
+    /// `penalty_weight` is κ in TD3's reward `r + κ C(o)` (the paper's TD3: κ = 1).
+    pub fn new(
+        cfg: &Td3Config,
+        shape: &AgentShape,
+        penalty_weight: f64,
+        seed: u64,
+    ) -> Result<Self, AgentError> {
         super::check_constraint(shape)?;
+        if !(penalty_weight.is_finite() && penalty_weight > 0.0) {
+            return Err(AgentError::Config(format!(
+                "constraint.penalty_weight must be a positive number, got {penalty_weight}"
+            )));
+        }
+        // κ C(o) is C(o) with κ times its slope.
+        let constraint = BandConstraint {
+            weight: shape.constraint.weight * penalty_weight,
+            ..shape.constraint
+        };
         Ok(Self {
             core: Td3Core::new(cfg, shape, seed)?,
-            constraint: shape.constraint,
+            constraint,
             observable_dim: shape.observable_dim,
             rewards: Vec::with_capacity(cfg.batch_size * shape.reward_dim),
             y: Vec::with_capacity(cfg.batch_size * shape.reward_dim),
@@ -763,7 +784,7 @@ impl Agent for Td3 {
 
     fn update(&mut self, batch: &Batch, _replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
         self.core.decay_learning_rates();
-        // r ← r + C(o)
+        // r ← r + κ C(o)
         penalised_rewards(
             batch,
             &self.constraint,

@@ -306,7 +306,7 @@ fn skip_and_full_agree<A: Agent>(
 #[test]
 fn skipping_target_networks_on_terminal_batches_changes_nothing() {
     let cfg = config(AgentKind::Td3, 21);
-    let td3 = || Td3::new(&cfg.td3, &shape(), cfg.seed).unwrap();
+    let td3 = || Td3::new(&cfg.td3, &shape(), 1.0, cfg.seed).unwrap();
     skip_and_full_agree(td3(), td3(), |a| a.core_mut(), "td3");
     let lc = || LcTd3::new(&cfg.td3, &cfg.constraint, &shape(), cfg.seed).unwrap();
     skip_and_full_agree(lc(), lc(), |a| a.core_mut(), "lc-td3");
@@ -479,7 +479,7 @@ fn learning_rates_decay_after_every_lr_decay_every_updates() {
     let mut cfg = config(AgentKind::Td3, 1);
     cfg.td3.lr_decay = 0.5;
     cfg.td3.lr_decay_every = 3;
-    let mut agent = Td3::new(&cfg.td3, &shape(), 1).unwrap();
+    let mut agent = Td3::new(&cfg.td3, &shape(), 1.0, 1).unwrap();
     let replay = ReplayBuffer::new(transition_shape(), 1);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for k in 0..8u32 {
@@ -504,7 +504,7 @@ fn learning_rates_decay_after_every_lr_decay_every_updates() {
     // still move towards them.
     cfg.td3.lr_decay = 0.0;
     cfg.td3.lr_decay_every = 2;
-    let mut agent = Td3::new(&cfg.td3, &shape(), 1).unwrap();
+    let mut agent = Td3::new(&cfg.td3, &shape(), 1.0, 1).unwrap();
     let learned = |t: &[(String, Vec<usize>, Vec<f32>)], prefix: &str| -> Vec<f32> {
         t.iter()
             .filter(|(n, _, _)| n.split('.').next() == Some(prefix))
@@ -983,4 +983,53 @@ fn conditional_agents_keep_every_preference_in_band() {
             "{kind:?}: mean a1 {mean_a1:?} across u = 0, 0.5, 1"
         );
     }
+}
+
+/// κ in TD3's reward `r + κ C(o)`: training with κ on rewards r is training with κ = 1 on
+/// rewards `r − (1 − κ) C(o)` (the same critic targets), and κ changes what TD3 learns.
+#[test]
+fn td3_penalty_weight_scales_the_penalty_in_its_reward() {
+    let cfg = config(AgentKind::Td3, 3);
+    let band = shape().constraint;
+    let kappa = 0.25;
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let batches: Vec<Batch> = (0..6).map(|_| random_batch(&mut rng, 64, true)).collect();
+    let shifted: Vec<Batch> = batches
+        .iter()
+        .map(|b| {
+            let mut b = b.clone();
+            for (r, o) in b.reward.iter_mut().zip(b.observables.chunks_exact(3)) {
+                *r -= ((1.0 - kappa) * band.value(f64::from(o[1]))) as f32;
+            }
+            b
+        })
+        .collect();
+    assert!(
+        batches
+            .iter()
+            .zip(&shifted)
+            .any(|(b, s)| b.reward != s.reward),
+        "the batches must have configurations outside the band"
+    );
+    let replay = ReplayBuffer::new(transition_shape(), 1);
+    let run = |kappa: f64, batches: &[Batch]| {
+        let mut agent = Td3::new(&cfg.td3, &shape(), kappa, cfg.seed).unwrap();
+        for b in batches {
+            agent.update(b, &replay).unwrap();
+        }
+        agent.tensors()
+    };
+    let weighted = run(kappa, &batches);
+    let equivalent = run(1.0, &shifted);
+    let paper = run(1.0, &batches);
+    let max_diff = |a: &[(String, Vec<usize>, Vec<f32>)], b: &[(String, Vec<usize>, Vec<f32>)]| {
+        a.iter()
+            .zip(b)
+            .flat_map(|(x, y)| x.2.iter().zip(&y.2).map(|(p, q)| (p - q).abs()))
+            .fold(0.0f32, f32::max)
+    };
+    assert!(max_diff(&weighted, &equivalent) < 1e-5);
+    assert!(max_diff(&weighted, &paper) > 1e-3);
+    assert!(Td3::new(&cfg.td3, &shape(), 0.0, 1).is_err());
+    assert!(Td3::new(&cfg.td3, &shape(), f64::NAN, 1).is_err());
 }

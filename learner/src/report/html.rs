@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use crate::sweep::{SweepSummary, optimum_line, row_cells};
+use crate::sweep::{SweepSummary, TABLE_HEADER, optimum_line, row_cells};
 
 pub fn escape(s: &str) -> String {
     let mut out = String::with_capacity(s.len());
@@ -60,24 +60,13 @@ fn table(out: &mut String, header: &[String], rows: &[Vec<String>]) {
 
 /// The summary tables, one per problem, as in `summary.md`.
 pub fn summary_blocks(summary: &SweepSummary) -> Vec<Block> {
-    let header: Vec<String> = [
-        "Objective",
-        "Agent",
-        "Heat (W)",
-        "Trip (/h)",
-        "Convergence",
-        "Gap to optimum (%)",
-        "NH",
-        "Trials",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let header: Vec<String> = TABLE_HEADER.iter().map(|s| s.to_string()).collect();
     let mut blocks = vec![Block::Paragraph(
         "Mean (standard deviation) over each row's finished trials. Convergence: the share of \
          trials whose evaluation configurations all lie in the energy band. Gap: the trained \
-         objective's distance to the reference optimiser's. NH: normalised hypervolume of the \
-         in-band Pareto front."
+         objective's distance to the reference optimiser's. Steps to convergence: the first \
+         evaluation from which every later one is in band and within 2 % of the final value. \
+         NH: normalised hypervolume of the in-band Pareto front."
             .into(),
     )];
     for p in &summary.problems {
