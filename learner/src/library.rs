@@ -47,8 +47,9 @@ pub enum Variables {
 ///   Over both s and a at n = 197 a full degree-2 library would have 78 210 terms.
 ///
 /// Without cross terms the library has `1 + v·d` terms for `v` variables and degree `d`
-/// (17 at n = 8, 395 at n = 197); with them `C(v + d, d)`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// (17 at n = 8, 395 at n = 197); with them `C(v + d, d)`. Each [`UnitCircle`] pair removes
+/// some (see [`LibraryConfig::term_count`]).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LibraryConfig {
     pub variables: Variables,
@@ -57,6 +58,28 @@ pub struct LibraryConfig {
     pub cross_terms: bool,
     /// Largest library accepted; a bigger one is refused with its size named.
     pub max_terms: usize,
+    /// State components that are the cosine and sine of one angle; only read when the
+    /// library uses the state. Empty (`[]`) for none.
+    pub unit_circle: Vec<UnitCircle>,
+}
+
+/// Two state components `cos`, `sin` with `cos² + sin² = 1` (Pendulum's `cos θ`, `sin θ`).
+///
+/// On such states the columns `1`, `cos²` and `sin²` are linearly dependent, and so is
+/// `cos²·x` with `x` and `sin²·x` for any other factor `x`: the least-squares fit of `w` has
+/// no unique solution and gradient descent drifts along the free direction (on Pendulum it
+/// learned `0.89 − 0.89 s0² − 0.80 s1²`, which is `0.09 s1²` in disguise). The library
+/// therefore leaves out every term with `cos` to a power of 2 or more **(ours)**: on the
+/// circle, `cos^k` reduces to `cos^(k mod 2)` times a polynomial in `sin` of no higher
+/// degree, so the terms kept span the same functions and are independent; the fit is
+/// unique. `cos²` rather than `sin²` goes because Pendulum's kinetic energy has
+/// `sin² θ` (gravity's torque is `∝ sin θ`) and no `cos θ`: its exact equation stays one term,
+/// `0.09 s1²`, instead of `0.09 − 0.09 s0²`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnitCircle {
+    pub cos: usize,
+    pub sin: usize,
 }
 
 impl Default for LibraryConfig {
@@ -73,38 +96,64 @@ impl LibraryConfig {
             degree: 2,
             cross_terms: false,
             max_terms: DEFAULT_MAX_TERMS,
+            unit_circle: Vec::new(),
         }
     }
 
     /// Pendulum: the kinetic energy after a step,
     /// `½ I [θ̇ + (3g/(2l) sin θ + 3/(m l²) u) dt]²`, is a degree-2 polynomial with cross
-    /// terms in (cos θ, sin θ, θ̇, u), so the library needs both and all 15 products.
+    /// terms in the observation (s0, s1, s2) = (cos θ, sin θ, θ̇) and the action a0 (the
+    /// torque is `u = 2 a0`), so the library needs both and their products: 15 terms, less
+    /// `s0²`, which `cos² θ + sin² θ = 1` makes redundant ([`UnitCircle`]). The exact
+    /// equation is `crate::pendulum::exact_kinetic_energy`; it holds wherever the speed is not
+    /// clipped to ±8 rad/s.
     pub fn pendulum() -> Self {
         Self {
             variables: Variables::Both,
             degree: 2,
             cross_terms: true,
             max_terms: DEFAULT_MAX_TERMS,
+            unit_circle: vec![UnitCircle { cos: 0, sin: 1 }],
         }
     }
 
-    /// Number of terms this configuration gives over `variables` variables, without building
+    /// Number of terms this configuration gives over `variables` variables (the
+    /// [`UnitCircle`] pairs among them when the library reads the state), without building
     /// it; saturates instead of overflowing.
     pub fn term_count(&self, variables: usize) -> u128 {
         let v = variables as u128;
         let d = u128::from(self.degree);
-        if self.cross_terms {
-            // C(v + d, d), built as C(v + k, k) = C(v + k − 1, k − 1)·(v + k)/k, exact at
-            // every step.
-            let mut c: u128 = 1;
-            for k in 1..=d {
-                c = c.saturating_mul(v + k) / k;
-            }
-            c
+        let circles = if self.variables == Variables::Action {
+            0
         } else {
-            1 + v * d
+            self.unit_circle.len() as u128
+        };
+        if self.cross_terms {
+            // Monomials of degree ≤ d in which each of the k cosines has power 0 or 1: j of
+            // them at power 1 times any monomial of degree ≤ d − j in the other v − k
+            // variables, Σ_j C(k, j)·C(v − k + d − j, d − j).
+            let k = circles.min(v);
+            (0..=k.min(d))
+                .map(|j| binomial(k, j).saturating_mul(binomial(v - k + d - j, d - j)))
+                .fold(0, u128::saturating_add)
+        } else {
+            // Each cosine keeps only its degree-1 term.
+            (1 + v * d).saturating_sub(circles * d.saturating_sub(1))
         }
     }
+}
+
+/// `C(n, k)`, built as `C(n − k + i, i) = C(n − k + i − 1, i − 1)·(n − k + i)/i`, exact at
+/// every step; saturates.
+fn binomial(n: u128, k: u128) -> u128 {
+    if k > n {
+        return 0;
+    }
+    let mut c: u128 = 1;
+    for i in 1..=k {
+        c = c.saturating_mul(n - k + i) / i;
+    }
+    c
 }
 
 /// Why a library cannot be built or used.
@@ -133,6 +182,15 @@ pub enum LibraryError {
         terms: u128,
         budget: usize,
     },
+    #[error(
+        "library unit_circle pair (cos {cos}, sin {sin}) must name two different state \
+         components below state_dim {state_dim}, each in one pair only"
+    )]
+    UnitCircle {
+        cos: usize,
+        sin: usize,
+        state_dim: usize,
+    },
     #[error("the library has no term {name}")]
     MissingTerm { name: String },
     #[error("{what}: expected {expected} values, got {got}")]
@@ -153,10 +211,15 @@ enum Source {
 impl Source {
     fn name(self) -> String {
         match self {
-            Source::State(i) => format!("s{i}"),
+            Source::State(i) => state_variable_name(i),
             Source::Action(i) => action_variable_name(i),
         }
     }
+}
+
+/// Name of state component `i` in term names (`s2`).
+pub fn state_variable_name(i: usize) -> String {
+    format!("s{i}")
 }
 
 /// Name of action component `i` in term names (`a3`); the equation report matches the exact
@@ -222,6 +285,12 @@ impl PolynomialLibrary {
                 action_dim,
             });
         }
+        let reads_state = matches!(config.variables, Variables::State | Variables::Both);
+        let cosines = if reads_state {
+            unit_circle_cosines(&config.unit_circle, state_dim)?
+        } else {
+            Vec::new()
+        };
         // Refuse before enumerating: a refused library may be far too large to build.
         let terms = config.term_count(variables.len());
         if terms > config.max_terms as u128 {
@@ -244,22 +313,31 @@ impl PolynomialLibrary {
                 // monomial; runs of equal indices become powers.
                 let mut idx = vec![0usize; degree];
                 loop {
+                    let start = factors.len();
                     push_monomial(&variables, &idx, &mut factors);
-                    offsets.push(factors.len());
+                    if redundant_on_circle(&factors[start..], &cosines) {
+                        factors.truncate(start);
+                    } else {
+                        offsets.push(factors.len());
+                    }
                     if !next_multiset(&mut idx, variables.len()) {
                         break;
                     }
                 }
             } else {
                 for &source in &variables {
-                    factors.push(Factor {
+                    let factor = Factor {
                         source,
                         power: degree as u32,
-                    });
-                    offsets.push(factors.len());
+                    };
+                    if !redundant_on_circle(&[factor], &cosines) {
+                        factors.push(factor);
+                        offsets.push(factors.len());
+                    }
                 }
             }
         }
+        debug_assert_eq!(offsets.len() as u128 - 1, terms);
         Ok(Self {
             config,
             state_dim,
@@ -346,6 +424,22 @@ impl PolynomialLibrary {
                     name: action_variable_name(i),
                 })?;
             w[t] = c as f32;
+        }
+        Ok(w)
+    }
+
+    /// Weights that make `L(s, a) w` the equation `Σ coef · term` given by term name (as
+    /// [`PolynomialLibrary::term_names`] spells them), or an error naming a term the library
+    /// lacks.
+    pub fn weights_for_terms(&self, terms: &[(String, f64)]) -> Result<Vec<f32>, LibraryError> {
+        let names = self.term_names();
+        let mut w = vec![0.0; self.len()];
+        for (name, c) in terms {
+            let t = names
+                .iter()
+                .position(|n| n == name)
+                .ok_or_else(|| LibraryError::MissingTerm { name: name.clone() })?;
+            w[t] = *c as f32;
         }
         Ok(w)
     }
@@ -476,6 +570,34 @@ impl PolynomialLibrary {
         }
         Ok(())
     }
+}
+
+/// The cosine components of `pairs`, checked: two different components below `state_dim`
+/// per pair, no component in two pairs.
+fn unit_circle_cosines(pairs: &[UnitCircle], state_dim: usize) -> Result<Vec<usize>, LibraryError> {
+    let mut seen = Vec::new();
+    for &UnitCircle { cos, sin } in pairs {
+        if cos == sin
+            || cos >= state_dim
+            || sin >= state_dim
+            || seen.contains(&cos)
+            || seen.contains(&sin)
+        {
+            return Err(LibraryError::UnitCircle {
+                cos,
+                sin,
+                state_dim,
+            });
+        }
+        seen.extend([cos, sin]);
+    }
+    Ok(pairs.iter().map(|p| p.cos).collect())
+}
+
+/// Whether a term has one of the `cosines` to a power ≥ 2 (left out, see [`UnitCircle`]).
+fn redundant_on_circle(term: &[Factor], cosines: &[usize]) -> bool {
+    term.iter()
+        .any(|f| f.power >= 2 && matches!(f.source, Source::State(i) if cosines.contains(&i)))
 }
 
 /// Appends the factors of the monomial whose (sorted) variable indices are `idx`.
@@ -630,18 +752,21 @@ mod tests {
             degree,
             cross_terms,
             max_terms: DEFAULT_MAX_TERMS,
+            unit_circle: Vec::new(),
         }
     }
 
     /// Number of exponent vectors over `v` variables with total degree ≤ d (all monomials),
-    /// or with a single non-zero exponent (no cross terms), by brute force.
-    fn brute_force_count(v: usize, d: u32, cross: bool) -> usize {
+    /// or with a single non-zero exponent (no cross terms), and exponent ≤ 1 on the first
+    /// `cosines` variables, by brute force.
+    fn brute_force_count(v: usize, d: u32, cross: bool, cosines: usize) -> usize {
         let mut count = 0;
         let mut e = vec![0u32; v];
         loop {
             let total: u32 = e.iter().sum();
             let nonzero = e.iter().filter(|&&x| x > 0).count();
-            if total <= d && (cross || nonzero <= 1) {
+            let circle_ok = e[..cosines].iter().all(|&x| x <= 1);
+            if total <= d && (cross || nonzero <= 1) && circle_ok {
                 count += 1;
             }
             // Odometer over {0..=d}^v.
@@ -683,7 +808,7 @@ mod tests {
             };
             assert_eq!(
                 lib.len(),
-                brute_force_count(v, d, cross),
+                brute_force_count(v, d, cross, 0),
                 "{vars:?} v={v} d={d}"
             );
             assert_eq!(lib.len() as u128, lib.config().term_count(v));
@@ -699,7 +824,103 @@ mod tests {
         let north = PolynomialLibrary::new(LibraryConfig::cebaf(), 197, 197).unwrap();
         assert_eq!(north.len(), 395);
         let pendulum = PolynomialLibrary::new(LibraryConfig::pendulum(), 3, 1).unwrap();
-        assert_eq!(pendulum.len(), 15);
+        assert_eq!(pendulum.len(), 14);
+    }
+
+    #[test]
+    fn unit_circle_pairs_drop_the_powers_of_their_cosine() {
+        // (state_dim, action_dim, degree, cross terms, pairs): the cosines are the state
+        // components 0, 2, ... so that brute force can take them as the first variables
+        // after reordering; the counts do not depend on the order.
+        let cases = [
+            (3, 1, 2, true, 1),
+            (3, 1, 3, true, 1),
+            (3, 1, 4, true, 1),
+            (4, 2, 3, true, 2),
+            (4, 2, 2, false, 2),
+            (3, 1, 4, false, 1),
+            (2, 1, 1, true, 1),
+        ];
+        for (sd, ad, d, cross, pairs) in cases {
+            let mut config = cfg(Variables::Both, d, cross);
+            config.unit_circle = (0..pairs)
+                .map(|p| UnitCircle {
+                    cos: 2 * p,
+                    sin: 2 * p + 1,
+                })
+                .collect();
+            let lib = PolynomialLibrary::new(config.clone(), sd, ad).unwrap();
+            assert_eq!(
+                lib.len(),
+                brute_force_count(sd + ad, d, cross, pairs),
+                "{config:?}"
+            );
+            assert_eq!(lib.len() as u128, config.term_count(sd + ad), "{config:?}");
+            let names = lib.term_names();
+            for p in 0..pairs {
+                // No factor s_cos^k with k ≥ 2 anywhere.
+                let cos = format!("s{}^", 2 * p);
+                assert!(
+                    names.iter().all(|n| !n.contains(&cos)),
+                    "{names:?} for {config:?}"
+                );
+            }
+        }
+        let names = PolynomialLibrary::new(LibraryConfig::pendulum(), 3, 1)
+            .unwrap()
+            .term_names();
+        assert_eq!(
+            names,
+            [
+                "1", "s0", "s1", "s2", "a0", "s0*s1", "s0*s2", "s0*a0", "s1^2", "s1*s2", "s1*a0",
+                "s2^2", "s2*a0", "a0^2"
+            ]
+        );
+        // Pairs are ignored by an action-only library and checked otherwise.
+        let mut actions = LibraryConfig::pendulum();
+        actions.variables = Variables::Action;
+        actions.unit_circle.push(UnitCircle { cos: 7, sin: 7 });
+        assert_eq!(PolynomialLibrary::new(actions, 3, 1).unwrap().len(), 3);
+        for bad in [
+            vec![UnitCircle { cos: 1, sin: 1 }],
+            vec![UnitCircle { cos: 0, sin: 3 }],
+            vec![UnitCircle { cos: 0, sin: 1 }, UnitCircle { cos: 2, sin: 1 }],
+        ] {
+            let config = LibraryConfig {
+                unit_circle: bad,
+                ..LibraryConfig::pendulum()
+            };
+            assert!(
+                matches!(
+                    PolynomialLibrary::new(config, 3, 1),
+                    Err(LibraryError::UnitCircle { state_dim: 3, .. })
+                ),
+                "refused"
+            );
+        }
+    }
+
+    #[test]
+    fn weights_for_terms_place_each_coefficient_by_name() {
+        let lib = PolynomialLibrary::new(LibraryConfig::pendulum(), 3, 1).unwrap();
+        let w = lib
+            .weights_for_terms(&[("s1*s2".into(), 0.25), ("a0^2".into(), 0.015)])
+            .unwrap();
+        let names = lib.term_names();
+        for (name, wt) in names.iter().zip(&w) {
+            let want = match name.as_str() {
+                "s1*s2" => 0.25,
+                "a0^2" => 0.015,
+                _ => 0.0,
+            };
+            assert_eq!(*wt, want, "{name}");
+        }
+        assert_eq!(
+            lib.weights_for_terms(&[("s0^2".into(), 1.0)]),
+            Err(LibraryError::MissingTerm {
+                name: "s0^2".into()
+            })
+        );
     }
 
     #[test]
@@ -750,6 +971,7 @@ mod tests {
         assert_eq!(c.degree, 3);
         assert_eq!(c.cross_terms, LibraryConfig::default().cross_terms);
         assert_eq!(c.max_terms, DEFAULT_MAX_TERMS);
+        assert!(c.unit_circle.is_empty());
         assert!(serde_json::from_str::<LibraryConfig>(r#"{"degre": 3}"#).is_err());
         assert!(serde_json::from_str::<LibraryConfig>(r#"{"variables": "all"}"#).is_err());
         let back: LibraryConfig =
@@ -901,7 +1123,7 @@ mod tests {
             cfg(Variables::Both, 2, true),
         ] {
             let (sd, ad, batch) = (2, 3, 5);
-            let lib = PolynomialLibrary::new(config, sd, ad).unwrap();
+            let lib = PolynomialLibrary::new(config.clone(), sd, ad).unwrap();
             let state: Vec<f32> = (0..batch * sd)
                 .map(|_| rng.random_range(-1.0..1.0))
                 .collect();

@@ -46,7 +46,7 @@ impl SparseLcTd3 {
         Ok(Self {
             core: Td3Core::new(td3, shape, seed)?,
             surrogate: LibrarySurrogate::new(
-                constraint.library,
+                constraint.library.clone(),
                 shape.state_dim,
                 shape.action_dim,
                 f64::from(constraint.library_lr),

@@ -231,19 +231,22 @@ pub fn coefficients(
         // The library the agent was built with: the same config and dimensions. Should a
         // future agent lay its library out differently, the weights will not fit and the
         // text table is used instead.
-        let rows =
-            PolynomialLibrary::new(cfg.constraint.library, problem.cavities, problem.cavities)
-                .ok()
-                .and_then(|library| {
-                    compare_with_exact(
-                        &library.term_names(),
-                        weights.1,
-                        intercept,
-                        &exact,
-                        DEFAULT_TAU,
-                    )
-                    .ok()
-                });
+        let rows = PolynomialLibrary::new(
+            cfg.constraint.library.clone(),
+            problem.cavities,
+            problem.cavities,
+        )
+        .ok()
+        .and_then(|library| {
+            compare_with_exact(
+                &library.term_names(),
+                weights.1,
+                intercept,
+                &exact,
+                DEFAULT_TAU,
+            )
+            .ok()
+        });
         if let Some(report) = rows {
             return Ok(Some(
                 report

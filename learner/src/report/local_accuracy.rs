@@ -213,7 +213,7 @@ pub fn local_accuracy(
             Some(RestoredSurrogate::Neural { net, mean, std })
         }
         AgentKind::SparseLcTd3 => {
-            let library = PolynomialLibrary::new(cfg.constraint.library, sd, ad)
+            let library = PolynomialLibrary::new(cfg.constraint.library.clone(), sd, ad)
                 .map_err(|e| ReportError::Study(e.to_string()))?;
             let (_, w) = checkpoint.tensor("library.weights").ok_or_else(|| {
                 ReportError::Study("the checkpoint has no library.weights".into())
@@ -350,7 +350,7 @@ mod tests {
         let cfg = TrainConfig::defaults("8d", AgentKind::SparseLcTd3);
         let problem = Problem::by_name("8d").unwrap();
         let (intercept, coefs) = problem.shipped_table().unwrap().energy_equation();
-        let library = PolynomialLibrary::new(cfg.constraint.library, 8, 8).unwrap();
+        let library = PolynomialLibrary::new(cfg.constraint.library.clone(), 8, 8).unwrap();
         let names = library.term_names();
         let exact_weights = |shift: f64| -> Vec<f32> {
             names
