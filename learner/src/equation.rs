@@ -1,6 +1,8 @@
-//! The learned surrogate as an equation, and its term-by-term comparison with the simulator's
-//! exact energy model `E = intercept + Σ coef_i a_i` (`Linac::energy_equation`). The report's
-//! `Display` is what a sparse agent's run writes to `equation.txt`.
+//! The learned surrogate as an equation, and its term-by-term comparison with the exact
+//! model of the observable: CEBAF's energy `E = intercept + Σ coef_i a_i`
+//! (`Linac::energy_equation`), Pendulum's kinetic energy after a step
+//! (`crate::pendulum::exact_kinetic_energy`). The report's `Display` is what a sparse
+//! agent's run writes to `equation.txt`.
 
 use std::fmt;
 
@@ -50,6 +52,35 @@ fn write_equation<'a>(lhs: &str, terms: impl Iterator<Item = (&'a str, f64)>, ta
     s
 }
 
+/// An exact equation `lhs = Σ coef · term`, its terms named as the library names them
+/// (`1`, `a0`, `s1*s2`, ...), in the order the comparison lists them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExactModel {
+    pub lhs: String,
+    pub terms: Vec<(String, f64)>,
+}
+
+impl ExactModel {
+    /// CEBAF's `E = intercept + Σ coefs_i a_i`.
+    pub fn linear(intercept: f64, coefs: &[f64]) -> Self {
+        Self {
+            lhs: "E".to_string(),
+            terms: std::iter::once((CONSTANT_NAME.to_string(), intercept))
+                .chain(
+                    coefs
+                        .iter()
+                        .enumerate()
+                        .map(|(i, &c)| (action_variable_name(i), c)),
+                )
+                .collect(),
+        }
+    }
+
+    fn coefficient(&self, name: &str) -> Option<f64> {
+        self.terms.iter().find(|(n, _)| n == name).map(|(_, c)| *c)
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EquationError {
     #[error("{names} term names but {weights} weights")]
@@ -78,11 +109,13 @@ pub struct EquationReport {
     /// The exact model's terms, then any other term above τ, in library order; an exact
     /// term the library lacks comes last with a learned value of 0.
     pub rows: Vec<EquationRow>,
-    /// Largest relative error over the intercept and the exact linear terms, and its term.
+    /// Largest relative error over the exact model's non-zero terms, and its term.
     pub max_rel_error: f64,
     pub max_rel_error_term: Option<String>,
+    /// 0 when the exact model has no constant (Pendulum).
     pub intercept_rel_error: f64,
-    /// Largest relative error over the linear action coefficients alone.
+    /// Largest relative error over the exact model's other terms (CEBAF: the linear action
+    /// coefficients).
     pub max_coef_rel_error: f64,
     /// Terms above τ that the exact model does not have.
     pub spurious: Vec<String>,
@@ -97,49 +130,50 @@ pub fn compare_with_exact(
     exact_coefs: &[f64],
     tau: f64,
 ) -> Result<EquationReport, EquationError> {
+    compare_with_model(
+        names,
+        w,
+        &ExactModel::linear(exact_intercept, exact_coefs),
+        tau,
+    )
+}
+
+/// Compares learned weights (one per library term, named as `PolynomialLibrary::term_names`)
+/// with an exact model, term by term.
+pub fn compare_with_model(
+    names: &[String],
+    w: &[f32],
+    exact: &ExactModel,
+    tau: f64,
+) -> Result<EquationReport, EquationError> {
     if names.len() != w.len() {
         return Err(EquationError::Shape {
             names: names.len(),
             weights: w.len(),
         });
     }
-    let exact_names: Vec<String> = std::iter::once(CONSTANT_NAME.to_string())
-        .chain((0..exact_coefs.len()).map(action_variable_name))
-        .collect();
-    let exact_values: Vec<f64> = std::iter::once(exact_intercept)
-        .chain(exact_coefs.iter().copied())
-        .collect();
-    let exact_of = |name: &str| {
-        exact_names
-            .iter()
-            .position(|n| n == name)
-            .map(|k| exact_values[k])
-    };
 
     let mut rows = Vec::new();
     for (name, &learned) in names.iter().zip(w) {
         let learned = f64::from(learned);
-        let exact = exact_of(name);
+        let exact = exact.coefficient(name);
         if exact.is_none() && learned.abs() <= tau {
             continue;
         }
         rows.push(row(name, learned, exact, tau));
     }
-    for (name, &value) in exact_names.iter().zip(&exact_values) {
+    for (name, value) in &exact.terms {
         if !names.contains(name) {
-            rows.push(row(name, 0.0, Some(value), tau));
+            rows.push(row(name, 0.0, Some(*value), tau));
         }
     }
 
     let mut report = EquationReport {
         tau,
-        learned_equation: format_equation(names, w, tau),
+        learned_equation: format_equation_for(&exact.lhs, names, w, tau),
         exact_equation: write_equation(
-            "E",
-            exact_names
-                .iter()
-                .map(String::as_str)
-                .zip(exact_values.iter().copied()),
+            &exact.lhs,
+            exact.terms.iter().map(|(n, c)| (n.as_str(), *c)),
             0.0,
         ),
         max_rel_error: 0.0,
@@ -209,13 +243,22 @@ impl fmt::Display for EquationReport {
             )?;
         }
         writeln!(f)?;
+        let has_intercept = self
+            .rows
+            .iter()
+            .any(|r| r.term == CONSTANT_NAME && r.rel_error.is_some());
         match &self.max_rel_error_term {
-            Some(t) => writeln!(
+            Some(t) if has_intercept => writeln!(
                 f,
                 "largest relative error: {:.3} % ({t}); intercept {:.3} %, coefficients {:.3} %",
                 100.0 * self.max_rel_error,
                 100.0 * self.intercept_rel_error,
                 100.0 * self.max_coef_rel_error
+            )?,
+            Some(t) => writeln!(
+                f,
+                "largest relative error: {:.3} % ({t})",
+                100.0 * self.max_rel_error
             )?,
             None => writeln!(f, "largest relative error: - (no exact terms)")?,
         }
@@ -278,6 +321,33 @@ mod tests {
         assert!(text.contains("E = 20.20 + 1.01 a0 + 1.90 a1 + 0.08 a0^2 - 0.20 a0*a1"));
         assert!(text.contains("spurious terms above tau: a0^2, a0*a1"));
         assert!(text.contains("5.000 % (a1)"), "{text}");
+    }
+
+    #[test]
+    fn report_compares_a_model_without_intercept_term_by_term() {
+        let exact = ExactModel {
+            lhs: "KE'".into(),
+            terms: vec![("s1^2".into(), 0.1), ("s1*s2".into(), 0.25)],
+        };
+        let n = names(&["1", "s1", "s1^2", "s1*s2", "a0^2"]);
+        let w = [0.01f32, 0.0, 0.11, 0.25, 0.06];
+        let report = compare_with_model(&n, &w, &exact, 0.05).unwrap();
+        let terms: Vec<&str> = report.rows.iter().map(|r| r.term.as_str()).collect();
+        assert_eq!(terms, ["s1^2", "s1*s2", "a0^2"]);
+        assert_eq!(report.spurious, ["a0^2"]);
+        assert!((report.max_rel_error - 0.1).abs() < 1e-6);
+        assert_eq!(report.max_rel_error_term.as_deref(), Some("s1^2"));
+        assert_eq!(report.intercept_rel_error, 0.0);
+        assert_eq!(report.exact_equation, "KE' = 0.10 s1^2 + 0.25 s1*s2");
+        let text = report.to_string();
+        assert!(
+            text.contains("KE' = 0.11 s1^2 + 0.25 s1*s2 + 0.06 a0^2"),
+            "{text}"
+        );
+        assert!(
+            text.contains("largest relative error: 10.000 % (s1^2)\n"),
+            "{text}"
+        );
     }
 
     #[test]

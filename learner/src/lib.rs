@@ -10,6 +10,7 @@ pub mod hypervolume;
 pub mod intake;
 pub mod library;
 pub mod pareto;
+pub mod pendulum;
 pub mod plots;
 pub mod replay;
 pub mod report;

@@ -20,6 +20,7 @@ use std::time::Instant;
 use lcrl_actor::{Actor, Adder, Exploration, Transition};
 use lcrl_nn::Mlp;
 use lcrl_physics::optimum::{ReferenceOptimum, reference_optimum};
+use lcrl_physics::pendulum;
 use lcrl_physics::registry::{Choice, EnvOptions, build_env, load_linac};
 use lcrl_physics::{BandConstraint, Env, EnvSpec, Linac, Objective, Problem};
 use rand::SeedableRng;
@@ -28,6 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agents::{self, Agent, AgentShape, preference_dim};
 use crate::config::{TrainConfig, objective_name};
+use crate::equation::ExactModel;
 use crate::pareto::{OptimumFront, ParetoEvaluation, evaluate_front, optimum_front};
 use crate::replay::{Batch, ReplayBuffer, ReplayError, TransitionShape};
 
@@ -858,18 +860,27 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
         }
         _ => None,
     };
-    let equation = agent.equation(
-        cebaf
-            .map(|(_, l)| l.energy_equation())
-            .as_ref()
-            .map(|(i, c)| (*i, c.as_slice())),
-    );
+    let exact = match cebaf {
+        Some((_, linac)) => {
+            let (intercept, coefs) = linac.energy_equation();
+            Some(ExactModel::linear(intercept, &coefs))
+        }
+        None if cfg.problem == pendulum::PROBLEM_NAME => {
+            // The action space of every Pendulum environment (its spec's bounds).
+            Some(crate::pendulum::exact_kinetic_energy(
+                -pendulum::MAX_TORQUE,
+                pendulum::MAX_TORQUE,
+            ))
+        }
+        None => None,
+    };
+    let equation = agent.equation(exact.as_ref());
     match (
         &equation,
         agent.learned_equation("KE'", crate::equation::DEFAULT_TAU),
     ) {
         (Some(report), _) => run.write("equation.txt", report.to_string().as_bytes())?,
-        // No exact model to compare with (Pendulum): the learned equation alone.
+        // No exact model to compare with: the learned equation alone.
         (None, Some(learned)) => run.write("equation.txt", format!("{learned}\n").as_bytes())?,
         (None, None) => {}
     }

@@ -23,7 +23,7 @@ use lcrl_physics::BandConstraint;
 
 use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, TrainConfig};
-use crate::equation::EquationReport;
+use crate::equation::{EquationReport, ExactModel};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::surrogate::Surrogate;
 
@@ -97,7 +97,7 @@ pub trait Agent: Send {
         self.core_mut().critic_value(states, actions, rows)
     }
     /// Sparse agents: the learned equation against exact coefficients, if these are known.
-    fn equation(&self, exact: Option<(f64, &[f64])>) -> Option<EquationReport> {
+    fn equation(&self, exact: Option<&ExactModel>) -> Option<EquationReport> {
         let _ = exact;
         None
     }

@@ -12,7 +12,9 @@ use super::td3::{ConstraintTerm, Td3Core};
 use super::{Agent, AgentError, AgentShape, UpdateStats, check_constraint};
 use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, LibraryFit, Td3Config};
-use crate::equation::{DEFAULT_TAU, EquationReport, compare_with_exact, format_equation_for};
+use crate::equation::{
+    DEFAULT_TAU, EquationReport, ExactModel, compare_with_model, format_equation_for,
+};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::stlsq::StlsqConfig;
 use crate::surrogate::{LibrarySurrogate, observable_column};
@@ -148,17 +150,9 @@ impl Agent for SparseLcTd3 {
         )
     }
 
-    fn equation(&self, exact: Option<(f64, &[f64])>) -> Option<EquationReport> {
-        let (intercept, coefs) = exact?;
+    fn equation(&self, exact: Option<&ExactModel>) -> Option<EquationReport> {
         let names = self.surrogate.library().term_names();
-        compare_with_exact(
-            &names,
-            self.surrogate.weights(),
-            intercept,
-            coefs,
-            DEFAULT_TAU,
-        )
-        .ok()
+        compare_with_model(&names, self.surrogate.weights(), exact?, DEFAULT_TAU).ok()
     }
 
     fn learned_equation(&self, lhs: &str, tau: f64) -> Option<String> {

@@ -7,6 +7,7 @@ use rand_distr::StandardNormal;
 
 use super::*;
 use crate::config::{LibraryFit, TrainConfig};
+use crate::equation::ExactModel;
 use crate::library::{LibraryConfig, Variables};
 use crate::replay::{Transition, TransitionShape};
 use crate::stlsq::{StlsqConfig, stlsq};
@@ -185,7 +186,7 @@ fn lc_td3_learns_the_band() {
 fn sparse_lc_td3_learns_the_band_and_the_equation() {
     let agent = assert_learns_the_band(AgentKind::SparseLcTd3);
     let report = agent
-        .equation(Some((INTERCEPT, &COEFS)))
+        .equation(Some(&ExactModel::linear(INTERCEPT, &COEFS)))
         .expect("sparse agents report their equation");
     assert!(report.max_coef_rel_error < 0.05, "{report}");
     assert!(report.intercept_rel_error < 0.05, "{report}");
@@ -230,7 +231,9 @@ fn stlsq_fit_is_least_squares_on_the_whole_buffer() {
         assert!((got - want).abs() < 1e-4, "{w:?} vs {expected:?}");
     }
     // Noise-free linear data: exactly the three true terms survive, at their values.
-    let report = agent.equation(Some((INTERCEPT, &COEFS))).unwrap();
+    let report = agent
+        .equation(Some(&ExactModel::linear(INTERCEPT, &COEFS)))
+        .unwrap();
     assert_eq!(w.iter().filter(|x| **x != 0.0).count(), 3, "{report}");
     assert!(report.max_rel_error < 1e-3, "{report}");
 }
