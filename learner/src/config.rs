@@ -280,6 +280,11 @@ impl TrainConfig {
             cfg.td3.actor_lr = 1e-3;
             cfg.td3.critic_lr = 1e-3;
             cfg.constraint.margin = 0.0;
+            // The kinetic energy depends on the state: the library over (cos θ, sin θ, θ̇, a)
+            // that can express its exact equation (`LibraryConfig::pendulum`).
+            cfg.constraint.library = LibraryConfig::pendulum();
+            // Its smallest exact coefficient (a0², 0.015 J) is below CEBAF's 0.05.
+            cfg.constraint.stlsq_threshold = 0.005;
             cfg.eval.every = 2000;
         }
         cfg
@@ -407,5 +412,33 @@ mod tests {
         assert!(bad.is_err());
         cfg.eval.preferences = 1;
         assert!(cfg.validate().is_err());
+    }
+
+    #[test]
+    fn pendulum_defaults_use_the_pendulum_library_and_round_trip() {
+        for agent in [AgentKind::Td3, AgentKind::SparseLcTd3] {
+            let cfg = TrainConfig::defaults("pendulum", agent);
+            assert_eq!(cfg.constraint.library, LibraryConfig::pendulum());
+            let text = cfg.to_toml();
+            let back =
+                TrainConfig::from_toml_over_defaults(&text, "config.toml", "pendulum", agent)
+                    .expect("parses");
+            assert_eq!(back, cfg, "{text}");
+        }
+        assert_eq!(
+            TrainConfig::defaults("8d", AgentKind::SparseLcTd3)
+                .constraint
+                .library,
+            LibraryConfig::cebaf()
+        );
+        // A file can turn the unit-circle reduction off.
+        let cfg = TrainConfig::from_toml_over_defaults(
+            "[constraint.library]\nunit_circle = []\n",
+            "x.toml",
+            "pendulum",
+            AgentKind::SparseLcTd3,
+        )
+        .expect("parses");
+        assert!(cfg.constraint.library.unit_circle.is_empty());
     }
 }
