@@ -79,7 +79,8 @@ fn td3_solves_pendulum() {
     cfg.steps = 20_000;
     cfg.seed = 1;
     // The paper's comparison: TD3 "with no energy penalty (T_max → ∞)". With T_max = 2 no
-    // policy can swing up (that needs a kinetic energy of about 10 J at the bottom).
+    // policy can swing up without exceeding it: even at full torque the last climb from the
+    // bottom needs 10 − 2π ≈ 3.7 J of kinetic energy there (docs/pendulum.md).
     cfg.constraint.tmax = f64::INFINITY;
     let (s, _dir) = run(&cfg);
     assert!(
