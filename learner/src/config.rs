@@ -252,11 +252,12 @@ struct LargeLinacTuning {
 
 impl LargeLinacTuning {
     fn for_problem(problem: &str, agent: AgentKind) -> Option<Self> {
-        // TD3 explores less: its critic also fits the penalty's kink, and wider noise puts
-        // more of its samples past the band edge.
-        let exploration_noise = match agent {
-            AgentKind::Td3 => 0.05,
-            AgentKind::LcTd3 | AgentKind::SparseLcTd3 => 0.1,
+        // From 32 cavities on TD3 explores less: its critic also fits the penalty's kink, and
+        // wider noise puts more of its samples past the band edge (on 16d, σ = 0.05 left
+        // TD3 at 30/32 in band after 12,000 steps, where 0.1 had all 32).
+        let exploration_noise = match (problem, agent) {
+            ("32d" | "north-linac", AgentKind::Td3) => 0.05,
+            _ => 0.1,
         };
         let tuning = |beta, penalty_weight, margin| Self {
             exploration_noise,
@@ -525,5 +526,43 @@ mod tests {
         )
         .expect("parses");
         assert!(cfg.constraint.library.unit_circle.is_empty());
+    }
+
+    #[test]
+    fn per_problem_defaults_are_valid_and_leave_8d_at_the_toolkit_settings() {
+        let agents = [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3];
+        for problem in ["8d", "16d", "32d", "north-linac", "pendulum"] {
+            for agent in agents {
+                let cfg = TrainConfig::defaults(problem, agent);
+                cfg.validate()
+                    .unwrap_or_else(|e| panic!("{problem} {agent:?}: {e}"));
+                // A config file naming no key gives the same defaults.
+                let from_file = TrainConfig::from_toml_over_defaults("", "x", problem, agent);
+                assert_eq!(from_file.expect("empty file"), cfg);
+            }
+        }
+        let toolkit = TrainConfig::defaults("8d", AgentKind::Td3);
+        assert_eq!(toolkit.td3, Td3Config::default());
+        assert_eq!(toolkit.constraint, ConstraintConfig::default());
+        let large = TrainConfig::defaults("32d", AgentKind::LcTd3);
+        assert_eq!(large.td3.lr_decay, 1.0);
+        assert!(large.constraint.beta < toolkit.constraint.beta);
+        assert!(large.td3.preactivation_penalty > 0.0);
+        // TD3 explores less than the LC agents on the same problem.
+        let td3 = TrainConfig::defaults("32d", AgentKind::Td3);
+        assert!(td3.td3.exploration_noise < large.td3.exploration_noise);
+        assert!(td3.constraint.penalty_weight < toolkit.constraint.penalty_weight);
+    }
+
+    #[test]
+    fn invalid_penalty_weights_are_refused_naming_the_key() {
+        let mut cfg = TrainConfig::defaults("32d", AgentKind::Td3);
+        cfg.constraint.penalty_weight = 0.0;
+        let e = cfg.validate().expect_err("κ = 0").to_string();
+        assert!(e.contains("constraint.penalty_weight"), "{e}");
+        let mut cfg = TrainConfig::defaults("32d", AgentKind::Td3);
+        cfg.td3.preactivation_penalty = -1e-3;
+        let e = cfg.validate().expect_err("c < 0").to_string();
+        assert!(e.contains("td3.preactivation_penalty"), "{e}");
     }
 }

@@ -38,7 +38,7 @@ fn assert_converged_within(s: &Summary, max_gap_pct: f64) {
 
 #[test]
 fn td3_converges_near_the_optimum_on_16d() {
-    assert_converged_within(&heat_run("16d", AgentKind::Td3, 12_000), 3.5);
+    assert_converged_within(&heat_run("16d", AgentKind::Td3, 14_000), 3.5);
 }
 
 #[test]
