@@ -111,7 +111,7 @@ pub struct Td3Config {
     pub exploration_decay_every: u64,
     /// Gradient updates per inserted transition (the rate limiter's ratio).
     pub updates_per_step: u32,
-    /// Ours: c in the actor's loss term `c · mean Σ z²` over its tanh pre-activations z.
+    /// Ours: ρ in the actor's loss term `ρ · mean Σ z²` over its tanh pre-activations z.
     /// Without it an output pushed into saturation (|a| → 1) loses its gradient and stays
     /// there, right or wrong; 0 turns it off.
     pub preactivation_penalty: f32,

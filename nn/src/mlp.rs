@@ -294,15 +294,7 @@ impl Mlp {
     /// Backward pass from `d_output` = dL/d(output) (`batch × output_dim`) of the last
     /// forward pass in `ws`: **adds** dL/d(params) into [`Mlp::grads`].
     pub fn backward(&mut self, ws: &mut Workspace, d_output: &[f32]) -> Result<(), NnError> {
-        backprop(
-            &self.layout,
-            &self.params,
-            Some(&mut self.grads),
-            (self.id, self.generation),
-            ws,
-            OutputGrad::plain(d_output),
-            None,
-        )
+        self.backward_with_preactivation_penalty(ws, d_output, 0.0)
     }
 
     /// As [`Mlp::backward`], for the loss `L + weight · Σ z²`, where z are the output layer's

@@ -8,6 +8,7 @@
 //! θ_i ← θ_i − λ ∇ mean (Q_i(s, a) − y)²                 update_critics
 //! every policy_delay updates:
 //!   φ ← φ + λ ∇ mean [Q1(s, π(s)) (+ β C(Ô(s, π(s))))]  update_actor
+//!       (ours: − ρ mean Σ z², z the actor's tanh pre-activations, ρ = preactivation_penalty)
 //!   θ'_i ← τ θ_i + (1 − τ) θ'_i, φ' ← τ φ + (1 − τ) φ   update_targets
 //! ```
 //!
@@ -550,7 +551,7 @@ impl Td3Core {
         self.actions = actions;
         let objective = objective?;
         self.actor.zero_grad();
-        // Ours: + c · mean_b Σ_i z_bi² on the tanh pre-activations (0 turns it off).
+        // Ours: + ρ · mean_b Σ_i z_bi² on the tanh pre-activations (0 turns it off).
         self.actor.backward_with_preactivation_penalty(
             &mut self.actor_ws,
             &self.d_actions,
@@ -731,7 +732,7 @@ pub fn penalised_rewards(
     Ok(())
 }
 
-/// TD3 with the energy penalty in the reward: the paper's baseline.
+/// TD3 with the energy penalty in the reward, `r + κ C(o)`: the paper's baseline (κ = 1).
 pub struct Td3 {
     core: Td3Core,
     constraint: BandConstraint,
