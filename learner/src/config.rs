@@ -269,7 +269,7 @@ impl LargeLinacTuning {
         match problem {
             "16d" => Some(tuning(5.0, 0.25, 0.075)),
             "32d" => Some(tuning(5.0, 0.15, 0.1)),
-            "north-linac" => Some(tuning(0.4, 0.05, 0.25)),
+            "north-linac" => Some(tuning(0.4, 0.25, 0.25)),
             _ => None,
         }
     }
