@@ -254,9 +254,12 @@ impl LargeLinacTuning {
     fn for_problem(problem: &str, agent: AgentKind) -> Option<Self> {
         // From 32 cavities on TD3 explores less: its critic also fits the penalty's kink, and
         // wider noise puts more of its samples past the band edge (on 16d, σ = 0.05 left
-        // TD3 at 30/32 in band after 12,000 steps, where 0.1 had all 32).
+        // TD3 at 30/32 in band after 12,000 steps, where 0.1 had all 32). On the north linac
+        // σ = 0.05 moves the energy by about 2 MeV, the band's half-width, and TD3 settled
+        // above the band; with 0.01 it holds it.
         let exploration_noise = match (problem, agent) {
-            ("32d" | "north-linac", AgentKind::Td3) => 0.05,
+            ("32d", AgentKind::Td3) => 0.05,
+            ("north-linac", AgentKind::Td3) => 0.01,
             _ => 0.1,
         };
         let tuning = |beta, penalty_weight, margin| Self {
