@@ -548,8 +548,8 @@ pub fn steps_to_convergence(rows: &[(u64, f64, f64)]) -> Option<u64> {
     let settled = |&(_, in_band, value): &(u64, f64, f64)| {
         in_band >= 1.0 && (value - last).abs() <= 0.02 * last.abs()
     };
-    let unsettled_tail = rows.iter().rev().take_while(|r| settled(r)).count();
-    (unsettled_tail > 0).then(|| rows[rows.len() - unsettled_tail].0)
+    let settled_tail = rows.iter().rev().take_while(|r| settled(r)).count();
+    (settled_tail > 0).then(|| rows[rows.len() - settled_tail].0)
 }
 
 /// `metrics.csv`'s rows as [`steps_to_convergence`] reads them, for the objectives with one
