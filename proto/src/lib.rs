@@ -39,6 +39,7 @@
 
 pub mod client;
 pub mod layout;
+pub mod register;
 pub mod run;
 pub mod runtime;
 pub mod signals;

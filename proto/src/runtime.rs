@@ -7,6 +7,11 @@
 //! | `lcrl/R/transitions-ready` | event | actors → learner, after each send |
 //! | `lcrl/R/policy` | publish-subscribe, history 1, overflow | `[f32]` with [`PolicyHeader`] |
 //! | `lcrl/R/policy-ready` | event | learner → actors, after each publication |
+//! | `lcrl/R/register` | request-response | [`crate::register::RegisterRequest`] → [`crate::register::RegisterResponse`] |
+//!
+//! These messages carry [`RUNTIME_VERSION`], the version of this runtime protocol between
+//! lcrl's own processes, apart from the env-server protocol's [`crate::PROTOCOL_VERSION`] (which a
+//! lab's server implements): a change here does not touch a lab's server.
 //!
 //! Transitions are never dropped: the service has overflow disabled and every actor's
 //! publisher retries until delivered, so a slow learner slows its actors. Policies are
@@ -28,10 +33,15 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-use crate::layout::{MAX_DIM, MAX_OBJECTIVES, MAX_OBSERVABLES, PROTOCOL_VERSION};
+use crate::layout::{MAX_DIM, MAX_OBJECTIVES, MAX_OBSERVABLES};
 use crate::run::{RunId, service_name};
 
 type Ipc = ipc::Service;
+
+/// Version of the runtime protocol (transitions, policies, registration). Bump it whenever
+/// one of their layouts or meanings changes (2: transitions carry the registration token,
+/// and actors register). Version 1 was the env-server protocol's number, used for both.
+pub const RUNTIME_VERSION: u32 = 2;
 
 /// Most layers of a policy network the header can describe.
 pub const MAX_LAYERS: usize = 8;
@@ -87,6 +97,9 @@ pub struct TransitionMsg {
     /// larger for a later start on the same clock.
     pub incarnation: u64,
     pub sequence: u64,
+    /// The token the learner gave this actor id and incarnation when it registered
+    /// ([`crate::register`]): a transition without the right one is refused.
+    pub token: u64,
     pub protocol_version: u32,
     pub obs_len: u32,
     pub action_len: u32,
@@ -148,7 +161,8 @@ fn get<'a>(what: &'static str, src: &'a [f32], len: u32) -> Result<&'a [f32], Ru
 
 impl TransitionMsg {
     /// Fill `self` (e.g. a loaned sample) with `t`; refuses fields beyond the capacities.
-    /// `incarnation` is left as it is: it is the sender's, set once (0 in [`Self::zeroed`]).
+    /// `incarnation` and `token` are left as they are: they are the sender's, set once (0 in
+    /// [`Self::zeroed`]).
     pub fn fill(
         &mut self,
         actor_id: u64,
@@ -157,7 +171,7 @@ impl TransitionMsg {
     ) -> Result<(), RuntimeError> {
         self.actor_id = actor_id;
         self.sequence = sequence;
-        self.protocol_version = PROTOCOL_VERSION;
+        self.protocol_version = RUNTIME_VERSION;
         self.done = t.done;
         self._pad = 0;
         put("obs", &mut self.obs, t.obs, &mut self.obs_len)?;
@@ -259,6 +273,8 @@ pub struct RuntimeServiceNames {
     pub transitions_ready: String,
     pub policy: String,
     pub policy_ready: String,
+    /// Request-response: actors register with the learner ([`crate::register`]).
+    pub register: String,
 }
 
 impl RuntimeServiceNames {
@@ -269,6 +285,7 @@ impl RuntimeServiceNames {
             transitions_ready: format!("{base}/transitions-ready"),
             policy: format!("{base}/policy"),
             policy_ready: format!("{base}/policy-ready"),
+            register: format!("{base}/register"),
         }
     }
 }
@@ -443,7 +460,7 @@ pub fn publish_policy(
         .map_err(|e| ipc("loaning a policy sample", e))?;
     *sample.user_header_mut() = PolicyHeader {
         param_count: params.len() as u64,
-        protocol_version: PROTOCOL_VERSION,
+        protocol_version: RUNTIME_VERSION,
         ..*header
     };
     sample
@@ -474,7 +491,8 @@ impl TransitionMsg {
             actor_id: 0,
             incarnation: 0,
             sequence: 0,
-            protocol_version: PROTOCOL_VERSION,
+            token: 0,
+            protocol_version: RUNTIME_VERSION,
             obs_len: 0,
             action_len: 0,
             reward_len: 0,
@@ -617,7 +635,7 @@ mod tests {
         let t = std::mem::size_of::<TransitionMsg>();
         assert_eq!(
             t,
-            8 * 3 + 4 * 8 + 4 * (3 * MAX_DIM + 2 * MAX_OBJECTIVES + MAX_OBSERVABLES)
+            8 * 4 + 4 * 8 + 4 * (3 * MAX_DIM + 2 * MAX_OBJECTIVES + MAX_OBSERVABLES)
         );
         let h = std::mem::size_of::<PolicyHeader>();
         assert_eq!(h, 8 * 8 + 4 * 6 + 4 * (2 * MAX_LAYERS + 1) + 4);
