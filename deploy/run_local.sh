@@ -47,7 +47,9 @@ CARGO_TARGET_DIR (default target/; the binaries are taken from its release/),
 RUST_LOG (default info for the learner, warn otherwise).
 Exit status: 0 when training ended and nothing of the run was left; the learner's status
 when it failed; 1 when the build failed; 2 for bad options; 3 when training ended but a
-process or shared-memory file of the run was left; 130 after Ctrl-C (143 after SIGTERM).
+process or shared-memory file of the run was left; 4 when every actor failed (killed, say)
+while the learner still waited for transitions (the message names them); 130 after Ctrl-C
+(143 after SIGTERM).
 USAGE
 }
 
@@ -222,7 +224,7 @@ progress() {
 show() {
     if [ -t 1 ]; then printf '\r%s   ' "$1"; else echo "$1"; fi
 }
-last="" reported=()
+last="" reported=() failed_actors=()
 while kill -0 "$learner" 2>/dev/null; do
     line=$(progress)
     if [ "$line" != "$last" ]; then show "$line"; last=$line; fi
@@ -238,9 +240,23 @@ while kill -0 "$learner" 2>/dev/null; do
             [ -t 1 ] && echo
             echo "run_local.sh: $(name_of "$i") (pid ${pids[$i]}) exited with status $code; the end of $logs/$(name_of "$i").log:" >&2
             log_tail "$i" 5
+            if [ "$i" -ge 2 ]; then
+                failed_actors+=("$(name_of "$i") (pid ${pids[$i]}, status $code)")
+            fi
         fi
         reported+=("$i")
     done
+    # Every actor failed: nothing will reach the learner again, which would wait for
+    # transitions forever. (Actors that exit 0 do so at the end of training.)
+    if [ "${#failed_actors[@]}" = "$actors" ]; then
+        [ -t 1 ] && echo
+        trap - INT TERM HUP
+        joined=$(printf '%s; ' "${failed_actors[@]}")
+        echo "run_local.sh: every actor of run $run_id has failed: ${joined%; }; the learner has no one to train on; stopping the run" >&2
+        cleanup || true
+        echo "partial results and logs: $run_dir" >&2
+        exit 4
+    fi
     sleep 0.5
 done
 line=$(progress)

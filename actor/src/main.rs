@@ -19,11 +19,14 @@
 //! Exit status:
 //! - 0: the learner published its final policy (also while the env-server was gone), or
 //!   SIGINT/SIGTERM arrived;
-//! - 1: no learner policy or no env-server within `--timeout-s` at start, the env-server
-//!   lost and not back within `--env-wait-s` (at once with `--env-wait-s 0`), or another
-//!   failure (iceoryx2, a refused request);
+//! - 1: no learner policy or no env-server within `--timeout-s` at start, no learner
+//!   answering the registration, the env-server lost and not back within `--env-wait-s`
+//!   (at once with `--env-wait-s 0`), `--max-consecutive-refusals` requests in a row
+//!   refused by the env-server (one refusal only resets the episode), or another failure
+//!   (iceoryx2);
 //! - 2: a mismatch (policy layout, env spec, also of a restarted env-server; protocol
-//!   version) or bad input.
+//!   version), an actor id a live actor of the run holds already (the learner refuses its
+//!   registration), or bad input.
 
 use std::process::ExitCode;
 use std::time::Duration;
@@ -66,6 +69,11 @@ struct Cli {
     /// wait indefinitely. 0: exit at once.
     #[arg(long, value_name = "SECONDS")]
     env_wait_s: Option<f64>,
+    /// Give up (exit status 1) after this many requests in a row refused by the env-server
+    /// (its machine protection, a watchdog restore); after each one before, the actor resets
+    /// and carries on.
+    #[arg(long, default_value_t = 10, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+    max_consecutive_refusals: u32,
     /// Seconds between status lines (steps/s, policy version, env-server state); 0: none.
     #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
     status_every_s: f64,
@@ -93,6 +101,7 @@ fn options(cli: &Cli) -> Result<ActorOptions, String> {
             .map(|s| seconds("--env-wait-s", s))
             .transpose()?,
         status_every: (!status_every.is_zero()).then_some(status_every),
+        max_refusals: cli.max_consecutive_refusals,
     })
 }
 

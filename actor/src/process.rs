@@ -19,9 +19,10 @@ use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use lcrl_nn::Layout;
+use lcrl_proto::register;
 use lcrl_proto::runtime::{self, PolicyHeader, RuntimeServiceNames, per_actor_seed};
 use lcrl_proto::wake::{AsyncListener, terminated};
-use lcrl_proto::{ClientError, RunId, Termination};
+use lcrl_proto::{ClientError, RunId, Status, Termination};
 use tracing::{debug, error, info, warn};
 
 use crate::mailbox::{Mailbox, Stop, Wake};
@@ -68,6 +69,21 @@ pub struct ActorOptions {
     pub env_wait: Option<Duration>,
     /// Period of the status line (`None`: no status line).
     pub status_every: Option<Duration>,
+    /// Requests refused by the env-server in a row (its machine protection, a watchdog
+    /// restore) after which the actor gives up; each one before resets and carries on.
+    pub max_refusals: u32,
+}
+
+/// Whether a refusal of `status` is the machine's answer to this one request (a reset and
+/// another action may be accepted) rather than a disagreement no retry can mend.
+fn refusal_passes(status: Status) -> bool {
+    !matches!(
+        status,
+        Status::VersionMismatch
+            | Status::WrongDimension
+            | Status::UnknownRequest
+            | Status::TooManyActors
+    )
 }
 
 /// The env-server's state as the status line reports it.
@@ -468,13 +484,29 @@ fn step_loop(
     let transitions = runtime::transition_service(&node, &names)?;
     let publisher = runtime::transition_publisher(&transitions)?;
     let notifier = runtime::notifier(&node, &names.transitions_ready)?;
-    let mut adder = PublishAdder::new(publisher, notifier, o.actor_id, o.incarnation);
+    // Registered before the first transition: the learner refuses a sender without a token.
+    let token = match register::register(
+        &node,
+        &names,
+        run.as_str(),
+        o.actor_id,
+        o.incarnation,
+        o.timeout,
+        || !termination.requested() && mailbox.stopped().is_none(),
+    ) {
+        Ok(token) => token,
+        Err(_) if termination.requested() || mailbox.stopped().is_some() => return Ok(0),
+        Err(e) => return Err(e.into()),
+    };
+    let mut adder = PublishAdder::new(publisher, notifier, o.actor_id, o.incarnation, token);
     let mut current = first.header;
     info!(
         "actor {} (incarnation {:#018x}) joined run {run} at policy version {} (lockstep: {})",
         o.actor_id, o.incarnation, current.version, o.lockstep
     );
 
+    // Requests the env-server refused in a row.
+    let mut refusals = 0u32;
     loop {
         if termination.requested() || mailbox.stopped().is_some() {
             return Ok(actor.steps());
@@ -503,6 +535,25 @@ fn step_loop(
                         Resume::Ended => return Ok(actor.steps()),
                     }
                 }
+                (_, Some(cause @ ClientError::Refused { status, .. }))
+                    if refusal_passes(status) =>
+                {
+                    refusals += 1;
+                    if refusals >= o.max_refusals {
+                        return Err(RemoteError::Refusals {
+                            actor_id: o.actor_id,
+                            count: refusals,
+                            last: Box::new(cause),
+                        });
+                    }
+                    // The failed step took the episode with it: the next one resets.
+                    warn!(
+                        "actor {}: {cause} ({refusals} in a row, giving up at {}); nothing \
+                         was applied; resetting and carrying on",
+                        o.actor_id, o.max_refusals
+                    );
+                    continue;
+                }
                 (_, Some(cause)) => return Err(cause.into()),
                 (ActorError::Env(e), None) => {
                     return Err(RemoteError::Mismatch(format!("environment: {e}")));
@@ -510,6 +561,7 @@ fn step_loop(
                 (ActorError::Policy(e), None) => return Err(RemoteError::Mismatch(e.to_string())),
             }
         }
+        refusals = 0;
         progress.steps.store(actor.steps(), Ordering::Relaxed);
         // No learner took the transition (none yet, restarting, or finished), or a signal
         // interrupted its send (SIGSTOP/SIGCONT, say): retry it until one does, until the

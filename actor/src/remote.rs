@@ -10,6 +10,7 @@ use lcrl_physics::{BandConstraint, Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::publisher::Publisher;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::ipc;
+use lcrl_proto::register::RegisterError;
 use lcrl_proto::runtime::{
     ACTIVATION_IDENTITY, ACTIVATION_RELU, ACTIVATION_TANH, MAX_LAYERS, PolicyHeader, RuntimeError,
     TransitionMsg, per_actor_seed,
@@ -30,6 +31,8 @@ pub enum RemoteError {
     Client(#[from] ClientError),
     #[error(transparent)]
     Runtime(#[from] RuntimeError),
+    #[error(transparent)]
+    Registration(#[from] RegisterError),
     #[error("{0}")]
     Mismatch(String),
     #[error("no policy from the learner of run {run} within {waited:?}")]
@@ -42,6 +45,16 @@ pub enum RemoteError {
         cause: Box<ClientError>,
         /// What the actor did about it: did not wait, or waited how long.
         outcome: String,
+    },
+    #[error(
+        "actor {actor_id}: the env-server refused {count} requests in a row \
+         (--max-consecutive-refusals); the last: {last}"
+    )]
+    Refusals {
+        actor_id: u64,
+        count: u32,
+        #[source]
+        last: Box<ClientError>,
     },
     #[error("interrupted")]
     Interrupted,
@@ -68,6 +81,11 @@ impl RemoteError {
                 RuntimeError::Proto(_)
                     | RuntimeError::TooLarge { .. }
                     | RuntimeError::Malformed { .. }
+            ),
+            // Another live actor holds the id, or the learner speaks another version.
+            Self::Registration(e) => matches!(
+                e,
+                RegisterError::Refused { .. } | RegisterError::Protocol { .. }
             ),
             _ => false,
         }
@@ -313,8 +331,8 @@ impl Env for RemoteEnv {
     }
 }
 
-/// Publishes each transition with the actor's id, this process's incarnation and the next
-/// sequence number. A transition that reached no learner (none connected: not yet,
+/// Publishes each transition with the actor's id, this process's incarnation, its
+/// registration token and the next sequence number. A transition that reached no learner (none connected: not yet,
 /// restarting, or finished), or whose send a signal interrupted
 /// ([`lcrl_proto::runtime::send_retryable`]), is kept as pending; the caller retries it
 /// with [`PublishAdder::retry_pending`] before stepping again, so nothing is lost and
@@ -324,6 +342,7 @@ pub struct PublishAdder {
     notifier: lcrl_proto::iceoryx2::port::notifier::Notifier<ipc::Service>,
     actor_id: u64,
     incarnation: u64,
+    token: u64,
     /// Sequence number of the last transition delivered (the first is 1).
     pub sent: u64,
     pending: Option<Box<TransitionMsg>>,
@@ -337,12 +356,14 @@ impl PublishAdder {
         notifier: lcrl_proto::iceoryx2::port::notifier::Notifier<ipc::Service>,
         actor_id: u64,
         incarnation: u64,
+        token: u64,
     ) -> Self {
         Self {
             publisher,
             notifier,
             actor_id,
             incarnation,
+            token,
             sent: 0,
             pending: None,
             interrupted: 0,
@@ -402,6 +423,7 @@ impl Adder for PublishAdder {
     fn add(&mut self, t: &Transition<'_>) -> Result<(), RemoteError> {
         let mut msg = Box::new(TransitionMsg::zeroed());
         msg.incarnation = self.incarnation;
+        msg.token = self.token;
         msg.fill(self.actor_id, self.sent + 1, t)?;
         self.deliver(msg)?;
         Ok(())

@@ -49,8 +49,9 @@ use crate::train::Evaluation;
 /// Name of the state file in a run directory.
 pub const STATE_FILE: &str = "state.bin";
 /// Version of the [`TrainingState`] layout; bumped on any change to it (2: [`RuntimeState`];
-/// 3: actors' incarnations and restarts in [`TransportStats`]).
-pub const FORMAT_VERSION: u32 = 3;
+/// 3: actors' incarnations and restarts in [`TransportStats`]; 4: its refusals by reason and
+/// the registry of actors).
+pub const FORMAT_VERSION: u32 = 4;
 const MAGIC: &[u8; 8] = b"LCRLSTAT";
 /// Magic, version (u32), payload length (u64), payload hash (u64).
 const HEADER_LEN: usize = 8 + 4 + 8 + 8;

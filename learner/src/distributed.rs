@@ -48,12 +48,14 @@ use lcrl_physics::{Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::PortFactory as _;
+use lcrl_proto::register::{self, ServerRefused};
 use lcrl_proto::runtime::{self, PolicyHeader, RuntimeError, RuntimeServiceNames};
 use lcrl_proto::{ClientError, EnvClient, ModelSpec, RunId, Status, Termination};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::admission::{self, Refusal, Registry};
 use crate::agents::{self, Agent};
 use crate::checkpoint::{self, CheckpointError, DistributedCounters, DistributedView};
 use crate::config::TrainConfig;
@@ -80,6 +82,20 @@ pub enum DistributedError {
     /// A checkpoint could not be written; training stops rather than run on unprotected.
     #[error("writing a checkpoint: {0}")]
     CheckpointWrite(String),
+    /// Another learner holds the run (its registration server exists and is alive).
+    #[error(
+        "run {run} already has a learner (another learner process serves its registrations); \
+         stop it first, or give this one another --run-id"
+    )]
+    LearnerPresent { run: String },
+    /// `--actor-wait-s`: no actor was alive for that long.
+    #[error("run {run}: no live actor for {waited:?} (--actor-wait-s); {who}")]
+    ActorsGone {
+        run: String,
+        waited: Duration,
+        /// Which actors are gone, or that none ever registered.
+        who: String,
+    },
     /// The process's own machinery failed (the runtime, the training thread).
     #[error("learner supervision: {0}")]
     Supervision(String),
@@ -189,6 +205,9 @@ pub struct DistributedOptions {
     /// Where evaluations are scored; `None`: the model for a new run, the checkpoint's
     /// choice for a resumed one (a given choice that differs from it is refused).
     pub evaluate_on: Option<EvaluateOn>,
+    /// End the run with [`DistributedError::ActorsGone`] after this long without a live
+    /// actor; `None`: wait for actors without limit (the status line says it is waiting).
+    pub actor_wait: Option<Duration>,
 }
 
 impl DistributedOptions {
@@ -204,6 +223,7 @@ impl DistributedOptions {
             resume: false,
             status_every: Duration::from_secs(10),
             evaluate_on: None,
+            actor_wait: None,
         }
     }
 }
@@ -236,8 +256,16 @@ pub struct TransportStats {
     pub gaps: u64,
     /// Sequence numbers seen again (transitions delivered twice); not inserted.
     pub duplicates: u64,
-    /// Transitions refused as malformed or of the wrong shape; not inserted.
+    /// Transitions refused (see `refused_by_reason`); not inserted.
     pub refused: u64,
+    /// Refused transitions by [`Refusal::name`]: `version`, `layout`, `unregistered`,
+    /// `non_finite`, `out_of_bounds`.
+    #[serde(default)]
+    pub refused_by_reason: BTreeMap<String, u64>,
+    /// The actors registered with this run's learner and the key of their tokens (0 in
+    /// `transport.json`; kept in `state.bin`).
+    #[serde(default)]
+    pub registry: Registry,
     /// Transitions that arrived after the run's last step; not inserted.
     pub after_end: u64,
     /// Sequence numbers an actor used while its learner was dead or restarting: sent to a
@@ -323,6 +351,32 @@ impl TransportStats {
         Arrival::Insert
     }
 
+    /// Count a refused transition from `actor` (its claimed id: the refused may lie).
+    pub fn refuse(&mut self, actor: u64, reason: Refusal) {
+        self.refused += 1;
+        let count = self
+            .refused_by_reason
+            .entry(reason.name().to_string())
+            .or_insert(0);
+        *count += 1;
+        // A flood of refusals is logged sparsely: the counts are in transport.json.
+        if *count <= 10 || count.is_power_of_two() {
+            tracing::warn!(
+                actor,
+                reason = reason.name(),
+                count = *count,
+                "transition refused, not inserted"
+            );
+        }
+    }
+
+    /// What `transport.json` shows: everything but the registration key.
+    pub fn public(&self) -> Self {
+        let mut shown = self.clone();
+        shown.registry.key = 0;
+        shown
+    }
+
     /// A transition of an incarnation older than `actor`'s current one, still in the buffer
     /// when the restarted actor's first transition was taken: real, and inserted, unless
     /// the previous incarnation had sent that number already.
@@ -364,9 +418,134 @@ impl TransportStats {
 struct LearnerStatus {
     inserted: AtomicU64,
     updates: AtomicU64,
+    /// Registered actors whose process is alive.
     actors: AtomicU64,
+    /// Since when no actor has been alive (ms since the Unix epoch, +1; 0 while one is).
+    alone_since: AtomicU64,
+    /// The registered actors whose process is gone ("0, 1"), for the status line.
+    gone: Mutex<String>,
     /// Step of the last checkpoint on disk, +1 (0: none yet).
     checkpoint: AtomicU64,
+}
+
+impl LearnerStatus {
+    /// "2 actors alive", or, with none, since when the learner has waited and who is gone.
+    fn actors_line(&self) -> String {
+        let alive = self.actors.load(Ordering::Relaxed);
+        let since = self.alone_since.load(Ordering::Relaxed);
+        if alive > 0 || since == 0 {
+            return format!("{alive} actors alive");
+        }
+        let since_ms = since - 1;
+        let now_ms = unix_ms();
+        let gone = self.gone.lock().unwrap_or_else(PoisonError::into_inner);
+        let who = match gone.as_str() {
+            "" => "no actor registered yet".to_string(),
+            ids => format!("gone: actor {ids}"),
+        };
+        format!(
+            "0 actors alive, waiting since {} UTC ({:.0} s; {who})",
+            utc_clock(since_ms),
+            now_ms.saturating_sub(since_ms) as f64 / 1000.0
+        )
+    }
+}
+
+/// Milliseconds since the Unix epoch.
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+/// The time of day (UTC, HH:MM:SS) of `ms` since the Unix epoch.
+fn utc_clock(ms: u64) -> String {
+    let s = ms / 1000 % 86_400;
+    format!("{:02}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+/// How often the training loop looks at which actors are alive.
+const LIVENESS_EVERY: Duration = Duration::from_millis(500);
+
+/// An actor whose process the learner does not know (it registered with a killed
+/// predecessor after its last checkpoint) counts as alive this long after its last
+/// transition.
+const HEARD_RECENTLY: Duration = Duration::from_secs(10);
+
+/// Which actors are alive, for the status line and `--actor-wait-s`.
+struct Liveness {
+    next_look: Instant,
+    /// When the last live actor was seen (the learner's start, before any).
+    alone_since: Option<(Instant, u64)>,
+    last_heard: BTreeMap<u64, Instant>,
+}
+
+impl Liveness {
+    fn new() -> Self {
+        Self {
+            next_look: Instant::now(),
+            alone_since: Some((Instant::now(), unix_ms())),
+            last_heard: BTreeMap::new(),
+        }
+    }
+
+    /// Every [`LIVENESS_EVERY`]: count the live actors into `status`; fails once no actor
+    /// has been alive for `options.actor_wait`.
+    fn look(
+        &mut self,
+        registry: &Registry,
+        status: &LearnerStatus,
+        options: &DistributedOptions,
+    ) -> Result<(), DistributedError> {
+        let now = Instant::now();
+        if now < self.next_look {
+            return Ok(());
+        }
+        self.next_look = now + LIVENESS_EVERY;
+        let heard = |id| {
+            self.last_heard
+                .get(&id)
+                .is_some_and(|t| now.duration_since(*t) < HEARD_RECENTLY)
+        };
+        let (alive, gone) = registry.liveness(heard);
+        status.actors.store(alive.len() as u64, Ordering::Relaxed);
+        let gone_text = gone
+            .iter()
+            .map(u64::to_string)
+            .collect::<Vec<_>>()
+            .join(", ");
+        *status.gone.lock().unwrap_or_else(PoisonError::into_inner) = gone_text.clone();
+        if !alive.is_empty() {
+            self.alone_since = None;
+            status.alone_since.store(0, Ordering::Relaxed);
+            return Ok(());
+        }
+        let (since, since_ms) = *self.alone_since.get_or_insert((now, unix_ms()));
+        if status.alone_since.load(Ordering::Relaxed) == 0 {
+            tracing::warn!(
+                "run {}: no live actor ({}); waiting for one",
+                options.run,
+                match gone_text.as_str() {
+                    "" => "none registered".to_string(),
+                    ids => format!("actor {ids} gone"),
+                }
+            );
+        }
+        status.alone_since.store(since_ms + 1, Ordering::Relaxed);
+        match options.actor_wait {
+            Some(limit) if now.duration_since(since) >= limit => {
+                Err(DistributedError::ActorsGone {
+                    run: options.run.to_string(),
+                    waited: limit,
+                    who: match gone_text.as_str() {
+                        "" => "no actor ever registered".to_string(),
+                        ids => format!("actors gone: {ids} (their processes have exited)"),
+                    },
+                })
+            }
+            _ => Ok(()),
+        }
+    }
 }
 
 /// One checkpoint, encoded on the training thread.
@@ -656,10 +835,10 @@ impl Supervision {
                         k => format!("step {}", k - 1),
                     };
                     tracing::info!(
-                        "learner: step {}/{}  {updates} updates ({rate:.0}/s)  {} actors  last checkpoint {checkpoint}",
+                        "learner: step {}/{}  {updates} updates ({rate:.0}/s)  {}  last checkpoint {checkpoint}",
                         s.inserted.load(Ordering::Relaxed),
                         self.steps,
-                        s.actors.load(Ordering::Relaxed),
+                        s.actors_line(),
                     );
                 }
             }
@@ -745,6 +924,49 @@ pub fn weights_hash(params: &[f32]) -> u64 {
         h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
     h
+}
+
+/// The run's registration server, which only one learner can hold. A learner killed with
+/// -9 left its server behind: node creation removes it, unless another process was
+/// removing it at that moment; then wait for it. One still there after that belongs to a
+/// live learner: [`DistributedError::LearnerPresent`].
+fn claim_run(
+    node: &lcrl_proto::iceoryx2::prelude::Node<lcrl_proto::iceoryx2::prelude::ipc::Service>,
+    service: &lcrl_proto::iceoryx2::service::port_factory::request_response::PortFactory<
+        lcrl_proto::iceoryx2::prelude::ipc::Service,
+        register::RegisterRequest,
+        (),
+        register::RegisterResponse,
+        (),
+    >,
+    run: &RunId,
+) -> Result<
+    lcrl_proto::iceoryx2::port::server::Server<
+        lcrl_proto::iceoryx2::prelude::ipc::Service,
+        register::RegisterRequest,
+        (),
+        register::RegisterResponse,
+        (),
+    >,
+    DistributedError,
+> {
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        match register::registration_server(service) {
+            Ok(server) => return Ok(server),
+            Err(ServerRefused::Other(e)) => return Err(e.into()),
+            Err(ServerRefused::Taken) if Instant::now() >= deadline => {
+                return Err(DistributedError::LearnerPresent {
+                    run: run.to_string(),
+                });
+            }
+            Err(ServerRefused::Taken) => {
+                let _ = node.blocking_cleanup_dead_nodes(Duration::from_millis(500));
+                let _ = service.blocking_cleanup_dead_nodes(Duration::from_millis(500));
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+    }
 }
 
 /// The policy publisher, after the resources of dead nodes (a learner killed with -9 left
@@ -835,6 +1057,24 @@ fn train_loop(
         resumed.as_ref().map(|r| r.evaluate_on_env_server),
         out,
     )?;
+
+    let names = RuntimeServiceNames::new(&options.run);
+    let node = runtime::run_node(&options.run)?;
+    // A killed learner's ports: removed when the node was created, unless another process
+    // was removing them at that moment; wait for that here.
+    let cleaned = node.blocking_cleanup_dead_nodes(Duration::from_secs(1));
+    if cleaned.cleanups + cleaned.failed_cleanups > 0 {
+        tracing::info!(
+            removed = cleaned.cleanups,
+            failed = cleaned.failed_cleanups,
+            "resources of dead nodes of the run"
+        );
+    }
+    // The run's one registration server: a second learner stops here, before it has
+    // written anything.
+    let registrations = register::registration_service(&node, &names)?;
+    let registration_server = claim_run(&node, &registrations, &options.run)?;
+
     let mut run = match &resumed {
         Some(r) => crate::train::RunDir::reopen(out, cfg, r.step)?,
         None => crate::train::RunDir::create(out, cfg)?,
@@ -856,19 +1096,13 @@ fn train_loop(
         last_eval = r.last_eval.unwrap_or_default();
     }
     let resuming = options.resume;
-
-    let names = RuntimeServiceNames::new(&options.run);
-    let node = runtime::run_node(&options.run)?;
-    // A killed learner's ports: removed when the node was created, unless another process
-    // was removing them at that moment; wait for that here.
-    let cleaned = node.blocking_cleanup_dead_nodes(Duration::from_secs(1));
-    if cleaned.cleanups + cleaned.failed_cleanups > 0 {
-        tracing::info!(
-            removed = cleaned.cleanups,
-            failed = cleaned.failed_cleanups,
-            "resources of dead nodes of the run"
-        );
+    // A new run draws its registration key; a resumed one keeps its predecessor's, so the
+    // tokens that learner handed out stay valid.
+    if stats.registry.key == 0 {
+        stats.registry = Registry::new();
     }
+    let mut liveness = Liveness::new();
+
     let transitions = runtime::transition_service(&node, &names)?;
     let transition_sub = runtime::transition_subscriber(&transitions)?;
     let mut intake = Intake::new();
@@ -981,9 +1215,6 @@ fn train_loop(
     let status = &link.status;
     status.inserted.store(inserted, Ordering::Relaxed);
     status.updates.store(agent.updates(), Ordering::Relaxed);
-    status
-        .actors
-        .store(stats.last_sequence.len() as u64, Ordering::Relaxed);
     while inserted < cfg.steps {
         if termination.requested() {
             // Between transitions the state is whole: keep it for a resume.
@@ -1005,6 +1236,21 @@ fn train_loop(
         // Everything waiting goes into the intake when it runs dry; it hands transitions
         // out taking turns over the actors (see [`Intake`]).
         let Some(msg) = intake.pop() else {
+            let run_name = options.run.as_str();
+            register::serve_registrations(&registration_server, |request| {
+                let outcome = stats.registry.register(run_name, request);
+                match &outcome {
+                    Ok(_) => tracing::info!(
+                        "actor {} registered (incarnation {:#018x}, pid {})",
+                        request.actor_id,
+                        request.incarnation,
+                        request.pid
+                    ),
+                    Err((_, why)) => tracing::warn!("registration refused: {why}"),
+                }
+                outcome
+            })?;
+            liveness.look(&stats.registry, status, options)?;
             let mut took = 0usize;
             loop {
                 match transition_sub.receive() {
@@ -1037,6 +1283,19 @@ fn train_loop(
             }
             continue;
         };
+        // Version and layout first: nothing else is read of a message of another layout.
+        let view = match admission::check_form(&msg, &replay) {
+            Ok(view) => view,
+            Err(reason) => {
+                stats.refuse(msg.actor_id, reason);
+                continue;
+            }
+        };
+        if !stats.registry.admits(&msg) {
+            stats.refuse(msg.actor_id, Refusal::Unregistered);
+            continue;
+        }
+        liveness.last_heard.insert(msg.actor_id, Instant::now());
         let first_since_resume = resuming && !heard.contains(&msg.actor_id);
         if stats.arrival(
             msg.actor_id,
@@ -1047,20 +1306,14 @@ fn train_loop(
         {
             continue;
         }
-        if heard.insert(msg.actor_id) {
-            status
-                .actors
-                .store(stats.last_sequence.len() as u64, Ordering::Relaxed);
-        }
-        let pushed = msg
-            .view()
-            .map_err(DistributedError::from)
-            .and_then(|v| replay.push(&v).map_err(DistributedError::from));
-        if let Err(e) = pushed {
-            stats.refused += 1;
-            tracing::warn!(actor = msg.actor_id, "transition refused: {e}");
+        heard.insert(msg.actor_id);
+        // A registered sender's refused transition still counts for its sequence numbers
+        // (above): a lockstep actor waits for weights accounting for it.
+        if let Err(reason) = admission::check_values(&view) {
+            stats.refuse(msg.actor_id, reason);
             continue;
         }
+        replay.push(&view)?;
         *stats.received_per_actor.entry(msg.actor_id).or_insert(0) += 1;
         inserted += 1;
         stats.inserted = inserted;
@@ -1154,8 +1407,8 @@ fn train_loop(
         started,
         wall_before,
     })?;
-    let json =
-        serde_json::to_vec_pretty(&stats).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    let json = serde_json::to_vec_pretty(&stats.public())
+        .map_err(|e| TrainError::Checkpoint(e.to_string()))?;
     run.write("transport.json", &json)?;
     if served.is_some() {
         RemoteEnv::disconnect();

@@ -38,7 +38,18 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
             (cfg, out)
         }
     };
+    let actor_wait = args
+        .actor_wait_s
+        .map(|s| {
+            Duration::try_from_secs_f64(s).map_err(|_| {
+                BadInput(format!(
+                    "--actor-wait-s must be a finite number of seconds ≥ 0, got {s}"
+                ))
+            })
+        })
+        .transpose()?;
     let options = DistributedOptions {
+        actor_wait,
         lockstep: args.lockstep,
         publish_every: args.publish_every,
         checkpoint_every: args.checkpoint_every,
@@ -53,6 +64,9 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let (summary, stats) = match result {
         Ok(r) => r,
         Err(DistributedError::Mismatch(m)) => return Err(BadInput(m).into()),
+        Err(e @ DistributedError::LearnerPresent { .. }) => {
+            return Err(BadInput(e.to_string()).into());
+        }
         Err(e) => {
             if options.resume
                 && let DistributedError::Train(t) = &e

@@ -1,6 +1,7 @@
 //! The learner: replay buffer, surrogates, the three agents (TD3, LC-TD3, Sparse-LC-TD3), and
 //! the training loop in serial mode.
 
+pub mod admission;
 pub mod agents;
 pub mod checkpoint;
 pub mod config;

@@ -82,6 +82,11 @@ struct TrainArgs {
     /// eval.episodes episodes of up to 200 steps on pendulum. Refused with --serial.
     #[arg(long, value_enum, value_name = "WHERE")]
     evaluate_on: Option<lcrl_learner::distributed::EvaluateOn>,
+    /// Distributed mode: end with an error (exit status 1, naming the actors that are gone)
+    /// after this many seconds without a live actor [default: wait without limit; the
+    /// status line says since when it waits].
+    #[arg(long, value_name = "SECONDS", requires = "run_id")]
+    actor_wait_s: Option<f64>,
     /// Write a resumable checkpoint (state.bin: weights, optimiser state, replay buffer, RNG
     /// states, counters) every this many updates; 0 turns it off.
     #[arg(long, default_value_t = 0, value_name = "M")]

@@ -139,13 +139,7 @@ impl ReplayBuffer {
 
     /// Store a transition, overwriting the oldest when full.
     pub fn push(&mut self, t: &Transition<'_>) -> Result<(), ReplayError> {
-        let s = self.shape;
-        check("obs", t.obs, s.obs)?;
-        check("action", t.action, s.action)?;
-        check("reward", t.reward, s.reward)?;
-        check("next_obs", t.next_obs, s.obs)?;
-        check("observables", t.observables, s.observables)?;
-        check("alpha", t.alpha, s.alpha)?;
+        self.check_shape(t)?;
         let slot = self.head;
         put(&mut self.obs, slot, t.obs);
         put(&mut self.action, slot, t.action);
@@ -158,6 +152,17 @@ impl ReplayBuffer {
         self.len = (self.len + 1).min(self.capacity);
         self.inserted += 1;
         Ok(())
+    }
+
+    /// Refuse a transition whose fields do not have this buffer's dimensions.
+    pub fn check_shape(&self, t: &Transition<'_>) -> Result<(), ReplayError> {
+        let s = self.shape;
+        check("obs", t.obs, s.obs)?;
+        check("action", t.action, s.action)?;
+        check("reward", t.reward, s.reward)?;
+        check("next_obs", t.next_obs, s.obs)?;
+        check("observables", t.observables, s.observables)?;
+        check("alpha", t.alpha, s.alpha)
     }
 
     /// Draw `size` transitions uniformly with replacement into `batch` (reusing its storage).

@@ -358,3 +358,40 @@ fn a_bad_option_exits_2_with_the_usage_naming_it() {
     }
     assert!(err.contains("Usage: deploy/run_local.sh"), "{err}");
 }
+
+#[test]
+fn killing_every_actor_ends_the_script_naming_them_instead_of_hanging() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run_dir = dir.path().join("run");
+    let config = workspace_root().join(QUICK);
+    let mut script = Script::run(&config, &run_dir, &["--steps", "100000"], dir.path());
+    let run = script.run_id();
+    wait_until("the first evaluation", Duration::from_secs(120), || {
+        log_of(&run_dir.join("metrics.csv")).lines().count() >= 2
+    });
+    let actors: Vec<String> = processes_of(&run)
+        .into_iter()
+        .filter(|p| p.contains("/actor --run-id"))
+        .filter_map(|p| p.split(':').next().map(str::to_string))
+        .collect();
+    assert_eq!(actors.len(), 2, "{:?}", processes_of(&run));
+    for pid in &actors {
+        let status = Command::new("kill")
+            .args(["-KILL", pid])
+            .status()
+            .expect("kill");
+        assert!(status.success(), "kill -KILL {pid}");
+    }
+    let code = script.wait(Duration::from_secs(60));
+    let err = script.err();
+    assert_eq!(code, 4, "stdout:\n{}\nstderr:\n{err}", script.out());
+    assert!(
+        err.contains(&format!("every actor of run {run} has failed"))
+            && err.contains("actor-0 (pid ")
+            && err.contains("actor-1 (pid ")
+            && err.contains("status 137"),
+        "{err}"
+    );
+    assert!(!script.out().contains("results: "), "{}", script.out());
+    assert_nothing_left(&script, &run);
+}
