@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use lcrl_tests::{
     Processes, actor, assert_nothing_left, bin, env_server, learner, log_of, run_id, small_config,
-    stop_env_server, wait_for_first_evaluation,
+    stop_env_server, wait_for_first_evaluation, wait_until,
 };
 
 #[test]
@@ -39,6 +39,11 @@ fn a_learner_whose_actors_are_all_gone_says_so_and_gives_up_after_actor_wait() {
         );
     }
     wait_for_first_evaluation(&out);
+    wait_until(
+        "a status line with both actors",
+        Duration::from_secs(30),
+        || log_of(&log).contains("2 actors alive"),
+    );
     for id in [0, 1] {
         procs.signal(&format!("actor{id}"), "-KILL");
         procs.wait(&format!("actor{id}"), Duration::from_secs(5));
@@ -46,7 +51,6 @@ fn a_learner_whose_actors_are_all_gone_says_so_and_gives_up_after_actor_wait() {
     let status = procs.wait("learner", Duration::from_secs(60));
     let text = log_of(&log);
     assert_eq!(status, 1, "{text}");
-    assert!(text.contains("2 actors alive"), "{text}");
     assert!(text.contains("0 actors alive, waiting since "), "{text}");
     assert!(text.contains("gone: actor 0, 1"), "{text}");
     assert!(
@@ -57,8 +61,8 @@ fn a_learner_whose_actors_are_all_gone_says_so_and_gives_up_after_actor_wait() {
     assert_nothing_left(&run);
 }
 
-/// A pendulum run (200-step episodes, so a pause lands inside one) with the env-server's
-/// watchdog on; `actor_args` for the actor.
+/// The env-server (with `server_args`) and learner of a pendulum run of `steps` (200-step
+/// episodes: a pause lands inside one); the run directory.
 fn pendulum(
     dir: &std::path::Path,
     run: &lcrl_proto::RunId,
@@ -145,18 +149,24 @@ fn an_actor_refused_every_time_gives_up_after_the_limit_naming_it() {
     let dir = tempfile::tempdir().expect("tempdir");
     let run = run_id("rg");
     let mut procs = Processes::new(&run);
-    // No action of the random warm-up moves the pendulum's torque by less than this.
-    pendulum(
-        dir.path(),
-        &run,
-        &mut procs,
-        &["--max-step-change", "1e-12"],
-        4000,
+    // No random action moves every gradient from the reset's setting by less than this.
+    // (On CEBAF the reset's state is the setting the first step is limited from; on
+    // pendulum the first step of an episode is free.)
+    procs.spawn(
+        "env-server",
+        env_server(&run).args(["--max-step-change", "1e-12"]),
+        &dir.path().join("es.log"),
+    );
+    let config = small_config(dir.path());
+    procs.spawn(
+        "learner",
+        &mut learner(Some(&run), 4000, 1, &config, &dir.path().join("run")),
+        &dir.path().join("learner.log"),
     );
     let actor_log = dir.path().join("actor.log");
     procs.spawn(
         "actor",
-        pendulum_actor(&run).args(["--max-consecutive-refusals", "4"]),
+        actor(&run, 0).args(["--max-consecutive-refusals", "4"]),
         &actor_log,
     );
     assert_eq!(
