@@ -16,6 +16,12 @@
 //! interrupts a blocked transition send (SIGSTOP/SIGCONT, Ctrl-Z and `fg`) only delays it:
 //! the transition is kept and sent again.
 //!
+//! Before its first transition the actor registers with the learner (its id, incarnation
+//! and pid) for the token its transitions carry; an id a live actor of the run holds is
+//! refused. A request the env-server refuses (machine protection, a watchdog restore)
+//! costs the episode: the actor resets and carries on, up to `--max-consecutive-refusals`
+//! refusals in a row.
+//!
 //! Exit status:
 //! - 0: the learner published its final policy (also while the env-server was gone), or
 //!   SIGINT/SIGTERM arrived;

@@ -13,6 +13,9 @@
 //! from each actor (counts, incarnations and last sequence numbers, gaps, duplicates,
 //! restarts, transitions lost with a killed learner). An actor restarted under its id is a
 //! later incarnation whose sequence numbers start afresh ([`TransportStats::arrival`]).
+//! Actors register first (the learner serves `lcrl/R/register`, which also keeps a second
+//! learner off the run), and only a registered sender's well-formed, finite, in-bounds
+//! transitions are inserted ([`crate::admission`]); the others are counted by reason.
 //!
 //! Lockstep (`lockstep = true`): the policy is published after every inserted transition,
 //! and each actor waits for the weights accounting for its last transition. With one actor

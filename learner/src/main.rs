@@ -139,9 +139,10 @@ const TRAIN_EXIT_STATUS: &str = "\
 Exit status:
   0    training ended and the run directory is complete
   1    a failure during training (env-server, iceoryx2, writing a checkpoint, a damaged
-       state file)
+       state file; no live actor for --actor-wait-s)
   2    bad input: unknown problem, bad config, table or flags, a spec mismatch with the
-       env-server, a checkpoint that cannot continue this run
+       env-server, a checkpoint that cannot continue this run, a run that already has a
+       learner
   130  interrupted by SIGINT or SIGTERM (serial and distributed), after writing a
        checkpoint when --checkpoint-every is on (serial mode: at the end of the episode
        in progress); continue with --resume DIR. A second signal exits at once (130).";
