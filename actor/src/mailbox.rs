@@ -72,6 +72,11 @@ impl Mailbox {
         self.inbox().stop
     }
 
+    /// Whether the learner's final policy has arrived (taken or not): training is over.
+    pub fn has_final(&self) -> bool {
+        self.inbox().newest.as_ref().is_some_and(|u| u.is_final())
+    }
+
     /// The newest policy if it has not been taken yet.
     pub fn take(&self) -> Option<Arc<PolicyUpdate>> {
         let mut inbox = self.inbox();

@@ -492,10 +492,14 @@ fn step_loop(
         o.actor_id,
         o.incarnation,
         o.timeout,
-        || !termination.requested() && mailbox.stopped().is_none(),
+        || !termination.requested() && mailbox.stopped().is_none() && !mailbox.has_final(),
     ) {
         Ok(token) => token,
-        Err(_) if termination.requested() || mailbox.stopped().is_some() => return Ok(0),
+        // Stopped, or training ended before the learner answered (it serves registrations
+        // only while it trains).
+        Err(_) if termination.requested() || mailbox.stopped().is_some() || mailbox.has_final() => {
+            return Ok(0);
+        }
         Err(e) => return Err(e.into()),
     };
     let mut adder = PublishAdder::new(publisher, notifier, o.actor_id, o.incarnation, token);

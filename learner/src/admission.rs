@@ -24,7 +24,7 @@ pub enum Refusal {
     /// Another runtime protocol version ([`RUNTIME_VERSION`]).
     Version,
     /// Field lengths beyond the capacities or not the run's dimensions, or `done` other than
-    /// 0 or 1.
+    /// 0 or 1 (NaN included).
     Layout,
     /// The token is not the one registered for the sender's id and incarnation.
     Unregistered,
@@ -57,9 +57,7 @@ pub fn check_form<'a>(
     }
     let view = msg.view().map_err(|_| Refusal::Layout)?;
     replay.check_shape(&view).map_err(|_| Refusal::Layout)?;
-    if !view.done.is_finite() {
-        return Err(Refusal::NonFinite);
-    }
+    // A flag, not a value: anything but 0 or 1 (NaN included) is another layout.
     if view.done != 0.0 && view.done != 1.0 {
         return Err(Refusal::Layout);
     }
@@ -333,6 +331,56 @@ mod tests {
         assert!(process_alive(me, started));
         assert!(process_alive(me, 0));
         assert!(!process_alive(me, started + 1));
+    }
+
+    #[test]
+    fn version_and_layout_are_checked_before_anything_is_read() {
+        use crate::replay::TransitionShape;
+        let shape = TransitionShape {
+            obs: 2,
+            action: 2,
+            reward: 1,
+            observables: 3,
+            alpha: 0,
+        };
+        let replay = ReplayBuffer::new(shape, 4);
+        let mut good = TransitionMsg::zeroed();
+        let view = TransitionView {
+            obs: &[0.5, 1.0],
+            action: &[0.0, 0.0],
+            reward: &[-1.0],
+            next_obs: &[0.0, 0.0],
+            done: 0.0,
+            observables: &[0.0; 3],
+            alpha: &[],
+        };
+        good.fill(1, 1, &view).expect("fill");
+        assert!(check_form(&good, &replay).is_ok());
+        let spoiled = [
+            (Refusal::Version, {
+                let mut m = good;
+                m.protocol_version = RUNTIME_VERSION + 1;
+                m
+            }),
+            (Refusal::Layout, {
+                let mut m = good;
+                m.action_len = 3;
+                m
+            }),
+            (Refusal::Layout, {
+                let mut m = good;
+                m.obs_len = u32::MAX;
+                m
+            }),
+            (Refusal::Layout, {
+                let mut m = good;
+                m.done = f32::NAN;
+                m
+            }),
+        ];
+        for (reason, m) in spoiled {
+            assert_eq!(check_form(&m, &replay).map(|_| ()), Err(reason), "{m:?}");
+        }
     }
 
     #[test]
