@@ -82,6 +82,11 @@ struct TrainArgs {
     /// eval.episodes episodes of up to 200 steps on pendulum. Refused with --serial.
     #[arg(long, value_enum, value_name = "WHERE")]
     evaluate_on: Option<lcrl_learner::distributed::EvaluateOn>,
+    /// Distributed mode: end with an error (exit status 1, naming the actors that are gone)
+    /// after this many seconds without a live actor [default: wait without limit; the
+    /// status line says since when it waits].
+    #[arg(long, value_name = "SECONDS", requires = "run_id")]
+    actor_wait_s: Option<f64>,
     /// Write a resumable checkpoint (state.bin: weights, optimiser state, replay buffer, RNG
     /// states, counters) every this many updates; 0 turns it off.
     #[arg(long, default_value_t = 0, value_name = "M")]
@@ -134,9 +139,10 @@ const TRAIN_EXIT_STATUS: &str = "\
 Exit status:
   0    training ended and the run directory is complete
   1    a failure during training (env-server, iceoryx2, writing a checkpoint, a damaged
-       state file)
+       state file; no live actor for --actor-wait-s)
   2    bad input: unknown problem, bad config, table or flags, a spec mismatch with the
-       env-server, a checkpoint that cannot continue this run
+       env-server, a checkpoint that cannot continue this run, a run that already has a
+       learner
   130  interrupted by SIGINT or SIGTERM (serial and distributed), after writing a
        checkpoint when --checkpoint-every is on (serial mode: at the end of the episode
        in progress); continue with --resume DIR. A second signal exits at once (130).";
