@@ -8,6 +8,13 @@
 //!   gradient range;
 //! - with a change limit, a component further than the limit from the machine's current
 //!   setting is refused (an interlock: nothing is applied, not even a shortened step);
+//! - with a rate limit, a component that would change faster than the limit per second,
+//!   counted from when the current setting was applied, is refused the same way;
+//! - resets obey both limits: a reset whose start setting is too far from the current one
+//!   is refused, never ramped (see [`Protection::check_move`]);
+//! - after a step, a measurement that is not finite, or (with the energy interlock) a
+//!   constrained observable outside the band by more than the margin, is a fault
+//!   ([`check_measurement`]): the server restores the last safe settings;
 //! - after a silence the watchdog returns the machine to its last safe settings.
 //!
 //! A refusal never changes anything; it is answered with a [`Status`] and counted.
@@ -15,7 +22,7 @@
 use std::fmt;
 use std::time::{Duration, Instant};
 
-use lcrl_proto::Status;
+use lcrl_proto::{Band, Status};
 
 /// Tolerance on the action bounds when none is given: absorbs the rounding of a client's
 /// own clipping, nothing more.
@@ -44,6 +51,13 @@ pub enum Refusal {
         to: f64,
         limit: f64,
     },
+    RateLimited {
+        index: usize,
+        from: f64,
+        to: f64,
+        per_s: f64,
+        elapsed: Duration,
+    },
 }
 
 impl Refusal {
@@ -52,7 +66,7 @@ impl Refusal {
             Refusal::WrongDimension { .. } => Status::WrongDimension,
             Refusal::NonFinite { .. } => Status::NonFiniteAction,
             Refusal::OutOfRange { .. } => Status::OutOfRangeAction,
-            Refusal::ChangeLimited { .. } => Status::ChangeLimited,
+            Refusal::ChangeLimited { .. } | Refusal::RateLimited { .. } => Status::ChangeLimited,
         }
     }
 }
@@ -93,6 +107,17 @@ impl fmt::Display for Refusal {
                 "action[{index}] would move from {from:?} to {to:?}, more than the per-step limit {limit:?}; \
                  nothing applied"
             ),
+            Refusal::RateLimited {
+                index,
+                from,
+                to,
+                per_s,
+                elapsed,
+            } => write!(
+                f,
+                "action[{index}] would move from {from:?} to {to:?} {elapsed:?} after the last applied \
+                 setting, faster than the rate limit {per_s:?} per second; nothing applied"
+            ),
         }
     }
 }
@@ -108,6 +133,78 @@ pub enum ProtectionError {
     BadTolerance(f64),
     #[error("per-step change limit {0} must be finite and positive")]
     BadChangeLimit(f64),
+    #[error("rate limit {0} per second must be finite and positive")]
+    BadRateLimit(f64),
+    #[error("energy interlock margin {0} must be finite and non-negative")]
+    BadInterlockMargin(f64),
+}
+
+/// Why a step's measurement is a fault: the step was applied, so the server must put the
+/// machine back at its last safe settings.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Fault {
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        value: f64,
+    },
+    Interlock {
+        value: f64,
+        lower: f64,
+        upper: f64,
+        margin: f64,
+    },
+}
+
+impl fmt::Display for Fault {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Fault::NonFinite { what, index, value } => {
+                write!(f, "the machine measured {what}[{index}] = {value:?}")
+            }
+            Fault::Interlock {
+                value,
+                lower,
+                upper,
+                margin,
+            } => write!(
+                f,
+                "energy interlock: the constrained observable is {value:?}, outside the band \
+                 [{lower:?}, {upper:?}] by more than the margin {margin:?}"
+            ),
+        }
+    }
+}
+
+/// Check what a step measured: every number finite and, with an interlock margin, the
+/// band's observable within `[lower - margin, upper + margin]`.
+pub fn check_measurement(
+    measured: &[(&'static str, &[f64])],
+    band: &Band,
+    interlock_margin: Option<f64>,
+) -> Result<(), Fault> {
+    for &(what, values) in measured {
+        if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(Fault::NonFinite { what, index, value });
+        }
+    }
+    if let Some(margin) = interlock_margin {
+        let value = measured
+            .iter()
+            .find(|(what, _)| *what == "observables")
+            .and_then(|(_, o)| o.get(band.observable).copied())
+            .unwrap_or(f64::NAN);
+        // A missing observable trips too (NaN fails both comparisons).
+        if !(value >= band.lower - margin && value <= band.upper + margin) {
+            return Err(Fault::Interlock {
+                value,
+                lower: band.lower,
+                upper: band.upper,
+                margin,
+            });
+        }
+    }
+    Ok(())
 }
 
 /// The action checks of one machine.
@@ -117,6 +214,7 @@ pub struct Protection {
     high: Vec<f64>,
     tolerance: f64,
     max_step_change: Option<f64>,
+    max_change_per_s: Option<f64>,
 }
 
 impl Protection {
@@ -157,7 +255,71 @@ impl Protection {
             high,
             tolerance,
             max_step_change,
+            max_change_per_s: None,
         })
+    }
+
+    /// The same checks plus a rate limit: no component may change by more than
+    /// `per_s × t` in action units, `t` the time since the current setting was applied.
+    pub fn with_rate_limit(mut self, per_s: Option<f64>) -> Result<Self, ProtectionError> {
+        if let Some(rate) = per_s
+            && !(rate.is_finite() && rate > 0.0)
+        {
+            return Err(ProtectionError::BadRateLimit(rate));
+        }
+        self.max_change_per_s = per_s;
+        Ok(self)
+    }
+
+    pub fn max_change_per_s(&self) -> Option<f64> {
+        self.max_change_per_s
+    }
+
+    /// Whether a setting may not jump: a change or a rate limit is on.
+    pub fn limits_moves(&self) -> bool {
+        self.max_step_change.is_some() || self.max_change_per_s.is_some()
+    }
+
+    /// Check a move of the machine's setting from `current` (applied `since` ago) to `to`,
+    /// against the change and the rate limit. Steps and resets both pass here. A move too
+    /// far is refused, not ramped: a ramp would pass through settings nobody asked for,
+    /// unmeasured by the interlock, and under a rate limit it would hold the server for
+    /// seconds; a client that wants a far start steps there, every step checked.
+    pub fn check_move(
+        &self,
+        to: &[f64],
+        current: Option<&[f64]>,
+        since: Option<Duration>,
+    ) -> Result<(), Refusal> {
+        let Some(current) = current else {
+            return Ok(());
+        };
+        for (index, (&to, &from)) in to.iter().zip(current).enumerate() {
+            let change = (to - from).abs();
+            // A NaN setting refuses rather than passes.
+            if let Some(limit) = self.max_step_change
+                && (change.is_nan() || change > limit)
+            {
+                return Err(Refusal::ChangeLimited {
+                    index,
+                    from,
+                    to,
+                    limit,
+                });
+            }
+            if let (Some(per_s), Some(elapsed)) = (self.max_change_per_s, since)
+                && (change.is_nan() || change > per_s * elapsed.as_secs_f64())
+            {
+                return Err(Refusal::RateLimited {
+                    index,
+                    from,
+                    to,
+                    per_s,
+                    elapsed,
+                });
+            }
+        }
+        Ok(())
     }
 
     pub fn dim(&self) -> usize {
@@ -175,8 +337,18 @@ impl Protection {
     /// Check `action` against the rules; `current` is the machine's setting now (in action
     /// units), when it has one. Returns the action to apply: `action` with components that
     /// lie within the tolerance outside a bound clamped onto it, so it is always inside
-    /// `[low, high]`.
+    /// `[low, high]`. No rate limit applies (no time is given): see [`Self::check_at`].
     pub fn check(&self, action: &[f64], current: Option<&[f64]>) -> Result<Vec<f64>, Refusal> {
+        self.check_at(action, current, None)
+    }
+
+    /// [`Self::check`] with the rate limit: the current setting was applied `since` ago.
+    pub fn check_at(
+        &self,
+        action: &[f64],
+        current: Option<&[f64]>,
+        since: Option<Duration>,
+    ) -> Result<Vec<f64>, Refusal> {
         if action.len() != self.dim() {
             return Err(Refusal::WrongDimension {
                 expected: self.dim(),
@@ -202,20 +374,7 @@ impl Protection {
             }
             applied.push(value.clamp(low, high));
         }
-        if let (Some(limit), Some(current)) = (self.max_step_change, current) {
-            for (index, (&to, &from)) in applied.iter().zip(current).enumerate() {
-                let change = (to - from).abs();
-                // A NaN setting refuses rather than passes.
-                if change.is_nan() || change > limit {
-                    return Err(Refusal::ChangeLimited {
-                        index,
-                        from,
-                        to,
-                        limit,
-                    });
-                }
-            }
-        }
+        self.check_move(&applied, current, since)?;
         Ok(applied)
     }
 }

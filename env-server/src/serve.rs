@@ -11,6 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use lcrl_physics::{Env, EnvError, Objective};
+use lcrl_proto::iceoryx2::node::NodeView;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::*;
 use lcrl_proto::run::service_name;
@@ -21,7 +22,9 @@ use lcrl_proto::{
 };
 use tracing::{debug, error, info, warn};
 
-use crate::protection::{DEFAULT_TOLERANCE, Protection, ProtectionError, SafeSettings};
+use crate::protection::{
+    DEFAULT_TOLERANCE, Protection, ProtectionError, SafeSettings, check_measurement,
+};
 use crate::simulator::{Simulator, SimulatorError};
 
 /// Longest sleep of the server loop: bounds the latency for clients that do not notify
@@ -72,9 +75,20 @@ pub struct ServeArgs {
     /// Run id: [A-Za-z0-9_-], at most 16 characters; names this run's iceoryx2 files.
     #[arg(long)]
     pub run_id: String,
-    /// Refuse a step moving any action component further than this from its current setting.
-    #[arg(long, allow_negative_numbers = true)]
+    /// Refuse a step or reset moving any action component further than this from its
+    /// current setting.
+    #[arg(long, alias = "max-delta", allow_negative_numbers = true)]
     pub max_step_change: Option<f64>,
+    /// Refuse a step or reset changing any action component faster than this many action
+    /// units per second, counted from when the current setting was applied.
+    #[arg(long, value_name = "RATE", allow_negative_numbers = true)]
+    pub max_change_per_s: Option<f64>,
+    /// Energy interlock: a step whose constrained observable (CEBAF: the energy) lies more
+    /// than MARGIN outside the band is answered MachineFault and the last safe settings are
+    /// restored; without a value, MARGIN is 0.
+    #[arg(long, value_name = "MARGIN", num_args = 0..=1, default_missing_value = "0",
+          allow_negative_numbers = true)]
+    pub energy_interlock: Option<f64>,
     /// After this many milliseconds of silence from an actor, return its machine to its last
     /// safe settings.
     #[arg(long)]
@@ -109,6 +123,9 @@ pub struct ServiceConfig {
     pub seed: u64,
     pub action_tolerance: f64,
     pub max_step_change: Option<f64>,
+    pub max_change_per_s: Option<f64>,
+    /// The energy interlock's margin outside the band; `None`: off.
+    pub energy_interlock: Option<f64>,
     pub watchdog: Option<Duration>,
     pub max_actors: usize,
 }
@@ -119,6 +136,8 @@ impl Default for ServiceConfig {
             seed: 0,
             action_tolerance: DEFAULT_TOLERANCE,
             max_step_change: None,
+            max_change_per_s: None,
+            energy_interlock: None,
             watchdog: None,
             max_actors: 1024,
         }
@@ -133,9 +152,51 @@ struct Machine {
     last_sequence: u64,
     /// Current setting in action units: the change limit's reference.
     setting: Option<Vec<f64>>,
+    /// When `setting` was applied: the rate limit's reference.
+    applied_at: Instant,
     guard: SafeSettings,
     /// The watchdog restored the machine since the last reset: the episode is void.
     voided: bool,
+    /// The client this actor id's machine belongs to (its first), while its node lives.
+    owner: Option<Origin>,
+}
+
+/// Who sent a request: the iceoryx2 client port (set by iceoryx2, so a client cannot claim
+/// another's) and the node id the client declares in `EnvRequest::client_node`, which
+/// tells whether it is still alive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Origin {
+    pub client: u128,
+    pub node: u128,
+}
+
+impl Origin {
+    /// Every in-process request (tests, benchmarks): one client.
+    pub const LOCAL: Origin = Origin { client: 0, node: 0 };
+
+    /// The origin of a request received from client port `client`.
+    pub fn of(client: u128, request: &EnvRequest) -> Self {
+        let [low, high] = request.client_node;
+        Self {
+            client,
+            node: u128::from(high) << 64 | u128::from(low),
+        }
+    }
+}
+
+/// Put `machine` back at `state` (a restore by the protection itself: the watchdog, or a
+/// step whose measurement was a fault). Not subject to the change and rate limits: it is
+/// the move to settings known to be safe.
+fn put_back(
+    machine: &mut Machine,
+    simulator: &Simulator,
+    state: &[f64],
+    now: Instant,
+) -> Result<(), EnvError> {
+    let obs = machine.env.reset_to(state)?;
+    machine.setting = simulator.setting_after_reset(&obs);
+    machine.applied_at = now;
+    Ok(())
 }
 
 /// The request logic of an env-server, without IPC.
@@ -172,7 +233,13 @@ impl EnvService {
             env_spec.action_high.clone(),
             config.action_tolerance,
             config.max_step_change,
-        )?;
+        )?
+        .with_rate_limit(config.max_change_per_s)?;
+        if let Some(margin) = config.energy_interlock
+            && !(margin.is_finite() && margin >= 0.0)
+        {
+            return Err(ProtectionError::BadInterlockMargin(margin).into());
+        }
         if config.watchdog.is_some_and(|w| w.is_zero()) {
             return Err(ServeError::BadOption(
                 "the watchdog silence must be positive".into(),
@@ -202,6 +269,8 @@ impl EnvService {
                 action_tolerance: config.action_tolerance,
                 max_step_change: config.max_step_change,
                 watchdog: config.watchdog,
+                max_change_per_s: config.max_change_per_s,
+                energy_interlock_margin: config.energy_interlock,
             },
         };
         // Refuses a problem larger than MAX_DIM (and names that do not fit) now.
@@ -233,9 +302,22 @@ impl EnvService {
         }
     }
 
-    /// Answer one request. Never panics on any request content.
+    /// Answer one request from the one in-process client ([`Origin::LOCAL`]). Never panics
+    /// on any request content.
     pub fn handle(&mut self, request: &EnvRequest, now: Instant) -> EnvResponse {
-        let response = self.answer(request, now);
+        self.handle_from(request, Origin::LOCAL, now, &mut |_| true)
+    }
+
+    /// Answer one request from `origin`; `node_alive(node)` says whether a machine's owner
+    /// is still alive when another client asks for its actor id.
+    pub fn handle_from(
+        &mut self,
+        request: &EnvRequest,
+        origin: Origin,
+        now: Instant,
+        node_alive: &mut dyn FnMut(u128) -> bool,
+    ) -> EnvResponse {
+        let response = self.answer(request, origin, now, node_alive);
         let status = Status::from_code(response.status).unwrap_or(Status::MachineFault);
         let count = {
             let slot = &mut self.counters.responses[status.code() as usize];
@@ -274,7 +356,13 @@ impl EnvService {
         )
     }
 
-    fn answer(&mut self, request: &EnvRequest, now: Instant) -> EnvResponse {
+    fn answer(
+        &mut self,
+        request: &EnvRequest,
+        origin: Origin,
+        now: Instant,
+        node_alive: &mut dyn FnMut(u128) -> bool,
+    ) -> EnvResponse {
         let envelope = request.envelope;
         if envelope.protocol_version != PROTOCOL_VERSION {
             return self.refuse(
@@ -327,6 +415,34 @@ impl EnvService {
             )
         };
 
+        match machine.owner {
+            None => machine.owner = Some(origin),
+            Some(owner) if owner.client == origin.client => {}
+            Some(owner) => {
+                // Node 0 is "not given": such an owner cannot be told alive, so it keeps
+                // nothing.
+                if owner.node != 0 && node_alive(owner.node) {
+                    return refuse(
+                        Status::ActorInUse,
+                        format!(
+                            "actor id {} belongs to another client, which is still alive; \
+                             nothing applied (give every actor its own id)",
+                            envelope.actor_id
+                        ),
+                    );
+                }
+                // The owner is gone (a restarted actor takes its id back): a new session,
+                // which must reset first.
+                info!(
+                    actor = envelope.actor_id,
+                    "the actor's previous client is gone; its machine passes to the new one"
+                );
+                machine.owner = Some(origin);
+                machine.episode = None;
+                machine.last_sequence = 0;
+            }
+        }
+
         if kind == RequestKind::Step && envelope.sequence <= machine.last_sequence {
             return refuse(
                 Status::OutOfOrder,
@@ -341,7 +457,22 @@ impl EnvService {
 
         match kind {
             RequestKind::Reset | RequestKind::ResetTo => {
+                let since = now.saturating_duration_since(machine.applied_at);
                 let obs = if kind == RequestKind::Reset {
+                    // A random start is known only once applied, so under a change or rate
+                    // limit it cannot be checked: refused, as any move that may be too far.
+                    if protection.limits_moves()
+                        && machine.setting.is_some()
+                        && simulator.has_settings()
+                    {
+                        return refuse(
+                            Status::ChangeLimited,
+                            "a reset to a random start cannot be checked against the change and \
+                             rate limits before it is applied; nothing applied (reset_to a state \
+                             within the limits of the current setting)"
+                                .to_string(),
+                        );
+                    }
                     machine
                         .env
                         .reset((request.has_seed != 0).then_some(request.seed))
@@ -355,6 +486,14 @@ impl EnvService {
                                 simulator.state_dim()
                             ),
                         );
+                    }
+                    // A non-finite state is the simulator's InvalidState, below.
+                    if values.iter().all(|v| v.is_finite())
+                        && let Some(to) = simulator.setting_of_state(values)
+                        && let Err(refusal) =
+                            protection.check_move(&to, machine.setting.as_deref(), Some(since))
+                    {
+                        return refuse(refusal.status(), format!("reset_to: {refusal}"));
                     }
                     match machine.env.reset_to(values) {
                         Ok(obs) => obs,
@@ -370,6 +509,7 @@ impl EnvService {
                 machine.episode = Some(envelope.episode_id);
                 machine.voided = false;
                 machine.setting = simulator.setting_after_reset(&obs);
+                machine.applied_at = now;
                 // The start of an episode is the operator's configuration: safe by definition.
                 machine.guard.record_safe(simulator.state_of(&obs));
                 let mut response = EnvResponse::answer(&envelope, Status::Ok);
@@ -401,10 +541,12 @@ impl EnvService {
                         ),
                     );
                 }
-                let applied = match protection.check(values, machine.setting.as_deref()) {
-                    Ok(applied) => applied,
-                    Err(refusal) => return refuse(refusal.status(), refusal.to_string()),
-                };
+                let since = now.saturating_duration_since(machine.applied_at);
+                let applied =
+                    match protection.check_at(values, machine.setting.as_deref(), Some(since)) {
+                        Ok(applied) => applied,
+                        Err(refusal) => return refuse(refusal.status(), refusal.to_string()),
+                    };
                 let step = match machine.env.step(&applied) {
                     Ok(step) => step,
                     Err(EnvError::NotReset) => {
@@ -425,11 +567,42 @@ impl EnvService {
                     );
                 }
                 machine.setting = Some(applied);
+                machine.applied_at = now;
                 let band = spec.constraint;
+                let measured = [
+                    ("next_obs", step.next_obs.as_slice()),
+                    ("reward", step.reward.as_slice()),
+                    ("observables", step.observables.as_slice()),
+                    ("constraint", std::slice::from_ref(&step.constraint)),
+                ];
+                if let Err(fault) =
+                    check_measurement(&measured, &band, spec.protection.energy_interlock_margin)
+                {
+                    // The step was applied: put the machine back where it was last safe,
+                    // and end the episode.
+                    let restore = match machine.guard.safe_state().map(<[f64]>::to_vec) {
+                        Some(state) => match put_back(machine, simulator, &state, now) {
+                            Ok(()) => "the last safe settings are restored".to_string(),
+                            Err(e) => {
+                                error!(
+                                    actor = envelope.actor_id,
+                                    "restoring the last safe settings failed: {e}"
+                                );
+                                format!("restoring the last safe settings failed: {e}")
+                            }
+                        },
+                        None => "no safe settings are known to restore".to_string(),
+                    };
+                    machine.episode = None;
+                    return refuse(
+                        Status::MachineFault,
+                        format!("{fault}; {restore}; reset to start a new episode"),
+                    );
+                }
                 if step
                     .observables
                     .get(band.observable)
-                    .is_some_and(|&o| o.is_finite() && o >= band.lower && o <= band.upper)
+                    .is_some_and(|&o| o >= band.lower && o <= band.upper)
                 {
                     machine
                         .guard
@@ -496,8 +669,10 @@ impl EnvService {
                 episode: None,
                 last_sequence: 0,
                 setting: None,
+                applied_at: now,
                 guard: SafeSettings::new(now),
                 voided: false,
+                owner: None,
             },
         );
         Ok(())
@@ -519,9 +694,8 @@ impl EnvService {
                 // Never reset: the machine was never moved by this actor.
                 continue;
             };
-            match machine.env.reset_to(&state) {
-                Ok(obs) => {
-                    machine.setting = self.simulator.setting_after_reset(&obs);
+            match put_back(machine, &self.simulator, &state, now) {
+                Ok(()) => {
                     machine.voided = true;
                     restored += 1;
                     self.counters.watchdog_restores += 1;
@@ -564,6 +738,8 @@ pub fn serve(args: &ServeArgs, shutdown: Option<&AtomicBool>) -> Result<(), Serv
         seed: args.seed,
         action_tolerance: args.action_tolerance,
         max_step_change: args.max_step_change,
+        max_change_per_s: args.max_change_per_s,
+        energy_interlock: args.energy_interlock,
         watchdog: args.watchdog_ms.map(Duration::from_millis),
         max_actors: args.max_actors,
     };
@@ -722,7 +898,12 @@ fn serve_on(
         loop {
             match server.receive() {
                 Ok(Some(active)) => {
-                    let response = service.handle(active.payload(), Instant::now());
+                    let request = active.payload();
+                    let origin = Origin::of(active.origin().value(), request);
+                    let response =
+                        service.handle_from(request, origin, Instant::now(), &mut |node| {
+                            node_alive(&step, node)
+                        });
                     if let Err(e) = active.send_copy(response) {
                         // The client went away after asking: nothing to tell it.
                         debug!(
@@ -772,6 +953,26 @@ fn serve_on(
         }
     };
     Ok(reason)
+}
+
+/// Whether node `node` of the step service is alive. Asked only when a second client claims
+/// an actor id. A node that cannot be told alive or dead (no permission, or the listing
+/// fails) counts as alive: its machine stays with it.
+fn node_alive<S: PortFactory>(step: &S, node: u128) -> bool {
+    let mut alive = false;
+    let listed = step.nodes(|state| {
+        let (id, is_alive) = match &state {
+            NodeState::Alive(view) => (view.id().value(), true),
+            NodeState::Dead(view) => (view.id().value(), false),
+            NodeState::Inaccessible(id) | NodeState::Undefined(id) => (id.value(), true),
+        };
+        if id == node {
+            alive = is_alive;
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    alive || listed.is_err()
 }
 
 fn log_summary(status: &StatusInfo) {
@@ -831,6 +1032,22 @@ mod tests {
         fn reset_to(&mut self, s: &mut EnvService, state: &[f64]) -> EnvResponse {
             let r = EnvRequest::with_values(self.envelope(RequestKind::ResetTo), state).unwrap();
             s.handle(&r, Instant::now())
+        }
+        fn reset_to_at(&mut self, s: &mut EnvService, state: &[f64], now: Instant) -> EnvResponse {
+            let r = EnvRequest::with_values(self.envelope(RequestKind::ResetTo), state).unwrap();
+            s.handle(&r, now)
+        }
+        /// A request of `kind` from `origin`, with the nodes for which `alive` is true alive.
+        fn from(
+            &mut self,
+            s: &mut EnvService,
+            kind: RequestKind,
+            values: &[f64],
+            origin: Origin,
+            alive: &[u128],
+        ) -> EnvResponse {
+            let r = EnvRequest::with_values(self.envelope(kind), values).unwrap();
+            s.handle_from(&r, origin, Instant::now(), &mut |n| alive.contains(&n))
         }
         fn step_at(&mut self, s: &mut EnvService, action: &[f64], now: Instant) -> EnvResponse {
             let r = EnvRequest::with_values(self.envelope(RequestKind::Step), action).unwrap();
@@ -1105,6 +1322,234 @@ mod tests {
         let r = s.handle(&EnvRequest::new(c.envelope(RequestKind::Reset)), later);
         assert_eq!(status(&r), Status::Ok);
         assert_eq!(s.status(later).actors, 2);
+    }
+
+    fn limited(config: ServiceConfig) -> EnvService {
+        service("8d", config)
+    }
+
+    #[test]
+    fn resets_obey_the_change_limit_and_are_refused_not_ramped() {
+        let mut s = limited(ServiceConfig {
+            max_step_change: Some(0.1),
+            ..ServiceConfig::default()
+        });
+        let mut a = Actor::new(1);
+        // A new machine has no setting yet: its first start is free.
+        assert_eq!(status(&a.reset(&mut s, Some(3))), Status::Ok);
+        let start = s.machines[&1].setting.clone().unwrap();
+        let far = a.reset_to(&mut s, &[1.0; 8]);
+        assert_eq!(status(&far), Status::ChangeLimited, "{}", text(&far));
+        assert!(text(&far).contains("reset_to"), "{}", text(&far));
+        // A random start cannot be checked before it is applied.
+        assert_eq!(status(&a.reset(&mut s, Some(4))), Status::ChangeLimited);
+        // Nothing applied: the machine is still at the first start.
+        assert_eq!(s.machines[&1].setting.as_deref(), Some(&start[..]));
+        let near: Vec<f64> = start.iter().map(|x| (x + 0.05).min(1.0)).collect();
+        assert_eq!(status(&a.reset_to(&mut s, &near)), Status::Ok);
+        assert_eq!(s.machines[&1].setting.as_deref(), Some(&near[..]));
+        // Pendulum resets leave no setting: nothing to limit.
+        let mut p = service(
+            "pendulum",
+            ServiceConfig {
+                max_step_change: Some(0.1),
+                ..ServiceConfig::default()
+            },
+        );
+        let mut b = Actor::new(2);
+        assert_eq!(status(&b.reset(&mut p, None)), Status::Ok);
+        assert_eq!(status(&b.step(&mut p, &[0.05])), Status::Ok);
+        assert_eq!(status(&b.reset(&mut p, None)), Status::Ok);
+    }
+
+    fn text(r: &EnvResponse) -> String {
+        lcrl_proto::layout::read_text(&r.message)
+    }
+
+    #[test]
+    fn rate_limit_counts_from_when_the_current_setting_was_applied() {
+        let mut s = limited(ServiceConfig {
+            max_change_per_s: Some(1.0),
+            ..ServiceConfig::default()
+        });
+        let mut a = Actor::new(1);
+        let t0 = Instant::now();
+        assert_eq!(status(&a.reset_to_at(&mut s, &[-1.0; 8], t0)), Status::Ok);
+        // 0.1 needs 100 ms at 1 per second.
+        let ms = |m| t0 + Duration::from_millis(m);
+        let r = a.step_at(&mut s, &[-0.9; 8], ms(50));
+        assert_eq!(status(&r), Status::ChangeLimited, "{}", text(&r));
+        assert!(text(&r).contains("per second"), "{}", text(&r));
+        // The refusal moved nothing, and the reference time stays the reset's.
+        assert_eq!(status(&a.step_at(&mut s, &[-0.9; 8], ms(101))), Status::Ok);
+        // −1 → 1 in 21 steps within 109 ms (the review's run): refused after the first.
+        let mut accepted = 0;
+        for i in 1..=20 {
+            let to = -0.9 + 0.1 * i as f64;
+            if status(&a.step_at(&mut s, &[to.min(1.0); 8], ms(101 + 5 * i))) == Status::Ok {
+                accepted += 1;
+            }
+        }
+        assert_eq!(accepted, 0);
+        // A reset_to is a move like any other.
+        let r = a.reset_to_at(&mut s, &[1.0; 8], ms(300));
+        assert_eq!(status(&r), Status::ChangeLimited, "{}", text(&r));
+        assert_eq!(
+            status(&a.reset_to_at(&mut s, &[-0.6; 8], ms(600))),
+            Status::Ok
+        );
+    }
+
+    #[test]
+    fn energy_interlock_faults_a_step_out_of_band_and_restores_the_last_safe_settings() {
+        let (safe, unsafe_) = ([0.0; 8], [1.0; 8]);
+        let mut s = limited(ServiceConfig {
+            energy_interlock: Some(0.5),
+            ..ServiceConfig::default()
+        });
+        let band = s.spec().constraint;
+        assert!(
+            energy_8d(&unsafe_) > band.upper + 0.5,
+            "test premise: all-max gradients above the band and its margin"
+        );
+        let mut a = Actor::new(3);
+        a.reset_to(&mut s, &[0.3; 8]);
+        assert_eq!(status(&a.step(&mut s, &safe)), Status::Ok);
+        let r = a.step(&mut s, &unsafe_);
+        assert_eq!(status(&r), Status::MachineFault, "{}", text(&r));
+        assert!(
+            text(&r).contains("interlock") && text(&r).contains("restored"),
+            "{}",
+            text(&r)
+        );
+        assert_eq!(s.machines[&3].setting.as_deref(), Some(&safe[..]));
+        // The episode is over; a reset serves again.
+        assert_eq!(status(&a.step(&mut s, &safe)), Status::NotReset);
+        assert_eq!(status(&a.reset(&mut s, None)), Status::Ok);
+        assert_eq!(s.status(Instant::now()).count(Status::MachineFault), 1);
+        // Margins that cannot be enforced are refused.
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            let config = ServiceConfig {
+                energy_interlock: Some(bad),
+                ..ServiceConfig::default()
+            };
+            assert!(EnvService::new(Simulator::new("8d", None, None).unwrap(), config, 1).is_err());
+        }
+    }
+
+    /// An environment whose observables turn NaN from the `after`-th step on.
+    struct BrokenSensor {
+        inner: Box<dyn Env>,
+        steps: usize,
+        after: usize,
+    }
+
+    impl Env for BrokenSensor {
+        fn spec(&self) -> &lcrl_physics::EnvSpec {
+            self.inner.spec()
+        }
+        fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+            self.inner.reset(seed)
+        }
+        fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
+            self.inner.reset_to(state)
+        }
+        fn step(&mut self, action: &[f64]) -> Result<lcrl_physics::Step, EnvError> {
+            let mut step = self.inner.step(action)?;
+            self.steps += 1;
+            if self.steps >= self.after {
+                step.observables[0] = f64::NAN;
+            }
+            Ok(step)
+        }
+    }
+
+    #[test]
+    fn non_finite_observables_are_a_fault_and_the_last_safe_settings_come_back() {
+        let mut s = service("8d", ServiceConfig::default());
+        let mut a = Actor::new(4);
+        a.reset_to(&mut s, &[0.3; 8]);
+        let machine = s.machines.get_mut(&4).unwrap();
+        let inner = std::mem::replace(
+            &mut machine.env,
+            Simulator::new("8d", None, None)
+                .unwrap()
+                .make_env(0)
+                .unwrap(),
+        );
+        machine.env = Box::new(BrokenSensor {
+            inner,
+            steps: 0,
+            after: 2,
+        });
+        let safe = [0.0; 8];
+        assert_eq!(status(&a.step(&mut s, &safe)), Status::Ok);
+        a.reset_to(&mut s, &[0.1; 8]);
+        let r = a.step(&mut s, &[0.2; 8]);
+        assert_eq!(status(&r), Status::MachineFault, "{}", text(&r));
+        assert!(text(&r).contains("observables[0] = NaN"), "{}", text(&r));
+        // Back at the episode's start, its last safe state.
+        assert_eq!(s.machines[&4].setting.as_deref(), Some(&[0.1; 8][..]));
+        assert_eq!(s.status(Instant::now()).steps_served, 1);
+    }
+
+    #[test]
+    fn an_actor_id_belongs_to_its_first_client_while_that_client_lives() {
+        let mut s = service("8d", ServiceConfig::default());
+        let first = Origin {
+            client: 11,
+            node: 101,
+        };
+        let second = Origin {
+            client: 22,
+            node: 202,
+        };
+        let (mut a, mut b) = (Actor::new(0), Actor::new(0));
+        let alive = [101, 202];
+        assert_eq!(
+            status(&a.from(&mut s, RequestKind::ResetTo, &[0.3; 8], first, &alive)),
+            Status::Ok
+        );
+        let r = b.from(&mut s, RequestKind::Reset, &[], second, &alive);
+        assert_eq!(status(&r), Status::ActorInUse, "{}", text(&r));
+        let r = b.from(&mut s, RequestKind::Step, &[0.0; 8], second, &alive);
+        assert_eq!(status(&r), Status::ActorInUse);
+        // The first client's episode was not touched.
+        assert_eq!(s.machines[&0].setting.as_deref(), Some(&[0.3; 8][..]));
+        assert_eq!(
+            status(&a.from(&mut s, RequestKind::Step, &[0.2; 8], first, &alive)),
+            Status::Ok
+        );
+        // Once the first client's node is gone, the id passes to the new client, which
+        // must reset first.
+        let gone = [202];
+        assert_eq!(
+            status(&b.from(&mut s, RequestKind::Step, &[0.0; 8], second, &gone)),
+            Status::NotReset
+        );
+        assert_eq!(
+            status(&b.from(&mut s, RequestKind::Reset, &[], second, &gone)),
+            Status::Ok
+        );
+        // … and now it is the first client that is refused.
+        let r = a.from(&mut s, RequestKind::Step, &[0.2; 8], first, &[101, 202]);
+        assert_eq!(status(&r), Status::ActorInUse);
+        // A client that gives no node id cannot be told alive: it keeps nothing.
+        let anonymous = Origin {
+            client: 33,
+            node: 0,
+        };
+        let (mut c, mut d) = (Actor::new(7), Actor::new(7));
+        assert_eq!(
+            status(&c.from(&mut s, RequestKind::Reset, &[], anonymous, &[0, 404])),
+            Status::Ok
+        );
+        let other = Origin {
+            client: 44,
+            node: 404,
+        };
+        let r = d.from(&mut s, RequestKind::Reset, &[], other, &[0, 404]);
+        assert_eq!(status(&r), Status::Ok);
     }
 
     #[test]

@@ -111,6 +111,20 @@ impl Simulator {
             Kind::Pendulum => None,
         }
     }
+
+    /// The setting a `reset_to(state)` would leave, known before it is applied, so the
+    /// change and rate limits can refuse it (CEBAF: the gradients are the state).
+    pub fn setting_of_state(&self, state: &[f64]) -> Option<Vec<f64>> {
+        match self.kind {
+            Kind::Cebaf { .. } => Some(state.to_vec()),
+            Kind::Pendulum => None,
+        }
+    }
+
+    /// Whether a reset leaves the machine at a setting (CEBAF) or at none (Pendulum).
+    pub fn has_settings(&self) -> bool {
+        matches!(self.kind, Kind::Cebaf { .. })
+    }
 }
 
 fn build(kind: &Kind, objective: Objective, seed: u64) -> Result<Box<dyn Env>, EnvError> {

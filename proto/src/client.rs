@@ -99,6 +99,9 @@ pub struct EnvClient {
     sequence: u64,
     timeout: Duration,
     latest_status: Option<StatusInfo>,
+    /// This client's node id as [`EnvRequest::client_node`] carries it: what the server
+    /// ties this actor id's machine to while the node is alive.
+    client_node: [u64; 2],
     // Ports before the node: fields drop in declaration order.
     client: Client<Ipc, EnvRequest, (), EnvResponse, ()>,
     /// `None` when the server offers no events (they are optional): then the client polls.
@@ -226,9 +229,11 @@ impl EnvClient {
         .create()
         .map_err(|e| ipc_error("creating the status subscriber", e))?;
 
+        let node_id = node.id().value();
         Ok(Self {
             problem: problem.to_string(),
             spec,
+            client_node: [node_id as u64, (node_id >> 64) as u64],
             actor_id,
             episode_id: 0,
             sequence: 0,
@@ -296,10 +301,15 @@ impl EnvClient {
     }
 
     /// Send any request and return the reply whatever its status. Checks that the reply
-    /// echoes the request, which iceoryx2's matching guarantees of a correct server.
+    /// echoes the request, which iceoryx2's matching guarantees of a correct server. The
+    /// request goes out with this client's node id in `client_node`.
     pub fn request(&mut self, request: &EnvRequest) -> Result<Reply, ClientError> {
         let what =
             RequestKind::from_code(request.envelope.kind).map_or("request", RequestKind::name);
+        let request = &EnvRequest {
+            client_node: self.client_node,
+            ..*request
+        };
         let pending = self
             .client
             .send_copy(*request)

@@ -15,8 +15,9 @@ use iceoryx2::prelude::ZeroCopySend;
 
 /// The protocol version this crate speaks. Every request and every published message carries
 /// it; a server answers a request of another version with [`Status::VersionMismatch`].
-/// Bump it whenever a layout or a meaning below changes.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// Bump it whenever a layout or a meaning below changes (v2: `EnvRequest::client_node`,
+/// the rate limit and energy interlock in `EnvSpecMsg`, [`Status::ActorInUse`]).
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Capacity of every state, observation and action array: the north linac (197 cavities)
 /// with room to spare. A larger problem is refused when its spec is encoded.
@@ -96,12 +97,16 @@ pub enum Status {
     TooManyActors = 11,
     /// A `ResetTo` state the machine cannot take (non-finite, out of its space).
     InvalidState = 12,
-    /// The simulator or machine failed for another reason; see the message.
+    /// The simulator or machine failed for another reason, or a step's measurement was not
+    /// finite or tripped the energy interlock (then the last safe settings are restored);
+    /// see the message.
     MachineFault = 13,
+    /// Another client, whose node is still alive, already holds this actor id's machine.
+    ActorInUse = 14,
 }
 
 impl Status {
-    pub const ALL: [Status; 14] = [
+    pub const ALL: [Status; 15] = [
         Status::Ok,
         Status::VersionMismatch,
         Status::WrongDimension,
@@ -116,6 +121,7 @@ impl Status {
         Status::TooManyActors,
         Status::InvalidState,
         Status::MachineFault,
+        Status::ActorInUse,
     ];
 
     pub fn code(self) -> u32 {
@@ -143,6 +149,7 @@ impl Status {
             Status::TooManyActors => "too_many_actors",
             Status::InvalidState => "invalid_state",
             Status::MachineFault => "machine_fault",
+            Status::ActorInUse => "actor_in_use",
         }
     }
 }
@@ -184,6 +191,10 @@ pub struct EnvRequest {
     pub len: u32,
     /// `Step`: the action; `ResetTo`: the state; unused otherwise.
     pub values: [f64; MAX_DIM],
+    /// The sending client's iceoryx2 node id (low and high 64 bits; 0 when not given). An
+    /// actor id's machine belongs to the client that first used it for as long as this node
+    /// is alive; a client that gives no node id can have its machine taken over at any time.
+    pub client_node: [u64; 2],
 }
 
 /// The answer to one [`EnvRequest`].
@@ -251,6 +262,12 @@ pub struct EnvSpecMsg {
     pub objective_names: [[u8; NAME_LEN]; MAX_OBJECTIVES],
     pub action_low: [f64; MAX_DIM],
     pub action_high: [f64; MAX_DIM],
+    /// Rate limit: largest change of one action component per second since the setting
+    /// before it was applied, in action units; +∞ when off.
+    pub max_change_per_s: f64,
+    /// Energy interlock: a step whose constrained observable lies further than this outside
+    /// the band is a fault (the last safe settings are restored); +∞ when off.
+    pub energy_interlock_margin: f64,
 }
 
 /// Counters of an env-server (service `…/status`, published with history every second and
@@ -293,6 +310,7 @@ impl EnvRequest {
             has_seed: 0,
             len: 0,
             values: [0.0; MAX_DIM],
+            client_node: [0; 2],
         }
     }
 
@@ -385,7 +403,8 @@ mod tests {
         assert_eq!(offset_of!(EnvRequest, has_seed), 40);
         assert_eq!(offset_of!(EnvRequest, len), 44);
         assert_eq!(offset_of!(EnvRequest, values), 48);
-        assert_eq!(size_of::<EnvRequest>(), 48 + 8 * MAX_DIM);
+        assert_eq!(offset_of!(EnvRequest, client_node), 48 + 8 * MAX_DIM);
+        assert_eq!(size_of::<EnvRequest>(), 64 + 8 * MAX_DIM);
 
         assert_eq!(offset_of!(EnvResponse, status), 32);
         assert_eq!(offset_of!(EnvResponse, observables_len), 52);
@@ -408,7 +427,12 @@ mod tests {
         let low = 96 + NAME_LEN * (2 + MAX_OBSERVABLES + MAX_OBJECTIVES);
         assert_eq!(offset_of!(EnvSpecMsg, action_low), low);
         assert_eq!(offset_of!(EnvSpecMsg, action_high), low + 8 * MAX_DIM);
-        assert_eq!(size_of::<EnvSpecMsg>(), low + 16 * MAX_DIM);
+        assert_eq!(offset_of!(EnvSpecMsg, max_change_per_s), low + 16 * MAX_DIM);
+        assert_eq!(
+            offset_of!(EnvSpecMsg, energy_interlock_margin),
+            low + 16 * MAX_DIM + 8
+        );
+        assert_eq!(size_of::<EnvSpecMsg>(), low + 16 * MAX_DIM + 16);
 
         assert_eq!(offset_of!(EnvStatusMsg, responses), 48);
         assert_eq!(size_of::<EnvStatusMsg>(), 48 + 8 * STATUS_SLOTS);

@@ -32,6 +32,17 @@ pub struct ProtectionInfo {
     pub max_step_change: Option<f64>,
     /// Silence after which the watchdog restores the last safe settings.
     pub watchdog: Option<Duration>,
+    /// Largest change of one action component per second, measured from the time the
+    /// machine's current setting was applied.
+    pub max_change_per_s: Option<f64>,
+    /// Energy interlock: how far outside the band the constrained observable of a step may
+    /// lie before the step is a fault and the last safe settings are restored.
+    pub energy_interlock_margin: Option<f64>,
+}
+
+/// `Some(x)` for a finite field, `None` for the +∞ (or NaN) that marks a setting off.
+fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
 }
 
 /// What an env-server serves: the decoded [`EnvSpecMsg`].
@@ -152,6 +163,11 @@ impl SpecInfo {
             objective_names: [[0; NAME_LEN]; MAX_OBJECTIVES],
             action_low: [0.0; MAX_DIM],
             action_high: [0.0; MAX_DIM],
+            max_change_per_s: self.protection.max_change_per_s.unwrap_or(f64::INFINITY),
+            energy_interlock_margin: self
+                .protection
+                .energy_interlock_margin
+                .unwrap_or(f64::INFINITY),
         };
         if self.constraint.observable >= self.observable_names.len() {
             return Err(ProtoError::Inconsistent {
@@ -218,11 +234,10 @@ impl SpecInfo {
             server_instance: msg.server_instance,
             protection: ProtectionInfo {
                 action_tolerance: msg.action_tolerance,
-                max_step_change: msg
-                    .max_step_change
-                    .is_finite()
-                    .then_some(msg.max_step_change),
+                max_step_change: finite(msg.max_step_change),
                 watchdog: (msg.watchdog_ms > 0).then(|| Duration::from_millis(msg.watchdog_ms)),
+                max_change_per_s: finite(msg.max_change_per_s),
+                energy_interlock_margin: finite(msg.energy_interlock_margin),
             },
         })
     }
@@ -478,6 +493,8 @@ mod tests {
                 action_tolerance: 1e-9,
                 max_step_change: Some(0.25),
                 watchdog: Some(Duration::from_millis(250)),
+                max_change_per_s: Some(2.5),
+                energy_interlock_margin: Some(0.5),
             },
         }
     }
@@ -494,6 +511,8 @@ mod tests {
             action_tolerance: 0.0,
             max_step_change: None,
             watchdog: None,
+            max_change_per_s: None,
+            energy_interlock_margin: None,
         };
         assert_eq!(SpecInfo::decode(&open.encode().unwrap()).unwrap(), open);
     }

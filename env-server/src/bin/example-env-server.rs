@@ -59,6 +59,8 @@ fn spec() -> SpecInfo {
             action_tolerance: 0.0,
             max_step_change: None,
             watchdog: None,
+            max_change_per_s: None,
+            energy_interlock_margin: None,
         },
     }
 }
