@@ -2,8 +2,9 @@
 //! env-server — ours or a lab's — against the protocol and prints a checklist.
 //!
 //! It talks to the server only through `lcrl-proto`'s client, as an actor would, with actor
-//! ids of its own. Run it against an idle server: a few checks compare the server's counters
-//! before and after, which other actors' traffic would blur.
+//! ids of its own: every check gets a client (and so a machine) of its own, so one check's
+//! settings never limit the next one's moves. Run it against an idle server: a few checks
+//! compare the server's counters before and after, which other actors' traffic would blur.
 
 use std::fmt::Write as _;
 use std::time::{Duration, Instant};
@@ -166,16 +167,31 @@ fn midpoint(spec: &SpecInfo) -> Vec<f64> {
         .collect()
 }
 
-/// Start an episode that the midpoint action may follow. With a change limit, a random
-/// start may lie too far from the midpoint for one step, so start from state 0 instead
-/// (CEBAF: the midpoint of every gradient range; Pendulum: no setting before its first step).
+/// Start an episode that the midpoint action may follow. With a change or rate limit, a
+/// random start may lie too far from the midpoint for one step (and is refused once the
+/// machine has a setting), so start from state 0 instead (CEBAF: the midpoint of every
+/// gradient range; Pendulum: no setting before its first step).
 fn start_episode(client: &mut EnvClient, spec: &SpecInfo, seed: u64) -> Result<Reply, String> {
-    if spec.protection.max_step_change.is_some() {
+    if spec.protection.max_step_change.is_some() || spec.protection.max_change_per_s.is_some() {
         client.reset_to(&vec![0.0; spec.state_dim])
     } else {
         client.reset(Some(seed))
     }
     .map_err(|e| e.to_string())
+}
+
+/// Wait until a move of `change` is allowed by the published rate limit, counted from now.
+fn pace(spec: &SpecInfo, change: f64) {
+    if let Some(rate) = spec.protection.max_change_per_s {
+        let wait = change.abs() / rate * 1.25;
+        std::thread::sleep(Duration::from_secs_f64(wait.min(60.0)) + Duration::from_millis(5));
+    }
+}
+
+/// Whether a reset leaves the machine at a setting the change limit measures, as the
+/// kit can tell it: when a state is as long as an action (CEBAF's gradients are both).
+fn states_are_settings(spec: &SpecInfo) -> bool {
+    spec.state_dim == spec.action_dim
 }
 
 fn expect_status(reply: &Reply, expected: Status, what: &str) -> Result<(), String> {
@@ -258,36 +274,62 @@ pub fn check_server(run: &RunId, problem: &str, options: &Options) -> Report {
             ))
         }),
     );
-    record("reset round trip", reset_round_trip(&mut client, &spec));
+    // Every check on a machine of its own (see the module's doc).
+    let timeout = options.timeout;
+    let own = |kit: &mut Kit, check: &dyn Fn(&mut EnvClient) -> CheckResult| {
+        kit.client().and_then(|mut c| check(&mut c))
+    };
+    record(
+        "reset round trip",
+        own(&mut kit, &|c| reset_round_trip(c, &spec)),
+    );
     record(
         "reset_to round trip",
-        reset_to_round_trip(&mut client, &spec),
+        own(&mut kit, &|c| reset_to_round_trip(c, &spec)),
     );
-    record("step round trip", step_round_trip(&mut client, &spec));
-    record("episode length", episode_length(&mut client, &spec));
-    record("version mismatch", version_mismatch(&mut client, &spec));
+    record(
+        "step round trip",
+        own(&mut kit, &|c| step_round_trip(c, &spec)),
+    );
+    record(
+        "episode length",
+        own(&mut kit, &|c| episode_length(c, &spec)),
+    );
+    record(
+        "version mismatch",
+        own(&mut kit, &|c| version_mismatch(c, &spec)),
+    );
     record(
         "action dimension mismatch",
-        action_dimension_mismatch(&mut client, &spec),
+        own(&mut kit, &|c| action_dimension_mismatch(c, &spec)),
     );
     record(
         "state dimension mismatch",
-        state_dimension_mismatch(&mut client, &spec),
+        own(&mut kit, &|c| state_dimension_mismatch(c, &spec)),
     );
     record(
         "bad actions refused",
-        bad_actions(&mut client, &spec, options.timeout),
+        own(&mut kit, &|c| bad_actions(c, &spec, timeout)),
     );
     record(
         "step before reset",
-        kit.client()
-            .and_then(|mut fresh| step_before_reset(&mut fresh, &spec)),
+        own(&mut kit, &|c| step_before_reset(c, &spec)),
     );
-    record("wrong episode", wrong_episode(&mut client, &spec));
-    record("out-of-order sequence", out_of_order(&mut client, &spec));
-    record("unknown request kind", unknown_kind(&mut client));
-    record("change limit", change_limit(&mut client, &spec));
-    record("watchdog", watchdog(&mut client, &spec, options.timeout));
+    record("wrong episode", own(&mut kit, &|c| wrong_episode(c, &spec)));
+    record(
+        "out-of-order sequence",
+        own(&mut kit, &|c| out_of_order(c, &spec)),
+    );
+    record("unknown request kind", own(&mut kit, &|c| unknown_kind(c)));
+    record("change limit", own(&mut kit, &|c| change_limit(c, &spec)));
+    record(
+        "reset change limit",
+        own(&mut kit, &|c| reset_change_limit(c, &spec)),
+    );
+    record("rate limit", own(&mut kit, &|c| rate_limit(c, &spec)));
+    record("energy interlock", energy_interlock(&mut kit, &spec));
+    record("watchdog", own(&mut kit, &|c| watchdog(c, &spec, timeout)));
+    record("actor id in use", actor_in_use(&mut kit, &spec));
     record(
         "concurrent actors",
         concurrent(&mut kit, &mut client, &spec),
@@ -667,6 +709,7 @@ fn change_limit(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
     )?;
     let mut near = mid;
     near[0] += 0.5 * limit;
+    pace(spec, 0.5 * limit);
     let ok = send(
         client,
         RequestKind::Step,
@@ -684,6 +727,284 @@ fn change_limit(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
     ))
 }
 
+fn reset_change_limit(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
+    let Some(limit) = spec.protection.max_step_change else {
+        return Ok(Outcome::Skip(
+            "the server runs without a change limit".into(),
+        ));
+    };
+    if !states_are_settings(spec) {
+        return Ok(Outcome::Skip(format!(
+            "a state ({} values) is not a setting ({} values): resets leave no setting to limit",
+            spec.state_dim, spec.action_dim
+        )));
+    }
+    let high = spec.action_high[0];
+    if 1.5 * limit > high {
+        return Ok(Outcome::Skip(format!(
+            "limit {limit} too wide for state[0] to move 1.5 times it from 0"
+        )));
+    }
+    // A new machine's first start is free; from then on every reset is a move.
+    client
+        .reset_to(&vec![0.0; spec.state_dim])
+        .map_err(|e| format!("the first reset_to(0): {e}"))?;
+    let episode = client.episode_id();
+    let mut far = vec![0.0; spec.state_dim];
+    far[0] = 1.5 * limit;
+    let reply = send(client, RequestKind::ResetTo, episode + 1, &far, |_| {})?;
+    expect_status(
+        &reply,
+        Status::ChangeLimited,
+        &format!("reset_to a state 1.5×{limit} from the setting"),
+    )?;
+    let reply = send(client, RequestKind::Reset, episode + 1, &[], |_| {})?;
+    expect_status(
+        &reply,
+        Status::ChangeLimited,
+        "a reset to a random start once the machine has a setting",
+    )?;
+    let mut near = vec![0.0; spec.state_dim];
+    near[0] = 0.5 * limit;
+    pace(spec, 0.5 * limit);
+    client
+        .reset_to(&near)
+        .map_err(|e| format!("reset_to a state 0.5×{limit} from the setting: {e}"))?;
+    pass(format!(
+        "reset_to 1.5×{limit} away and a random reset refused, reset_to 0.5×{limit} accepted"
+    ))
+}
+
+fn rate_limit(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
+    let Some(rate) = spec.protection.max_change_per_s else {
+        return Ok(Outcome::Skip("the server runs without a rate limit".into()));
+    };
+    let (low, high) = (spec.action_low[0], spec.action_high[0]);
+    // A move that needs a visible time (about 0.3 s) at the rate, within the change limit.
+    let mut change = (0.3 * rate).min(0.25 * (high - low));
+    if let Some(limit) = spec.protection.max_step_change {
+        change = change.min(0.5 * limit);
+    }
+    let needs = Duration::from_secs_f64(change / rate);
+    if needs < Duration::from_millis(20) {
+        return Ok(Outcome::Skip(format!(
+            "at {rate} per second every allowed move takes under 20 ms: too fast to tell a round trip from it"
+        )));
+    }
+    if let Some(silence) = spec.protection.watchdog
+        && needs.mul_f64(1.25) + Duration::from_millis(20) >= silence
+    {
+        return Ok(Outcome::Skip(format!(
+            "the watchdog ({silence:?}) would restore the machine before the rate allows a move of {change}"
+        )));
+    }
+    let mid = midpoint(spec);
+    start_episode(client, spec, 14)?;
+    let first = send(client, RequestKind::Step, client.episode_id(), &mid, |_| {})?;
+    expect_status(&first, Status::Ok, "the midpoint step")?;
+    let started = Instant::now();
+    let mut moved = mid;
+    moved[0] += change;
+    let reply = send(
+        client,
+        RequestKind::Step,
+        client.episode_id(),
+        &moved,
+        |_| {},
+    )?;
+    let elapsed = started.elapsed();
+    if elapsed < needs {
+        expect_status(
+            &reply,
+            Status::ChangeLimited,
+            &format!("a move of {change} {elapsed:?} after the last (rate {rate} per second)"),
+        )?;
+    }
+    if reply.done() || first.done() {
+        // One-step episodes (CEBAF): the next step needs a new episode at the same setting.
+        client
+            .reset_to(&midpoint_state(spec))
+            .map_err(|e| format!("reset_to the midpoint again: {e}"))?;
+    }
+    pace(spec, change);
+    let ok = send(
+        client,
+        RequestKind::Step,
+        client.episode_id(),
+        &moved,
+        |_| {},
+    )?;
+    expect_status(
+        &ok,
+        Status::Ok,
+        &format!("the same move of {change} after waiting for the rate"),
+    )?;
+    pass(format!(
+        "a move of {change} refused at once, accepted after {:.0?}",
+        needs.mul_f64(1.25)
+    ))
+}
+
+/// The `reset_to` state of the midpoint setting, where states are settings (else 0).
+fn midpoint_state(spec: &SpecInfo) -> Vec<f64> {
+    if states_are_settings(spec) {
+        midpoint(spec)
+    } else {
+        vec![0.0; spec.state_dim]
+    }
+}
+
+fn energy_interlock(kit: &mut Kit, spec: &SpecInfo) -> CheckResult {
+    let Some(margin) = spec.protection.energy_interlock_margin else {
+        return Ok(Outcome::Skip(
+            "the server runs without an energy interlock".into(),
+        ));
+    };
+    let band = spec.constraint;
+    let (lower, upper) = (band.lower - margin, band.upper + margin);
+    let name = spec
+        .observable_names
+        .get(band.observable)
+        .cloned()
+        .unwrap_or_default();
+    // Move every component toward one bound, then the other, in steps the limits allow;
+    // an accepted step must measure inside the band and margin, and the first outside
+    // must trip the interlock.
+    let step_size = spec
+        .protection
+        .max_step_change
+        .map_or(f64::INFINITY, |l| 0.9 * l);
+    for toward_high in [true, false] {
+        // A machine of its own for each direction: the first ends at a bound.
+        let mut own = kit.client()?;
+        let client = &mut own;
+        start_episode(client, spec, 15)?;
+        let mut setting = midpoint(spec);
+        let first = send(
+            client,
+            RequestKind::Step,
+            client.episode_id(),
+            &setting,
+            |_| {},
+        )?;
+        expect_status(&first, Status::Ok, "the midpoint step")?;
+        let mut done = first.done();
+        for n in 0..10_000 {
+            let target: Vec<f64> = if toward_high {
+                spec.action_high.clone()
+            } else {
+                spec.action_low.clone()
+            };
+            // At the bounds, hold them to the episode's end: a pendulum's energy grows
+            // under a constant torque.
+            if setting == target {
+                if done {
+                    break;
+                }
+            }
+            let next: Vec<f64> = setting
+                .iter()
+                .zip(&target)
+                .map(|(&s, &t)| s + (t - s).clamp(-step_size, step_size))
+                .collect();
+            let change = next
+                .iter()
+                .zip(&setting)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            if done {
+                if !states_are_settings(spec) {
+                    break;
+                }
+                client
+                    .reset_to(&setting)
+                    .map_err(|e| format!("reset_to the setting reached: {e}"))?;
+            }
+            pace(spec, change);
+            let reply = send(
+                client,
+                RequestKind::Step,
+                client.episode_id(),
+                &next,
+                |_| {},
+            )?;
+            match reply.status {
+                Status::Ok => {
+                    let value = reply.observables.get(band.observable).copied();
+                    if !value.is_some_and(|v| v >= lower && v <= upper) {
+                        return Err(format!(
+                            "step {n}: {name} = {value:?} accepted, outside [{lower}, {upper}] \
+                             (the band and the margin {margin})"
+                        ));
+                    }
+                    done = reply.done();
+                    setting = next;
+                }
+                Status::MachineFault => {
+                    let after = send(
+                        client,
+                        RequestKind::Step,
+                        client.episode_id(),
+                        &next,
+                        |_| {},
+                    )?;
+                    expect_status(
+                        &after,
+                        Status::NotReset,
+                        "a step after the interlock tripped",
+                    )?;
+                    return pass(format!(
+                        "tripped moving toward the {} bounds: {}",
+                        if toward_high { "upper" } else { "lower" },
+                        reply.message
+                    ));
+                }
+                other => {
+                    return Err(format!(
+                        "step {n} toward the bounds: expected ok or machine_fault, got {other} ({})",
+                        reply.message
+                    ));
+                }
+            }
+        }
+    }
+    Ok(Outcome::Skip(format!(
+        "{name} stayed inside [{lower}, {upper}] at both bounds: nothing to trip"
+    )))
+}
+
+/// Two clients with one actor id: the second is refused while the first is connected, and
+/// takes the id over once the first is gone.
+fn actor_in_use(kit: &mut Kit, spec: &SpecInfo) -> CheckResult {
+    kit.next_actor += 1;
+    let actor = kit.actor_base + kit.next_actor;
+    let connect = || {
+        EnvClient::connect(&kit.run, &kit.problem, actor, kit.options.timeout)
+            .map_err(|e| e.to_string())
+    };
+    let mut first = connect()?;
+    start_episode(&mut first, spec, 16)?;
+    let mut second = connect()?;
+    let reply = send(&mut second, RequestKind::Reset, 1, &[], |_| {})?;
+    expect_status(
+        &reply,
+        Status::ActorInUse,
+        "a reset by a second client with a live client's actor id",
+    )?;
+    let reply = send(&mut second, RequestKind::Step, 1, &midpoint(spec), |_| {})?;
+    expect_status(&reply, Status::ActorInUse, "its step")?;
+    let refused = reply.message;
+    first
+        .step(&midpoint(spec))
+        .map_err(|e| format!("the first client's step after the second was refused: {e}"))?;
+    drop(first);
+    start_episode(&mut second, spec, 17)
+        .map_err(|e| format!("the second client once the first is gone: {e}"))?;
+    pass(format!(
+        "refused while the first client lived ({refused}); taken over once it was gone"
+    ))
+}
+
 fn watchdog(client: &mut EnvClient, spec: &SpecInfo, timeout: Duration) -> CheckResult {
     let Some(silence) = spec.protection.watchdog else {
         return Ok(Outcome::Skip("the server runs without a watchdog".into()));
@@ -694,7 +1015,7 @@ fn watchdog(client: &mut EnvClient, spec: &SpecInfo, timeout: Duration) -> Check
         )));
     }
     let before = status_now(client, timeout)?;
-    client.reset(Some(11)).map_err(|e| e.to_string())?;
+    start_episode(client, spec, 11)?;
     std::thread::sleep(silence + (silence / 2).max(Duration::from_millis(100)));
     let reply = send(
         client,

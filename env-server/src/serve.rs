@@ -11,7 +11,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use lcrl_physics::{Env, EnvError, Objective};
-use lcrl_proto::iceoryx2::node::NodeView;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::*;
 use lcrl_proto::run::service_name;
@@ -902,7 +901,7 @@ fn serve_on(
                     let origin = Origin::of(active.origin().value(), request);
                     let response =
                         service.handle_from(request, origin, Instant::now(), &mut |node| {
-                            node_alive(&step, node)
+                            lcrl_proto::client::node_alive(&step, node)
                         });
                     if let Err(e) = active.send_copy(response) {
                         // The client went away after asking: nothing to tell it.
@@ -953,26 +952,6 @@ fn serve_on(
         }
     };
     Ok(reason)
-}
-
-/// Whether node `node` of the step service is alive. Asked only when a second client claims
-/// an actor id. A node that cannot be told alive or dead (no permission, or the listing
-/// fails) counts as alive: its machine stays with it.
-fn node_alive<S: PortFactory>(step: &S, node: u128) -> bool {
-    let mut alive = false;
-    let listed = step.nodes(|state| {
-        let (id, is_alive) = match &state {
-            NodeState::Alive(view) => (view.id().value(), true),
-            NodeState::Dead(view) => (view.id().value(), false),
-            NodeState::Inaccessible(id) | NodeState::Undefined(id) => (id.value(), true),
-        };
-        if id == node {
-            alive = is_alive;
-            return CallbackProgression::Stop;
-        }
-        CallbackProgression::Continue
-    });
-    alive || listed.is_err()
 }
 
 fn log_summary(status: &StatusInfo) {

@@ -26,18 +26,20 @@ fn checklist(out: &Output) -> String {
 }
 
 #[test]
-fn the_simulator_passes_with_watchdog_and_change_limit_on() {
+fn the_simulator_passes_with_every_protection_on() {
     let run = Run::new("conf");
-    let _cebaf = Server::start(
-        &run,
-        "8d",
-        &["--watchdog-ms", "150", "--max-step-change", "0.5"],
-    );
-    let _pendulum = Server::start(
-        &run,
-        "pendulum",
-        &["--watchdog-ms", "150", "--max-step-change", "0.5"],
-    );
+    let protection = [
+        "--watchdog-ms",
+        "150",
+        "--max-step-change",
+        "0.5",
+        // Fast enough that the kit's waits for the rate stay under the watchdog's silence.
+        "--max-change-per-s",
+        "5",
+        "--energy-interlock=0.5",
+    ];
+    let _cebaf = Server::start(&run, "8d", &protection);
+    let _pendulum = Server::start(&run, "pendulum", &protection);
     // Both are up (their specs are out) before the kit looks for them.
     drop((_cebaf.connect(1), _pendulum.connect(1)));
     // No --problem: the kit discovers both servers of the run and checks each.
@@ -54,6 +56,8 @@ fn the_simulator_passes_with_watchdog_and_change_limit_on() {
     for check in [
         "[PASS] watchdog",
         "[PASS] change limit",
+        "[PASS] rate limit",
+        "[PASS] actor id in use",
         "[PASS] concurrent actors",
         "[PASS] version mismatch",
     ] {
@@ -62,6 +66,10 @@ fn the_simulator_passes_with_watchdog_and_change_limit_on() {
             2,
             "{check} for both problems:\n{text}"
         );
+    }
+    // Resets leave a setting and the energy can leave the band only on CEBAF.
+    for check in ["[PASS] reset change limit", "[PASS] energy interlock"] {
+        assert!(text.contains(check), "{check} for 8d:\n{text}");
     }
 }
 

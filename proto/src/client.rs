@@ -9,6 +9,7 @@
 
 use std::time::{Duration, Instant};
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
@@ -436,6 +437,30 @@ impl EnvClient {
         }
         Ok(self.spec.server_instance != before)
     }
+}
+
+/// Whether node `node` (an [`EnvRequest::client_node`], as one number) has opened `service`
+/// and is alive: a server asks this when a second client claims an actor id. Node 0 (not
+/// given) is never alive. A node that cannot be told alive or dead (no permission, or the
+/// listing fails) counts as alive, so its machine stays with it.
+pub fn node_alive<S: PortFactory>(service: &S, node: u128) -> bool {
+    if node == 0 {
+        return false;
+    }
+    let mut alive = false;
+    let listed = service.nodes(|state| {
+        let (id, is_alive) = match &state {
+            NodeState::Alive(view) => (view.id().value(), true),
+            NodeState::Dead(view) => (view.id().value(), false),
+            NodeState::Inaccessible(id) | NodeState::Undefined(id) => (id.value(), true),
+        };
+        if id == node {
+            alive = is_alive;
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    alive || listed.is_err()
 }
 
 /// Call `attempt` until it succeeds or `deadline` passes (then its last error), sleeping a

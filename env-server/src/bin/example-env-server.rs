@@ -4,8 +4,10 @@
 //!
 //! The machine: two knobs `a ∈ [−1, 1]²` whose settings are the observation, an observable
 //! "energy" `E = 10 + a0 + 2 a1` that should stay in [9.5, 10.5], reward `−(a0² + a1²)`,
-//! one-step episodes. A reset puts the knobs at 0 (or at a given state). It has no watchdog
-//! and no change limit, and polls instead of waiting on events: all optional.
+//! one-step episodes. A reset puts the knobs at 0 (or at a given state). It has no watchdog,
+//! no change or rate limit and no energy interlock, and polls instead of waiting on events:
+//! all optional. What it must do, it does: refuse bad requests, and keep an actor id's
+//! machine for the client that first used it while that client's node is alive.
 //!
 //! `example-env-server --run-id ID` serves problem "toy" until SIGINT/SIGTERM.
 
@@ -37,6 +39,8 @@ struct Actor {
     episode: Option<u64>,
     last_sequence: u64,
     knobs: [f64; KNOBS],
+    /// The client port and node of the actor id's first client.
+    owner: Option<(u128, u128)>,
 }
 
 fn spec() -> SpecInfo {
@@ -74,7 +78,12 @@ fn refuse(envelope: &Envelope, status: Status, reason: &str) -> EnvResponse {
 }
 
 /// The protocol's rules, in the order the docs give them.
-fn answer(request: &EnvRequest, actors: &mut HashMap<u64, Actor>) -> EnvResponse {
+fn answer(
+    request: &EnvRequest,
+    origin: (u128, u128),
+    node_alive: impl Fn(u128) -> bool,
+    actors: &mut HashMap<u64, Actor>,
+) -> EnvResponse {
     let e = request.envelope;
     if e.protocol_version != PROTOCOL_VERSION {
         let reason = format!(
@@ -98,6 +107,22 @@ fn answer(request: &EnvRequest, actors: &mut HashMap<u64, Actor>) -> EnvResponse
         );
     };
     let actor = actors.entry(e.actor_id).or_default();
+    match actor.owner {
+        Some((client, node)) if client != origin.0 => {
+            if node_alive(node) {
+                return refuse(
+                    &e,
+                    Status::ActorInUse,
+                    "this actor id belongs to another, live client",
+                );
+            }
+            // Its client is gone: a new one takes the id and starts afresh.
+            *actor = Actor::default();
+            actor.owner = Some(origin);
+        }
+        Some(_) => {}
+        None => actor.owner = Some(origin),
+    }
     if kind == RequestKind::Step && e.sequence <= actor.last_sequence {
         let reason = format!(
             "sequence {} is not above {}",
@@ -193,12 +218,11 @@ fn serve(run: &RunId, termination: &Termination) -> Result<StatusInfo, Box<dyn E
     let node = NodeBuilder::new()
         .config(&run.iceoryx_config()?)
         .create::<ipc::Service>()?;
-    let server = node
+    let step = node
         .service_builder(&service_name(&names.step)?)
         .request_response::<EnvRequest, EnvResponse>()
-        .open_or_create()?
-        .server_builder()
-        .create()?;
+        .open_or_create()?;
+    let server = step.server_builder().create()?;
     let status_publisher = node
         .service_builder(&service_name(&names.status)?)
         .publish_subscribe::<EnvStatusMsg>()
@@ -226,7 +250,13 @@ fn serve(run: &RunId, termination: &Termination) -> Result<StatusInfo, Box<dyn E
     // Ends on SIGINT/SIGTERM.
     while node.wait(Duration::from_millis(1)).is_ok() && !termination.requested() {
         while let Some(request) = server.receive()? {
-            let response = answer(request.payload(), &mut actors);
+            let [low, high] = request.payload().client_node;
+            let origin = (
+                request.origin().value(),
+                u128::from(high) << 64 | u128::from(low),
+            );
+            let alive = |node| lcrl_proto::client::node_alive(&step, node);
+            let response = answer(request.payload(), origin, alive, &mut actors);
             status.responses[response.status as usize] += 1;
             if response.status == Status::Ok.code() {
                 match RequestKind::from_code(request.payload().envelope.kind) {
