@@ -982,9 +982,10 @@ fn actor_in_use(kit: &mut Kit, spec: &SpecInfo) -> CheckResult {
         EnvClient::connect(&kit.run, &kit.problem, actor, kit.options.timeout)
             .map_err(|e| e.to_string())
     };
+    // Both connected first: a connection may take longer than a watchdog's silence.
     let mut first = connect()?;
-    start_episode(&mut first, spec, 16)?;
     let mut second = connect()?;
+    start_episode(&mut first, spec, 16)?;
     let reply = send(&mut second, RequestKind::Reset, 1, &[], |_| {})?;
     expect_status(
         &reply,

@@ -1,7 +1,10 @@
 //! The Python env-server (`deploy/python/lcrl_env`) wrapping Gymnasium's own `Pendulum-v1`:
 //! it passes the conformance kit with every protection feature on, it refuses bad actions
 //! without applying them, and a short TD3 training runs through it (`deploy/run_local.sh
-//! --env-cmd`). Each stops cleanly on SIGTERM and leaves no file of its run.
+//! --env-cmd`). Wrapping a toy machine whose state is its setting (`tests/python/
+//! lcrl_knobs.py`), it passes the kit's reset-limit and interlock checks too, and a broken
+//! sensor's NaN is a fault that restores the last safe setting. Each stops cleanly on
+//! SIGTERM and leaves no file of its run.
 //!
 //! The interpreter is `$LCRL_PYTHON`, else `target/python-venv/bin/python`, made (or
 //! checked) by running `deploy/python/setup_venv.sh` (pip, from PyPI). If that fails the
@@ -59,12 +62,65 @@ fn python(test: &str) -> Option<PathBuf> {
     }
 }
 
-/// `python -m lcrl_env …` with the package on the path even for a foreign interpreter.
+/// `python -m lcrl_env …` with the package (and the test machines of `tests/python`) on the
+/// path even for a foreign interpreter.
 fn lcrl_env(python: &Path, args: &[&str]) -> Command {
     let mut c = Command::new(python);
     c.arg("-m").arg("lcrl_env").args(args);
-    c.env("PYTHONPATH", workspace_root().join("deploy/python"));
+    let root = workspace_root();
+    let path = std::env::join_paths([root.join("deploy/python"), root.join("tests/python")])
+        .expect("PYTHONPATH");
+    c.env("PYTHONPATH", path);
     c
+}
+
+/// Start the toy machine of `tests/python/lcrl_knobs.py` as problem `knobs` in `run`.
+fn start_knobs(procs: &mut Processes, python: &Path, run: &RunId, extra: &[&str], log: &Path) {
+    let mut args = vec![
+        "lcrl_knobs:Knobs-v0",
+        "--run-id",
+        run.as_str(),
+        "--problem",
+        "knobs",
+        "--observables",
+        "lcrl_knobs:observables",
+        "--state",
+        "lcrl_knobs:state",
+        "--constraint-lower",
+        "9.5",
+        "--constraint-upper",
+        "10.5",
+    ];
+    args.extend_from_slice(extra);
+    procs.spawn("env-server", &mut lcrl_env(python, &args), log);
+    if let Err(e) = EnvClient::connect(run, "knobs", 1, CONNECT) {
+        panic!(
+            "the Python env-server did not come up: {e}\n{}",
+            log_of(log)
+        );
+    }
+}
+
+/// `env-server conformance` against `problem` of `run`: its exit status and checklist.
+fn conformance_kit(run: &RunId, problem: &str) -> (bool, String) {
+    let out = Command::new("timeout")
+        .arg("120")
+        .arg(bin("env-server"))
+        .args([
+            "conformance",
+            "--run-id",
+            run.as_str(),
+            "--problem",
+            problem,
+        ])
+        .output()
+        .expect("running env-server conformance");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), text)
 }
 
 /// Start the Pendulum-v1 server of `run` and wait until its spec is out.
@@ -99,43 +155,38 @@ fn gymnasium_pendulum_passes_the_conformance_kit_with_protection_on() {
     let log = dir.path().join("server.log");
     let run = run_id("pyconf");
     let mut procs = Processes::new(&run);
-    // Both optional protections on, so no check of the kit is skipped.
-    let protection = ["--max-delta", "0.5", "--watchdog-s", "0.15"];
+    // Every optional protection on, under the flag names of `env-server serve`.
+    let protection = [
+        "--max-step-change",
+        "0.5",
+        "--max-change-per-s",
+        "5",
+        "--energy-interlock",
+        "0.5",
+        "--watchdog-ms",
+        "150",
+    ];
     start_pendulum(&mut procs, &python, &run, &protection, &log);
 
-    let out = Command::new("timeout")
-        .arg("120")
-        .arg(bin("env-server"))
-        .args([
-            "conformance",
-            "--run-id",
-            run.as_str(),
-            "--problem",
-            "pendulum",
-        ])
-        .output()
-        .expect("running env-server conformance");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(
-        out.status.success(),
-        "{text}\nserver log:\n{}",
-        log_of(&log)
-    );
-    assert!(
-        !text.contains("[FAIL]") && !text.contains("[SKIP]"),
-        "{text}"
-    );
-    assert!(text.contains(" 0 failed, 0 skipped"), "{text}");
+    let (ok, text) = conformance_kit(&run, "pendulum");
+    assert!(ok, "{text}\nserver log:\n{}", log_of(&log));
+    assert!(!text.contains("[FAIL]"), "{text}");
+    // A pendulum's state is no setting, so no reset moves one; its kinetic energy may or
+    // may not leave the band under the kit's torques. Nothing else is skipped.
+    for line in text.lines().filter(|l| l.contains("[SKIP]")) {
+        assert!(
+            line.contains("reset change limit") || line.contains("energy interlock"),
+            "{line}\n{text}"
+        );
+    }
     for check in [
         "handshake",
         "episode length",
         "bad actions refused",
         "change limit",
+        "rate limit",
         "watchdog",
+        "actor id in use",
         "concurrent actors",
     ] {
         assert!(
@@ -148,6 +199,101 @@ fn gymnasium_pendulum_passes_the_conformance_kit_with_protection_on() {
         text.contains(r#"observables ["kinetic_energy"], objectives ["reward"]"#),
         "{text}"
     );
+    stop(&mut procs, &run, &log);
+}
+
+#[test]
+fn a_machine_whose_state_is_its_setting_passes_every_protection_check() {
+    let Some(python) = python("a_machine_whose_state_is_its_setting_passes_every_protection_check")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let log = dir.path().join("server.log");
+    let run = run_id("pyknobs");
+    let mut procs = Processes::new(&run);
+    let protection = [
+        "--max-step-change",
+        "0.5",
+        "--max-change-per-s",
+        "5",
+        "--energy-interlock=0.5",
+        "--watchdog-ms",
+        "150",
+    ];
+    start_knobs(&mut procs, &python, &run, &protection, &log);
+    let (ok, text) = conformance_kit(&run, "knobs");
+    assert!(ok, "{text}\nserver log:\n{}", log_of(&log));
+    assert!(
+        !text.contains("[FAIL]") && !text.contains("[SKIP]"),
+        "{text}"
+    );
+    for check in [
+        "reset change limit",
+        "rate limit",
+        "energy interlock",
+        "actor id in use",
+        "watchdog",
+    ] {
+        assert!(
+            text.contains(&format!("[PASS] {check}")),
+            "{check}:\n{text}"
+        );
+    }
+    {
+        // ResetTo(1, 1) from wherever the machine is, under the change limit: refused.
+        let mut a = EnvClient::connect(&run, "knobs", 20, CONNECT).expect("actor");
+        a.reset_to(&[0.0, 0.0]).expect("first reset_to");
+        std::thread::sleep(Duration::from_millis(150));
+        let (status, message) = refused(a.reset_to(&[1.0, 1.0]));
+        assert_eq!(status, Status::ChangeLimited, "{message}");
+        assert!(message.contains("reset_to"), "{message}");
+    }
+    stop(&mut procs, &run, &log);
+}
+
+#[test]
+fn a_non_finite_measurement_is_a_fault_and_the_last_safe_setting_comes_back() {
+    let Some(python) =
+        python("a_non_finite_measurement_is_a_fault_and_the_last_safe_setting_comes_back")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let log = dir.path().join("server.log");
+    let run = run_id("pynan");
+    let mut procs = Processes::new(&run);
+    // The sensor breaks once knob 0 passes 0.25.
+    let extra = [
+        "--env-kwargs",
+        r#"{"nan_above": 0.25}"#,
+        "--max-step-change",
+        "0.2",
+    ];
+    start_knobs(&mut procs, &python, &run, &extra, &log);
+    {
+        let mut a = EnvClient::connect(&run, "knobs", 30, CONNECT).expect("actor");
+        a.reset_to(&[0.0, 0.0]).expect("reset_to");
+        let safe = a.step(&[0.15, 0.0]).expect("an in-band step");
+        assert_eq!(safe.observables.len(), 1);
+        let (status, message) = refused(a.step(&[0.3, 0.0]));
+        assert_eq!(status, Status::MachineFault, "{message}");
+        assert!(
+            message.contains("energy") || message.contains("observables[0] = nan"),
+            "{message}"
+        );
+        assert!(message.contains("restored"), "{message}");
+        // The episode is over.
+        let (status, message) = refused(a.step(&[0.15, 0.0]));
+        assert_eq!(status, Status::NotReset, "{message}");
+        // The machine is back at 0.15, not at 0.3: 0.45 is 0.15 from the faulty setting but
+        // 0.3 from the safe one, more than the limit.
+        let (status, message) = refused(a.reset_to(&[0.45, 0.0]));
+        assert_eq!(status, Status::ChangeLimited, "{message}");
+        assert!(message.contains("from 0.15"), "{message}");
+        a.reset_to(&[0.15, 0.0])
+            .expect("reset_to the restored setting");
+    }
     stop(&mut procs, &run, &log);
 }
 
@@ -197,7 +343,9 @@ fn bad_actions_are_refused_with_their_status_and_nothing_is_applied() {
     let log = dir.path().join("server.log");
     let run = run_id("pyprot");
     let mut procs = Processes::new(&run);
-    start_pendulum(&mut procs, &python, &run, &["--max-delta", "0.5"], &log);
+    // The old flag names (--max-delta, --watchdog-s) still work.
+    let old_names = ["--max-delta", "0.5", "--watchdog-s", "30"];
+    start_pendulum(&mut procs, &python, &run, &old_names, &log);
     {
         let mut a = EnvClient::connect(&run, "pendulum", 10, CONNECT).expect("actor a");
         let mut b = EnvClient::connect(&run, "pendulum", 11, CONNECT).expect("actor b");

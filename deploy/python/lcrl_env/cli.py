@@ -43,7 +43,8 @@ examples:
   python -m lcrl_env Pendulum-v1 --run-id myrun
   python -m lcrl_env my_lab.envs:Linac-v0 --run-id myrun --problem linac \\
       --observables my_lab.observables:linac --constraint-observable energy \\
-      --constraint-lower 1048 --constraint-upper 1052 --max-delta 0.05 --watchdog-s 2 \\
+      --constraint-lower 1048 --constraint-upper 1052 --max-step-change 0.05 \\
+      --max-change-per-s 0.1 --energy-interlock 0.5 --watchdog-ms 2000 \\
       --state my_lab.observables:linac_state --max-actors 1
 
 Stops cleanly on SIGINT/SIGTERM (exit 0), removing its iceoryx2 files. Exit 2: bad
@@ -116,19 +117,41 @@ def parser() -> argparse.ArgumentParser:
         help="actions this far outside a bound are clamped onto it, further refused "
         f"(default {DEFAULT_TOLERANCE})",
     )
+    # The flag names of `env-server serve`; --max-delta and --watchdog-s are the old ones.
     g.add_argument(
-        "--max-delta",
         "--max-step-change",
-        dest="max_delta",
+        "--max-delta",
+        dest="max_step_change",
         type=float,
-        help="refuse a step moving any action component further than this from its current "
-        "setting (off by default)",
+        help="refuse a step or reset moving any action component further than this from its "
+        "current setting (off by default)",
     )
     g.add_argument(
-        "--watchdog-s",
+        "--max-change-per-s",
         type=float,
-        help="after this many seconds of silence from an actor, return its machine to its last "
-        "safe state (off by default; needs state access)",
+        metavar="RATE",
+        help="refuse a step or reset changing any action component faster than RATE action "
+        "units per second, counted from when the current setting was applied (off by default)",
+    )
+    g.add_argument(
+        "--energy-interlock",
+        type=float,
+        nargs="?",
+        const=0.0,
+        metavar="MARGIN",
+        help="a step whose constrained observable lies more than MARGIN (default 0) outside the "
+        "band is answered MachineFault and the last safe state is restored (off by default; "
+        "restoring needs state access)",
+    )
+    watchdog = g.add_mutually_exclusive_group()
+    watchdog.add_argument(
+        "--watchdog-ms",
+        type=float,
+        help="after this many milliseconds of silence from an actor, return its machine to its "
+        "last safe state (off by default; needs state access)",
+    )
+    watchdog.add_argument(
+        "--watchdog-s", type=float, help="the same in seconds (the old name of --watchdog-ms)"
     )
     g.add_argument(
         "--max-actors",
@@ -258,13 +281,21 @@ def build(args: argparse.Namespace) -> tuple[RunId, EnvService]:
             state_factory_checked = access
             # One access object serves every machine (it holds no per-env state).
             state_factory = lambda _env, a=state_factory_checked: a  # noqa: E731
-        if args.watchdog_s is not None:
-            if not (math.isfinite(args.watchdog_s) and args.watchdog_s > 0):
-                raise BadInput(f"--watchdog-s {args.watchdog_s} must be positive")
+        watchdog_s = args.watchdog_s
+        if args.watchdog_ms is not None:
+            if not (math.isfinite(args.watchdog_ms) and args.watchdog_ms > 0):
+                raise BadInput(f"--watchdog-ms {args.watchdog_ms} must be positive")
+            watchdog_s = args.watchdog_ms / 1000.0
+        if watchdog_s is not None:
+            if not (math.isfinite(watchdog_s) and watchdog_s > 0):
+                raise BadInput(f"--watchdog-s {watchdog_s} must be positive")
             if state_factory is None:
                 raise BadInput(
-                    "--watchdog-s needs state access to restore a machine: give --state MODULE:FACTORY"
+                    "--watchdog-ms needs state access to restore a machine: give --state MODULE:FACTORY"
                 )
+        margin = args.energy_interlock
+        if margin is not None and not (math.isfinite(margin) and margin >= 0):
+            raise BadInput(f"--energy-interlock {margin} must be finite and non-negative")
         episode_len = args.episode_len or (env.spec.max_episode_steps if env.spec else None)
         if not episode_len or episode_len <= 0:
             raise BadInput(f"{args.env_id} has no time limit (max_episode_steps): give --episode-len")
@@ -296,10 +327,14 @@ def build(args: argparse.Namespace) -> tuple[RunId, EnvService]:
             table_hash=table_hash,
             server_instance=int.from_bytes(os.urandom(8), "little"),
             action_tolerance=args.action_tolerance,
-            max_step_change=args.max_delta,
-            watchdog_s=args.watchdog_s,
+            max_step_change=args.max_step_change,
+            watchdog_s=watchdog_s,
+            max_change_per_s=args.max_change_per_s,
+            energy_interlock_margin=margin,
         )
-        protection = Protection(low, high, args.action_tolerance, args.max_delta)
+        protection = Protection(low, high, args.action_tolerance, args.max_step_change).with_rate_limit(
+            args.max_change_per_s
+        )
         spec.encode()  # refuses a problem larger than the protocol carries, names too long
         if args.max_actors < 1:
             raise BadInput("--max-actors must be at least 1")

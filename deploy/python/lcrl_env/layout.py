@@ -12,7 +12,7 @@ import ctypes
 import enum
 from typing import Sequence
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAX_DIM = 256
 MAX_OBSERVABLES = 8
 MAX_OBJECTIVES = 4
@@ -51,6 +51,7 @@ class Status(enum.IntEnum):
     TOO_MANY_ACTORS = 11
     INVALID_STATE = 12
     MACHINE_FAULT = 13
+    ACTOR_IN_USE = 14
 
     @property
     def label(self) -> str:
@@ -83,6 +84,8 @@ class EnvRequest(ctypes.Structure):
         ("has_seed", u32),
         ("len", u32),
         ("values", f64 * MAX_DIM),
+        # The sending client's iceoryx2 node id, low then high 64 bits (0: not given).
+        ("client_node", u64 * 2),
     ]
 
     @staticmethod
@@ -139,6 +142,8 @@ class EnvSpecMsg(ctypes.Structure):
         ("objective_names", Name * MAX_OBJECTIVES),
         ("action_low", f64 * MAX_DIM),
         ("action_high", f64 * MAX_DIM),
+        ("max_change_per_s", f64),
+        ("energy_interlock_margin", f64),
     ]
 
     @staticmethod
@@ -230,7 +235,8 @@ def check_layouts() -> None:
     expected = {
         (Envelope, None): 32,
         (EnvRequest, "values"): 48,
-        (EnvRequest, None): 48 + 8 * MAX_DIM,
+        (EnvRequest, "client_node"): 48 + 8 * MAX_DIM,
+        (EnvRequest, None): 64 + 8 * MAX_DIM,
         (EnvResponse, "constraint"): 56,
         (EnvResponse, "obs"): 64,
         (EnvResponse, "message"): 64 + 8 * (MAX_DIM + MAX_OBJECTIVES + MAX_OBSERVABLES),
@@ -238,7 +244,8 @@ def check_layouts() -> None:
         (EnvSpecMsg, "watchdog_ms"): 88,
         (EnvSpecMsg, "problem"): 96,
         (EnvSpecMsg, "action_low"): 96 + NAME_LEN * (2 + MAX_OBSERVABLES + MAX_OBJECTIVES),
-        (EnvSpecMsg, None): 96 + NAME_LEN * (2 + MAX_OBSERVABLES + MAX_OBJECTIVES) + 16 * MAX_DIM,
+        (EnvSpecMsg, "max_change_per_s"): 96 + NAME_LEN * (2 + MAX_OBSERVABLES + MAX_OBJECTIVES) + 16 * MAX_DIM,
+        (EnvSpecMsg, None): 96 + NAME_LEN * (2 + MAX_OBSERVABLES + MAX_OBJECTIVES) + 16 * MAX_DIM + 16,
         (EnvStatusMsg, "responses"): 48,
         (EnvStatusMsg, None): 48 + 8 * STATUS_SLOTS,
     }

@@ -7,6 +7,13 @@ last safe settings.
   tolerance it is clamped onto the bound, so every applied action lies in its bounds;
 - with a change limit, a component further than the limit from the current setting is
   refused (an interlock: nothing is applied, not even a shortened step);
+- with a rate limit, a component changing faster than the limit per second, counted from
+  when the current setting was applied, is refused the same way;
+- resets obey both limits: a reset whose start setting is too far is refused, never ramped
+  (see :meth:`Protection.check_move`);
+- after a step, a measurement that is not finite, or (with the energy interlock) a
+  constrained observable further outside the band than the margin, is a fault
+  (:func:`check_measurement`): the server restores the last safe settings;
 - after a silence the watchdog returns the machine to its last safe settings.
 """
 
@@ -14,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Tuple
 
 from .layout import Status
 
@@ -56,17 +63,65 @@ class Protection:
         self.high = [float(x) for x in high]
         self.tolerance = float(tolerance)
         self.max_step_change = max_step_change
+        self.max_change_per_s: Optional[float] = None
+
+    def with_rate_limit(self, per_s: Optional[float]) -> "Protection":
+        """Add a rate limit: no component may change by more than ``per_s × t``, ``t`` the
+        seconds since the current setting was applied."""
+        if per_s is not None and not (math.isfinite(per_s) and per_s > 0.0):
+            raise ProtectionError(f"rate limit {per_s} per second must be finite and positive")
+        self.max_change_per_s = per_s
+        return self
+
+    @property
+    def limits_moves(self) -> bool:
+        """Whether a setting may not jump: a change or a rate limit is on."""
+        return self.max_step_change is not None or self.max_change_per_s is not None
+
+    def check_move(
+        self, to: Sequence[float], current: Optional[Sequence[float]], since: Optional[float]
+    ) -> Optional[Refusal]:
+        """Why a move of the setting from ``current`` (applied ``since`` seconds ago) to
+        ``to`` is refused, or None. Steps and resets both pass here. A move too far is
+        refused, not ramped: a ramp would pass through settings nobody asked for, unmeasured
+        by the interlock, and under a rate limit would hold the server for seconds; a client
+        that wants a far start steps there, every step checked."""
+        if current is None:
+            return None
+        for i, (dst, frm) in enumerate(zip(to, current)):
+            change = abs(dst - frm)
+            # A NaN setting refuses rather than passes.
+            limit = self.max_step_change
+            if limit is not None and (math.isnan(change) or change > limit):
+                return Refusal(
+                    Status.CHANGE_LIMITED,
+                    f"action[{i}] would move from {frm!r} to {dst!r}, more than the "
+                    f"per-step limit {limit!r}; nothing applied",
+                )
+            rate = self.max_change_per_s
+            if rate is not None and since is not None and (math.isnan(change) or change > rate * since):
+                return Refusal(
+                    Status.CHANGE_LIMITED,
+                    f"action[{i}] would move from {frm!r} to {dst!r} {since * 1000:.1f} ms after "
+                    f"the last applied setting, faster than the rate limit {rate!r} per second; "
+                    "nothing applied",
+                )
+        return None
 
     @property
     def dim(self) -> int:
         return len(self.low)
 
     def check(
-        self, action: Sequence[float], current: Optional[Sequence[float]] = None
+        self,
+        action: Sequence[float],
+        current: Optional[Sequence[float]] = None,
+        since: Optional[float] = None,
     ) -> "list[float] | Refusal":
         """The action to apply (clamped within the tolerance), or why it is refused.
 
-        ``current`` is the machine's setting now in action units, when it has one.
+        ``current`` is the machine's setting now in action units, when it has one, applied
+        ``since`` seconds ago (no rate limit applies without it).
         """
         if len(action) != self.dim:
             return Refusal(
@@ -88,18 +143,33 @@ class Protection:
                     f"action[{i}] = {value!r} is outside [{lo!r}, {hi!r}]; nothing applied",
                 )
             applied.append(min(max(value, lo), hi))
-        if self.max_step_change is not None and current is not None:
-            limit = self.max_step_change
-            for i, (to, frm) in enumerate(zip(applied, current)):
-                change = abs(to - frm)
-                # A NaN setting refuses rather than passes.
-                if math.isnan(change) or change > limit:
-                    return Refusal(
-                        Status.CHANGE_LIMITED,
-                        f"action[{i}] would move from {frm!r} to {to!r}, more than the "
-                        f"per-step limit {limit!r}; nothing applied",
-                    )
-        return applied
+        refused = self.check_move(applied, current, since)
+        return applied if refused is None else refused
+
+
+def check_measurement(
+    measured: Sequence[Tuple[str, Sequence[float]]],
+    observable: int,
+    lower: float,
+    upper: float,
+    interlock_margin: Optional[float],
+) -> Optional[str]:
+    """Why what a step measured is a fault (a non-finite number; with an interlock margin,
+    the band's observable outside ``[lower - margin, upper + margin]``), or None."""
+    for what, values in measured:
+        for i, value in enumerate(values):
+            if not math.isfinite(value):
+                return f"the machine measured {what}[{i}] = {value!r}"
+    if interlock_margin is not None:
+        observables = dict(measured).get("observables", [])
+        value = observables[observable] if observable < len(observables) else math.nan
+        # A missing observable trips too (NaN fails both comparisons).
+        if not (lower - interlock_margin <= value <= upper + interlock_margin):
+            return (
+                f"energy interlock: the constrained observable is {value!r}, outside the band "
+                f"[{lower!r}, {upper!r}] by more than the margin {interlock_margin!r}"
+            )
+    return None
 
 
 class SafeSettings:

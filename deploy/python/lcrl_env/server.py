@@ -84,6 +84,7 @@ class Ports:
             .max_response_buffer_size(4)
             .open_or_create()
         )
+        self.step = step
         try:
             self.server = step.server_builder().create()
         except iox2.ServerCreateError as e:
@@ -123,12 +124,43 @@ class Ports:
 
     def close(self) -> None:
         """Drop the ports, then the node: iceoryx2 removes their files."""
+        self.step = None
         for port in ("response_ready", "request_ready", "spec_publisher", "status_publisher", "server"):
             p = getattr(self, port, None)
             if p is not None:
                 p.delete()
                 setattr(self, port, None)
         self.node = None
+
+
+def node_alive(step: Any, node: int) -> bool:
+    """Whether node ``node`` (a request's ``client_node`` as one number) has opened the
+    step service and is alive, as ``lcrl_proto::client::node_alive``: node 0 (not given)
+    never is; one that cannot be told alive or dead, or a failed listing, counts as alive."""
+    if node == 0:
+        return False
+    try:
+        states = step.nodes
+    except Exception:  # iceoryx2's NodeListFailure and kin: keep the machine with its owner
+        return True
+    for state in states:
+        view = state._0
+        if isinstance(state, iox2.NodeState.Alive):
+            found, alive = view.id.value, True
+        elif isinstance(state, iox2.NodeState.Dead):
+            found, alive = view.id.value, False
+        else:
+            found, alive = view.value, True
+        if found == node:
+            return alive
+    return False
+
+
+def _origin(active: Any, request: L.EnvRequest) -> tuple[int, int]:
+    """(client port id, declared node id) of a received request."""
+    origin = active.origin
+    client = (origin() if callable(origin) else origin).value
+    return client, int(request.client_node[1]) << 64 | int(request.client_node[0])
 
 
 def serve(run: RunId, service: EnvService, termination: Termination) -> str:
@@ -183,7 +215,9 @@ def _loop(ports: Ports, service: EnvService, termination: Termination) -> str:
             if active is None:
                 break
             request = active.payload().contents
-            response = service.handle(request, time.monotonic())
+            response = service.handle(
+                request, time.monotonic(), _origin(active, request), lambda node: node_alive(ports.step, node)
+            )
             try:
                 active.send_copy(response)
             except iox2.SendError as e:  # the client went away after asking

@@ -16,7 +16,7 @@ import numpy as np
 from . import layout as L
 from .adapters import Band, ObservablesFn, StateAccess
 from .layout import Envelope, EnvRequest, EnvResponse, RequestKind, Status
-from .protection import Protection
+from .protection import Protection, check_measurement
 
 log = logging.getLogger("lcrl_env.service")
 
@@ -43,6 +43,9 @@ class Spec:
     action_tolerance: float
     max_step_change: Optional[float]
     watchdog_s: Optional[float]
+    max_change_per_s: Optional[float] = None
+    # The energy interlock's margin outside the band; None: off.
+    energy_interlock_margin: Optional[float] = None
 
     def encode(self) -> L.EnvSpecMsg:
         """The fixed layout; refuses anything that does not fit (``LayoutError``)."""
@@ -86,6 +89,10 @@ class Spec:
             L.write_name(msg.objective_names[i], "objective name", name)
         L.fill(msg.action_low, self.action_low)
         L.fill(msg.action_high, self.action_high)
+        msg.max_change_per_s = math.inf if self.max_change_per_s is None else self.max_change_per_s
+        msg.energy_interlock_margin = (
+            math.inf if self.energy_interlock_margin is None else self.energy_interlock_margin
+        )
         return msg
 
 
@@ -114,6 +121,10 @@ class Machine:
     last_sequence: int = 0
     # Current setting in action units: the change limit's reference.
     setting: Optional[list[float]] = None
+    # When ``setting`` was applied: the rate limit's reference.
+    applied_at: float = 0.0
+    # (client port id, node id) of the actor id's first client, kept while its node lives.
+    owner: Optional[tuple[int, int]] = None
     last_activity: float = 0.0
     safe_state: Optional[list[float]] = None
     # Activity since the last restore: a silent machine is restored once, not every tick.
@@ -168,10 +179,18 @@ class EnvService:
 
     # --- bookkeeping -------------------------------------------------------------------
 
-    def handle(self, request: EnvRequest, now: float) -> EnvResponse:
-        """Answer one request and count it."""
+    def handle(
+        self,
+        request: EnvRequest,
+        now: float,
+        origin: tuple[int, int] = (0, 0),
+        node_alive: Callable[[int], bool] = lambda _node: True,
+    ) -> EnvResponse:
+        """Answer one request from ``origin`` (client port id, declared node id; in-process
+        callers are all one client) and count it. ``node_alive(node)`` says whether a
+        machine's owner still lives when another client asks for its actor id."""
         try:
-            response = self._answer(request, now)
+            response = self._answer(request, now, origin, node_alive)
         except Exception as e:  # a user environment may raise anything: report, never die
             log.exception("environment failed", extra={"actor": request.envelope.actor_id})
             machine = self.machines.get(request.envelope.actor_id)
@@ -214,7 +233,13 @@ class EnvService:
 
     # --- the rules, in the order of docs/env-server-protocol.md section 5 -----------------
 
-    def _answer(self, request: EnvRequest, now: float) -> EnvResponse:
+    def _answer(
+        self,
+        request: EnvRequest,
+        now: float,
+        origin: tuple[int, int],
+        node_alive: Callable[[int], bool],
+    ) -> EnvResponse:
         e = request.envelope
         if e.protocol_version != L.PROTOCOL_VERSION:
             return self._refuse(
@@ -237,6 +262,26 @@ class EnvService:
             if refused is not None:
                 return refused
             machine = self._new_machine(e.actor_id, now)
+        if machine.owner is None:
+            machine.owner = origin
+        elif machine.owner[0] != origin[0]:
+            owner_node = machine.owner[1]
+            # Node 0 is "not given": such an owner cannot be told alive, so it keeps nothing.
+            if owner_node != 0 and node_alive(owner_node):
+                return self._refuse(
+                    e,
+                    Status.ACTOR_IN_USE,
+                    f"actor id {e.actor_id} belongs to another client, which is still alive; "
+                    "nothing applied (give every actor its own id)",
+                )
+            # The owner is gone (a restarted actor takes its id back): a new session.
+            log.info(
+                "the actor's previous client is gone; its machine passes to the new one",
+                extra={"actor": e.actor_id},
+            )
+            machine.owner = origin
+            machine.episode = None
+            machine.last_sequence = 0
         kind = RequestKind(e.kind)
         if kind == RequestKind.STEP and e.sequence <= machine.last_sequence:
             return self._refuse(
@@ -248,8 +293,8 @@ class EnvService:
         machine.last_activity = now
         machine.armed = True
         if kind == RequestKind.STEP:
-            return self._step(request, machine, values)
-        return self._reset(request, machine, kind, values)
+            return self._step(request, machine, values, now)
+        return self._reset(request, machine, kind, values, now)
 
     def _make_room(self, e: Envelope, now: float) -> Optional[EnvResponse]:
         if len(self.machines) < self.max_actors:
@@ -293,11 +338,27 @@ class EnvService:
         return None if setting is None else _floats(setting)
 
     def _reset(
-        self, request: EnvRequest, machine: Machine, kind: RequestKind, values: list[float]
+        self, request: EnvRequest, machine: Machine, kind: RequestKind, values: list[float], now: float
     ) -> EnvResponse:
         e = request.envelope
         env = machine.env
+        since = now - machine.applied_at
         if kind == RequestKind.RESET:
+            access = self._state_access(env)
+            # A random start is known only once applied, so under a change or rate limit it
+            # cannot be checked: refused, as any move that may be too far.
+            if (
+                self.protection.limits_moves
+                and machine.setting is not None
+                and getattr(access, "setting_of_state", None) is not None
+            ):
+                return self._refuse(
+                    e,
+                    Status.CHANGE_LIMITED,
+                    "a reset to a random start cannot be checked against the change and rate "
+                    "limits before it is applied; nothing applied (reset_to a state within the "
+                    "limits of the current setting)",
+                )
             if request.has_seed:
                 seed: Optional[int] = int(request.seed)
             elif machine.first_seed is not None:
@@ -324,6 +385,13 @@ class EnvService:
                 )
             if not all(math.isfinite(v) for v in values):
                 return self._refuse(e, Status.INVALID_STATE, "the state is not finite; nothing applied")
+            setting_of_state = getattr(access, "setting_of_state", None)
+            if setting_of_state is not None:
+                refused = self.protection.check_move(
+                    _floats(setting_of_state(env, values)), machine.setting, since
+                )
+                if refused is not None:
+                    return self._refuse(e, refused.status, f"reset_to: {refused.message}")
             try:
                 obs = access.set_state(env, values)
             except ValueError as err:
@@ -334,6 +402,7 @@ class EnvService:
         machine.done = False
         machine.voided = False
         machine.setting = self._setting_after_reset(env, obs)
+        machine.applied_at = now
         access = self._state_access(env)
         if access is not None:
             # The start of an episode is the operator's configuration: safe by definition.
@@ -342,7 +411,7 @@ class EnvService:
         response.obs_len = L.fill(response.obs, flat)
         return response
 
-    def _step(self, request: EnvRequest, machine: Machine, values: list[float]) -> EnvResponse:
+    def _step(self, request: EnvRequest, machine: Machine, values: list[float], now: float) -> EnvResponse:
         e = request.envelope
         if machine.voided:
             return self._refuse(
@@ -359,7 +428,7 @@ class EnvService:
                 Status.WRONG_EPISODE,
                 f"step for episode {e.episode_id}, the actor's current episode is {machine.episode}",
             )
-        checked = self.protection.check(values, machine.setting)
+        checked = self.protection.check(values, machine.setting, now - machine.applied_at)
         if not isinstance(checked, list):
             return self._refuse(e, checked.status, checked.message)
         if machine.done:
@@ -368,6 +437,7 @@ class EnvService:
         action = np.asarray(checked, dtype=self.action_dtype)
         next_obs, reward, terminated, truncated, info = machine.env.step(action)
         machine.setting = checked
+        machine.applied_at = now
         machine.done = bool(terminated or truncated)
         observables = [float(o) for o in self.observables(machine.obs, action, next_obs, info)]
         machine.obs = next_obs
@@ -389,6 +459,21 @@ class EnvService:
                 f"the objectives {self.spec.objective_names}; reset first",
             )
         flat = self.flatten_obs(next_obs)
+        band = self.spec.band
+        constraint = band.penalty(observables)
+        fault = check_measurement(
+            [("next_obs", flat), ("reward", rewards), ("observables", observables), ("constraint", [constraint])],
+            band.observable,
+            band.lower,
+            band.upper,
+            self.spec.energy_interlock_margin,
+        )
+        if fault is not None:
+            # The step was applied: put the machine back where it was last safe, end the episode.
+            restored = self._restore_safe(machine, now)
+            machine.done = True
+            machine.episode = None
+            return self._refuse(e, Status.MACHINE_FAULT, f"{fault}; {restored}; reset to start a new episode")
         if self.spec.band.contains(observables):
             access = self._state_access(machine.env)
             if access is not None:
@@ -397,10 +482,31 @@ class EnvService:
         response.obs_len = L.fill(response.obs, flat)
         response.reward_len = L.fill(response.reward, rewards)
         response.observables_len = L.fill(response.observables, observables)
-        response.constraint = self.spec.band.penalty(observables)
+        response.constraint = constraint
         response.terminated = int(bool(terminated))
         response.truncated = int(bool(truncated))
         return response
+
+    def _put_back(self, machine: Machine, state: list[float], now: float) -> None:
+        """Put the machine at ``state``: a restore by the protection itself (the watchdog, or a
+        faulty step), not subject to the change and rate limits."""
+        access = self._state_access(machine.env)
+        if access is None:
+            raise RuntimeError("no state access (--state) to restore a machine with")
+        obs = access.set_state(machine.env, state)
+        machine.obs = obs
+        machine.setting = self._setting_after_reset(machine.env, obs)
+        machine.applied_at = now
+
+    def _restore_safe(self, machine: Machine, now: float) -> str:
+        if machine.safe_state is None:
+            return "no safe settings are known to restore"
+        try:
+            self._put_back(machine, machine.safe_state, now)
+        except Exception as err:  # a real machine may refuse; say so loudly
+            log.error("restoring the last safe settings failed: %s", err)
+            return f"restoring the last safe settings failed: {err}"
+        return "the last safe settings are restored"
 
     def watchdog(self, now: float) -> int:
         """Return every machine silent for the watchdog's time to its last safe settings."""
@@ -414,18 +520,15 @@ class EnvService:
             machine.armed = False
             if machine.safe_state is None or machine.episode is None:
                 continue  # never reset: this actor never moved the machine
-            access = self._state_access(machine.env)
-            if access is None:
+            if self._state_access(machine.env) is None:
                 continue
             try:
-                obs = access.set_state(machine.env, machine.safe_state)
+                self._put_back(machine, machine.safe_state, now)
             except Exception as err:  # a real machine may refuse; say so loudly
                 log.error(
                     "watchdog: restoring the last safe settings failed: %s", err, extra={"actor": actor}
                 )
                 continue
-            machine.obs = obs
-            machine.setting = self._setting_after_reset(machine.env, obs)
             machine.voided = True
             machine.done = False
             restored += 1
