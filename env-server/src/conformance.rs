@@ -897,10 +897,8 @@ fn energy_interlock(kit: &mut Kit, spec: &SpecInfo) -> CheckResult {
             };
             // At the bounds, hold them to the episode's end: a pendulum's energy grows
             // under a constant torque.
-            if setting == target {
-                if done {
-                    break;
-                }
+            if setting == target && done {
+                break;
             }
             let next: Vec<f64> = setting
                 .iter()

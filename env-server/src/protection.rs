@@ -527,6 +527,57 @@ mod tests {
     }
 
     #[test]
+    fn rate_limit_scales_with_the_time_since_the_setting_was_applied() {
+        let p = unit(2, None).with_rate_limit(Some(2.0)).unwrap();
+        let current = [0.0, 0.0];
+        let ms = Duration::from_millis;
+        // 0.1 at 2 per second needs 50 ms.
+        let r = p.check_at(&[0.1, 0.0], Some(&current), Some(ms(40)));
+        assert!(
+            matches!(r, Err(Refusal::RateLimited { index: 0, .. })),
+            "{r:?}"
+        );
+        assert_eq!(r.unwrap_err().status(), Status::ChangeLimited);
+        assert!(
+            p.check_at(&[0.1, -0.1], Some(&current), Some(ms(50)))
+                .is_ok()
+        );
+        // No time given (the plain check), or no setting yet: nothing to measure from.
+        assert!(p.check(&[1.0, 1.0], Some(&current)).is_ok());
+        assert!(p.check_move(&[1.0, 1.0], None, Some(ms(0))).is_ok());
+        assert!(p.limits_moves() && !unit(2, None).limits_moves());
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(unit(1, None).with_rate_limit(Some(bad)).is_err());
+        }
+    }
+
+    #[test]
+    fn measurements_must_be_finite_and_inside_the_interlock() {
+        let band = Band {
+            observable: 0,
+            lower: 9.5,
+            upper: 10.5,
+            weight: 5.0,
+        };
+        let ok = [("observables", &[10.9, 1.0][..]), ("reward", &[-1.0][..])];
+        assert_eq!(check_measurement(&ok, &band, None), Ok(()));
+        assert_eq!(check_measurement(&ok, &band, Some(0.5)), Ok(()));
+        assert!(matches!(
+            check_measurement(&ok, &band, Some(0.3)),
+            Err(Fault::Interlock { .. })
+        ));
+        let nan = [("observables", &[10.0, f64::NAN][..])];
+        let fault = check_measurement(&nan, &band, None).unwrap_err();
+        assert_eq!(
+            fault.to_string(),
+            "the machine measured observables[1] = NaN"
+        );
+        // A missing constrained observable trips the interlock.
+        let none = [("observables", &[][..])];
+        assert!(check_measurement(&none, &band, Some(1.0)).is_err());
+    }
+
+    #[test]
     fn refuses_settings_that_cannot_be_enforced() {
         assert!(matches!(
             Protection::new(vec![0.0], vec![], 0.0, None),
