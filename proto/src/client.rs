@@ -9,6 +9,7 @@
 
 use std::time::{Duration, Instant};
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
@@ -99,6 +100,9 @@ pub struct EnvClient {
     sequence: u64,
     timeout: Duration,
     latest_status: Option<StatusInfo>,
+    /// This client's node id as [`EnvRequest::client_node`] carries it: what the server
+    /// ties this actor id's machine to while the node is alive.
+    client_node: [u64; 2],
     // Ports before the node: fields drop in declaration order.
     client: Client<Ipc, EnvRequest, (), EnvResponse, ()>,
     /// `None` when the server offers no events (they are optional): then the client polls.
@@ -226,9 +230,11 @@ impl EnvClient {
         .create()
         .map_err(|e| ipc_error("creating the status subscriber", e))?;
 
+        let node_id = node.id().value();
         Ok(Self {
             problem: problem.to_string(),
             spec,
+            client_node: [node_id as u64, (node_id >> 64) as u64],
             actor_id,
             episode_id: 0,
             sequence: 0,
@@ -296,10 +302,15 @@ impl EnvClient {
     }
 
     /// Send any request and return the reply whatever its status. Checks that the reply
-    /// echoes the request, which iceoryx2's matching guarantees of a correct server.
+    /// echoes the request, which iceoryx2's matching guarantees of a correct server. The
+    /// request goes out with this client's node id in `client_node`.
     pub fn request(&mut self, request: &EnvRequest) -> Result<Reply, ClientError> {
         let what =
             RequestKind::from_code(request.envelope.kind).map_or("request", RequestKind::name);
+        let request = &EnvRequest {
+            client_node: self.client_node,
+            ..*request
+        };
         let pending = self
             .client
             .send_copy(*request)
@@ -426,6 +437,30 @@ impl EnvClient {
         }
         Ok(self.spec.server_instance != before)
     }
+}
+
+/// Whether node `node` (an [`EnvRequest::client_node`], as one number) has opened `service`
+/// and is alive: a server asks this when a second client claims an actor id. Node 0 (not
+/// given) is never alive. A node that cannot be told alive or dead (no permission, or the
+/// listing fails) counts as alive, so its machine stays with it.
+pub fn node_alive<S: PortFactory>(service: &S, node: u128) -> bool {
+    if node == 0 {
+        return false;
+    }
+    let mut alive = false;
+    let listed = service.nodes(|state| {
+        let (id, is_alive) = match &state {
+            NodeState::Alive(view) => (view.id().value(), true),
+            NodeState::Dead(view) => (view.id().value(), false),
+            NodeState::Inaccessible(id) | NodeState::Undefined(id) => (id.value(), true),
+        };
+        if id == node {
+            alive = is_alive;
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    alive || listed.is_err()
 }
 
 /// Call `attempt` until it succeeds or `deadline` passes (then its last error), sleeping a
