@@ -97,6 +97,8 @@ fn options(cli: &Cli) -> Result<ActorOptions, String> {
 }
 
 fn main() -> ExitCode {
+    // Before anything is written: a run's files are its user's alone.
+    lcrl_proto::restrict_new_files_to_owner();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(

@@ -139,6 +139,8 @@ fn positive_f64(s: &str) -> Result<f64, String> {
 }
 
 fn main() -> ExitCode {
+    // Before anything is written: a run's files are its user's alone.
+    lcrl_proto::restrict_new_files_to_owner();
     // clap prints its own usage errors and exits with status 2.
     let cli = Cli::parse();
     // The server's start, stop and counter summaries are info; the tools stay quiet.

@@ -593,10 +593,13 @@ fn serve_on(
 ) -> Result<&'static str, ServeError> {
     let spec_msg: EnvSpecMsg = service.spec().encode()?;
     let problem = service.spec().problem.clone();
-    let node = NodeBuilder::new()
-        .config(&run.iceoryx_config()?)
-        .create::<ipc::Service>()
-        .map_err(|e| ipc("creating the node", e))?;
+    let node = run.create_node(NodeBuilder::new()).map_err(|e| match e {
+        ProtoError::Node { reason, .. } => ServeError::Ipc {
+            during: "creating the node".into(),
+            reason,
+        },
+        other => other.into(),
+    })?;
 
     // open_or_create: actors that outlived a killed server still hold these services open;
     // the new server joins them, and the dead server's ports were cleaned with its node.

@@ -361,6 +361,9 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
+    // Before anything is written (run directory, checkpoints, metrics, transport.json):
+    // a run's files are its user's alone.
+    lcrl_proto::restrict_new_files_to_owner();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(

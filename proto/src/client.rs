@@ -121,13 +121,16 @@ impl EnvClient {
     ) -> Result<Self, ClientError> {
         let names = EnvServiceNames::new(run, problem)?;
         let deadline = Instant::now() + timeout;
-        let config = run.iceoryx_config()?;
-        let node = NodeBuilder::new()
-            // The owning process decides what a signal means; the client never swallows one.
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .config(&config)
-            .create::<Ipc>()
-            .map_err(|e| ipc_error("creating a node", e))?;
+        // The owning process decides what a signal means; the client never swallows one.
+        let node = run
+            .create_node(NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled))
+            .map_err(|e| match e {
+                ProtoError::Node { reason, .. } => ClientError::Ipc {
+                    during: "creating a node".into(),
+                    reason,
+                },
+                other => other.into(),
+            })?;
 
         let no_server = || ClientError::NoServer {
             problem: problem.to_string(),

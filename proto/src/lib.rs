@@ -29,10 +29,12 @@
 //! name, size and alignment, so a Python `ctypes.Structure` with these names and the
 //! documented layout talks to a Rust server.
 //!
-//! Every lcrl process calls [`Termination::install`] at the start of `main` (SIGINT/SIGTERM
-//! set a flag its loop reads) and, after dropping its iceoryx2 nodes, [`RunId::release`]
-//! (the last process of a run removes the run's shared memory). Run ids have at most 16
-//! characters ([`run::RUN_ID_MAX_LEN`]).
+//! Every lcrl process calls [`restrict_new_files_to_owner`] and [`Termination::install`] at
+//! the start of `main` (files it writes are its user's alone; SIGINT/SIGTERM set a flag its
+//! loop reads), creates its nodes with [`RunId::create_node`] (the run's iceoryx2 files are
+//! its user's alone) and, after dropping its iceoryx2 nodes, [`RunId::release`] (the last
+//! process of a run removes the run's shared memory). Run ids have at most 16 characters
+//! ([`run::RUN_ID_MAX_LEN`]).
 //!
 //! iceoryx2 is used only through this crate (re-exported as [`iceoryx2`]) so the whole
 //! workspace shares one build of it with its log routed to `tracing`.
@@ -52,7 +54,7 @@ pub use layout::{
     EnvRequest, EnvResponse, EnvSpecMsg, EnvStatusMsg, Envelope, MAX_DIM, MAX_OBJECTIVES,
     MAX_OBSERVABLES, MESSAGE_LEN, NAME_LEN, PROTOCOL_VERSION, RequestKind, STATUS_SLOTS, Status,
 };
-pub use run::{EnvServiceNames, NodeCount, RunId};
+pub use run::{EnvServiceNames, NodeCount, RunId, restrict_new_files_to_owner};
 pub use signals::Termination;
 pub use spec::{Band, ModelSpec, ProtectionInfo, SpecInfo, StatusInfo};
 
@@ -99,6 +101,13 @@ pub enum ProtoError {
     Config { reason: String },
     #[error("signal handling: {reason}")]
     Signals { reason: String },
+    #[error("iceoryx2 failed creating a node of run {run}: {reason}")]
+    Node { run: String, reason: String },
+    #[error(
+        "{path} {reason}; a run's files must be its user's alone (another user could read \
+         them or block the run)"
+    )]
+    NotOwnerOnly { path: String, reason: String },
     #[error("spec mismatch between {self_side} and {other_side}:{differences}")]
     SpecMismatch {
         self_side: String,

@@ -5,11 +5,13 @@
 //! each other's services, and a run's leftovers can be found and removed by name. The prefix
 //! ends in `.`, which a run id cannot contain, so no run's files start with another's prefix.
 
+use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
 use std::path::PathBuf;
 
 use iceoryx2::config::Config;
 use iceoryx2::prelude::{
-    CallbackProgression, FileName, Node, NodeState, Path, SemanticString, ServiceName, ipc,
+    CallbackProgression, FileName, Node, NodeBuilder, NodeState, Path, SemanticString, ServiceName,
+    ipc,
 };
 
 use crate::ProtoError;
@@ -117,6 +119,80 @@ impl RunId {
         config.global.node.cleanup_dead_nodes_on_creation = true;
         config.global.node.cleanup_dead_nodes_on_destruction = true;
         Ok(config)
+    }
+
+    /// Create a node of this run from `builder` (which sets everything but the config), with
+    /// every file of the run its user's alone.
+    ///
+    /// Why not a umask alone: iceoryx2 0.10 sets the modes of its files and directories
+    /// explicitly after creating them, whatever the umask, and it makes the node-counter
+    /// segment (`/dev/shm/<prefix>…global_mgmt`) 0666, so that any user could overwrite the
+    /// counter and block every later process of the run. So:
+    /// - the run's root directory is made 0700 (created so before iceoryx2 puts its first
+    ///   file there): nothing below it can be reached by another user, whatever its mode;
+    /// - `/dev/shm` is shared by every run, so the run's files there are chmodded to 0600
+    ///   right after the node exists (only the node counter needs it: iceoryx2 creates the
+    ///   others 0600). Another user would have to open it in those microseconds after the
+    ///   run's first process created it, and a file of the run's prefix that another user
+    ///   made beforehand is refused rather than opened.
+    pub fn create_node(&self, builder: NodeBuilder) -> Result<Node<ipc::Service>, ProtoError> {
+        self.own_root_dir()?;
+        self.own_shared_memory()?;
+        let node = builder
+            .config(&self.iceoryx_config()?)
+            .create::<ipc::Service>()
+            .map_err(|e| ProtoError::Node {
+                run: self.0.clone(),
+                reason: format!("{e:?}"),
+            })?;
+        self.own_shared_memory()?;
+        Ok(node)
+    }
+
+    /// Create the run's root directory 0700, or make an existing one of this user 0700;
+    /// refuse one of another user, or a link.
+    fn own_root_dir(&self) -> Result<(), ProtoError> {
+        let root = self.root_dir();
+        let refuse = |reason: String| ProtoError::NotOwnerOnly {
+            path: root.display().to_string(),
+            reason,
+        };
+        if let Some(base) = root.parent() {
+            std::fs::create_dir_all(base)
+                .map_err(|e| refuse(format!("cannot be created ({e})")))?;
+        }
+        match std::fs::DirBuilder::new().mode(0o700).create(&root) {
+            Err(e) if e.kind() != std::io::ErrorKind::AlreadyExists => {
+                return Err(refuse(format!("cannot be created ({e})")));
+            }
+            _ => {}
+        }
+        let meta = std::fs::symlink_metadata(&root)
+            .map_err(|e| refuse(format!("cannot be read ({e})")))?;
+        if !meta.is_dir() {
+            return Err(refuse("is not a directory".into()));
+        }
+        own(&root, &meta, 0o700).map_err(refuse)
+    }
+
+    /// Make the run's files in `/dev/shm` 0600; refuse one of another user.
+    fn own_shared_memory(&self) -> Result<(), ProtoError> {
+        let prefix = self.file_prefix();
+        for entry in std::fs::read_dir(SHM_DIR).into_iter().flatten().flatten() {
+            if !entry.file_name().to_string_lossy().starts_with(&prefix) {
+                continue;
+            }
+            let path = entry.path();
+            // A file removed meanwhile (a process of the run cleaning up) is no concern.
+            let Ok(meta) = std::fs::symlink_metadata(&path) else {
+                continue;
+            };
+            own(&path, &meta, 0o600).map_err(|reason| ProtoError::NotOwnerOnly {
+                path: path.display().to_string(),
+                reason,
+            })?;
+        }
+        Ok(())
     }
 
     /// Every file this run has left: shared memory in `/dev/shm` and anything (other than
@@ -296,6 +372,33 @@ impl EnvServiceNames {
     pub fn run_prefix(run: &RunId) -> String {
         format!("lcrl/{}/env/", run.as_str())
     }
+}
+
+/// Make every file and directory this process creates from now on its user's alone
+/// (umask 077): the run directory, checkpoints, metrics, `transport.json` and logs. Every
+/// lcrl binary calls it first thing in `main`; iceoryx2's own files are seen to by
+/// [`RunId::create_node`], since iceoryx2 sets their modes itself.
+pub fn restrict_new_files_to_owner() {
+    // SAFETY: umask has no failure mode; it changes only this process's creation mask.
+    unsafe { libc::umask(0o077) };
+}
+
+/// Require `path` (described by `meta`) to belong to this process's user, and make it
+/// `mode` if it allows more; the reason otherwise.
+fn own(path: &std::path::Path, meta: &std::fs::Metadata, mode: u32) -> Result<(), String> {
+    // SAFETY: geteuid cannot fail and has no side effects.
+    let euid = unsafe { libc::geteuid() };
+    if meta.uid() != euid {
+        return Err(format!(
+            "belongs to uid {}, not to this process's uid {euid}",
+            meta.uid()
+        ));
+    }
+    if meta.mode() & 0o777 & !mode != 0 {
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
+            .map_err(|e| format!("cannot be made {mode:o} ({e})"))?;
+    }
+    Ok(())
 }
 
 /// A service name as iceoryx2 takes it.

@@ -275,11 +275,7 @@ impl RuntimeServiceNames {
 
 /// A node of the run, leaving signals to the process (see [`crate::Termination`]).
 pub fn run_node(run: &RunId) -> Result<Node<Ipc>, RuntimeError> {
-    NodeBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .config(&run.iceoryx_config()?)
-        .create::<Ipc>()
-        .map_err(|e| ipc("creating a node", e))
+    Ok(run.create_node(NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled))?)
 }
 
 /// The transition service, opened or created with the same settings by learner and actors.

@@ -18,7 +18,7 @@ from . import adapters as A
 from . import logs
 from .layout import LayoutError
 from .protection import DEFAULT_TOLERANCE, Protection, ProtectionError
-from .run import BadName, RunId, check_problem_name
+from .run import BadName, NotOwnerOnly, RunId, check_problem_name
 from .server import ServeError, Termination, serve
 from .service import EnvService, Spec
 
@@ -323,6 +323,8 @@ def build(args: argparse.Namespace) -> tuple[RunId, EnvService]:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser().parse_args(argv)
+    # Whatever this process writes is its user's alone (see RunId.own_files for iceoryx2's).
+    os.umask(0o077)
     logs.setup(args.log_level, args.log_format)
     iox2.set_log_level_from_env_or(iox2.LogLevel.Warn)
     # Before anything slow: a signal during start-up still stops us cleanly.
@@ -338,7 +340,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         reason = serve(run, service, termination)
         log.info("env-server stopped", extra={"reason": reason})
-    except ServeError as e:
+    except (ServeError, NotOwnerOnly) as e:
         log.error("%s", e)
         code = 1
     except (

@@ -27,6 +27,10 @@ class BadName(ValueError):
     """A run id or problem name that the protocol does not accept."""
 
 
+class NotOwnerOnly(RuntimeError):
+    """A file of the run that another user owns: it could read it or block the run."""
+
+
 def check_token(what: str, value: str, max_len: int) -> str:
     """Refuse ``value`` unless it is 1..=max_len characters of ``[A-Za-z0-9_-]``."""
     if not value:
@@ -67,6 +71,38 @@ class RunId:
         config.global_cfg.node.cleanup_dead_nodes_on_creation = True
         config.global_cfg.node.cleanup_dead_nodes_on_destruction = True
         return config
+
+    def own_files(self) -> None:
+        """Make the run's files its user's alone, as ``RunId::create_node`` in Rust, whose
+        comment says why a umask is not enough (iceoryx2 sets modes itself, and makes the
+        node counter in /dev/shm 0666). Call before creating a node (the root becomes 0700
+        before iceoryx2 puts a file there) and again after (the node counter becomes 0600).
+        Raises :class:`NotOwnerOnly` for a root or shared-memory file of another user.
+        """
+        euid = os.geteuid()
+        root = self.root_dir
+        try:
+            os.makedirs(IPC_BASE_DIR, exist_ok=True)
+            os.mkdir(root, 0o700)
+        except FileExistsError:
+            pass
+        except OSError as e:
+            raise NotOwnerOnly(f"{root} cannot be created ({e})") from e
+        paths = [(root, 0o700)] + [
+            (Path(SHM_DIR, n), 0o600) for n in _listdir(SHM_DIR) if n.startswith(self.file_prefix)
+        ]
+        for path, mode in paths:
+            try:
+                st = os.lstat(path)
+            except FileNotFoundError:  # removed meanwhile by a process of the run
+                continue
+            if st.st_uid != euid:
+                raise NotOwnerOnly(f"{path} belongs to uid {st.st_uid}, not to this process's uid {euid}")
+            if st.st_mode & 0o777 & ~mode:
+                try:
+                    os.chmod(path, mode)
+                except OSError as e:
+                    raise NotOwnerOnly(f"{path} cannot be made {mode:o} ({e})") from e
 
     def leftover_files(self) -> list[Path]:
         """Every file of this run: shared memory under /dev/shm and files under its root."""

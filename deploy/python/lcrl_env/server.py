@@ -65,6 +65,7 @@ class Ports:
     """The node and every port of one env-server; :meth:`close` drops them in order."""
 
     def __init__(self, run: RunId, names: EnvServiceNames, problem: str) -> None:
+        run.own_files()
         self.node = (
             iox2.NodeBuilder.new()
             # Our own handlers decide what a signal means (see Termination).
@@ -72,6 +73,7 @@ class Ports:
             .config(run.iceoryx_config())
             .create(iox2.ServiceType.Ipc)
         )
+        run.own_files()
         node = self.node
         # open_or_create: actors that outlived a killed server still hold these open.
         step = (

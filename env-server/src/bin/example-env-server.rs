@@ -188,9 +188,7 @@ fn answer(request: &EnvRequest, actors: &mut HashMap<u64, Actor>) -> EnvResponse
 
 fn serve(run: &RunId, termination: &Termination) -> Result<StatusInfo, Box<dyn Error>> {
     let names = EnvServiceNames::new(run, PROBLEM)?;
-    let node = NodeBuilder::new()
-        .config(&run.iceoryx_config()?)
-        .create::<ipc::Service>()?;
+    let node = run.create_node(NodeBuilder::new())?;
     let server = node
         .service_builder(&service_name(&names.step)?)
         .request_response::<EnvRequest, EnvResponse>()
@@ -251,6 +249,7 @@ fn serve(run: &RunId, termination: &Termination) -> Result<StatusInfo, Box<dyn E
 }
 
 fn main() -> Result<(), Box<dyn Error>> {
+    lcrl_proto::restrict_new_files_to_owner();
     let run_id = std::env::args()
         .skip_while(|a| a != "--run-id")
         .nth(1)
