@@ -257,3 +257,136 @@ fn kind_of(value: &Value) -> &'static str {
         Value::Object(_) => "an object",
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    use crate::problems::{EnvOptions, build_env};
+
+    /// Cases per property: a few seconds in CI.
+    const CASES: u32 = 1024;
+
+    /// Valid commands of both problems.
+    const COMMANDS: &[&str] = &[
+        r#"{"reset": {}}"#,
+        r#"{"reset": {"seed": 3}}"#,
+        r#"{"reset": {"state": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]}}"#,
+        r#"{"reset": {"state": [3.0, -1.0]}}"#,
+        r#"{"reset": null}"#,
+        r#"{"action": [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5]}"#,
+        r#"{"action": [1.5]}"#,
+        r#"{"action": [-2.0]}"#,
+        r#"{"action": ["NaN", "inf", "-inf", 1e308, -1e308, 5e-324, 0, -0]}"#,
+    ];
+
+    /// Fragments a broken command is made of.
+    const PIECES: &[&str] = &[
+        "{",
+        "}",
+        "[",
+        "]",
+        "\"",
+        ",",
+        ":",
+        "null",
+        "1e999",
+        "18446744073709551616",
+        "-1",
+        "\u{0}",
+        "\u{feff}",
+        r#""NaN""#,
+        r#""inf""#,
+        r#""seed": 1"#,
+        r#""state": []"#,
+    ];
+
+    /// One line: a valid command, one with a fragment or arbitrary bytes spliced in (at a
+    /// random place, over up to 4 bytes), or arbitrary bytes.
+    fn line() -> impl Strategy<Value = Vec<u8>> {
+        let command = proptest::sample::select(COMMANDS).prop_map(|c| c.as_bytes().to_vec());
+        let bytes = proptest::collection::vec(any::<u8>(), 0..24);
+        let piece = prop_oneof![
+            proptest::sample::select(PIECES).prop_map(|p| p.as_bytes().to_vec()),
+            bytes.clone(),
+        ];
+        let spliced = (
+            command.clone(),
+            any::<prop::sample::Index>(),
+            0usize..4,
+            piece,
+        )
+            .prop_map(|(mut line, at, span, with)| {
+                let at = at.index(line.len() + 1);
+                let end = (at + span).min(line.len());
+                line.splice(at..end, with);
+                line
+            });
+        prop_oneof![2 => command, 2 => spliced, 1 => bytes]
+    }
+
+    /// Input: up to 16 lines.
+    fn input() -> impl Strategy<Value = Vec<u8>> {
+        proptest::collection::vec(line(), 0..16).prop_map(|lines| lines.join(&b'\n'))
+    }
+
+    /// Whether the tool answers `line` (it skips blank ones).
+    fn answered(line: &[u8]) -> bool {
+        std::str::from_utf8(line).map_or(true, |text| !text.trim().is_empty())
+    }
+
+    /// The answers to `input` on `problem`, checked: one JSON object per non-blank line.
+    fn check(problem: &str, input: &[u8]) -> Vec<Value> {
+        let (mut env, objective) = build_env(&EnvOptions {
+            problem,
+            ..Default::default()
+        })
+        .expect("a shipped problem");
+        let mut output = Vec::new();
+        run(env.as_mut(), objective, input, &mut output).expect("in-memory I/O cannot fail");
+        let lines: Vec<&[u8]> = input.split_inclusive(|&b| b == b'\n').collect();
+        let expected = lines.iter().filter(|l| answered(l)).count();
+        let answers: Vec<Value> = String::from_utf8(output)
+            .expect("answers are UTF-8")
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("every answer is JSON"))
+            .collect();
+        assert_eq!(answers.len(), expected, "one answer per non-blank line");
+        assert!(answers.iter().all(Value::is_object));
+        answers
+    }
+
+    /// The inputs reach the environment: some of their lines are accepted commands.
+    #[test]
+    fn the_inputs_reach_past_the_parser() {
+        use proptest::strategy::ValueTree;
+        use proptest::test_runner::TestRunner;
+        let mut runner = TestRunner::deterministic();
+        let mut accepted = 0;
+        for _ in 0..100 {
+            let input = input().new_tree(&mut runner).expect("a case").current();
+            let answers = check("8d", &input);
+            accepted += answers.iter().filter(|a| a.get("obs").is_some()).count();
+        }
+        assert!(accepted >= 20, "{accepted} accepted commands in 100 inputs");
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig {
+            cases: CASES,
+            failure_persistence: None,
+            ..ProptestConfig::default()
+        })]
+
+        #[test]
+        fn every_line_of_any_input_gets_one_answer_on_8d(input in input()) {
+            check("8d", &input);
+        }
+
+        #[test]
+        fn every_line_of_any_input_gets_one_answer_on_pendulum(input in input()) {
+            check("pendulum", &input);
+        }
+    }
+}

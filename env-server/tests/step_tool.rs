@@ -584,3 +584,59 @@ fn unknown_problems_and_inapplicable_flags_exit_2_with_a_message() {
         );
     }
 }
+
+/// Garbage on stdin, the process as a user starts it: every line is answered (refused), the
+/// tool ends normally at the end of its input (status 0, as for any input it can read), and
+/// nothing panics or aborts (101, 134) — not a megabyte-long line, not JSON nested a hundred
+/// thousand deep, not arbitrary bytes.
+#[test]
+fn garbage_on_stdin_is_refused_line_by_line_without_a_panic() {
+    let mut input = Vec::new();
+    // Arbitrary bytes from a fixed linear congruential generator (so a failure repeats).
+    let mut x: u64 = 0x2545_f491_4f6c_dd1d;
+    for _ in 0..16_384 {
+        x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+        input.push((x >> 56) as u8);
+    }
+    input.push(b'\n');
+    input.extend(std::iter::repeat_n(b'[', 100_000));
+    input.push(b'\n');
+    input.extend_from_slice(b"{\"action\": [");
+    input.extend(std::iter::repeat_n(&b"1e308,"[..], 200_000).flatten());
+    input.extend_from_slice(b"1]}\n");
+    input.extend(std::iter::repeat_n(b'7', 1 << 20));
+    input.push(b'\n');
+    let non_blank = input
+        .split(|&b| b == b'\n')
+        .filter(|l| std::str::from_utf8(l).map_or(true, |t| !t.trim().is_empty()))
+        .count();
+
+    let mut child = Command::new(BIN)
+        .args(["step", "--problem", "8d"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start env-server");
+    // Written from a thread: the answers fill the stdout pipe while input is still going in.
+    let mut stdin = child.stdin.take().expect("stdin");
+    let writer = std::thread::spawn(move || stdin.write_all(&input));
+    let out = child.wait_with_output().expect("env-server step ends");
+    writer
+        .join()
+        .expect("writer thread")
+        .expect("stdin written");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let answers: Vec<Value> = String::from_utf8(out.stdout)
+        .expect("answers are UTF-8")
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l}: {e}")))
+        .collect();
+    assert_eq!(answers.len(), non_blank);
+    assert!(
+        answers.iter().all(|a| a["error"].is_string()),
+        "{answers:?}"
+    );
+}
