@@ -96,6 +96,17 @@ impl Layout {
         if let Some(i) = sizes.iter().position(|&s| s == 0) {
             return Err(NnError::Layout(format!("size {i} is zero")));
         }
+        // Sizes may come from another process (an actor reads them from the policy header):
+        // a parameter count that overflows would wrap in a release build, so that a tiny
+        // weight vector matched a network of billions of units.
+        let count = sizes.windows(2).try_fold(0usize, |sum, w| {
+            w[1].checked_mul(w[0])?.checked_add(w[1])?.checked_add(sum)
+        });
+        if count.is_none() {
+            return Err(NnError::Layout(format!(
+                "sizes {sizes:?} have more parameters than fit a usize"
+            )));
+        }
         Ok(Layout { sizes, activations })
     }
 
