@@ -120,6 +120,7 @@ pub fn parse_table(text: &str, source: &str) -> Result<Linac, TableError> {
     let mut cavities = Vec::new();
     let mut first_seen: HashMap<String, u64> = HashMap::new();
     let mut last_line = header_line;
+    let mut totals = [0.0f64; 3];
     for record in records {
         let record = record.map_err(csv_error)?;
         let line = record.position().map_or(0, |p| p.line());
@@ -141,6 +142,20 @@ pub fn parse_table(text: &str, source: &str) -> Result<Linac, TableError> {
             columns: &columns,
         };
         let cavity = row.cavity()?;
+        // Each cavity's model is finite (checked in `cavity`); their sums must be too.
+        let worst = model_extremes(&cavity);
+        for (total, (name, value, _)) in totals.iter_mut().zip(worst) {
+            *total += value;
+            if !total.is_finite() {
+                return Err(row_error(
+                    line,
+                    format!(
+                        "the linac's {name} summed over the cavities up to this row is {total}: \
+                         the sum must stay finite"
+                    ),
+                ));
+            }
+        }
         if let Some(first) = first_seen.insert(cavity.id.clone(), line) {
             return Err(row.error(
                 ID,
@@ -316,6 +331,27 @@ impl Row<'_> {
                 ));
             }
         }
+        // What the simulator serves must be a number everywhere on the operating range: an
+        // overflowing heat, trip rate or energy (a huge trip_slope or length, a tiny shunt
+        // impedance) would otherwise reach a client as inf with status Ok.
+        for (name, value, g) in model_extremes(&cavity) {
+            if !value.is_finite() {
+                let (column, parts) = match name {
+                    "heat" => (SHUNT, "length, shunt_impedance and Q0 or c2,c1,c0"),
+                    "trip rate" => (TRIP_SLOPE, "trip_slope and trip_offset"),
+                    _ => (LENGTH, "length"),
+                };
+                return Err(self.error(
+                    column,
+                    format!(
+                        "the model's {name} is {value} at G = {g} MV/m (from {parts}); it \
+                         must be finite over [{}, {}] MV/m",
+                        cavity.min_gradient(),
+                        cavity.max_gradient()
+                    ),
+                ));
+            }
+        }
         Ok(cavity)
     }
 
@@ -350,6 +386,41 @@ impl Row<'_> {
             )),
         }
     }
+}
+
+/// The largest energy gain (MeV), trip rate (/h) and heat (W) of a cavity over its operating
+/// range, each with its name and the gradient where it is reached (a NaN wins, so it is
+/// reported). Energy `G l` and the trip rate `exp(A + s (G − G0))` are monotonic in G, so
+/// their extremes are at the ends; the heat `G² l / (R Q(G))`, with Q positive over the
+/// range, has its only interior stationary point where `c1 G + 2 c0 = 0`.
+fn model_extremes(cavity: &Cavity) -> [(&'static str, f64, f64); 3] {
+    let (lo, hi) = (cavity.min_gradient(), cavity.max_gradient());
+    let mut heat_points = vec![lo, hi];
+    if let Some(c) = cavity.q_curve
+        && c.c1 != 0.0
+    {
+        let g = -2.0 * c.c0 / c.c1;
+        if g > lo && g < hi {
+            heat_points.push(g);
+        }
+    }
+    let key = |x: f64| if x.is_nan() { f64::INFINITY } else { x };
+    let largest = |points: &[f64], f: &dyn Fn(f64) -> f64| {
+        points
+            .iter()
+            .map(|&g| (f(g), g))
+            .max_by(|a, b| key(a.0).total_cmp(&key(b.0)))
+            .unwrap_or((f(lo), lo))
+    };
+    let (heat, g_heat) = largest(&heat_points, &|g| cavity.heat(g));
+    let (trip, g_trip) = largest(&[lo, hi], &|g| cavity.trip_rate(g));
+    let (energy, g_energy) = largest(&[lo, hi], &|g| cavity.energy(g).abs());
+    // Energy first: a length that overflows it overflows the heat too, and is named so.
+    [
+        ("energy gain", energy, g_energy),
+        ("trip rate", trip, g_trip),
+        ("heat", heat, g_heat),
+    ]
 }
 
 /// Where on `[lo, hi]` the cavity's Q is lowest, and that Q: an end point, or the vertex of
@@ -583,6 +654,40 @@ mod tests {
             &format!("# note\n{HEADER}\n\n{GOOD_ROW}\nA-2,C20,0,960,5e9,,,,,,6,\n"),
             5,
             "length",
+        );
+    }
+
+    #[test]
+    fn a_model_that_overflows_on_the_operating_range_is_refused_naming_the_row() {
+        // exp(A + 1000 (6 − 7)) is 0 at the low end but inf at max_gset: trip = inf.
+        let msg = refusal(&with_row("A-2,C20,0.5,960,5e9,,,,1000,-7,6,"));
+        assert!(
+            msg.starts_with("t.csv:3: column 'trip_slope': the model's trip rate is inf"),
+            "{msg}"
+        );
+        // A shunt impedance so small that the heat overflows.
+        let msg = refusal(&with_row("A-2,C20,0.5,1e-306,5e9,,,,,,6,"));
+        assert!(
+            msg.starts_with("t.csv:3: column 'shunt_impedance': the model's heat is inf"),
+            "{msg}"
+        );
+        // A length whose energy gain overflows.
+        let msg = refusal(&with_row("A-2,C20,1e308,960,5e9,,,,,,6,"));
+        assert!(msg.starts_with("t.csv:3: column 'length'"), "{msg}");
+        assert!(msg.contains("energy gain is inf"), "{msg}");
+        // Heat finite at both ends (about 9e303 W) but not in between: Q(G) = G² − 8G +
+        // 16.000001 stays positive, and at the heat's stationary point G = 2 c0 / −c1 ≈ 4 it
+        // is 1e-6, where G² l / (R Q) overflows.
+        let text = with_row("A-2,C20,1,1e-291,5e9,1,-8,16.000001,,,6,");
+        let msg = refusal(&text);
+        assert!(msg.starts_with("t.csv:3: column 'shunt_impedance'"), "{msg}");
+        assert!(msg.contains("heat is inf at G = 4.0000"), "{msg}");
+        // Each cavity finite, the linac's sum not: named at the row where it overflows.
+        let big = "A-2,C20,0.5,960,5e9,,,,1,-705.2,6,";
+        let msg = refusal(&format!("{HEADER}\n{big}\n{}\n", big.replace("A-2", "A-3")));
+        assert!(
+            msg.starts_with("t.csv:3: the linac's trip rate summed over the cavities"),
+            "{msg}"
         );
     }
 
