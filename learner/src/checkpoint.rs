@@ -54,8 +54,9 @@ pub const FORMAT_VERSION: u32 = 3;
 const MAGIC: &[u8; 8] = b"LCRLSTAT";
 /// Magic, version (u32), payload length (u64), payload hash (u64).
 const HEADER_LEN: usize = 8 + 4 + 8 + 8;
-/// Configuration keys a resume may change: the run's length (to extend a run).
-pub const RESUMABLE_KEYS: &[&str] = &["steps"];
+/// Configuration keys a resume may change: the run's length (to extend a run) and how often
+/// it writes checkpoints (which changes no result).
+pub const RESUMABLE_KEYS: &[&str] = &["steps", "runtime.checkpoint_every"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -85,6 +86,16 @@ pub enum CheckpointError {
     ConfigMismatch {
         path: PathBuf,
         /// `key: checkpoint value → this run's value`, one per differing key.
+        differences: Vec<String>,
+    },
+    #[error(
+        "{path} is not the checkpoint of the run in {}: its configuration differs from \
+         config.toml there; differing keys (state.bin → config.toml): {}",
+        path.parent().map_or_else(String::new, |d| d.display().to_string()),
+        differences.join("; ")
+    )]
+    ForeignState {
+        path: PathBuf,
         differences: Vec<String>,
     },
     #[error("{path}: the checkpoint's configuration does not parse: {message}")]
@@ -563,8 +574,29 @@ pub fn check_config(
 /// The configuration to resume `dir` with: the checkpoint's own, with `steps` replaced when
 /// given (to extend a run). What `learner train --resume DIR [--steps N]` trains.
 pub fn resume_config(dir: &Path, steps: Option<u64>) -> Result<TrainConfig, CheckpointError> {
-    let state = read_state(dir)?;
-    let mut cfg = parse_config(&state.config_toml, &dir.join(STATE_FILE))?;
+    state_config(&read_state(dir)?, dir, steps)
+}
+
+/// [`resume_config`] of a state already read from `dir`; refuses a state whose configuration
+/// is not the one in `dir/config.toml` (in any key but [`RESUMABLE_KEYS`]): a `state.bin`
+/// copied from another run (another problem, agent or seed) would otherwise be continued in
+/// this run's directory under this run's name.
+pub fn state_config(
+    state: &TrainingState,
+    dir: &Path,
+    steps: Option<u64>,
+) -> Result<TrainConfig, CheckpointError> {
+    let path = dir.join(STATE_FILE);
+    let mut cfg = parse_config(&state.config_toml, &path)?;
+    let run_config = dir.join("config.toml");
+    // A run directory always has one; without it there is nothing to compare with.
+    if let Ok(text) = std::fs::read_to_string(&run_config) {
+        let run = parse_config(&text, &run_config)?;
+        let differences = config_differences(state, &run, &path)?;
+        if !differences.is_empty() {
+            return Err(CheckpointError::ForeignState { path, differences });
+        }
+    }
     if let Some(steps) = steps {
         cfg.steps = steps;
     }

@@ -288,15 +288,45 @@ impl LargeLinacTuning {
     }
 }
 
+/// How the learner process runs the training: options that change no result of a serial
+/// run but that a resumed run must keep (`--checkpoint-every` especially: a resume that
+/// forgot it would write no checkpoint, and a later kill would lose everything since).
+/// Saved with the rest of the configuration, in `config.toml` and in every checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// `--checkpoint-every`: updates between checkpoints (`state.bin`); 0: none.
+    pub checkpoint_every: u64,
+    /// `--publish-every` (distributed mode): updates between policy publications.
+    pub publish_every: u64,
+    /// `--lockstep` (distributed mode).
+    pub lockstep: bool,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self {
+            checkpoint_every: 0,
+            publish_every: 1,
+            lockstep: false,
+        }
+    }
+}
+
 /// Everything a training run needs; written to `config.toml` in the run directory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
     /// `8d`, `16d`, `32d`, `north-linac` or `pendulum`.
     pub problem: String,
-    /// A cavity table to load instead of the shipped one (CEBAF problems only).
+    /// A cavity table to load instead of the shipped one (CEBAF problems only); `learner
+    /// train` records it as an absolute path, so a resume from another directory finds it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub table: Option<std::path::PathBuf>,
+    /// [`lcrl_physics::table::table_hash`] of `table` when the run started (16 hex digits),
+    /// so that a resume refuses a table edited since ([`TrainConfig::check_table`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub table_hash: Option<String>,
     pub agent: AgentKind,
     /// `heat`, `trip`, `multi`, `pareto` (CEBAF) or `reward` (Pendulum); see
     /// [`parse_objective`].
@@ -311,6 +341,8 @@ pub struct TrainConfig {
     pub constraint: ConstraintConfig,
     #[serde(default)]
     pub eval: EvalConfig,
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -324,7 +356,24 @@ pub enum ConfigError {
     Parse { path: String, message: String },
     #[error("invalid configuration: {0}")]
     Invalid(String),
+    #[error(
+        "cavity table {}: its content changed since the run started (hash {found}, the run's \
+         {expected}); restore the table or start a new run",
+        path.display()
+    )]
+    TableChanged {
+        path: std::path::PathBuf,
+        expected: String,
+        found: String,
+    },
+    #[error(transparent)]
+    Table(#[from] lcrl_physics::registry::RegistryError),
 }
+
+/// The problem of a run when neither the command line nor the config file names one.
+pub const DEFAULT_PROBLEM: &str = "8d";
+/// The agent of a run when neither the command line nor the config file names one.
+pub const DEFAULT_AGENT: AgentKind = AgentKind::SparseLcTd3;
 
 impl TrainConfig {
     /// Built-in defaults for a problem and agent.
@@ -333,6 +382,7 @@ impl TrainConfig {
         let mut cfg = Self {
             problem: problem.to_string(),
             table: None,
+            table_hash: None,
             agent,
             objective: if pendulum {
                 lcrl_physics::Objective::Reward
@@ -344,6 +394,7 @@ impl TrainConfig {
             td3: Td3Config::default(),
             constraint: ConstraintConfig::default(),
             eval: EvalConfig::default(),
+            runtime: RuntimeConfig::default(),
         };
         if pendulum {
             // Pendulum is a 200-step control task, not a one-step configuration choice:
@@ -386,6 +437,80 @@ impl TrainConfig {
         merged
             .try_into()
             .map_err(|e: toml::de::Error| parse_err(e.to_string()))
+    }
+
+    /// A config file over the defaults, with the problem and the agent taken, in this order,
+    /// from the command line (`problem`, `agent`), from the file's own `problem` and `agent`
+    /// keys, or from [`DEFAULT_PROBLEM`] and [`DEFAULT_AGENT`]; the per-problem defaults are
+    /// those of the problem and agent so chosen.
+    pub fn from_toml_file_text(
+        text: &str,
+        path: &str,
+        problem: Option<&str>,
+        agent: Option<AgentKind>,
+    ) -> Result<Self, ConfigError> {
+        let parse_err = |message: String| ConfigError::Parse {
+            path: path.to_string(),
+            message,
+        };
+        let file: toml::Table = toml::from_str(text).map_err(|e| parse_err(e.to_string()))?;
+        let file_problem = match file.get("problem") {
+            None => None,
+            Some(toml::Value::String(p)) => Some(p.clone()),
+            Some(other) => {
+                return Err(parse_err(format!(
+                    "key problem: expected a string, got {other}"
+                )));
+            }
+        };
+        let file_agent = match file.get("agent") {
+            None => None,
+            Some(v) => Some(
+                AgentKind::deserialize(v.clone())
+                    .map_err(|e| parse_err(format!("key agent: {e}")))?,
+            ),
+        };
+        let problem = problem
+            .map(str::to_string)
+            .or(file_problem)
+            .unwrap_or_else(|| DEFAULT_PROBLEM.to_string());
+        let agent = agent.or(file_agent).unwrap_or(DEFAULT_AGENT);
+        let mut cfg = Self::from_toml_over_defaults(text, path, &problem, agent)?;
+        cfg.problem = problem;
+        cfg.agent = agent;
+        Ok(cfg)
+    }
+
+    /// [`lcrl_physics::table::table_hash`] of the run's cavity table, as recorded in
+    /// `table_hash`; `None` for a shipped table (or Pendulum).
+    pub fn current_table_hash(&self) -> Result<Option<String>, ConfigError> {
+        let Some(path) = &self.table else {
+            return Ok(None);
+        };
+        let problem = lcrl_physics::Problem::by_name(&self.problem)
+            .map_err(|e| ConfigError::Invalid(format!("table {}: {e}", path.display())))?;
+        let linac = lcrl_physics::registry::load_linac(problem, Some(path))?;
+        Ok(Some(format!(
+            "{:016x}",
+            lcrl_physics::table::table_hash(&linac)
+        )))
+    }
+
+    /// Refuses a cavity table whose content differs from the one the run started with (when
+    /// the run recorded its hash), naming the table.
+    pub fn check_table(&self) -> Result<(), ConfigError> {
+        let (Some(path), Some(expected)) = (&self.table, &self.table_hash) else {
+            return Ok(());
+        };
+        let found = self.current_table_hash()?.unwrap_or_default();
+        if &found != expected {
+            return Err(ConfigError::TableChanged {
+                path: path.clone(),
+                expected: expected.clone(),
+                found,
+            });
+        }
+        Ok(())
     }
 
     pub fn to_toml(&self) -> String {
@@ -441,11 +566,84 @@ impl TrainConfig {
                 self.eval.preferences, self.eval.optimum_front_points
             ));
         }
-        if self.constraint.margin < 0.0 {
+        let c = &self.constraint;
+        // Every rate, weight and noise scale: a NaN or an infinity here would train NaN
+        // weights, and a negative one the wrong way.
+        let positive = [
+            ("td3.actor_lr", f64::from(t.actor_lr)),
+            ("td3.critic_lr", f64::from(t.critic_lr)),
+            ("constraint.surrogate_lr", f64::from(c.surrogate_lr)),
+            ("constraint.library_lr", f64::from(c.library_lr)),
+            ("constraint.tmax", c.tmax),
+        ];
+        for (key, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return bad(format!("{key} must be a positive number, got {value}"));
+            }
+        }
+        let non_negative = [
+            ("td3.exploration_noise", f64::from(t.exploration_noise)),
+            ("td3.target_noise", f64::from(t.target_noise)),
+            ("td3.target_noise_clip", f64::from(t.target_noise_clip)),
+            ("constraint.beta", f64::from(c.beta)),
+            ("constraint.margin", c.margin),
+            ("constraint.stlsq_threshold", f64::from(c.stlsq_threshold)),
+        ];
+        for (key, value) in non_negative {
+            if !(value.is_finite() && value >= 0.0) {
+                return bad(format!("{key} must be a number ≥ 0, got {value}"));
+            }
+        }
+        // Decays multiply a rate: above 1 it grows without bound, at 0 learning stops.
+        for (key, value) in [
+            ("td3.lr_decay", t.lr_decay),
+            ("td3.exploration_decay", t.exploration_decay),
+        ] {
+            if !(value > 0.0 && value <= 1.0) {
+                return bad(format!("{key} must lie in (0, 1], got {value}"));
+            }
+        }
+        if c.surrogate_hidden.is_empty() || c.surrogate_hidden.contains(&0) {
             return bad(format!(
-                "constraint.margin must be ≥ 0, got {}",
-                self.constraint.margin
+                "constraint.surrogate_hidden must list positive layer sizes, got {:?}",
+                c.surrogate_hidden
             ));
+        }
+        if c.stlsq_every == 0 {
+            return bad("constraint.stlsq_every must be at least 1".into());
+        }
+        if t.replay_capacity < t.batch_size {
+            return bad(format!(
+                "td3.replay_capacity ({}) must be at least td3.batch_size ({})",
+                t.replay_capacity, t.batch_size
+            ));
+        }
+        if self.runtime.publish_every == 0 {
+            return bad("runtime.publish_every must be at least 1".into());
+        }
+        let pendulum = self.problem == lcrl_physics::pendulum::PROBLEM_NAME;
+        if pendulum != (self.objective == Objective::Reward) {
+            return bad(format!(
+                "objective {} does not apply to problem {} (pendulum has only reward; the \
+                 CEBAF problems heat, trip, multi and pareto)",
+                objective_name(self.objective),
+                self.problem
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks the settings that depend on the problem's environment: the training margin
+    /// must leave a non-empty band (`spec`'s constraint narrowed by it on each side).
+    pub fn validate_for(&self, spec: &lcrl_physics::EnvSpec) -> Result<(), ConfigError> {
+        let band = spec.constraint;
+        let narrowed = band.tightened(self.constraint.margin);
+        if !(narrowed.lower < narrowed.upper) {
+            return Err(ConfigError::Invalid(format!(
+                "constraint.margin {} leaves no band: the band is [{}, {}] and the margin \
+                 narrows it on each side; it must be below half the band's width",
+                self.constraint.margin, band.lower, band.upper
+            )));
         }
         Ok(())
     }

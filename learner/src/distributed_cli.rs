@@ -7,7 +7,7 @@ use anyhow::Context;
 use lcrl_learner::distributed::{DistributedError, DistributedOptions, train_distributed};
 use lcrl_proto::{RunId, Termination};
 
-use super::{BadInput, TrainArgs, outcome, refused_resume, resolve, resume_config};
+use super::{BadInput, TrainArgs, check_new_out, outcome, refused_resume, resolve, resume_config};
 
 /// Seconds between the learner's status lines.
 const STATUS_EVERY: Duration = Duration::from_secs(5);
@@ -23,7 +23,10 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let run = RunId::new(run_id).map_err(|e| BadInput(e.to_string()))?;
     let termination = Termination::install()?;
     let (cfg, out) = match &args.resume {
-        Some(dir) => (resume_config(args, dir)?, dir.clone()),
+        Some(dir) => match resume_config(args, dir)? {
+            Some(cfg) => (cfg, dir.clone()),
+            None => return Ok(()),
+        },
         None => {
             let cfg = resolve(args)?;
             let out = args.out.clone().unwrap_or_else(|| {
@@ -35,13 +38,14 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
                     cfg.seed
                 ))
             });
+            check_new_out(&out)?;
             (cfg, out)
         }
     };
     let options = DistributedOptions {
-        lockstep: args.lockstep,
-        publish_every: args.publish_every,
-        checkpoint_every: args.checkpoint_every,
+        lockstep: cfg.runtime.lockstep,
+        publish_every: cfg.runtime.publish_every,
+        checkpoint_every: cfg.runtime.checkpoint_every,
         resume: args.resume.is_some(),
         status_every: STATUS_EVERY,
         evaluate_on: args.evaluate_on,

@@ -17,14 +17,16 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use lcrl_learner::checkpoint::CheckpointError;
-use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
+use lcrl_learner::config::{
+    AgentKind, ConfigError, DEFAULT_AGENT, DEFAULT_PROBLEM, LibraryFit, TrainConfig,
+};
 use lcrl_learner::distributed::DistributedError;
 use lcrl_learner::train::{
     Evaluation, LogProgress, Progress, SerialOptions, Summary, TrainError,
     train_serial_interruptible,
 };
 use lcrl_physics::Objective;
-use lcrl_physics::registry::{Choice, load_linac};
+use lcrl_physics::registry::Choice;
 
 mod distributed_cli;
 mod experiments_cli;
@@ -71,9 +73,10 @@ struct TrainArgs {
     /// Distributed mode: publish the policy after every transition; actors wait for it.
     #[arg(long, requires = "run_id")]
     lockstep: bool,
-    /// Distributed mode: publish the policy every this many updates.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
-    publish_every: u64,
+    /// Distributed mode: publish the policy every this many updates [default: 1; a resumed
+    /// run keeps its checkpoint's].
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    publish_every: Option<u64>,
     /// Distributed mode: where the periodic evaluations (metrics.csv, the summary, the gap
     /// to the reference optimum) are scored [default: model; a resumed run keeps its
     /// checkpoint's choice]. env-server costs machine time: each evaluation (every
@@ -83,22 +86,26 @@ struct TrainArgs {
     #[arg(long, value_enum, value_name = "WHERE")]
     evaluate_on: Option<lcrl_learner::distributed::EvaluateOn>,
     /// Write a resumable checkpoint (state.bin: weights, optimiser state, replay buffer, RNG
-    /// states, counters) every this many updates; 0 turns it off.
-    #[arg(long, default_value_t = 0, value_name = "M")]
-    checkpoint_every: u64,
-    /// Continue the run in DIR from its last checkpoint (its config.toml is used; --steps may
-    /// extend the run, other settings may not change).
+    /// states, counters) every this many updates; 0 turns it off [default: 0; a resumed run
+    /// keeps its checkpoint's unless given].
+    #[arg(long, value_name = "M")]
+    checkpoint_every: Option<u64>,
+    /// Continue the run in DIR from its last checkpoint, with the checkpoint's configuration
+    /// and options (--checkpoint-every, --publish-every, --lockstep); --steps may extend the
+    /// run and --checkpoint-every change, any other setting given must equal the
+    /// checkpoint's. A finished run resumed without --steps says so and exits 0.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "out"])]
     resume: Option<PathBuf>,
-    /// Problem: 8d, 16d, 32d, north-linac (CEBAF) or pendulum.
-    #[arg(long, default_value = "8d")]
-    problem: String,
+    /// Problem: 8d, 16d, 32d, north-linac (CEBAF) or pendulum [default: the config file's
+    /// problem, or 8d].
+    #[arg(long)]
+    problem: Option<String>,
     /// Cavity table CSV to use instead of the shipped one (CEBAF problems).
     #[arg(long, value_name = "FILE")]
     table: Option<PathBuf>,
-    /// Agent: td3, lc-td3 or sparse-lc-td3.
-    #[arg(long, value_enum, default_value = "sparse-lc-td3")]
-    agent: AgentKind,
+    /// Agent [default: the config file's agent, or sparse-lc-td3].
+    #[arg(long, value_enum)]
+    agent: Option<AgentKind>,
     /// Objective: heat, trip or multi on CEBAF (default heat), or pareto for a conditional
     /// multi-objective policy scored by hypervolume; reward on pendulum.
     #[arg(long, value_parser = lcrl_learner::config::parse_objective)]
@@ -110,7 +117,7 @@ struct TrainArgs {
     #[arg(long)]
     seed: Option<u64>,
     /// TOML file overriding any subset of the defaults (see `config.toml` of any run for
-    /// every key); command-line flags override the file.
+    /// every key, `problem` and `agent` included); command-line flags override the file.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Run directory (default runs/<problem>-<agent>-<objective>-s<seed>-<unix time>).
@@ -135,8 +142,10 @@ Exit status:
   0    training ended and the run directory is complete
   1    a failure during training (env-server, iceoryx2, writing a checkpoint, a damaged
        state file)
-  2    bad input: unknown problem, bad config, table or flags, a spec mismatch with the
-       env-server, a checkpoint that cannot continue this run
+  2    bad input: unknown problem, bad config, table or flags, a run too large for the
+       memory available, an --out that holds a run, a spec mismatch with the env-server,
+       a checkpoint that cannot continue this run (another configuration, another run's
+       state.bin, a cavity table edited since)
   130  interrupted by SIGINT or SIGTERM (serial and distributed), after writing a
        checkpoint when --checkpoint-every is on (serial mode: at the end of the episode
        in progress); continue with --resume DIR. A second signal exits at once (130).";
@@ -156,13 +165,17 @@ fn interrupted(e: &anyhow::Error) -> bool {
 }
 
 /// Why a checkpoint cannot continue this run (another configuration, nothing left to
-/// resume, a serial run's), when that is the failure: the user's choice of directory or
-/// flags, so bad input (exit 2), in serial and distributed mode alike.
+/// resume, a serial run's, another run's state file, an edited cavity table), when that is
+/// the failure: the user's choice of directory or flags, so bad input (exit 2), in serial and
+/// distributed mode alike.
 pub(crate) fn refused_resume(e: &TrainError) -> Option<String> {
     match e {
         TrainError::State(
-            e @ (CheckpointError::ConfigMismatch { .. } | CheckpointError::Restore(_)),
+            e @ (CheckpointError::ConfigMismatch { .. }
+            | CheckpointError::ForeignState { .. }
+            | CheckpointError::Restore(_)),
         ) => Some(e.to_string()),
+        TrainError::Config(e @ ConfigError::TableChanged { .. }) => Some(e.to_string()),
         _ => None,
     }
 }
@@ -194,11 +207,25 @@ pub(crate) fn outcome(summary: &Summary) -> String {
 #[error("{0}")]
 pub(crate) struct BadInput(pub(crate) String);
 
-/// The command line's settings over `cfg`: all but the problem, the agent and `--steps`,
-/// which a new run and a resumed one take differently.
-fn apply_overrides(args: &TrainArgs, cfg: &mut TrainConfig) {
+/// A table path as given, made absolute against the working directory, so that the run's
+/// config.toml names the same file from anywhere (a resume may start elsewhere).
+fn absolute_table(path: &Path) -> anyhow::Result<PathBuf> {
+    std::path::absolute(path)
+        .map_err(|e| BadInput(format!("--table {}: {e}", path.display())).into())
+}
+
+/// The command line's settings over `cfg`: all but `--steps`, which a new run and a resumed
+/// one take differently. A flag not given leaves `cfg` as it is, so on a resume only a flag
+/// that was given can differ from the checkpoint's configuration.
+fn apply_overrides(args: &TrainArgs, cfg: &mut TrainConfig) -> anyhow::Result<()> {
+    if let Some(p) = &args.problem {
+        cfg.problem = p.clone();
+    }
+    if let Some(a) = args.agent {
+        cfg.agent = a;
+    }
     if let Some(t) = &args.table {
-        cfg.table = Some(t.clone());
+        cfg.table = Some(absolute_table(t)?);
     }
     if let Some(o) = args.objective {
         cfg.objective = o;
@@ -218,50 +245,107 @@ fn apply_overrides(args: &TrainArgs, cfg: &mut TrainConfig) {
     if let Some(t) = args.tmax {
         cfg.constraint.tmax = t;
     }
+    if let Some(every) = args.checkpoint_every {
+        cfg.runtime.checkpoint_every = every;
+    }
+    if let Some(every) = args.publish_every {
+        cfg.runtime.publish_every = every;
+    }
+    if args.lockstep {
+        cfg.runtime.lockstep = true;
+    }
+    Ok(())
 }
 
 /// The configuration to resume `dir` with (serial or distributed): the checkpoint's,
 /// `--steps` extending it, and any other setting given on the command line laid over it,
 /// so that the resume refuses a setting that differs from the checkpoint's (naming it)
-/// instead of ignoring it. (`--problem` and `--agent` have defaults, so a given one cannot
-/// be told from the default; the env-server's handshake catches another problem.)
-pub(crate) fn resume_config(args: &TrainArgs, dir: &Path) -> anyhow::Result<TrainConfig> {
-    let mut cfg = lcrl_learner::checkpoint::resume_config(dir, args.steps)
-        .map_err(|e| BadInput(e.to_string()))?;
-    apply_overrides(args, &mut cfg);
-    cfg.validate().map_err(|e| BadInput(e.to_string()))?;
-    Ok(cfg)
+/// instead of ignoring it; and the checkpoint's options where none is given. All checked
+/// here, before the run directory is touched. `None`: the run is finished and no `--steps`
+/// extends it (said on stdout).
+pub(crate) fn resume_config(args: &TrainArgs, dir: &Path) -> anyhow::Result<Option<TrainConfig>> {
+    let bad = |e: &dyn std::fmt::Display| BadInput(e.to_string());
+    let state = lcrl_learner::checkpoint::read_state(dir).map_err(|e| bad(&e))?;
+    let mut cfg =
+        lcrl_learner::checkpoint::state_config(&state, dir, args.steps).map_err(|e| bad(&e))?;
+    apply_overrides(args, &mut cfg)?;
+    let state_path = dir.join(lcrl_learner::checkpoint::STATE_FILE);
+    lcrl_learner::checkpoint::check_config(&state, &cfg, &state_path).map_err(|e| bad(&e))?;
+    cfg.validate().map_err(|e| bad(&e))?;
+    cfg.check_table().map_err(|e| bad(&e))?;
+    // Finished: the checkpoint is at the end, or the run wrote its summary for this length
+    // (Pendulum's last checkpoint is at its last episode end, which may be before it).
+    let summarised = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|text| serde_json::from_str::<Summary>(&text).ok())
+        .is_some_and(|summary| summary.steps == cfg.steps);
+    if state.step >= cfg.steps || summarised {
+        if args.steps.is_none() || summarised {
+            println!(
+                "{}: the run is finished ({} steps); nothing to resume. Pass --steps N with N \
+                 above {} to extend it.",
+                dir.display(),
+                cfg.steps,
+                cfg.steps
+            );
+            return Ok(None);
+        }
+        return Err(BadInput(format!(
+            "{}: the checkpoint is at step {} and --steps {} is not beyond it: nothing to \
+             resume (pass more --steps to extend the run)",
+            state_path.display(),
+            state.step,
+            cfg.steps
+        ))
+        .into());
+    }
+    drop(state);
+    lcrl_learner::train::preflight(&cfg).map_err(|e| bad(&e))?;
+    Ok(Some(cfg))
 }
 
+/// The configuration of a new run: defaults < `--config FILE` < flags, with the problem and
+/// the agent chosen the same way (a file's `problem = "16d"` trains 16d unless `--problem`
+/// says otherwise), checked before anything is created (exit 2 for bad input).
 fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     let mut cfg = match &args.config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .map_err(|e| BadInput(format!("cannot read {}: {e}", path.display())))?;
-            TrainConfig::from_toml_over_defaults(
+            TrainConfig::from_toml_file_text(
                 &text,
                 &path.display().to_string(),
-                &args.problem,
+                args.problem.as_deref(),
                 args.agent,
             )
             .map_err(|e| BadInput(e.to_string()))?
         }
-        None => TrainConfig::defaults(&args.problem, args.agent),
+        None => TrainConfig::defaults(
+            args.problem.as_deref().unwrap_or(DEFAULT_PROBLEM),
+            args.agent.unwrap_or(DEFAULT_AGENT),
+        ),
     };
-    cfg.problem = args.problem.clone();
-    cfg.agent = args.agent;
     if let Some(s) = args.steps {
         cfg.steps = s;
     }
-    apply_overrides(args, &mut cfg);
+    apply_overrides(args, &mut cfg)?;
+    // A table named in the config file is resolved against the working directory too.
+    if let Some(t) = &cfg.table {
+        cfg.table = Some(absolute_table(t)?);
+    }
     cfg.validate().map_err(|e| BadInput(e.to_string()))?;
     // Refuse an unknown problem or a bad table now, with exit status 2, not mid-run.
-    if let Choice::Cebaf(problem) =
-        Choice::by_name(&cfg.problem).map_err(|e| BadInput(e.to_string()))?
-    {
-        load_linac(problem, cfg.table.as_deref()).map_err(|e| BadInput(e.to_string()))?;
-    }
+    Choice::by_name(&cfg.problem).map_err(|e| BadInput(e.to_string()))?;
+    cfg.table_hash = cfg
+        .current_table_hash()
+        .map_err(|e| BadInput(e.to_string()))?;
+    lcrl_learner::train::preflight(&cfg).map_err(|e| BadInput(e.to_string()))?;
     Ok(cfg)
+}
+
+/// Refuses, as bad input, an `--out` that already holds a run.
+pub(crate) fn check_new_out(out: &Path) -> anyhow::Result<()> {
+    lcrl_learner::train::RunDir::check_new(out).map_err(|e| BadInput(e.to_string()).into())
 }
 
 /// A progress bar on a terminal.
@@ -313,16 +397,28 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         )
         .into());
     }
+    if args.publish_every.is_some() {
+        return Err(BadInput(
+            "--publish-every needs a distributed run (--run-id ID): a serial run's actor takes \
+             every update"
+                .into(),
+        )
+        .into());
+    }
     let (cfg, out) = match &args.resume {
-        Some(dir) => (resume_config(args, dir)?, dir.clone()),
+        Some(dir) => match resume_config(args, dir)? {
+            Some(cfg) => (cfg, dir.clone()),
+            None => return Ok(()),
+        },
         None => {
             let cfg = resolve(args)?;
             let out = default_out(args, &cfg);
+            check_new_out(&out)?;
             (cfg, out)
         }
     };
     let options = SerialOptions {
-        checkpoint_every: args.checkpoint_every,
+        checkpoint_every: cfg.runtime.checkpoint_every,
         resume: args.resume.is_some(),
     };
     let mut progress: Box<dyn Progress> = if std::io::stderr().is_terminal() {
@@ -360,6 +456,22 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `e` and its causes, `: `-separated, each cause left out when the text so far already
+/// says it (an error whose message includes its source would otherwise print it twice).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in e.chain() {
+        let cause = cause.to_string();
+        if text.is_empty() {
+            text = cause;
+        } else if !text.contains(&cause) {
+            text.push_str(": ");
+            text.push_str(&cause);
+        }
+    }
+    text
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -379,7 +491,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("learner: {e:#}");
+            eprintln!("learner: {}", error_chain(&e));
             if e.downcast_ref::<BadInput>().is_some() {
                 ExitCode::from(2)
             } else if interrupted(&e) {

@@ -58,6 +58,12 @@ pub enum TrainError {
     },
     #[error("{0}")]
     Checkpoint(String),
+    #[error(
+        "{}: this directory already holds a run (metrics.csv); choose another --out, or \
+         continue it with --resume",
+        .0.display()
+    )]
+    RunExists(PathBuf),
     #[error(transparent)]
     State(#[from] crate::checkpoint::CheckpointError),
     /// SIGINT/SIGTERM (serial mode); with checkpoints on, the state at `step` is in
@@ -219,7 +225,11 @@ pub(crate) struct Setup {
     pub cebaf: Option<(&'static Problem, Linac)>,
 }
 
+/// Builds what a run is trained on, after the checks that need the problem's environment:
+/// the cavity table is the one the run started with, the margin leaves a band, and the run
+/// fits in memory ([`check_memory`]); so a refused run has allocated nothing large.
 pub(crate) fn setup(cfg: &TrainConfig) -> Result<Setup, TrainError> {
+    cfg.check_table()?;
     let choice = Choice::by_name(&cfg.problem)?;
     let options = |seed| EnvOptions {
         problem: &cfg.problem,
@@ -231,6 +241,8 @@ pub(crate) fn setup(cfg: &TrainConfig) -> Result<Setup, TrainError> {
     let (env, _) = build_env(&options(seeds::stream(cfg.seed, seeds::ENV)))?;
     let (eval_env, _) = build_env(&options(cfg.eval.seed))?;
     let spec = env.spec().clone();
+    cfg.validate_for(&spec)?;
+    check_memory(cfg, &spec, available_memory())?;
     let cebaf = match choice {
         Choice::Cebaf(problem) => Some((problem, load_linac(problem, cfg.table.as_deref())?)),
         Choice::Pendulum => None,
@@ -241,6 +253,113 @@ pub(crate) fn setup(cfg: &TrainConfig) -> Result<Setup, TrainError> {
         spec,
         cebaf,
     })
+}
+
+/// The checks a run passes before it starts (those of [`TrainConfig::validate`] and of
+/// [`setup`]: the problem, its table, the margin, the memory), for a command line to refuse
+/// bad input before it creates or reopens anything.
+pub fn preflight(cfg: &TrainConfig) -> Result<(), TrainError> {
+    cfg.validate()?;
+    setup(cfg).map(drop)
+}
+
+/// What a run allocates, in bytes, at the least: the replay buffer, the networks with their
+/// target copies, gradients and Adam moments, and one batch workspace per network.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MemoryNeed {
+    pub replay: f64,
+    pub networks: f64,
+    pub workspaces: f64,
+}
+
+impl MemoryNeed {
+    pub fn total(&self) -> f64 {
+        self.replay + self.networks + self.workspaces
+    }
+}
+
+/// [`MemoryNeed`] of `cfg` on an environment of `spec`. In f64, so that absurd sizes give a
+/// large number rather than an overflow.
+pub fn memory_need(cfg: &TrainConfig, spec: &EnvSpec) -> MemoryNeed {
+    const F32: f64 = 4.0;
+    let shape = agent_shape(spec, cfg);
+    let (sd, ad, rd, od) = (
+        shape.state_dim as f64,
+        shape.action_dim as f64,
+        shape.reward_dim as f64,
+        shape.observable_dim as f64,
+    );
+    let kd = preference_dim(shape.reward_dim) as f64;
+    let layers = |inputs: f64, hidden: &[usize], outputs: f64| {
+        let mut sizes = vec![inputs];
+        sizes.extend(hidden.iter().map(|&h| h as f64));
+        sizes.push(outputs);
+        let params: f64 = sizes.windows(2).map(|w| (w[0] + 1.0) * w[1]).sum();
+        let widest = sizes.iter().copied().fold(0.0, f64::max);
+        // Activations of every layer, and the two widest-layer buffers of a Workspace.
+        let workspace = cfg.td3.batch_size as f64 * (sizes.iter().sum::<f64>() + 2.0 * widest);
+        (params, workspace)
+    };
+    let (actor, actor_ws) = layers(sd + kd, &cfg.td3.hidden, ad);
+    let (critic, critic_ws) = layers(sd + ad + kd, &cfg.td3.hidden, rd);
+    // Parameters, target copy, gradient, Adam's m and v.
+    let mut networks = 5.0 * (actor + 2.0 * critic);
+    let mut workspaces = actor_ws + 2.0 * critic_ws;
+    if cfg.agent == crate::config::AgentKind::LcTd3 {
+        let (surrogate, surrogate_ws) = layers(sd + ad, &cfg.constraint.surrogate_hidden, od);
+        networks += 4.0 * surrogate;
+        workspaces += surrogate_ws;
+    }
+    let capacity = cfg.td3.replay_capacity.min(cfg.steps as usize).max(1) as f64;
+    let row = 2.0 * sd + ad + rd + od + kd + 1.0;
+    MemoryNeed {
+        replay: F32 * capacity * row,
+        networks: F32 * networks,
+        workspaces: F32 * workspaces,
+    }
+}
+
+/// The memory this machine has available for a new process, in bytes: `MemAvailable` of
+/// /proc/meminfo; `None` where it cannot be read (then no run is refused for its size).
+pub fn available_memory() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024.0)
+}
+
+/// Refuses a run whose [`memory_need`] exceeds `available` bytes, naming the sizes, before
+/// anything is allocated (an allocation that fails aborts the process).
+pub fn check_memory(
+    cfg: &TrainConfig,
+    spec: &EnvSpec,
+    available: Option<f64>,
+) -> Result<(), TrainError> {
+    let Some(available) = available else {
+        return Ok(());
+    };
+    let need = memory_need(cfg, spec);
+    if need.total() <= available {
+        return Ok(());
+    }
+    let gib = |b: f64| format!("{:.3} GiB", b / f64::from(1u32 << 30));
+    Err(TrainError::Config(crate::config::ConfigError::Invalid(
+        format!(
+            "the run needs about {} of memory and this machine has {} available \
+             (MemAvailable): td3.hidden {:?} and td3.batch_size {} take {} for the networks \
+             and {} for their batch workspaces, td3.replay_capacity {} (of {} steps) {} for \
+             the replay buffer; choose smaller sizes",
+            gib(need.total()),
+            gib(available),
+            cfg.td3.hidden,
+            cfg.td3.batch_size,
+            gib(need.networks),
+            gib(need.workspaces),
+            cfg.td3.replay_capacity,
+            cfg.steps,
+            gib(need.replay),
+        ),
+    )))
 }
 
 /// Score the deterministic policy (see [`Evaluation`]).
@@ -397,19 +516,20 @@ pub struct RunDir {
 }
 
 impl RunDir {
-    /// Create (or reuse an empty) directory; refuse one that already holds a run.
-    pub fn create(path: &Path, cfg: &TrainConfig) -> Result<Self, TrainError> {
-        std::fs::create_dir_all(path).map_err(io_err(path))?;
+    /// Refuses a directory that already holds a run (a new run would overwrite it).
+    pub fn check_new(path: &Path) -> Result<(), TrainError> {
         let metrics_path = path.join("metrics.csv");
         if metrics_path.exists() {
-            return Err(TrainError::Io {
-                path: metrics_path,
-                source: std::io::Error::new(
-                    std::io::ErrorKind::AlreadyExists,
-                    "this directory already holds a run; choose another --out",
-                ),
-            });
+            return Err(TrainError::RunExists(path.to_path_buf()));
         }
+        Ok(())
+    }
+
+    /// Create (or reuse an empty) directory; refuse one that already holds a run.
+    pub fn create(path: &Path, cfg: &TrainConfig) -> Result<Self, TrainError> {
+        Self::check_new(path)?;
+        std::fs::create_dir_all(path).map_err(io_err(path))?;
+        let metrics_path = path.join("metrics.csv");
         let config_path = path.join("config.toml");
         std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
         let mut metrics = std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;

@@ -315,3 +315,216 @@ fn a_resume_with_a_different_flag_is_refused_naming_it() {
     let summary: serde_json::Value = serde_json::from_str(&summary).expect("json");
     assert_eq!(summary["steps"], 300, "{summary}");
 }
+
+/// `learner train --serial ARGS` run in `cwd`.
+fn learner_in(cwd: &Path, args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_learner"))
+        .current_dir(cwd)
+        .args(["train", "--serial"])
+        .args(args)
+        .output()
+        .expect("learner")
+}
+
+fn stderr(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A small 8d configuration file (seconds per run) in `dir`.
+const SMALL_8D: &str = "[td3]\nwarmup = 100\nbatch_size = 64\nhidden = [64, 64]\n\n[eval]\nevery = 100\nconfigurations = 4\n";
+
+/// The checkpoint's options are kept by a resume that does not give them: a resume without
+/// `--checkpoint-every` still writes checkpoints (it wrote none before, so a kill lost the
+/// whole resumed stretch); a given `--problem` or `--agent` that differs is refused (exit 2)
+/// before anything is touched; a finished run resumed without new `--steps` says so and
+/// exits 0 without training.
+#[test]
+fn a_resume_keeps_the_checkpoints_options_and_refuses_another_problem_or_agent() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    std::fs::write(tmp.path().join("small.toml"), SMALL_8D).expect("config");
+    let first = learner_in(
+        tmp.path(),
+        &[
+            "--problem",
+            "8d",
+            "--agent",
+            "td3",
+            "--steps",
+            "200",
+            "--checkpoint-every",
+            "50",
+            "--config",
+            "small.toml",
+            "--out",
+            "run",
+        ],
+    );
+    assert!(first.status.success(), "{}", stderr(&first));
+    let dir = tmp.path().join("run");
+    assert_eq!(checkpoint::read_state(&dir).expect("state").step, 200);
+
+    // Another problem or agent, given with --steps that would extend the run: refused.
+    for (flag, value, says) in [
+        ("--problem", "16d", "problem: \"8d\" → \"16d\""),
+        ("--agent", "lc-td3", "agent: \"td3\" → \"lc-td3\""),
+    ] {
+        let refused = learner_in(
+            tmp.path(),
+            &["--resume", "run", "--steps", "300", flag, value],
+        );
+        assert_eq!(
+            refused.status.code(),
+            Some(2),
+            "{flag}: {}",
+            stderr(&refused)
+        );
+        assert!(
+            stderr(&refused).contains(says),
+            "{flag}: {}",
+            stderr(&refused)
+        );
+        assert_eq!(checkpoint::read_state(&dir).expect("state").step, 200);
+    }
+
+    // Extended without --checkpoint-every: the checkpoint's interval still applies, so the
+    // final state is at the new end (with none written, it would have stayed at 200).
+    let extended = learner_in(tmp.path(), &["--resume", "run", "--steps", "300"]);
+    assert!(extended.status.success(), "{}", stderr(&extended));
+    let state = checkpoint::read_state(&dir).expect("state");
+    assert_eq!(state.step, 300);
+    assert!(
+        state.config_toml.contains("checkpoint_every = 50"),
+        "{}",
+        state.config_toml
+    );
+
+    // Finished: said on stdout, exit 0, nothing rewritten.
+    let summary = std::fs::read(dir.join("summary.json")).expect("summary");
+    let metrics_before = metrics(&dir);
+    let again = learner_in(tmp.path(), &["--resume", "run"]);
+    let stdout = String::from_utf8_lossy(&again.stdout);
+    assert_eq!(again.status.code(), Some(0), "{}", stderr(&again));
+    assert!(
+        stdout.contains("the run is finished (300 steps)"),
+        "{stdout}"
+    );
+    assert_eq!(
+        std::fs::read(dir.join("summary.json")).expect("summary"),
+        summary
+    );
+    assert_eq!(metrics(&dir), metrics_before);
+    // Fewer steps than done cannot be resumed: bad input.
+    let shorter = learner_in(tmp.path(), &["--resume", "run", "--steps", "250"]);
+    assert_eq!(shorter.status.code(), Some(2), "{}", stderr(&shorter));
+}
+
+/// A config file's `problem` and `agent` choose the run's problem and agent (and their
+/// defaults); a command-line flag still wins over the file.
+#[test]
+fn a_config_files_problem_and_agent_are_honoured_below_the_flags() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        tmp.path().join("p.toml"),
+        "problem = \"pendulum\"\nagent = \"td3\"\nsteps = 250\n\n[td3]\nwarmup = 100\nbatch_size = 32\nhidden = [16]\n\n[eval]\nevery = 250\nepisodes = 1\n",
+    )
+    .expect("config");
+    let from_file = learner_in(tmp.path(), &["--config", "p.toml", "--out", "file"]);
+    assert!(from_file.status.success(), "{}", stderr(&from_file));
+    let cfg: TrainConfig =
+        toml::from_str(&std::fs::read_to_string(tmp.path().join("file/config.toml")).expect("cfg"))
+            .expect("parses");
+    assert_eq!(
+        (cfg.problem.as_str(), cfg.agent),
+        ("pendulum", AgentKind::Td3)
+    );
+    // Pendulum's own defaults, not 8d's (its objective, its constraint library).
+    assert_eq!(
+        cfg.constraint.library,
+        TrainConfig::defaults("pendulum", AgentKind::Td3)
+            .constraint
+            .library
+    );
+    let flag = learner_in(
+        tmp.path(),
+        &["--config", "p.toml", "--agent", "lc-td3", "--out", "flag"],
+    );
+    assert!(flag.status.success(), "{}", stderr(&flag));
+    let text = std::fs::read_to_string(tmp.path().join("flag/config.toml")).expect("cfg");
+    assert!(text.contains("agent = \"lc-td3\"") && text.contains("problem = \"pendulum\""));
+}
+
+/// A `state.bin` copied from another run is refused, naming what differs; so is a table
+/// edited since the run started (its content hash is recorded), naming the table. The
+/// table's path is recorded absolute, so a resume from another directory finds it.
+#[test]
+fn another_runs_state_and_an_edited_table_are_refused() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let root = tmp.path();
+    std::fs::write(root.join("small.toml"), SMALL_8D).expect("config");
+    let shipped =
+        lcrl_physics::registry::load_linac(lcrl_physics::Problem::by_name("8d").expect("8d"), None)
+            .expect("shipped table");
+    std::fs::create_dir(root.join("tables")).expect("mkdir");
+    // As the learner sees its working directory (with any symlink resolved).
+    let table = root.canonicalize().expect("root").join("tables/8d.csv");
+    std::fs::write(&table, lcrl_physics::table::write_table(&shipped)).expect("table");
+    let common = [
+        "--steps",
+        "200",
+        "--checkpoint-every",
+        "50",
+        "--config",
+        "small.toml",
+    ];
+    let with_table = learner_in(
+        root,
+        &[&common[..], &["--table", "tables/8d.csv", "--out", "a"]].concat(),
+    );
+    assert!(with_table.status.success(), "{}", stderr(&with_table));
+    let cfg = checkpoint::resume_config(&root.join("a"), None).expect("config");
+    assert_eq!(cfg.table.as_deref(), Some(table.as_path()));
+    assert!(cfg.table_hash.is_some());
+
+    // Another run's state.bin (of another seed) in this directory: refused, naming the key.
+    let other = learner_in(
+        root,
+        &[&common[..], &["--seed", "9", "--out", "b"]].concat(),
+    );
+    assert!(other.status.success(), "{}", stderr(&other));
+    let dir_a = root.join("a");
+    let own = std::fs::read(dir_a.join(checkpoint::STATE_FILE)).expect("state");
+    std::fs::copy(
+        root.join("b").join(checkpoint::STATE_FILE),
+        dir_a.join(checkpoint::STATE_FILE),
+    )
+    .expect("copy");
+    let foreign = learner_in(root, &["--resume", "a", "--steps", "300"]);
+    assert_eq!(foreign.status.code(), Some(2), "{}", stderr(&foreign));
+    assert!(
+        stderr(&foreign).contains("is not the checkpoint of the run in")
+            && stderr(&foreign).contains("seed: 9 → 0"),
+        "{}",
+        stderr(&foreign)
+    );
+    std::fs::write(dir_a.join(checkpoint::STATE_FILE), &own).expect("restore");
+
+    // The table edited (one cavity's length): refused, naming the table.
+    let mut edited = shipped.clone();
+    edited.cavities[0].length *= 1.01;
+    std::fs::write(&table, lcrl_physics::table::write_table(&edited)).expect("edit");
+    let elsewhere = root.join("tables");
+    let dir_arg = dir_a.to_str().expect("utf-8");
+    let refused = learner_in(&elsewhere, &["--resume", dir_arg, "--steps", "300"]);
+    assert_eq!(refused.status.code(), Some(2), "{}", stderr(&refused));
+    assert!(
+        stderr(&refused).contains(&format!("cavity table {}", table.display()))
+            && stderr(&refused).contains("changed since the run started"),
+        "{}",
+        stderr(&refused)
+    );
+    // Restored, it resumes, from another working directory.
+    std::fs::write(&table, lcrl_physics::table::write_table(&shipped)).expect("restore");
+    let resumed = learner_in(&elsewhere, &["--resume", dir_arg, "--steps", "300"]);
+    assert!(resumed.status.success(), "{}", stderr(&resumed));
+    assert_eq!(checkpoint::read_state(&dir_a).expect("state").step, 300);
+}
