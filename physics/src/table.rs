@@ -680,7 +680,10 @@ mod tests {
         // is 1e-6, where G² l / (R Q) overflows.
         let text = with_row("A-2,C20,1,1e-291,5e9,1,-8,16.000001,,,6,");
         let msg = refusal(&text);
-        assert!(msg.starts_with("t.csv:3: column 'shunt_impedance'"), "{msg}");
+        assert!(
+            msg.starts_with("t.csv:3: column 'shunt_impedance'"),
+            "{msg}"
+        );
         assert!(msg.contains("heat is inf at G = 4.0000"), "{msg}");
         // Each cavity finite, the linac's sum not: named at the row where it overflows.
         let big = "A-2,C20,0.5,960,5e9,,,,1,-705.2,6,";
