@@ -23,6 +23,14 @@ Options:
   --run-dir DIR   the run directory                                 (default runs/<problem>-<agent>-<objective>-s<seed>-<time>)
   --config FILE   TOML overriding the defaults, with the keys of a run's config.toml (any
                   subset, e.g. deploy/configs/quick-8d.toml); the flags above win over it
+  --checkpoint-every M
+                  write a resumable checkpoint (RUN_DIR/state.bin) every M learner updates;
+                  0 turns it off                                    (default 1000)
+  --resume DIR    continue the run in DIR from its last checkpoint (after a crash, a kill
+                  or Ctrl-C): its problem, agent, objective, seed, table and options are
+                  DIR's own (given with --problem, --agent, --objective, --seed or --config
+                  is refused); --steps N extends it, --checkpoint-every M changes the
+                  interval. A finished run resumed without new --steps says so and exits 0.
   --serial        run environment, actor and learner in one process instead (no IPC, no
                   progress line: the learner logs each evaluation)
   --evaluate-on W model or env-server: where the learner scores its evaluations (default
@@ -36,6 +44,8 @@ Options:
 
 A short run that converges (5000 steps; about 20 s of training on 2 cores):
   deploy/run_local.sh --config deploy/configs/quick-8d.toml
+and, had it been stopped, its continuation:
+  deploy/run_local.sh --resume runs/<its run directory>
 
 Progress, after each evaluation (every eval.every steps): step, learner updates per second,
 mean heat (W), trip rate (/h) and energy gain (MeV) of the deterministic policy over the
@@ -52,19 +62,21 @@ USAGE
 }
 
 problem=8d agent=sparse-lc-td3 objective="" steps="" actors=2 seed=0 run_dir="" config="" serial=0
-env_cmd="" evaluate_on=""
+env_cmd="" evaluate_on="" checkpoint_every="" resume="" fixed=()
 need() { [ $# -ge 2 ] || { echo "run_local.sh: $1 needs a value" >&2; usage >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
     case "$1" in
         -h|--help) usage; exit 0 ;;
-        --problem) need "$@"; problem="$2"; shift 2 ;;
-        --agent) need "$@"; agent="$2"; shift 2 ;;
-        --objective) need "$@"; objective="$2"; shift 2 ;;
+        --problem) need "$@"; problem="$2"; fixed+=("$1"); shift 2 ;;
+        --agent) need "$@"; agent="$2"; fixed+=("$1"); shift 2 ;;
+        --objective) need "$@"; objective="$2"; fixed+=("$1"); shift 2 ;;
         --steps) need "$@"; steps="$2"; shift 2 ;;
         --actors) need "$@"; actors="$2"; shift 2 ;;
-        --seed) need "$@"; seed="$2"; shift 2 ;;
-        --run-dir) need "$@"; run_dir="$2"; shift 2 ;;
-        --config) need "$@"; config="$2"; shift 2 ;;
+        --seed) need "$@"; seed="$2"; fixed+=("$1"); shift 2 ;;
+        --run-dir) need "$@"; run_dir="$2"; fixed+=("$1"); shift 2 ;;
+        --config) need "$@"; config="$2"; fixed+=("$1"); shift 2 ;;
+        --checkpoint-every) need "$@"; checkpoint_every="$2"; shift 2 ;;
+        --resume) need "$@"; resume="$2"; shift 2 ;;
         --serial) serial=1; shift ;;
         --env-cmd) need "$@"; env_cmd="$2"; shift 2 ;;
         --evaluate-on) need "$@"; evaluate_on="$2"; shift 2 ;;
@@ -74,6 +86,24 @@ done
 case "$actors" in ''|*[!0-9]*|0) echo "run_local.sh: --actors must be a positive integer, got '$actors'" >&2; exit 2 ;; esac
 case "$steps" in *[!0-9]*|0) echo "run_local.sh: --steps must be a positive integer, got '$steps'" >&2; exit 2 ;; esac
 case "$seed" in ''|*[!0-9]*) echo "run_local.sh: --seed must be a non-negative integer, got '$seed'" >&2; exit 2 ;; esac
+case "$checkpoint_every" in *[!0-9]*) echo "run_local.sh: --checkpoint-every must be a non-negative integer, got '$checkpoint_every'" >&2; exit 2 ;; esac
+if [ -n "$resume" ]; then
+    if [ ${#fixed[@]} != 0 ]; then
+        echo "run_local.sh: --resume continues the run in $resume with its own settings; drop ${fixed[*]}" >&2
+        exit 2
+    fi
+    if [ ! -r "$resume/config.toml" ] || [ ! -r "$resume/state.bin" ]; then
+        echo "run_local.sh: --resume $resume: no run with a checkpoint there (config.toml and state.bin)" >&2
+        exit 2
+    fi
+    # The env-server and the actors serve the run's own problem, objective and table.
+    key() { sed -n "s/^$1 = \"\(.*\)\"\$/\1/p" "$resume/config.toml" | head -n 1; }
+    problem=$(key problem) agent=$(key agent) objective=$(key objective) table=$(key table)
+    # Pendulum's only objective is the env-server's default.
+    [ "$objective" = reward ] && objective=""
+    seed=$(sed -n 's/^seed = \([0-9]*\)$/\1/p' "$resume/config.toml" | head -n 1)
+    run_dir=$resume
+fi
 if [ -n "$config" ] && [ ! -r "$config" ]; then
     echo "run_local.sh: --config $config: no such readable file" >&2
     exit 2
@@ -93,10 +123,18 @@ run_id="${run_id:0:16}"
 if [ -z "$run_dir" ]; then
     run_dir="runs/${problem}-${agent}-${objective:-default}-s${seed}-$(date +%Y%m%d-%H%M%S)"
 fi
-train_args=(--problem "$problem" --agent "$agent" --seed "$seed" --out "$run_dir")
-[ -n "$objective" ] && train_args+=(--objective "$objective")
+if [ -n "$resume" ]; then
+    # Everything else comes from the checkpoint, --checkpoint-every included unless given.
+    train_args=(--resume "$resume")
+else
+    train_args=(--problem "$problem" --agent "$agent" --seed "$seed" --out "$run_dir")
+    [ -n "$objective" ] && train_args+=(--objective "$objective")
+    [ -n "$config" ] && train_args+=(--config "$config")
+    # On by default, so that a run stopped or killed can be resumed.
+    train_args+=(--checkpoint-every "${checkpoint_every:-1000}")
+fi
+[ -n "$resume" ] && [ -n "$checkpoint_every" ] && train_args+=(--checkpoint-every "$checkpoint_every")
 [ -n "$steps" ] && train_args+=(--steps "$steps")
-[ -n "$config" ] && train_args+=(--config "$config")
 [ -n "$evaluate_on" ] && train_args+=(--evaluate-on "$evaluate_on")
 
 if [ "$serial" = 1 ]; then
@@ -106,6 +144,7 @@ fi
 mkdir -p "$run_dir"
 logs="$run_dir/logs"
 mkdir -p "$logs"
+# Appended to, so that a resumed run keeps the logs of the one it continues.
 pids=()
 # The processes in the order they are started below: env-server, learner, actors.
 name_of() {
@@ -177,6 +216,7 @@ echo "run $run_id: $problem, $agent, ${objective:-default objective}, $actors ac
 set -m
 # The env-server serves the reward the learner trains on (pareto agents: the vector).
 server_args=(--problem "$problem" --run-id "$run_id")
+[ -n "${table:-}" ] && server_args+=(--table "$table")
 case "$objective" in
     "") ;;
     pareto) server_args+=(--objective vector) ;;
@@ -185,18 +225,18 @@ esac
 if [ -n "$env_cmd" ]; then
     # exec: the PID cleanup signals is the user's server itself, not a shell around it.
     LCRL_RUN_ID="$run_id" RUST_LOG="${RUST_LOG:-warn}" bash -c "exec $env_cmd --run-id $run_id" \
-        > "$logs/env-server.log" 2>&1 &
+        >> "$logs/env-server.log" 2>&1 &
 else
-    RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" > "$logs/env-server.log" 2>&1 &
+    RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" >> "$logs/env-server.log" 2>&1 &
 fi
 pids+=($!)
 RUST_LOG="${RUST_LOG:-info}" "$bin/learner" train --run-id "$run_id" "${train_args[@]}" \
-    > "$logs/learner.log" 2>&1 &
+    >> "$logs/learner.log" 2>&1 &
 learner=$!
 pids+=($learner)
 for k in $(seq 0 $((actors - 1))); do
     RUST_LOG="${RUST_LOG:-warn}" "$bin/actor" --run-id "$run_id" --problem "$problem" --actor-id "$k" \
-        > "$logs/actor-$k.log" 2>&1 &
+        >> "$logs/actor-$k.log" 2>&1 &
     pids+=($!)
 done
 set +m

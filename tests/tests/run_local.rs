@@ -293,6 +293,64 @@ fn sigint_to_the_script_alone_stops_every_process_and_exits_130() {
     interrupt_mid_run(false);
 }
 
+/// A run stopped with Ctrl-C is continued with `--resume RUN_DIR` (the script checkpoints
+/// by default) to its end; resumed once more it says it is finished and exits 0.
+#[test]
+fn an_interrupted_run_is_resumed_to_its_end() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run_dir = dir.path().join("run");
+    let config = workspace_root().join(QUICK);
+    let steps = 3000;
+    let mut script = Script::run(
+        &config,
+        &run_dir,
+        &["--steps", &steps.to_string(), "--checkpoint-every", "200"],
+        dir.path(),
+    );
+    let run = script.run_id();
+    wait_until("the first evaluation", Duration::from_secs(120), || {
+        log_of(&run_dir.join("metrics.csv")).lines().count() >= 2
+    });
+    script.signal_group("-INT");
+    assert_eq!(script.wait(Duration::from_secs(30)), 130, "{}", script.err());
+    assert_nothing_left(&script, &run);
+    assert!(
+        !run_dir.join("summary.json").exists(),
+        "the run ended before the interrupt: make it longer"
+    );
+    assert!(run_dir.join("state.bin").exists(), "no checkpoint written");
+    drop(script);
+
+    let run_dir_arg = run_dir.to_str().expect("utf-8 path");
+    let resume_logs = dir.path().join("resume");
+    std::fs::create_dir(&resume_logs).expect("mkdir");
+    let mut resumed = Script::start(&["--resume", run_dir_arg], &resume_logs);
+    let run = resumed.run_id();
+    let code = resumed.wait(Duration::from_secs(240));
+    assert_eq!(code, 0, "stdout:\n{}\nstderr:\n{}", resumed.out(), resumed.err());
+    let text = std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json");
+    let summary: Summary = serde_json::from_str(&text).expect("summary.json parses");
+    assert_eq!(summary.steps, steps);
+    assert_nothing_left(&resumed, &run);
+    drop(resumed);
+
+    let again_logs = dir.path().join("again");
+    std::fs::create_dir(&again_logs).expect("mkdir");
+    let mut again = Script::start(&["--resume", run_dir_arg], &again_logs);
+    let run = again.run_id();
+    assert_eq!(again.wait(Duration::from_secs(60)), 0, "{}", again.err());
+    assert!(
+        log_of(&run_dir.join("logs/learner.log")).contains("the run is finished"),
+        "{}",
+        again.out()
+    );
+    assert_nothing_left(&again, &run);
+    // Other settings come from the run itself.
+    let mut refused = Script::start(&["--resume", run_dir_arg, "--seed", "3"], dir.path());
+    assert_eq!(refused.wait(Duration::from_secs(10)), 2);
+    assert!(refused.err().contains("drop --seed"), "{}", refused.err());
+}
+
 #[test]
 fn a_failing_learner_fails_the_script_and_is_named_with_its_log() {
     let dir = tempfile::tempdir().expect("tempdir");
