@@ -70,6 +70,19 @@ struct ProblemArgs {
     table: Option<PathBuf>,
 }
 
+/// The problem of a subcommand that needs a cavity table (`optimum`, `table`): the help lists
+/// only the problems it accepts.
+#[derive(Debug, Args)]
+struct CebafProblemArgs {
+    /// CEBAF problem to load: 8d, 16d, 32d or north-linac.
+    #[arg(long, value_name = "NAME")]
+    problem: String,
+    /// Cavity table CSV to use instead of the shipped one; it must have the problem's
+    /// number of cavities.
+    #[arg(long, value_name = "FILE")]
+    table: Option<PathBuf>,
+}
+
 #[derive(Debug, Args)]
 struct StepArgs {
     #[command(flatten)]
@@ -89,7 +102,7 @@ struct StepArgs {
 #[derive(Debug, Args)]
 struct OptimumArgs {
     #[command(flatten)]
-    problem: ProblemArgs,
+    problem: CebafProblemArgs,
     /// Number of weighted-sum points on the Pareto front (coinciding or dominated ones are
     /// dropped, so the front may hold fewer).
     #[arg(long, value_name = "N", default_value_t = 16,
@@ -100,7 +113,7 @@ struct OptimumArgs {
 #[derive(Debug, Args)]
 struct TableArgs {
     #[command(flatten)]
-    problem: ProblemArgs,
+    problem: CebafProblemArgs,
 }
 
 /// `--objective` values; the physics crate's `Objective` stays free of CLI concerns.
