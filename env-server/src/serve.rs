@@ -85,8 +85,10 @@ pub struct ServeArgs {
     /// Actions this far outside a bound are clamped onto it; further, refused.
     #[arg(long, default_value_t = DEFAULT_TOLERANCE)]
     pub action_tolerance: f64,
-    /// Most actors the server keeps a machine for.
-    #[arg(long, default_value_t = 1024)]
+    /// Most actors the server keeps a machine for (at least 1: with 0 no actor could ever
+    /// open a session).
+    #[arg(long, default_value_t = 1024,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub max_actors: usize,
 }
 
