@@ -638,7 +638,8 @@ impl TrainConfig {
     pub fn validate_for(&self, spec: &lcrl_physics::EnvSpec) -> Result<(), ConfigError> {
         let band = spec.constraint;
         let narrowed = band.tightened(self.constraint.margin);
-        if !(narrowed.lower < narrowed.upper) {
+        // NaN bounds compare as no band too.
+        if narrowed.lower.partial_cmp(&narrowed.upper) != Some(std::cmp::Ordering::Less) {
             return Err(ConfigError::Invalid(format!(
                 "constraint.margin {} leaves no band: the band is [{}, {}] and the margin \
                  narrows it on each side; it must be below half the band's width",

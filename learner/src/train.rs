@@ -1096,3 +1096,34 @@ fn multi_cost(cfg: &TrainConfig, c: &lcrl_physics::optimum::Configuration) -> f6
         Err(_) => f64::NAN,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::AgentKind;
+
+    #[test]
+    fn memory_need_counts_networks_workspaces_and_the_replay_buffer() {
+        let cfg = TrainConfig::defaults("8d", AgentKind::Td3);
+        let spec = setup(&cfg).expect("8d").spec;
+        let need = memory_need(&cfg, &spec);
+        // Actor 8 → 256 → 256 → 8 and two critics 16 → 256 → 256 → 1: 5 copies each.
+        let (actor, critic) = (9 * 256 + 257 * 256 + 257 * 8, 17 * 256 + 257 * 256 + 257);
+        assert_eq!(need.networks, 4.0 * 5.0 * f64::from(actor + 2 * critic));
+        // 15,000 steps of rows s, a, r, s', done, three observables.
+        assert_eq!(
+            need.replay,
+            4.0 * 15_000.0 * f64::from(8 + 8 + 1 + 8 + 1 + 3)
+        );
+        assert!(need.workspaces > 0.0);
+        check_memory(&cfg, &spec, Some(need.total())).expect("fits exactly");
+        check_memory(&cfg, &spec, None).expect("unknown: not refused");
+        let e = check_memory(&cfg, &spec, Some(need.total() - 1.0))
+            .expect_err("one byte short")
+            .to_string();
+        assert!(
+            e.contains("td3.hidden [256, 256]") && e.contains("td3.batch_size 256"),
+            "{e}"
+        );
+    }
+}
