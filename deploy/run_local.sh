@@ -28,9 +28,9 @@ Options:
                   0 turns it off                                    (default 1000)
   --resume DIR    continue the run in DIR from its last checkpoint (after a crash, a kill
                   or Ctrl-C): its problem, agent, objective, seed, table and options are
-                  DIR's own (given with --problem, --agent, --objective, --seed or --config
-                  is refused); --steps N extends it, --checkpoint-every M changes the
-                  interval. A finished run resumed without new --steps says so and exits 0.
+                  DIR's own (--problem, --agent, --objective, --seed, --run-dir or --config
+                  with it is refused); --steps N extends it, --checkpoint-every M changes
+                  the interval. A finished run resumed without new --steps says so and exits 0.
   --serial        run environment, actor and learner in one process instead (no IPC, no
                   progress line: the learner logs each evaluation)
   --evaluate-on W model or env-server: where the learner scores its evaluations (default
