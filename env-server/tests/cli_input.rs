@@ -21,7 +21,11 @@ fn help_lists_only_the_problems_a_subcommand_accepts() {
             .args([subcommand, "--problem", "pendulum"])
             .output()
             .expect("env-server");
-        assert_eq!(refused.status.code(), Some(2), "{subcommand} --problem pendulum");
+        assert_eq!(
+            refused.status.code(),
+            Some(2),
+            "{subcommand} --problem pendulum"
+        );
     }
     // step serves Pendulum too.
     assert!(help("step").contains("pendulum"));
@@ -32,7 +36,15 @@ fn help_lists_only_the_problems_a_subcommand_accepts() {
 #[test]
 fn serve_refuses_max_actors_0_naming_the_flag() {
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_env-server"))
-        .args(["serve", "--problem", "8d", "--run-id", "maxact0", "--max-actors", "0"])
+        .args([
+            "serve",
+            "--problem",
+            "8d",
+            "--run-id",
+            "maxact0",
+            "--max-actors",
+            "0",
+        ])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()

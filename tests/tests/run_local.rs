@@ -312,7 +312,12 @@ fn an_interrupted_run_is_resumed_to_its_end() {
         log_of(&run_dir.join("metrics.csv")).lines().count() >= 2
     });
     script.signal_group("-INT");
-    assert_eq!(script.wait(Duration::from_secs(30)), 130, "{}", script.err());
+    assert_eq!(
+        script.wait(Duration::from_secs(30)),
+        130,
+        "{}",
+        script.err()
+    );
     assert_nothing_left(&script, &run);
     assert!(
         !run_dir.join("summary.json").exists(),
@@ -327,7 +332,13 @@ fn an_interrupted_run_is_resumed_to_its_end() {
     let mut resumed = Script::start(&["--resume", run_dir_arg], &resume_logs);
     let run = resumed.run_id();
     let code = resumed.wait(Duration::from_secs(240));
-    assert_eq!(code, 0, "stdout:\n{}\nstderr:\n{}", resumed.out(), resumed.err());
+    assert_eq!(
+        code,
+        0,
+        "stdout:\n{}\nstderr:\n{}",
+        resumed.out(),
+        resumed.err()
+    );
     let text = std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json");
     let summary: Summary = serde_json::from_str(&text).expect("summary.json parses");
     assert_eq!(summary.steps, steps);
