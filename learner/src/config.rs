@@ -574,12 +574,19 @@ impl TrainConfig {
             ("td3.critic_lr", f64::from(t.critic_lr)),
             ("constraint.surrogate_lr", f64::from(c.surrogate_lr)),
             ("constraint.library_lr", f64::from(c.library_lr)),
-            ("constraint.tmax", c.tmax),
         ];
         for (key, value) in positive {
             if !(value.is_finite() && value > 0.0) {
                 return bad(format!("{key} must be a positive number, got {value}"));
             }
+        }
+        // T_max = inf is the unconstrained pendulum (the paper's TD3 "with no energy
+        // penalty"); NaN, 0 and below leave no allowed kinetic energy.
+        if c.tmax.is_nan() || c.tmax <= 0.0 {
+            return bad(format!(
+                "constraint.tmax must be positive (inf: no bound), got {}",
+                c.tmax
+            ));
         }
         let non_negative = [
             ("td3.exploration_noise", f64::from(t.exploration_noise)),

@@ -79,6 +79,7 @@ fn every_out_of_range_number_exits_2_naming_its_key() {
         ),
         ("pendulum", "[constraint]\ntmax = 0.0\n", "constraint.tmax"),
         ("pendulum", "[constraint]\ntmax = -2.0\n", "constraint.tmax"),
+        ("pendulum", "[constraint]\ntmax = nan\n", "constraint.tmax"),
     ] {
         assert_refused(dir, problem, toml, key);
     }
