@@ -104,6 +104,8 @@ fn valid_spec() -> EnvSpecMsg {
             action_tolerance: 1e-9,
             max_step_change: Some(0.1),
             watchdog: Some(Duration::from_millis(250)),
+            max_change_per_s: Some(2.0),
+            energy_interlock_margin: Some(0.5),
         },
     }
     .encode()
