@@ -108,6 +108,47 @@ impl RegisterResponse {
     }
 }
 
+impl RegisterResponse {
+    /// What the learner answered to actor `actor_id`'s registration as `incarnation`: its
+    /// token, or the refusal. The answer comes from another process, so everything in it is
+    /// checked: version, addressee and status code.
+    pub fn outcome(
+        &self,
+        run: &str,
+        actor_id: u64,
+        incarnation: u64,
+    ) -> Result<u64, RegisterError> {
+        let protocol = |reason: String| RegisterError::Protocol {
+            run: run.to_string(),
+            reason,
+        };
+        if self.protocol_version != RUNTIME_VERSION {
+            return Err(protocol(format!(
+                "answered with runtime protocol version {}, this actor speaks {RUNTIME_VERSION}",
+                self.protocol_version
+            )));
+        }
+        if (self.actor_id, self.incarnation) != (actor_id, incarnation) {
+            return Err(protocol(format!(
+                "answered actor {} incarnation {:#x} to actor {actor_id} incarnation \
+                 {incarnation:#x}",
+                self.actor_id, self.incarnation
+            )));
+        }
+        let status = RegisterStatus::from_code(self.status)
+            .ok_or_else(|| protocol(format!("unknown registration status {}", self.status)))?;
+        match status {
+            RegisterStatus::Ok => Ok(self.token),
+            refused => Err(RegisterError::Refused {
+                run: run.to_string(),
+                actor_id,
+                status: refused,
+                message: read_text(&self.message),
+            }),
+        }
+    }
+}
+
 /// Errors of a registration.
 #[derive(Debug, thiserror::Error)]
 pub enum RegisterError {
@@ -254,31 +295,7 @@ pub fn register(
                 std::thread::sleep(Duration::from_millis(2));
                 continue;
             };
-            let r = *response.payload();
-            if (r.actor_id, r.incarnation) != (actor_id, incarnation) {
-                return Err(RegisterError::Protocol {
-                    run: run.to_string(),
-                    reason: format!(
-                        "answered actor {} incarnation {:#x} to actor {actor_id} incarnation \
-                         {incarnation:#x}",
-                        r.actor_id, r.incarnation
-                    ),
-                });
-            }
-            let status =
-                RegisterStatus::from_code(r.status).ok_or_else(|| RegisterError::Protocol {
-                    run: run.to_string(),
-                    reason: format!("unknown registration status {}", r.status),
-                })?;
-            return match status {
-                RegisterStatus::Ok => Ok(r.token),
-                refused => Err(RegisterError::Refused {
-                    run: run.to_string(),
-                    actor_id,
-                    status: refused,
-                    message: read_text(&r.message),
-                }),
-            };
+            return response.payload().outcome(run, actor_id, incarnation);
         }
     }
     Err(RegisterError::NoLearner {
@@ -300,6 +317,50 @@ mod tests {
             std::mem::size_of::<RegisterResponse>(),
             4 * 2 + 8 * 3 + MESSAGE_LEN
         );
+    }
+
+    #[test]
+    fn an_answer_of_another_version_or_addressee_or_status_is_a_protocol_error() {
+        let request = RegisterRequest {
+            protocol_version: RUNTIME_VERSION,
+            _pad: 0,
+            actor_id: 2,
+            incarnation: 20,
+            pid: 1,
+        };
+        let ok = RegisterResponse::answer(&request, Ok(99));
+        assert_eq!(ok.outcome("r", 2, 20).expect("an Ok answer"), 99);
+        let mut old = ok;
+        old.protocol_version = RUNTIME_VERSION - 1;
+        let mut other = ok;
+        other.incarnation = 21;
+        let mut unknown = ok;
+        unknown.status = 77;
+        for (answer, says) in [
+            (old, "version"),
+            (other, "incarnation"),
+            (unknown, "status"),
+        ] {
+            match answer.outcome("r", 2, 20) {
+                Err(RegisterError::Protocol { reason, .. }) => {
+                    assert!(reason.contains(says), "{reason}")
+                }
+                got => panic!("{says}: expected a protocol error, got {got:?}"),
+            }
+        }
+        let refused = RegisterResponse::answer(
+            &request,
+            Err((RegisterStatus::IdInUse, "held by pid 7".to_string())),
+        );
+        match refused.outcome("r", 2, 20) {
+            Err(RegisterError::Refused {
+                status, message, ..
+            }) => assert_eq!(
+                (status, message.as_str()),
+                (RegisterStatus::IdInUse, "held by pid 7")
+            ),
+            got => panic!("expected a refusal, got {got:?}"),
+        }
     }
 
     #[test]

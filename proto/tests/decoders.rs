@@ -8,7 +8,8 @@
 use std::mem::size_of;
 use std::time::Duration;
 
-use lcrl_proto::runtime::{TransitionMsg, TransitionView};
+use lcrl_proto::register::{RegisterError, RegisterRequest, RegisterResponse, RegisterStatus};
+use lcrl_proto::runtime::{RUNTIME_VERSION, TransitionMsg, TransitionView};
 use lcrl_proto::{
     Band, EnvRequest, EnvResponse, EnvSpecMsg, EnvStatusMsg, Envelope, MAX_DIM, MAX_OBJECTIVES,
     MAX_OBSERVABLES, PROTOCOL_VERSION, ProtectionInfo, Reply, RequestKind, SpecInfo, Status,
@@ -27,6 +28,7 @@ impl Wire for EnvResponse {}
 impl Wire for EnvSpecMsg {}
 impl Wire for EnvStatusMsg {}
 impl Wire for TransitionMsg {}
+impl Wire for RegisterResponse {}
 
 fn from_bytes<T: Wire>(bytes: &[u8]) -> T {
     assert_eq!(bytes.len(), size_of::<T>());
@@ -222,6 +224,35 @@ fn check_transition(msg: &TransitionMsg) -> bool {
     true
 }
 
+fn valid_registration_answer() -> RegisterResponse {
+    let request = RegisterRequest {
+        protocol_version: RUNTIME_VERSION,
+        _pad: 0,
+        actor_id: 3,
+        incarnation: 0x5eed,
+        pid: 4242,
+    };
+    RegisterResponse::answer(&request, Ok(0x7015_ce11))
+}
+
+/// The actor reads the answer addressed to itself; a token only from an `Ok` of its version.
+fn check_registration_answer(msg: &RegisterResponse) -> bool {
+    match msg.outcome("fuzz", msg.actor_id, msg.incarnation) {
+        Ok(token) => {
+            assert_eq!(msg.status, RegisterStatus::Ok as u32);
+            assert_eq!(msg.protocol_version, RUNTIME_VERSION);
+            assert_eq!(token, msg.token);
+            true
+        }
+        Err(RegisterError::Refused { status, .. }) => {
+            assert_eq!(status as u32, msg.status);
+            assert_ne!(msg.status, RegisterStatus::Ok as u32);
+            false
+        }
+        Err(_) => false,
+    }
+}
+
 /// One module per decoder: `name: Message, a valid message, its check`.
 macro_rules! decoders {
     ($($name:ident: $msg:ty, $valid:expr, $check:expr;)*) => {$(
@@ -265,4 +296,5 @@ decoders! {
     response: EnvResponse, valid_response(), check_response;
     request: EnvRequest, valid_request(), check_request;
     transition: TransitionMsg, valid_transition(), check_transition;
+    registration_answer: RegisterResponse, valid_registration_answer(), check_registration_answer;
 }
