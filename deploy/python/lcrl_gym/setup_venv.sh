@@ -29,7 +29,7 @@ fi
 
 # The wheel: abi3, so one file serves every CPython >= 3.9.
 rm -rf "$wheels"
-CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$root/target}" "$venv/bin/maturin" build --release --quiet \
+CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$root/target}" "$venv/bin/maturin" build --release \
     --manifest-path "$here/Cargo.toml" --interpreter "$venv/bin/python" --out "$wheels" >&2
 wheel="$(ls "$wheels"/lcrl_gym-*.whl)"
 sum="$(sha256sum "$wheel" | cut -d' ' -f1)"

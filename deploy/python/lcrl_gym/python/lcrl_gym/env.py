@@ -109,12 +109,12 @@ class CebafEnv(gym.Env):
         return self._sim.table_hash
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None) -> tuple[np.ndarray, dict]:
+        rust_seed = check_seed(seed)
         super().reset(seed=seed)
         state = None if options is None else options.get("state")
         if state is not None:
             state = np.ascontiguousarray(state, dtype=np.float64)
             return self._sim.reset_to(0, state), {}
-        rust_seed = check_seed(seed)
         if rust_seed is None and not self._seeded:
             # Never seeded: draw the simulator's seed from Gymnasium's (entropy-seeded) generator.
             rust_seed = int(self.np_random.integers(0, 2**63))

@@ -68,11 +68,11 @@ class CebafVectorEnv(gym.vector.VectorEnv):
         options: Optional[dict] = None,
     ) -> tuple[np.ndarray, dict]:
         if seed is None or isinstance(seed, (int, np.integer)):
-            super().reset(seed=None if seed is None else int(seed))
             first = check_seed(seed)
+            super().reset(seed=first)
             if first is None and not self._seeded:
                 first = int(self.np_random.integers(0, 2**63 - self.num_envs))
-            seeds = [None] * self.num_envs if first is None else [first + i for i in range(self.num_envs)]
+            seeds = [None] * self.num_envs if first is None else [check_seed(first + i) for i in range(self.num_envs)]
         else:
             seeds = [check_seed(s) for s in seed]
             if len(seeds) != self.num_envs:
