@@ -12,7 +12,9 @@ def env_server() -> str:
     """The `env-server` binary (tests/tests/python_gym.rs passes target/release's)."""
     path = os.environ.get("LCRL_ENV_SERVER")
     if not path:
-        raise unittest.SkipTest("LCRL_ENV_SERVER is not set (run through cargo test -p lcrl-tests --test python_gym)")
+        raise unittest.SkipTest(
+            "LCRL_ENV_SERVER is not set (run through cargo test -p lcrl-tests --test python_gym)"
+        )
     return path
 
 

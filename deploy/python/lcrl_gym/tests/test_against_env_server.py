@@ -10,11 +10,10 @@ import tempfile
 import unittest
 import zlib
 
-import numpy as np
-from support import as_list, bits, env_server, step_tool
-
 import lcrl_gym
+import numpy as np
 from lcrl_gym import CebafEnv, CebafVectorEnv
+from support import as_list, bits, env_server, step_tool
 
 
 def actions_for(problem, n, rng):
@@ -71,7 +70,9 @@ class AgainstEnvServer(unittest.TestCase):
                 where = (problem, objective, env)
                 self.assertEqual(bits(obs), bits(want["next_obs"]), where)
                 self.assertEqual(bits(info["observables"]), bits(want["observables"]), where)
-                self.assertEqual(bits([info["energy"], info["heat"], info["trip"]]), bits(want["observables"]))
+                self.assertEqual(
+                    bits([info["energy"], info["heat"], info["trip"]]), bits(want["observables"])
+                )
                 self.assertEqual(bits(info["constraint"]), bits(want["constraint"]), where)
                 self.assertEqual(bits(info["objective_reward"]), bits(reward), where)
                 self.assertEqual(info["in_band"], lower <= energy <= upper, where)

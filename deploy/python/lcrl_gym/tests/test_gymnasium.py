@@ -5,13 +5,12 @@ import unittest
 import warnings
 
 import gymnasium as gym
+import lcrl_gym
 import numpy as np
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
-from support import bits
-
-import lcrl_gym
 from lcrl_gym import CebafEnv, CebafVectorEnv
+from support import bits
 
 # Gymnasium's passive checker expects a scalar reward; mo-gymnasium's convention (an array,
 # with `reward_space`) is what the vector objective asks for.
@@ -44,7 +43,15 @@ class GymnasiumChecks(unittest.TestCase):
                     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
                 self.assertIn(obs, env.observation_space)
                 self.assertTrue(terminated and not truncated)
-                for key in ("observables", "energy", "heat", "trip", "constraint", "in_band", "objective_reward"):
+                for key in (
+                    "observables",
+                    "energy",
+                    "heat",
+                    "trip",
+                    "constraint",
+                    "in_band",
+                    "objective_reward",
+                ):
                     self.assertIn(key, info)
                 self.assertLessEqual(info["constraint"], 0.0)
                 self.assertEqual(info["in_band"], info["constraint"] == 0.0)
@@ -113,7 +120,7 @@ class GymnasiumChecks(unittest.TestCase):
         cases = [
             (dict(problem="9d"), "unknown problem '9d'"),
             (dict(problem="pendulum"), "pendulum"),
-            (dict(objective="reward"), "unknown objective \"reward\""),
+            (dict(objective="reward"), 'unknown objective "reward"'),
             (dict(render_mode="human"), "render_mode must be None"),
             (dict(margin=0.5), "margin 0.5 leaves no band"),
             (dict(margin=-0.1), "margin must be a finite, non-negative"),
@@ -150,8 +157,11 @@ class GymnasiumChecks(unittest.TestCase):
         from support import env_server
 
         with tempfile.NamedTemporaryFile("w", suffix=".csv") as f:
-            f.write(subprocess.run([env_server(), "table", "--problem", "16d"], capture_output=True,
-                                   text=True, check=True).stdout)
+            f.write(
+                subprocess.run(
+                    [env_server(), "table", "--problem", "16d"], capture_output=True, text=True, check=True
+                ).stdout
+            )
             f.flush()
             with self.assertRaisesRegex(ValueError, "has 16 cavities, problem 8d has 8"):
                 CebafEnv("8d", table=f.name)

@@ -5,11 +5,10 @@ import json
 import subprocess
 import unittest
 
-import numpy as np
-from support import bits, env_server
-
 import lcrl_gym
+import numpy as np
 from lcrl_gym import CebafEnv
+from support import bits, env_server
 
 
 class Yardsticks(unittest.TestCase):
@@ -18,7 +17,10 @@ class Yardsticks(unittest.TestCase):
             with self.subTest(problem=problem):
                 out = subprocess.run(
                     [env_server(), "optimum", "--problem", problem, "--front", "8"],
-                    capture_output=True, text=True, check=True, timeout=60,
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                    timeout=60,
                 ).stdout
                 want = json.loads(out)
                 got = lcrl_gym.optimum(problem, front=8)
@@ -26,7 +28,9 @@ class Yardsticks(unittest.TestCase):
                 self.assertEqual(bits(got.band), bits(want["band"]))
                 for key in ("min_heat", "min_trip", "min_multi"):
                     c, w = getattr(got, key), want[key]
-                    self.assertEqual(bits([c.heat, c.trip, c.energy]), bits([w["heat"], w["trip"], w["energy"]]))
+                    self.assertEqual(
+                        bits([c.heat, c.trip, c.energy]), bits([w["heat"], w["trip"], w["energy"]])
+                    )
                     self.assertEqual(bits(c.gradients), bits(w["gradients"]))
                     self.assertEqual(bits(c.actions), bits(w["actions"]))
                 self.assertEqual(bits(got.front), bits(want["front"]))

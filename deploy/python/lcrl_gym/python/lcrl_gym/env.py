@@ -85,7 +85,9 @@ class CebafEnv(gym.Env):
         render_mode: Optional[str] = None,
     ):
         if render_mode is not None:
-            raise ValueError(f"render_mode must be None (the CEBAF environments do not render), got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be None (the CEBAF environments do not render), got {render_mode!r}"
+            )
         self.render_mode = None
         self.problem = problem
         self.objective = objective

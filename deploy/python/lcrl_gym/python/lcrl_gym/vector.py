@@ -42,7 +42,9 @@ class CebafVectorEnv(gym.vector.VectorEnv):
         render_mode: Optional[str] = None,
     ):
         if render_mode is not None:
-            raise ValueError(f"render_mode must be None (the CEBAF environments do not render), got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be None (the CEBAF environments do not render), got {render_mode!r}"
+            )
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         self.num_envs = int(num_envs)
@@ -72,7 +74,11 @@ class CebafVectorEnv(gym.vector.VectorEnv):
             super().reset(seed=first)
             if first is None and not self._seeded:
                 first = int(self.np_random.integers(0, 2**63 - self.num_envs))
-            seeds = [None] * self.num_envs if first is None else [check_seed(first + i) for i in range(self.num_envs)]
+            seeds = (
+                [None] * self.num_envs
+                if first is None
+                else [check_seed(first + i) for i in range(self.num_envs)]
+            )
         else:
             seeds = [check_seed(s) for s in seed]
             if len(seeds) != self.num_envs:
@@ -87,7 +93,9 @@ class CebafVectorEnv(gym.vector.VectorEnv):
         actions = np.ascontiguousarray(actions, dtype=np.float64)
         if actions.shape != self.action_space.shape:
             raise ValueError(f"actions: expected shape {self.action_space.shape}, got {actions.shape}")
-        final_obs, reward, objective_reward, observables, constraint, in_band, obs = self._sim.step(actions, True)
+        final_obs, reward, objective_reward, observables, constraint, in_band, obs = self._sim.step(
+            actions, True
+        )
         measured = {
             "observables": observables,
             "constraint": constraint,
