@@ -72,7 +72,9 @@ struct Cli {
     /// many seconds for it to restart before exiting with status 1. While waiting the actor
     /// keeps taking new weights and still exits 0 at the end of training or on
     /// SIGINT/SIGTERM; a restarted server with the same spec gets a fresh episode. Default:
-    /// wait indefinitely. 0: exit at once.
+    /// wait indefinitely. 0: exit at once. The same patience holds for a machine that
+    /// answers MachineFault (a stuck cavity, a lost IOC): the actor pauses, resets and tries
+    /// again, and such answers do not count toward --max-consecutive-refusals.
     #[arg(long, value_name = "SECONDS")]
     env_wait_s: Option<f64>,
     /// Give up (exit status 1) after this many requests in a row refused by the env-server

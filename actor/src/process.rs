@@ -47,6 +47,10 @@ const RECONNECT_SLICE: Duration = Duration::from_millis(500);
 const RETRY_PENDING: Duration = Duration::from_millis(20);
 /// The status line says what holds the step thread once it has been held this long.
 const HELD_AFTER: Duration = Duration::from_secs(1);
+/// The first pause after a `MachineFault`; it doubles with each one in a row, up to
+/// [`FAULT_PAUSE_MAX`].
+const FAULT_PAUSE: Duration = Duration::from_millis(100);
+const FAULT_PAUSE_MAX: Duration = Duration::from_secs(2);
 
 /// What an actor process is asked to do.
 #[derive(Debug, Clone)]
@@ -511,6 +515,8 @@ fn step_loop(
 
     // Requests the env-server refused in a row.
     let mut refusals = 0u32;
+    // MachineFault answers in a row, and when the first of them came.
+    let mut faults: Option<(u32, Instant)> = None;
     loop {
         if termination.requested() || mailbox.stopped().is_some() {
             return Ok(actor.steps());
@@ -537,6 +543,47 @@ fn step_loop(
                     )? {
                         Resume::Resumed => continue,
                         Resume::Ended => return Ok(actor.steps()),
+                    }
+                }
+                // The machine cannot be driven now (a stuck cavity, a lost IOC behind the
+                // env-server): wait for it as for a lost env-server, rather than spend the
+                // refusal budget meant for bad requests.
+                (
+                    _,
+                    Some(
+                        cause @ ClientError::Refused {
+                            status: Status::MachineFault,
+                            ..
+                        },
+                    ),
+                ) => {
+                    let (count, since) = faults.get_or_insert((0, Instant::now()));
+                    *count += 1;
+                    if let Some(wait) = o.env_wait
+                        && since.elapsed() > wait
+                    {
+                        return Err(RemoteError::Refusals {
+                            actor_id: o.actor_id,
+                            count: *count,
+                            last: Box::new(cause),
+                        });
+                    }
+                    if count.is_power_of_two() {
+                        warn!(
+                            "actor {}: {cause} ({count} in a row, for {:.1} s); waiting for the \
+                             machine, then resetting",
+                            o.actor_id,
+                            since.elapsed().as_secs_f64()
+                        );
+                    }
+                    progress.set_env(EnvState::Waiting);
+                    let pause = FAULT_PAUSE
+                        .saturating_mul(1 << (*count - 1).min(5))
+                        .min(FAULT_PAUSE_MAX);
+                    match mailbox.wait_for(Some(pause), |_| false) {
+                        // Only a stop or the final policy wakes it: training is over.
+                        Wake::Stop(_) | Wake::Policy(_) => return Ok(actor.steps()),
+                        Wake::TimedOut => continue,
                     }
                 }
                 (_, Some(cause @ ClientError::Refused { status, .. }))
@@ -566,6 +613,14 @@ fn step_loop(
             }
         }
         refusals = 0;
+        if let Some((count, since)) = faults.take() {
+            info!(
+                "actor {}: the machine answers again after {count} faults in {:.1} s",
+                o.actor_id,
+                since.elapsed().as_secs_f64()
+            );
+            progress.set_env(EnvState::Connected);
+        }
         progress.steps.store(actor.steps(), Ordering::Relaxed);
         // No learner took the transition (none yet, restarting, or finished), or a signal
         // interrupted its send (SIGSTOP/SIGCONT, say): retry it until one does, until the

@@ -15,7 +15,7 @@ python="${PYTHON:-python3}"
 stamp="$venv/.lcrl-env-stamp"
 want="$(cat "$here/requirements.txt" "$here/pyproject.toml" | sha256sum | cut -d' ' -f1) $here"
 
-check() { "$venv/bin/python" -c 'import lcrl_env, iceoryx2, gymnasium, numpy' 2>/dev/null; }
+check() { "$venv/bin/python" -c 'import lcrl_env, iceoryx2, gymnasium, numpy, caproto' 2>/dev/null; }
 
 if [ -x "$venv/bin/python" ] && [ "$(cat "$stamp" 2>/dev/null)" = "$want" ] && check; then
     echo "setup_venv.sh: $venv is up to date"

@@ -6,8 +6,10 @@
 //! The binaries must be built first (`cargo build --release --workspace`, as the README's
 //! test command does): a test crate cannot ask cargo for another package's binaries.
 
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 pub use lcrl_learner::distributed::TransportStats;
@@ -262,4 +264,46 @@ pub fn assert_nothing_left(run: &RunId) {
         "{} remains",
         run.root_dir().display()
     );
+}
+
+/// The Python interpreter with `lcrl_env`'s requirements (`deploy/python/requirements.txt`),
+/// or `None` (after a SKIP line) when there is none and none can be made outside CI.
+///
+/// It is `$LCRL_PYTHON`, else `target/python-venv/bin/python`, made (or checked) by running
+/// `deploy/python/setup_venv.sh` (pip, from PyPI) once per test binary. If that fails the
+/// caller's test fails under CI (`$CI` set) and otherwise passes after the SKIP line.
+pub fn python(test: &str) -> Option<PathBuf> {
+    if let Some(path) = std::env::var_os("LCRL_PYTHON") {
+        return Some(PathBuf::from(path));
+    }
+    // The README's test command alone sets the venv up: setup_venv.sh is quick when the
+    // venv is already there.
+    static VENV: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    let venv = VENV.get_or_init(|| {
+        let root = workspace_root();
+        let out = Command::new("bash")
+            .arg(root.join("deploy/python/setup_venv.sh"))
+            .output()
+            .map_err(|e| format!("running deploy/python/setup_venv.sh: {e}"))?;
+        let python = root.join("target/python-venv/bin/python");
+        if out.status.success() && python.exists() {
+            Ok(python)
+        } else {
+            Err(format!(
+                "deploy/python/setup_venv.sh failed ({}): {}{}",
+                out.status,
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            ))
+        }
+    });
+    match venv {
+        Ok(python) => Some(python.clone()),
+        Err(why) => {
+            assert!(std::env::var_os("CI").is_none(), "{test}: {why}");
+            // Straight to stderr, past the test harness's capture, so the skip is seen.
+            let _ = writeln!(std::io::stderr(), "SKIP {test}: {why}");
+            None
+        }
+    }
 }

@@ -10,57 +10,18 @@
 //! checked) by running `deploy/python/setup_venv.sh` (pip, from PyPI). If that fails the
 //! tests fail under CI (`$CI` set) and otherwise print a SKIP line and pass.
 
-use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-use std::sync::OnceLock;
 use std::time::Duration;
 
 use lcrl_proto::{ClientError, EnvClient, RunId, Status};
 use lcrl_tests::{
-    Processes, assert_nothing_left, bin, log_of, processes_of, run_id, transport, workspace_root,
+    Processes, assert_nothing_left, bin, log_of, processes_of, python, run_id, transport,
+    workspace_root,
 };
 
 /// Python start-up (numpy, gymnasium, iceoryx2 imports) takes a second or two here.
 const CONNECT: Duration = Duration::from_secs(30);
-
-/// The Python interpreter with `lcrl_env`'s requirements, or `None` (after a SKIP line)
-/// when there is none and none can be made outside CI.
-fn python(test: &str) -> Option<PathBuf> {
-    if let Some(path) = std::env::var_os("LCRL_PYTHON") {
-        return Some(PathBuf::from(path));
-    }
-    // The README's test command alone sets the venv up (once for all tests of this file):
-    // setup_venv.sh is quick when the venv is already there.
-    static VENV: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    let venv = VENV.get_or_init(|| {
-        let root = workspace_root();
-        let out = Command::new("bash")
-            .arg(root.join("deploy/python/setup_venv.sh"))
-            .output()
-            .map_err(|e| format!("running deploy/python/setup_venv.sh: {e}"))?;
-        let python = root.join("target/python-venv/bin/python");
-        if out.status.success() && python.exists() {
-            Ok(python)
-        } else {
-            Err(format!(
-                "deploy/python/setup_venv.sh failed ({}): {}{}",
-                out.status,
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            ))
-        }
-    });
-    match venv {
-        Ok(python) => Some(python.clone()),
-        Err(why) => {
-            assert!(std::env::var_os("CI").is_none(), "{test}: {why}");
-            // Straight to stderr, past the test harness's capture, so the skip is seen.
-            let _ = writeln!(std::io::stderr(), "SKIP {test}: {why}");
-            None
-        }
-    }
-}
 
 /// `python -m lcrl_env …` with the package (and the test machines of `tests/python`) on the
 /// path even for a foreign interpreter.

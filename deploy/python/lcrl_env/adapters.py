@@ -30,6 +30,17 @@ class AdapterError(ValueError):
     """An adapter that cannot be loaded or does not fit the environment."""
 
 
+class EnvRefusal(Exception):
+    """Raised by an environment's ``reset``/``step`` or a state access's ``set_state`` to
+    answer the request with ``status`` (a :class:`lcrl_env.layout.Status`) rather than as
+    a crash. With ``MACHINE_FAULT`` the server restores the last safe settings (the request
+    may have been partly applied); any other status promises nothing was applied."""
+
+    def __init__(self, status: Any, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
 class StateAccess(Protocol):
     """Reads and sets an environment's restorable state."""
 

@@ -109,6 +109,19 @@ def parser() -> argparse.ArgumentParser:
         help="hash of the physics parameters (default: preset's, else of ENV_ID and its spaces)",
     )
     g.add_argument("--episode-len", type=int, help="steps per episode (default: the env's max_episode_steps)")
+    add_protection_args(p)
+    g = p.add_argument_group("logging")
+    g.add_argument(
+        "--log-level",
+        default=os.environ.get("LCRL_LOG", "info"),
+        choices=["debug", "info", "warning", "error"],
+    )
+    g.add_argument("--log-format", default="logfmt", choices=["logfmt", "json"])
+    return p
+
+
+def add_protection_args(p: argparse.ArgumentParser, max_actors: int = 1024) -> None:
+    """The machine-protection options, with the flag names of `env-server serve`."""
     g = p.add_argument_group("machine protection")
     g.add_argument(
         "--action-tolerance",
@@ -156,24 +169,35 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--max-actors",
         type=int,
-        default=1024,
+        default=max_actors,
         help="most actors the server keeps a machine for (a real machine: 1)",
     )
     g.add_argument(
         "--seed", type=int, default=0, help="seed of the actors' environments (mixed with each actor id)"
     )
-    g = p.add_argument_group("logging")
-    g.add_argument(
-        "--log-level",
-        default=os.environ.get("LCRL_LOG", "info"),
-        choices=["debug", "info", "warning", "error"],
-    )
-    g.add_argument("--log-format", default="logfmt", choices=["logfmt", "json"])
-    return p
 
 
 class BadInput(ValueError):
     """The user's mistake: exit 2 with the message."""
+
+
+def watchdog_seconds(args: argparse.Namespace) -> Optional[float]:
+    """The watchdog's silence from --watchdog-ms or --watchdog-s, checked; None: off."""
+    watchdog_s = args.watchdog_s
+    if args.watchdog_ms is not None:
+        if not (math.isfinite(args.watchdog_ms) and args.watchdog_ms > 0):
+            raise BadInput(f"--watchdog-ms {args.watchdog_ms} must be positive")
+        watchdog_s = args.watchdog_ms / 1000.0
+    if watchdog_s is not None and not (math.isfinite(watchdog_s) and watchdog_s > 0):
+        raise BadInput(f"--watchdog-s {watchdog_s} must be positive")
+    return watchdog_s
+
+
+def interlock_margin(args: argparse.Namespace) -> Optional[float]:
+    margin = args.energy_interlock
+    if margin is not None and not (math.isfinite(margin) and margin >= 0):
+        raise BadInput(f"--energy-interlock {margin} must be finite and non-negative")
+    return margin
 
 
 def _problem_from_id(env_id: str) -> str:
@@ -281,21 +305,10 @@ def build(args: argparse.Namespace) -> tuple[RunId, EnvService]:
             state_factory_checked = access
             # One access object serves every machine (it holds no per-env state).
             state_factory = lambda _env, a=state_factory_checked: a  # noqa: E731
-        watchdog_s = args.watchdog_s
-        if args.watchdog_ms is not None:
-            if not (math.isfinite(args.watchdog_ms) and args.watchdog_ms > 0):
-                raise BadInput(f"--watchdog-ms {args.watchdog_ms} must be positive")
-            watchdog_s = args.watchdog_ms / 1000.0
-        if watchdog_s is not None:
-            if not (math.isfinite(watchdog_s) and watchdog_s > 0):
-                raise BadInput(f"--watchdog-s {watchdog_s} must be positive")
-            if state_factory is None:
-                raise BadInput(
-                    "--watchdog-ms needs state access to restore a machine: give --state MODULE:FACTORY"
-                )
-        margin = args.energy_interlock
-        if margin is not None and not (math.isfinite(margin) and margin >= 0):
-            raise BadInput(f"--energy-interlock {margin} must be finite and non-negative")
+        watchdog_s = watchdog_seconds(args)
+        if watchdog_s is not None and state_factory is None:
+            raise BadInput("--watchdog-ms needs state access to restore a machine: give --state MODULE:FACTORY")
+        margin = interlock_margin(args)
         episode_len = args.episode_len or (env.spec.max_episode_steps if env.spec else None)
         if not episode_len or episode_len <= 0:
             raise BadInput(f"{args.env_id} has no time limit (max_episode_steps): give --episode-len")
@@ -369,7 +382,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except BadInput as e:
         print(f"lcrl_env: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    return serve_until_signal(run, service, termination)
+
+
+def serve_until_signal(run: RunId, service: EnvService, termination: Termination) -> int:
+    """Serve until SIGINT/SIGTERM, close the service, release the run; the exit status."""
     if termination.requested:
+        service.close()
         return 0
     code = 0
     try:

@@ -14,7 +14,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from . import layout as L
-from .adapters import Band, ObservablesFn, StateAccess
+from .adapters import Band, EnvRefusal, ObservablesFn, StateAccess
 from .layout import Envelope, EnvRequest, EnvResponse, RequestKind, Status
 from .protection import Protection, check_measurement
 
@@ -367,7 +367,10 @@ class EnvService:
             else:
                 seed = None
             machine.first_seed = None
-            obs, _info = env.reset(seed=seed)
+            try:
+                obs, _info = env.reset(seed=seed)
+            except EnvRefusal as err:
+                return self._refused_by_machine(e, machine, err, now)
         else:
             access = self._state_access(env)
             if access is None:
@@ -394,6 +397,8 @@ class EnvService:
                     return self._refuse(e, refused.status, f"reset_to: {refused.message}")
             try:
                 obs = access.set_state(env, values)
+            except EnvRefusal as err:
+                return self._refused_by_machine(e, machine, err, now)
             except ValueError as err:
                 return self._refuse(e, Status.INVALID_STATE, f"{err}; nothing applied")
         flat = self.flatten_obs(obs)
@@ -431,11 +436,16 @@ class EnvService:
         checked = self.protection.check(values, machine.setting, now - machine.applied_at)
         if not isinstance(checked, list):
             return self._refuse(e, checked.status, checked.message)
-        if machine.done:
+        # An environment with ``steps_after_end`` (a linac: the next one-step episode starts
+        # from the gradients now set, as lcrl's CEBAF env) takes a step after the end too.
+        if machine.done and not getattr(machine.env, "steps_after_end", False):
             return self._refuse(e, Status.NOT_RESET, "the episode is over; reset first")
         # Protection passed: only now does the machine move.
         action = np.asarray(checked, dtype=self.action_dtype)
-        next_obs, reward, terminated, truncated, info = machine.env.step(action)
+        try:
+            next_obs, reward, terminated, truncated, info = machine.env.step(action)
+        except EnvRefusal as err:
+            return self._refused_by_machine(e, machine, err, now)
         machine.setting = checked
         machine.applied_at = now
         machine.done = bool(terminated or truncated)
@@ -486,6 +496,19 @@ class EnvService:
         response.terminated = int(bool(terminated))
         response.truncated = int(bool(truncated))
         return response
+
+    def _refused_by_machine(
+        self, e: Envelope, machine: Machine, err: EnvRefusal, now: float
+    ) -> EnvResponse:
+        """The machine itself refused or failed a request (a real machine's adapter raises
+        :class:`EnvRefusal`). A fault may have left part of the request applied: the last
+        safe settings go back and the episode ends; any other refusal applied nothing."""
+        if err.status != Status.MACHINE_FAULT:
+            return self._refuse(e, err.status, str(err))
+        restored = self._restore_safe(machine, now)
+        machine.done = True
+        machine.episode = None
+        return self._refuse(e, Status.MACHINE_FAULT, f"{err}; {restored}; reset to start a new episode")
 
     def _put_back(self, machine: Machine, state: list[float], now: float) -> None:
         """Put the machine at ``state``: a restore by the protection itself (the watchdog, or a
