@@ -45,9 +45,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--problem", default="8d", help="CEBAF problem: 8d, 16d, 32d or north-linac (default 8d)")
     p.add_argument("--table", help="cavity table CSV instead of the shipped one")
     p.add_argument("--map", help="PV map (JSON); default: CEBAF-style names from the table's cavity ids")
-    p.add_argument("--settle-ms", type=float, default=20.0, help="readback delay after a setpoint write (default 20)")
-    p.add_argument("--noise", type=float, default=0.0, help="readback noise, standard deviation in MV/m (default 0)")
-    p.add_argument("--start", type=float, default=0.0, help="initial normalised gradient of every cavity (default 0)")
+    p.add_argument(
+        "--settle-ms", type=float, default=20.0, help="readback delay after a setpoint write (default 20)"
+    )
+    p.add_argument(
+        "--noise", type=float, default=0.0, help="readback noise, standard deviation in MV/m (default 0)"
+    )
+    p.add_argument(
+        "--start", type=float, default=0.0, help="initial normalised gradient of every cavity (default 0)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the readback noise")
     p.add_argument("--env-server", help="lcrl's env-server binary (default: the checkout's target/release)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
@@ -93,7 +99,9 @@ class Physics:
 def main(argv: Optional[list[str]] = None) -> int:
     args = parser().parse_args(argv)
     logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr
+        level=args.log_level.upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
     )
     # caproto logs every client at info, and a failed beacon (nobody listening on the
     # beacon port, as on a bare loopback) as an error with a traceback, once a second.

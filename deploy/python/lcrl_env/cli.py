@@ -307,7 +307,9 @@ def build(args: argparse.Namespace) -> tuple[RunId, EnvService]:
             state_factory = lambda _env, a=state_factory_checked: a  # noqa: E731
         watchdog_s = watchdog_seconds(args)
         if watchdog_s is not None and state_factory is None:
-            raise BadInput("--watchdog-ms needs state access to restore a machine: give --state MODULE:FACTORY")
+            raise BadInput(
+                "--watchdog-ms needs state access to restore a machine: give --state MODULE:FACTORY"
+            )
         margin = interlock_margin(args)
         episode_len = args.episode_len or (env.spec.max_episode_steps if env.spec else None)
         if not episode_len or episode_len <= 0:

@@ -108,7 +108,9 @@ class MachineLink:
     def _check_connected(self) -> None:
         with self.cond:
             if self.lost:
-                raise self._fault(f"the IOC is disconnected ({len(self.lost)} PVs, e.g. {sorted(self.lost)[0]})")
+                raise self._fault(
+                    f"the IOC is disconnected ({len(self.lost)} PVs, e.g. {sorted(self.lost)[0]})"
+                )
 
     def read(self, names: Sequence[str]) -> list[float]:
         """The values of ``names``, read now (all requests out before the first answer)."""
@@ -150,7 +152,7 @@ class MachineLink:
             self.cond.wait_for(settled, max(0.0, deadline - time.monotonic()))
             readbacks = list(self.readbacks)
         self._check_connected()
-        for i, (c, r, g) in enumerate(zip(self.map.cavities, readbacks, gradients)):
+        for c, r, g in zip(self.map.cavities, readbacks, gradients):
             if not math.isfinite(r):
                 raise self._fault(f"bad readback: {c['gmes']} reads {r!r}")
             if abs(r - g) > tolerance:
@@ -164,7 +166,11 @@ class MachineLink:
         """Observables [energy, heat, trip] (heat and trip summed over the cavities) and the
         protection status."""
         cav = self.map.cavities
-        names = [c["heat"] for c in cav] + [c["trip"] for c in cav] + [self.map.linac["energy"], self.map.linac["mps"]]
+        names = (
+            [c["heat"] for c in cav]
+            + [c["trip"] for c in cav]
+            + [self.map.linac["energy"], self.map.linac["mps"]]
+        )
         values = self.read(names)
         for name, v in zip(names, values):
             if not math.isfinite(v):
@@ -187,7 +193,9 @@ class EpicsLinac:
     # gradients now set (only a fault or the watchdog asks for a reset).
     steps_after_end = True
 
-    def __init__(self, link: MachineLink, problem: lin.Problem, objective: str, settings: argparse.Namespace) -> None:
+    def __init__(
+        self, link: MachineLink, problem: lin.Problem, objective: str, settings: argparse.Namespace
+    ) -> None:
         self.link = link
         self.problem = problem
         self.objective = objective
@@ -202,7 +210,9 @@ class EpicsLinac:
         return [min(max(c.action(g), -1.0), 1.0) for c, g in zip(self.cavities, gradients)]
 
     def _refuse_write(self, what: str) -> EnvRefusal:
-        return EnvRefusal(Status.CHANGE_LIMITED, f"read-only mode: {what} would write setpoints; nothing written")
+        return EnvRefusal(
+            Status.CHANGE_LIMITED, f"read-only mode: {what} would write setpoints; nothing written"
+        )
 
     def move(self, actions: Sequence[float]) -> list[float]:
         """Set the machine to normalised ``actions`` (clipped to [-1, 1]); the readbacks."""
@@ -228,7 +238,9 @@ class EpicsLinac:
         obs = self.move([float(a) for a in np.ravel(action)])
         observables, mps = self.link.measure()
         if mps != 0:
-            raise EnvRefusal(Status.MACHINE_FAULT, f"machine protection: {self.link.map.linac['mps']} = {mps:g}")
+            raise EnvRefusal(
+                Status.MACHINE_FAULT, f"machine protection: {self.link.map.linac['mps']} = {mps:g}"
+            )
         rewards = self.problem.rewards(self.objective, observables[1], observables[2])
         return obs, rewards, True, False, {"observables": observables}
 
@@ -278,16 +290,26 @@ def parser() -> argparse.ArgumentParser:
         "--readback-tolerance", type=float, default=0.01, help="MV/m a readback may differ from its setpoint"
     )
     p.add_argument("--settle-timeout-ms", type=float, default=2000.0, help="longest wait for the readbacks")
-    p.add_argument("--connect-timeout-s", type=float, default=10.0, help="how long to wait for the IOC at start")
-    p.add_argument("--ca-timeout-s", type=float, default=2.0, help="longest wait for one Channel Access answer")
+    p.add_argument(
+        "--connect-timeout-s", type=float, default=10.0, help="how long to wait for the IOC at start"
+    )
+    p.add_argument(
+        "--ca-timeout-s", type=float, default=2.0, help="longest wait for one Channel Access answer"
+    )
     p.add_argument("--env-server", help="lcrl's env-server binary, for the cavity table")
     p.add_argument("--bench", type=int, metavar="N", help="time N steps over Channel Access and exit")
     p.add_argument(
-        "--print-map", action="store_true", help="print the default PV map of --problem/--table (JSON) and exit"
+        "--print-map",
+        action="store_true",
+        help="print the default PV map of --problem/--table (JSON) and exit",
     )
     cli.add_protection_args(p, max_actors=1)
     g = p.add_argument_group("logging")
-    g.add_argument("--log-level", default=os.environ.get("LCRL_LOG", "info"), choices=["debug", "info", "warning", "error"])
+    g.add_argument(
+        "--log-level",
+        default=os.environ.get("LCRL_LOG", "info"),
+        choices=["debug", "info", "warning", "error"],
+    )
     g.add_argument("--log-format", default="logfmt", choices=["logfmt", "json"])
     return p
 
@@ -313,7 +335,9 @@ def build(args: argparse.Namespace, problem: lin.Problem, table: lin.Table, link
     n = len(table.cavities)
     watchdog_s = cli.watchdog_seconds(args)
     if args.read_only and watchdog_s is not None:
-        raise cli.BadInput("--read-only never writes, so it cannot restore a machine: leave out --watchdog-ms")
+        raise cli.BadInput(
+            "--read-only never writes, so it cannot restore a machine: leave out --watchdog-ms"
+        )
     if args.max_actors < 1:
         raise cli.BadInput("--max-actors must be at least 1")
     lower, upper = problem.band
@@ -340,7 +364,9 @@ def build(args: argparse.Namespace, problem: lin.Problem, table: lin.Table, link
     )
     try:
         check_problem_name(problem.name)
-        protection = Protection(spec.action_low, spec.action_high, args.action_tolerance, args.max_step_change)
+        protection = Protection(
+            spec.action_low, spec.action_high, args.action_tolerance, args.max_step_change
+        )
         protection.with_rate_limit(args.max_change_per_s)
         spec.encode()
     except (BadName, LayoutError, ProtectionError) as e:
@@ -416,7 +442,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             return cli.EXIT_BAD_INPUT
         log.info(
             "connected to the linac",
-            extra={"pvs": len(pv_map.all_names()), "read_only": args.read_only, "first": pv_map.cavities[0]["gset"]},
+            extra={
+                "pvs": len(pv_map.all_names()),
+                "read_only": args.read_only,
+                "first": pv_map.cavities[0]["gset"],
+            },
         )
         assert run is not None and termination is not None
         return cli.serve_until_signal(run, service, termination)

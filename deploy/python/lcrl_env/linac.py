@@ -86,7 +86,11 @@ class Cavity:
 
     def heat(self, g: float) -> float:
         """RF heat, W (physics/src/cavity.rs: Cavity::heat)."""
-        q = self.q0 if self.q_curve is None else self.q_curve[0] * g * g + self.q_curve[1] * g + self.q_curve[2]
+        q = (
+            self.q0
+            if self.q_curve is None
+            else self.q_curve[0] * g * g + self.q_curve[1] * g + self.q_curve[2]
+        )
         return g * g * self.length * 1e12 / (self.shunt_impedance * q)
 
     def trip_rate(self, g: float) -> float:
@@ -205,7 +209,13 @@ def default_map(table: Table) -> PvMap:
     for i, c in enumerate(table.cavities):
         base = cebaf_name(c.id, i)
         cavities.append(
-            {"id": c.id, "gset": f"{base}GSET", "gmes": f"{base}GMES", "heat": f"{base}HEAT", "trip": f"{base}TRIP"}
+            {
+                "id": c.id,
+                "gset": f"{base}GSET",
+                "gmes": f"{base}GMES",
+                "heat": f"{base}HEAT",
+                "trip": f"{base}TRIP",
+            }
         )
     linac = cavities[0]["gset"][:2] if cavities and cavities[0]["gset"][:2] in ("R1", "R2") else "R"
     return PvMap(cavities, {"energy": f"{linac}XEGAIN", "mps": f"{linac}XMPS", "stuck": f"{linac}XSTUCK"})
@@ -219,18 +229,24 @@ def load_map(path: Optional[str], table: Table) -> PvMap:
         doc = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise LinacError(f"map file {path}: {e}") from e
-    if not isinstance(doc, dict) or not isinstance(doc.get("cavities"), list) or not isinstance(
-        doc.get("linac"), dict
+    if (
+        not isinstance(doc, dict)
+        or not isinstance(doc.get("cavities"), list)
+        or not isinstance(doc.get("linac"), dict)
     ):
         raise LinacError(f"map file {path}: needs a 'linac' object and a 'cavities' list")
     if len(doc["cavities"]) != len(table.cavities):
-        raise LinacError(f"map file {path}: {len(doc['cavities'])} cavities, the table has {len(table.cavities)}")
+        raise LinacError(
+            f"map file {path}: {len(doc['cavities'])} cavities, the table has {len(table.cavities)}"
+        )
     cavities = []
     for i, (entry, cavity) in enumerate(zip(doc["cavities"], table.cavities)):
         if not isinstance(entry, dict):
             raise LinacError(f"map file {path}: cavities[{i}] is not an object")
         if entry.get("id", cavity.id) != cavity.id:
-            raise LinacError(f"map file {path}: cavities[{i}] is {entry['id']!r}, the table's is {cavity.id!r}")
+            raise LinacError(
+                f"map file {path}: cavities[{i}] is {entry['id']!r}, the table's is {cavity.id!r}"
+            )
         missing = [f for f in CAVITY_FIELDS if not isinstance(entry.get(f), str) or not entry[f]]
         if missing:
             raise LinacError(f"map file {path}: cavities[{i}] ({cavity.id}) lacks {', '.join(missing)}")
