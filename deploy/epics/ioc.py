@@ -31,6 +31,7 @@ import math
 import os
 import random
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -189,6 +190,11 @@ async def serve(args, lin, table, pv_map, physics: Physics) -> int:
     pvdb[pv_map.linac["stuck"]] = switch
 
     async def update() -> None:
+        t0 = time.perf_counter()
+        await _update()
+        log.debug("update %.2f ms", (time.perf_counter() - t0) * 1000)
+
+    async def _update() -> None:
         """Publish the physics of ``actual``: observables first, readbacks last, so a client
         that sees its readbacks settle reads observables of those gradients."""
         e, h, t = physics.measure([c.action(g) for c, g in zip(table.cavities, actual)])
@@ -241,7 +247,18 @@ async def serve(args, lin, table, pv_map, physics: Physics) -> int:
             except asyncio.TimeoutError:
                 pass
 
-    ctx = Context(pvdb, os.environ["EPICS_CAS_INTF_ADDR_LIST"].split())
+    class NoDelayContext(Context):
+        """asyncio sets TCP_NODELAY only on sockets whose proto is IPPROTO_TCP, and caproto's
+        listening socket has proto 0: without this, a read answered right after a monitor
+        event waited for the client's delayed ACK (about 40 ms here)."""
+
+        async def tcp_handler(self, client, addr):
+            sock = client.writer.get_extra_info("socket")
+            if sock is not None:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            await super().tcp_handler(client, addr)
+
+    ctx = NoDelayContext(pvdb, os.environ["EPICS_CAS_INTF_ADDR_LIST"].split())
     task = asyncio.ensure_future(ctx.run(startup_hook=follow))
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

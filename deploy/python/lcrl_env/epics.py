@@ -116,13 +116,24 @@ class MachineLink:
         """The values of ``names``, read now (all requests out before the first answer)."""
         self._check_connected()
         got: dict[str, float] = {}
+        done = threading.Event()
+
+        def answer(name: str, response: Any) -> None:
+            got[name] = float(response.data[0])
+            if len(got) == len(names):
+                done.set()
+
+        # caproto holds callbacks weakly: this list keeps them until every answer is in.
+        callbacks = [(lambda name: lambda response: answer(name, response))(name) for name in names]
         try:
-            # One after the other: pipelined requests (callbacks, or caproto's Batch) came
-            # back some 40 ms later here, 18 reads in turn in about 20 ms.
-            for name in names:
-                got[name] = float(self.pvs[name].read(timeout=self.timeout).data[0])
-        except Exception as e:  # caproto raises several kinds for a lost circuit or a timeout
+            # Every request goes out before the first answer is back.
+            for name, callback in zip(names, callbacks):
+                self.pvs[name].read(wait=False, callback=callback, timeout=self.timeout)
+        except Exception as e:  # caproto raises several kinds for a lost circuit
             raise self._fault(f"reading the observables failed: {type(e).__name__}: {e}") from e
+        if not done.wait(self.timeout):
+            missing = [n for n in names if n not in got]
+            raise self._fault(f"no answer from {missing[0]} within {self.timeout} s")
         return [got[n] for n in names]
 
     def setpoints(self) -> list[float]:
@@ -386,20 +397,30 @@ def build(args: argparse.Namespace, problem: lin.Problem, table: lin.Table, link
 
 
 def bench(link: MachineLink, problem: lin.Problem, args: argparse.Namespace) -> int:
-    """Steps between two settings, as the server does them (write, wait, read); prints the
-    round trip's median, 90th percentile and mean in milliseconds."""
+    """N one-step episodes as the server serves them: a random reset (a move: write, wait)
+    and a step (write, wait, read). Prints each one's median, 90th percentile and mean in
+    milliseconds."""
     env = EpicsLinac(link, problem, args.objective, args)
-    times = []
+    env.rng = np.random.default_rng(args.seed)
+    resets, steps = [], []
     for k in range(args.bench):
-        a = [0.2 if (k + i) % 2 else -0.2 for i in range(link.n)]
         t0 = time.perf_counter()
-        env.step(a)
-        times.append(time.perf_counter() - t0)
-    ms = sorted(t * 1000 for t in times)
-    print(
-        f"{args.bench} steps of {problem.name} over Channel Access: median {statistics.median(ms):.2f} ms, "
-        f"p90 {ms[int(0.9 * (len(ms) - 1))]:.2f} ms, mean {statistics.fmean(ms):.2f} ms"
-    )
+        env.reset()
+        t1 = time.perf_counter()
+        env.step([0.2 if (k + i) % 2 else -0.2 for i in range(link.n)])
+        resets.append((t1 - t0) * 1000)
+        steps.append((time.perf_counter() - t1) * 1000)
+
+    def summary(what: str, ms: list[float]) -> str:
+        ms = sorted(ms)
+        return (
+            f"{what}: median {statistics.median(ms):.2f} ms, p90 {ms[int(0.9 * (len(ms) - 1))]:.2f} ms, "
+            f"mean {statistics.fmean(ms):.2f} ms"
+        )
+
+    print(f"{args.bench} episodes of {problem.name} over Channel Access")
+    print(summary("  step (write, wait for readbacks, read observables)", steps))
+    print(summary("  reset (write, wait for readbacks)", resets))
     return 0
 
 
