@@ -562,9 +562,10 @@ fn step_loop(
                     if let Some(wait) = o.env_wait
                         && since.elapsed() > wait
                     {
-                        return Err(RemoteError::Refusals {
+                        return Err(RemoteError::MachineFaults {
                             actor_id: o.actor_id,
                             count: *count,
+                            seconds: since.elapsed().as_secs_f64(),
                             last: Box::new(cause),
                         });
                     }

@@ -56,6 +56,17 @@ pub enum RemoteError {
         #[source]
         last: Box<ClientError>,
     },
+    #[error(
+        "actor {actor_id}: the machine answered MachineFault {count} times in a row for \
+         {seconds:.1} s, longer than --env-wait-s; the last: {last}"
+    )]
+    MachineFaults {
+        actor_id: u64,
+        count: u32,
+        seconds: f64,
+        #[source]
+        last: Box<ClientError>,
+    },
     #[error("interrupted")]
     Interrupted,
     #[error("the env-server connection is not on this thread")]
