@@ -635,3 +635,62 @@ fn training_through_epics_survives_a_stuck_cavity_and_a_killed_ioc() {
     stop(&mut procs, "ioc");
     assert_ioc_gone(&ca, &physics);
 }
+
+#[test]
+fn an_actor_gives_up_on_a_machine_faulty_for_longer_than_env_wait() {
+    let Some(python) = python("an_actor_gives_up_on_a_machine_faulty_for_longer_than_env_wait")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (ioc_log, log) = (dir.path().join("ioc.log"), dir.path().join("server.log"));
+    let run = run_id("epwait");
+    let ca = Ca::new();
+    let mut procs = Processes::new(&run);
+    let physics = start_ioc(&mut procs, &python, &ca, "ioc", &[], &ioc_log);
+    // Stuck before anyone moves the machine: every request that moves it is a fault.
+    caput(&python, &ca, "R1XSTUCK", "1");
+    start_epics_server(
+        &mut procs,
+        &python,
+        &ca,
+        &run,
+        &["--settle-timeout-ms", "100"],
+        &log,
+    );
+    let config = lcrl_tests::small_config(dir.path());
+    procs.spawn(
+        "learner",
+        &mut lcrl_tests::learner(Some(&run), 4000, 1, &config, &dir.path().join("run")),
+        &dir.path().join("learner.log"),
+    );
+    let actor_log = dir.path().join("actor.log");
+    let started = Instant::now();
+    procs.spawn(
+        "actor",
+        lcrl_tests::actor(&run, 0).args(["--env-wait-s", "2"]),
+        &actor_log,
+    );
+    assert_eq!(
+        procs.wait("actor", Duration::from_secs(60)),
+        1,
+        "{}",
+        procs.log_tails()
+    );
+    let text = log_of(&actor_log);
+    assert!(
+        text.contains("waiting for the machine")
+            && text.contains("longer than --env-wait-s")
+            && text.contains("R1A1GMES reads"),
+        "{text}"
+    );
+    // It waited (more than the 2 s), and its faults did not count as refusals in a row.
+    assert!(started.elapsed() > Duration::from_secs(2));
+    assert!(!text.contains("--max-consecutive-refusals)"), "{text}");
+    procs.signal("learner", "-TERM");
+    procs.wait("learner", Duration::from_secs(30));
+    stop(&mut procs, "env-server");
+    assert_nothing_left(&run);
+    stop(&mut procs, "ioc");
+    assert_ioc_gone(&ca, &[physics]);
+}
