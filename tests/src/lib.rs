@@ -45,8 +45,9 @@ pub fn run_id(tag: &str) -> RunId {
     RunId::new(&format!("{tag}{}", std::process::id())).expect("valid run id")
 }
 
-/// The processes a test started: killed (SIGKILL) on every exit path that did not stop
-/// them itself, after which the run's files of dead nodes are removed.
+/// The processes a test started: stopped (SIGTERM, then SIGKILL after [`TERM_GRACE`]) on
+/// every exit path that did not stop them itself, after which the run's files of dead nodes
+/// are removed.
 pub struct Processes {
     /// Each process's name, handle and log file.
     children: Vec<(String, Child, PathBuf)>,
@@ -137,16 +138,36 @@ impl Processes {
 }
 
 impl Drop for Processes {
+    /// SIGTERM first, so that a script such as `run_local.sh` stops the processes it started
+    /// (a failed test would otherwise leave them running); SIGKILL what is left after
+    /// [`TERM_GRACE`].
     fn drop(&mut self) {
-        for (_, child, _) in &mut self.children {
-            if child.try_wait().ok().flatten().is_none() {
-                let _ = child.kill();
-                let _ = child.wait();
-            }
+        let mut live: Vec<&mut Child> = self
+            .children
+            .iter_mut()
+            .map(|(_, child, _)| child)
+            .collect();
+        live.retain_mut(|child| child.try_wait().ok().flatten().is_none());
+        for child in &live {
+            let _ = Command::new("kill")
+                .args(["-TERM", &child.id().to_string()])
+                .status();
+        }
+        let deadline = Instant::now() + TERM_GRACE;
+        while !live.is_empty() && Instant::now() < deadline {
+            live.retain_mut(|child| child.try_wait().ok().flatten().is_none());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        for child in live {
+            let _ = child.kill();
+            let _ = child.wait();
         }
         let _ = self.run.release();
     }
 }
+
+/// How long a process left running at the end of a test has to stop after SIGTERM.
+pub const TERM_GRACE: Duration = Duration::from_secs(10);
 
 /// A file's text, or "" while it does not exist.
 pub fn log_of(path: &Path) -> String {
@@ -276,21 +297,50 @@ pub fn python(test: &str) -> Option<PathBuf> {
     if let Some(path) = std::env::var_os("LCRL_PYTHON") {
         return Some(PathBuf::from(path));
     }
-    // The README's test command alone sets the venv up: setup_venv.sh is quick when the
-    // venv is already there.
     static VENV: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    let venv = VENV.get_or_init(|| {
+    venv_python(
+        &VENV,
+        "deploy/python/setup_venv.sh",
+        "target/python-venv",
+        test,
+    )
+}
+
+/// The interpreter of `target/gym-venv`, where `deploy/python/lcrl_gym/setup_venv.sh` builds
+/// the Gymnasium package's wheel from this checkout (maturin, sharing `target/`) and installs
+/// it; `None` after a SKIP line as for [`python`].
+pub fn gym_python(test: &str) -> Option<PathBuf> {
+    static VENV: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    venv_python(
+        &VENV,
+        "deploy/python/lcrl_gym/setup_venv.sh",
+        "target/gym-venv",
+        test,
+    )
+}
+
+/// Runs `script` once per test binary (the README's test command alone sets the venvs up;
+/// each script is quick when its venv is already there) and gives `dir`'s interpreter.
+fn venv_python(
+    venv: &OnceLock<Result<PathBuf, String>>,
+    script: &str,
+    dir: &str,
+    test: &str,
+) -> Option<PathBuf> {
+    let venv = venv.get_or_init(|| {
         let root = workspace_root();
         let out = Command::new("bash")
-            .arg(root.join("deploy/python/setup_venv.sh"))
+            .arg(root.join(script))
+            // The workspace's target directory: maturin reuses its compiled crates.
+            .env("CARGO_TARGET_DIR", root.join("target"))
             .output()
-            .map_err(|e| format!("running deploy/python/setup_venv.sh: {e}"))?;
-        let python = root.join("target/python-venv/bin/python");
+            .map_err(|e| format!("running {script}: {e}"))?;
+        let python = root.join(dir).join("bin/python");
         if out.status.success() && python.exists() {
             Ok(python)
         } else {
             Err(format!(
-                "deploy/python/setup_venv.sh failed ({}): {}{}",
+                "{script} failed ({}): {}{}",
                 out.status,
                 String::from_utf8_lossy(&out.stdout),
                 String::from_utf8_lossy(&out.stderr)

@@ -14,49 +14,10 @@
 //! `deploy/python/lcrl_gym/setup_venv.sh` (pip, from PyPI; the wheel from this checkout). If
 //! that fails the tests fail under CI (`$CI` set) and otherwise print a SKIP line and pass.
 
-use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-use std::sync::OnceLock;
 
-use lcrl_tests::{bin, workspace_root};
-
-/// The venv's Python with lcrl_gym installed from this checkout, or `None` (after a SKIP
-/// line) when it cannot be made outside CI.
-fn python(test: &str) -> Option<PathBuf> {
-    // Built once for all tests of this file; the script is quick when nothing changed.
-    static VENV: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    let venv = VENV.get_or_init(|| {
-        let root = workspace_root();
-        let script = root.join("deploy/python/lcrl_gym/setup_venv.sh");
-        let out = Command::new("bash")
-            .arg(&script)
-            // The same target directory as the workspace: maturin reuses its compiled crates.
-            .env("CARGO_TARGET_DIR", root.join("target"))
-            .output()
-            .map_err(|e| format!("running {}: {e}", script.display()))?;
-        let python = root.join("target/gym-venv/bin/python");
-        if out.status.success() && python.exists() {
-            Ok(python)
-        } else {
-            Err(format!(
-                "deploy/python/lcrl_gym/setup_venv.sh failed ({}): {}{}",
-                out.status,
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            ))
-        }
-    });
-    match venv {
-        Ok(python) => Some(python.clone()),
-        Err(why) => {
-            assert!(std::env::var_os("CI").is_none(), "{test}: {why}");
-            // Straight to stderr, past the test harness's capture, so the skip is seen.
-            let _ = writeln!(std::io::stderr(), "SKIP {test}: {why}");
-            None
-        }
-    }
-}
+use lcrl_tests::{bin, gym_python as python, workspace_root};
 
 /// Run one module of `deploy/python/lcrl_gym/tests` with unittest; panic with its output if
 /// any of its tests fails or is skipped.
