@@ -110,6 +110,12 @@ def parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--episode-len", type=int, help="steps per episode (default: the env's max_episode_steps)")
     add_protection_args(p)
+    add_logging_args(p)
+    return p
+
+
+def add_logging_args(p: argparse.ArgumentParser) -> None:
+    """``--log-level`` and ``--log-format``, the same for every server of this package."""
     g = p.add_argument_group("logging")
     g.add_argument(
         "--log-level",
@@ -117,7 +123,6 @@ def parser() -> argparse.ArgumentParser:
         choices=["debug", "info", "warning", "error"],
     )
     g.add_argument("--log-format", default="logfmt", choices=["logfmt", "json"])
-    return p
 
 
 def add_protection_args(p: argparse.ArgumentParser, max_actors: int = 1024) -> None:

@@ -315,13 +315,7 @@ def parser() -> argparse.ArgumentParser:
         help="print the default PV map of --problem/--table (JSON) and exit",
     )
     cli.add_protection_args(p, max_actors=1)
-    g = p.add_argument_group("logging")
-    g.add_argument(
-        "--log-level",
-        default=os.environ.get("LCRL_LOG", "info"),
-        choices=["debug", "info", "warning", "error"],
-    )
-    g.add_argument("--log-format", default="logfmt", choices=["logfmt", "json"])
+    cli.add_logging_args(p)
     return p
 
 

@@ -19,6 +19,14 @@ from lcrl_gym import _core
 _SEED_LIMIT = 2**64
 
 
+def check_render_mode(render_mode: Optional[str]) -> None:
+    """The CEBAF environments draw nothing: only ``render_mode=None`` is accepted."""
+    if render_mode is not None:
+        raise ValueError(
+            f"render_mode must be None (the CEBAF environments do not render), got {render_mode!r}"
+        )
+
+
 def check_seed(seed: Optional[int]) -> Optional[int]:
     if seed is None:
         return None
@@ -84,10 +92,7 @@ class CebafEnv(gym.Env):
         penalty_weight: float = 1.0,
         render_mode: Optional[str] = None,
     ):
-        if render_mode is not None:
-            raise ValueError(
-                f"render_mode must be None (the CEBAF environments do not render), got {render_mode!r}"
-            )
+        check_render_mode(render_mode)
         self.render_mode = None
         self.problem = problem
         self.objective = objective

@@ -15,7 +15,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from lcrl_gym.env import check_seed, make_simulators, reward_space
+from lcrl_gym.env import check_render_mode, check_seed, make_simulators, reward_space
 
 
 class CebafVectorEnv(gym.vector.VectorEnv):
@@ -41,10 +41,7 @@ class CebafVectorEnv(gym.vector.VectorEnv):
         penalty_weight: float = 1.0,
         render_mode: Optional[str] = None,
     ):
-        if render_mode is not None:
-            raise ValueError(
-                f"render_mode must be None (the CEBAF environments do not render), got {render_mode!r}"
-            )
+        check_render_mode(render_mode)
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         self.num_envs = int(num_envs)
