@@ -269,10 +269,12 @@ impl LargeLinacTuning {
             penalty_weight,
             margin,
         };
+        // β on the north linac: 0.1 (5β/λ = 33) against 0.4 (133), 50,000 steps, seed 1:
+        // LC-TD3 5.3 % against 18.0 % above the optimum, Sparse-LC-TD3 4.1 % against 5.2 %.
         match problem {
             "16d" => Some(tuning(5.0, 0.25, 0.075)),
             "32d" => Some(tuning(5.0, 0.15, 0.1)),
-            "north-linac" => Some(tuning(0.4, 0.25, 0.25)),
+            "north-linac" => Some(tuning(0.1, 0.25, 0.25)),
             _ => None,
         }
     }
