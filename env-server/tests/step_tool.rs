@@ -9,7 +9,7 @@ use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_env-server");
 
-/// The 8d table of `shared/spec/cebaf-env.md`, verbatim.
+/// The 8d table of docs/tables.md, verbatim.
 const SPEC_8D: &str = "\
 cavity_id,type,length,shunt_impedance,Q0,c2,c1,c0,trip_slope,trip_offset,max_gset,ops_gset_max
 1L10-1,C20,0.5,960,5.224e9,-3.9364e7,0,5.224e9,1.866,6.217,5.76,5.76

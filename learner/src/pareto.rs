@@ -269,7 +269,7 @@ mod tests {
     }
 
     /// The optimiser's front on 8d: its two ends are the problem's single-objective optima
-    /// (cebaf-env.md: 20.90 W at 0.036 /h, 0.0165 /h at 22.28 W), it is non-dominated, and its
+    /// (docs/tables.md: 20.90 W at 0.036 /h, 0.0165 /h at 22.28 W), it is non-dominated, and its
     /// NH is bounded above by the box corner the ends leave uncovered and below by the
     /// staircase of its two ends alone.
     #[test]

@@ -663,7 +663,7 @@ mod tests {
         assert!(matches!(NormalEquations::new(0), Err(StlsqError::NoTerms)));
     }
 
-    /// The 8d linac of `shared/spec/cebaf-env.md` (zone 1L10); only lengths and gradient
+    /// The 8d linac of docs/tables.md (zone 1L10); only lengths and gradient
     /// limits enter the energy, the other columns are the spec's too.
     fn linac_8d() -> Linac {
         let rows: [(f64, f64, f64, f64, f64); 8] = [

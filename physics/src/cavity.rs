@@ -1,5 +1,5 @@
 //! One SRF cavity and a linac made of them: the analytic heat, trip and energy model of
-//! `shared/spec/cebaf-env.md`. Gradients `G` are in MV/m.
+//! docs/physics.md. Gradients `G` are in MV/m.
 
 use serde::{Deserialize, Serialize};
 

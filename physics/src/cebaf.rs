@@ -1,4 +1,4 @@
-//! The CEBAF linac environment (`shared/spec/cebaf-env.md`, "Spaces and episodes"): an action
+//! The CEBAF linac environment (docs/physics.md, "Actions, observations, episodes"): an action
 //! sets every cavity's gradient at once, the step returns heat, trip and energy, and the
 //! episode ends.
 //!

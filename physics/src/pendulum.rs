@@ -1,6 +1,6 @@
 //! Pendulum-v1, the paper's supplementary benchmark, step for step as Gymnasium's
 //! `gymnasium/envs/classic_control/pendulum.py` wrapped in its 200-step `TimeLimit`, plus the
-//! kinetic-energy observable and its constraint (`shared/spec/cebaf-env.md`, "Pendulum-v1").
+//! kinetic-energy observable and its constraint (docs/pendulum.md).
 //!
 //! Action scaling: the action space is Gymnasium's, torque `u ∈ [−2, 2]` (`action_low/high`
 //! in the spec), and out-of-range torques are clipped to ±2 as Gymnasium does. The agents'

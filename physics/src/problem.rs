@@ -1,4 +1,4 @@
-//! The four CEBAF problems of `shared/spec/cebaf-env.md`: cavity count, energy target and
+//! The four CEBAF problems of docs/physics.md: cavity count, energy target and
 //! band, the hypervolume box that normalises heat and trip, and the shipped cavity tables.
 
 use crate::cavity::Linac;

@@ -1,5 +1,5 @@
 //! Cavity tables: CSV with the column names of Jefferson Lab's digital-twin table
-//! (`shared/spec/cebaf-env.md`, "Cavity table"), so that a lab user can drop in the real one.
+//! (docs/tables.md), so that a lab user can drop in the real one.
 //!
 //! Reading rules:
 //! - The header names the columns; their order is free and unknown columns are ignored.

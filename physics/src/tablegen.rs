@@ -1,9 +1,8 @@
 //! The seeded generator of the synthetic `16d`, `32d` and `north-linac` cavity tables.
 //!
 //! Real per-cavity values are not public, so the project ships synthetic tables drawn from
-//! the physically plausible ranges of `shared/spec/cebaf-env.md` ("The tables we ship") and
-//! then calibrated so the paper's numbers stay comparable. `docs/tables.md` describes the
-//! result; `examples/generate_tables.rs` writes the CSVs, and a test checks that the
+//! physically plausible ranges and then calibrated so the paper's numbers stay comparable.
+//! `docs/tables.md` gives the ranges and describes the result; `examples/generate_tables.rs` writes the CSVs, and a test checks that the
 //! checked-in files are exactly what this module produces.
 //!
 //! Per cavity, in cryomodule order (one type per cryomodule, eight cavities each):

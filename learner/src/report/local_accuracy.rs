@@ -10,7 +10,7 @@
 //! - critic: `|Q1(s, a) − R(s, a)| / max(|R(s, a)|, 1)`, with `R` what the critic was trained
 //!   to predict for this one-step episode: the objective reward, plus `C(E)` (with the
 //!   training band) for TD3, which carries the constraint in its reward. Rewards are
-//!   normalised by the hypervolume box (cebaf-env.md), so near the optimum `|R|` goes to 0;
+//!   normalised by the hypervolume box (docs/physics.md), so near the optimum `|R|` goes to 0;
 //!   the floor of 1 (the box's span) keeps the ratio finite there **(ours)**;
 //! - surrogate (LC agents): `|Ô(s, a) − E(s, a)| / |E(s, a)|`, the measure `metrics.csv`'s
 //!   `surrogate_error` uses.
