@@ -65,7 +65,7 @@ use crate::config::TrainConfig;
 use crate::intake::Intake;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::train::{
-    Evaluation, LogProgress, Progress, RunEnd, Setup, Summary, TrainError, agent_shape,
+    Evaluation, LogProgress, PolicyIo, Progress, RunEnd, Setup, Summary, TrainError, agent_shape,
     checkpoint_bytes, finish_run, seeds, setup,
 };
 
@@ -861,17 +861,13 @@ impl Supervision {
 /// The current state as checkpoint files (encoded here, on the training thread).
 fn checkpoint_files(
     cfg: &TrainConfig,
+    io: &PolicyIo,
+    table_hash: u64,
     counters: DistributedCounters,
     last_eval: Option<&Evaluation>,
     view: DistributedView<'_>,
 ) -> Result<CheckpointFiles, DistributedError> {
-    let meta = vec![
-        ("problem".to_string(), cfg.problem.clone()),
-        ("agent".to_string(), cfg.agent.name().to_string()),
-        ("step".to_string(), counters.step.to_string()),
-        ("updates".to_string(), view.agent.updates().to_string()),
-    ];
-    let weights = checkpoint_bytes(view.agent, meta)?;
+    let weights = checkpoint_bytes(view.agent, cfg, io, table_hash, counters.step)?;
     let updates = view.agent.updates();
     let state = checkpoint::distributed_state_bytes(cfg, counters, last_eval, view)?;
     Ok(CheckpointFiles {
@@ -885,6 +881,8 @@ fn checkpoint_files(
 /// The learner's state between transitions, for a checkpoint.
 struct Snapshot<'a> {
     agent: &'a dyn Agent,
+    policy_io: &'a PolicyIo,
+    table_hash: u64,
     replay: &'a ReplayBuffer,
     sample_rng: &'a ChaCha8Rng,
     stats: &'a TransportStats,
@@ -897,6 +895,8 @@ impl TrainingLink {
     fn checkpoint(&self, cfg: &TrainConfig, s: Snapshot<'_>) -> Result<(), DistributedError> {
         let files = checkpoint_files(
             cfg,
+            s.policy_io,
+            s.table_hash,
             DistributedCounters {
                 step: s.stats.inserted,
                 wall_s: s.wall_s,
@@ -1032,6 +1032,7 @@ fn train_loop(
         eval_env,
         spec,
         cebaf,
+        policy_io,
         ..
     } = setup(cfg)?;
     handshake(options, cfg, &spec)?;
@@ -1204,6 +1205,8 @@ fn train_loop(
         () => {
             Snapshot {
                 agent: agent.as_ref(),
+                policy_io: &policy_io,
+                table_hash: spec.table_hash,
                 replay: &replay,
                 sample_rng: &sample_rng,
                 stats: &stats,
@@ -1403,6 +1406,8 @@ fn train_loop(
         cfg,
         run: &run,
         agent: agent.as_ref(),
+        policy_io: &policy_io,
+        table_hash: spec.table_hash,
         cebaf: cebaf.as_ref(),
         pareto,
         last_front: scorer.last_front,

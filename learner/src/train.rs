@@ -223,6 +223,7 @@ pub(crate) struct Setup {
     pub eval_env: Box<dyn Env>,
     pub spec: EnvSpec,
     pub cebaf: Option<(&'static Problem, Linac)>,
+    pub policy_io: PolicyIo,
 }
 
 /// Builds what a run is trained on, after the checks that need the problem's environment:
@@ -247,11 +248,17 @@ pub(crate) fn setup(cfg: &TrainConfig) -> Result<Setup, TrainError> {
         Choice::Cebaf(problem) => Some((problem, load_linac(problem, cfg.table.as_deref())?)),
         Choice::Pendulum => None,
     };
+    let policy_io = PolicyIo::new(
+        &spec,
+        cebaf.as_ref().map(|(_, linac)| linac),
+        &spec.objective_names[..preference_dim(spec.objective_names.len())],
+    );
     Ok(Setup {
         env,
         eval_env,
         spec,
         cebaf,
+        policy_io,
     })
 }
 
@@ -585,28 +592,101 @@ impl RunDir {
     }
 }
 
-/// Safetensors bytes of every agent tensor (PyTorch: `safetensors.torch.load_file`).
+/// What the policy reads and what it sets: the checkpoint's policy card
+/// ([`lcrl_nn::policy_file`]) without the network's shape.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyIo {
+    pub inputs: Vec<String>,
+    pub outputs: Vec<String>,
+    /// Physical range of each output, which the policy's `[-1, 1]` spans.
+    pub low: Vec<f64>,
+    pub high: Vec<f64>,
+    pub units: &'static str,
+}
+
+impl PolicyIo {
+    /// CEBAF: each cavity's gradient (normalised to `[-1, 1]`, the state) in, its gradient
+    /// setpoint in MV/m out; Pendulum: `cos θ, sin θ, θ̇` in, the torque out. A conditional
+    /// policy reads the preference weights `α` after the state.
+    pub fn new(spec: &EnvSpec, linac: Option<&Linac>, preferences: &[String]) -> Self {
+        let (mut inputs, outputs, low, high, units) = match linac {
+            Some(linac) => (
+                linac
+                    .cavities
+                    .iter()
+                    .map(|c| format!("{} gradient, normalised to [-1, 1]", c.id))
+                    .collect::<Vec<_>>(),
+                linac.cavities.iter().map(|c| c.id.clone()).collect(),
+                linac.cavities.iter().map(|c| c.min_gradient()).collect(),
+                linac.cavities.iter().map(|c| c.max_gradient()).collect(),
+                "MV/m",
+            ),
+            None => (
+                vec![
+                    "cos theta".into(),
+                    "sin theta".into(),
+                    "theta dot (rad/s)".into(),
+                ],
+                vec!["torque".into()],
+                spec.action_low.clone(),
+                spec.action_high.clone(),
+                "N m",
+            ),
+        };
+        inputs.extend(preferences.iter().map(|p| format!("alpha.{p}")));
+        Self {
+            inputs,
+            outputs,
+            low,
+            high,
+            units,
+        }
+    }
+}
+
+/// Safetensors bytes of every agent tensor (PyTorch: `safetensors.torch.load_file`), with a
+/// metadata card that makes the policy runnable without lcrl ([`lcrl_nn::policy_file`]) and
+/// says which run made it.
 pub fn checkpoint_bytes(
     agent: &dyn Agent,
-    metadata: Vec<(String, String)>,
+    cfg: &TrainConfig,
+    io: &PolicyIo,
+    table_hash: u64,
+    step: u64,
 ) -> Result<Vec<u8>, TrainError> {
-    use safetensors::tensor::{Dtype, TensorView};
-    let tensors = agent.tensors();
-    let bytes: Vec<Vec<u8>> = tensors
-        .iter()
-        .map(|(_, _, data)| data.iter().flat_map(|x| x.to_le_bytes()).collect())
-        .collect();
-    let views = tensors
-        .iter()
-        .zip(&bytes)
-        .map(|((name, shape, _), b)| {
-            TensorView::new(Dtype::F32, shape.clone(), b)
-                .map(|v| (name.clone(), v))
-                .map_err(|e| TrainError::Checkpoint(format!("tensor {name}: {e}")))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let meta = metadata.into_iter().collect();
-    safetensors::serialize(views, Some(meta)).map_err(|e| TrainError::Checkpoint(e.to_string()))
+    let card = lcrl_nn::PolicyCard::new(
+        "actor",
+        agent.policy(),
+        io.inputs.clone(),
+        io.outputs.clone(),
+        io.low.clone(),
+        io.high.clone(),
+        io.units,
+    )
+    .map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    let mut meta = card.to_metadata();
+    meta.extend([
+        (
+            "lcrl.version".to_string(),
+            env!("CARGO_PKG_VERSION").to_string(),
+        ),
+        ("problem".to_string(), cfg.problem.clone()),
+        ("agent".to_string(), cfg.agent.name().to_string()),
+        (
+            "objective".to_string(),
+            objective_name(cfg.objective).to_string(),
+        ),
+        ("table_hash".to_string(), format!("{table_hash:016x}")),
+        ("step".to_string(), step.to_string()),
+        ("updates".to_string(), agent.updates().to_string()),
+    ]);
+    if let Some(terms) = agent.library_terms() {
+        let json =
+            serde_json::to_string(&terms).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+        meta.push(("library.terms".to_string(), json));
+    }
+    lcrl_nn::policy_file::write_tensors(&agent.tensors(), meta)
+        .map_err(|e| TrainError::Checkpoint(e.to_string()))
 }
 
 /// The agent's shape and constraint for an environment.
@@ -815,6 +895,7 @@ fn serial(
         eval_env,
         spec,
         cebaf,
+        policy_io,
     } = setup(cfg)?;
     let shape = agent_shape(&spec, cfg);
     let pareto = pareto_problem(cfg, &cebaf)?;
@@ -906,16 +987,8 @@ fn serial(
             };
             let evaluated = (scorer.last_eval.step > 0).then_some(&scorer.last_eval);
             crate::checkpoint::write_serial(out, cfg, counters, evaluated, view)?;
-            let meta = vec![
-                ("problem".to_string(), cfg.problem.clone()),
-                ("agent".to_string(), cfg.agent.name().to_string()),
-                ("step".to_string(), step.to_string()),
-                ("updates".to_string(), agent.updates().to_string()),
-            ];
-            run.write(
-                "checkpoint.safetensors",
-                &checkpoint_bytes(agent.as_ref(), meta)?,
-            )?;
+            let weights = checkpoint_bytes(agent.as_ref(), cfg, &policy_io, spec.table_hash, step)?;
+            run.write("checkpoint.safetensors", &weights)?;
             next_checkpoint = (agent.updates() / every + 1) * every;
         }
         if stopping && step < cfg.steps {
@@ -930,6 +1003,8 @@ fn serial(
         cfg,
         run: &run,
         agent: agent.as_ref(),
+        policy_io: &policy_io,
+        table_hash: spec.table_hash,
         cebaf: cebaf.as_ref(),
         pareto,
         last_front: scorer.last_front,
@@ -944,6 +1019,8 @@ pub(crate) struct RunEnd<'a> {
     pub cfg: &'a TrainConfig,
     pub run: &'a RunDir,
     pub agent: &'a dyn Agent,
+    pub policy_io: &'a PolicyIo,
+    pub table_hash: u64,
     pub cebaf: Option<&'a (&'static Problem, Linac)>,
     pub pareto: Option<&'static Problem>,
     pub last_front: Option<ParetoEvaluation>,
@@ -960,6 +1037,8 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
         cfg,
         run,
         agent,
+        policy_io,
+        table_hash,
         cebaf,
         pareto,
         last_front,
@@ -1017,13 +1096,8 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
         summary.nh = Some(front.nh);
         summary.optimum_nh = Some(optimum_front.nh);
     }
-    let meta = vec![
-        ("problem".to_string(), cfg.problem.clone()),
-        ("agent".to_string(), cfg.agent.name().to_string()),
-        ("step".to_string(), cfg.steps.to_string()),
-        ("updates".to_string(), agent.updates().to_string()),
-    ];
-    run.write("checkpoint.safetensors", &checkpoint_bytes(agent, meta)?)?;
+    let weights = checkpoint_bytes(agent, cfg, policy_io, table_hash, cfg.steps)?;
+    run.write("checkpoint.safetensors", &weights)?;
     let json =
         serde_json::to_vec_pretty(&summary).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
     run.write("summary.json", &json)?;

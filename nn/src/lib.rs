@@ -65,10 +65,12 @@ mod adam;
 mod gemm;
 mod layout;
 mod mlp;
+pub mod policy_file;
 
 pub use adam::{Adam, AdamConfig, polyak};
 pub use layout::{Activation, DEFAULT_HIDDEN, LayerShape, Layout, TensorInfo, fnv1a64};
 pub use mlp::{Init, Mlp, Workspace};
+pub use policy_file::{PolicyCard, PolicyFile, PolicyFileError, TensorFile};
 
 /// Errors from misuse that a caller (or another process's data) can cause.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

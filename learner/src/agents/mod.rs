@@ -107,6 +107,10 @@ pub trait Agent: Send {
         let _ = (lhs, tau);
         None
     }
+    /// Sparse agents: the library's term names, in the order of `library.weights`.
+    fn library_terms(&self) -> Option<Vec<String>> {
+        None
+    }
     /// Every learnable tensor by name (`actor.layers.0.weight`, `critic1...`, `surrogate...`,
     /// `library.weights`), with its shape, for safetensors checkpoints.
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)>;

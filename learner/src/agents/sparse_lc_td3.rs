@@ -150,6 +150,10 @@ impl Agent for SparseLcTd3 {
         )
     }
 
+    fn library_terms(&self) -> Option<Vec<String>> {
+        Some(self.surrogate.library().term_names())
+    }
+
     fn equation(&self, exact: Option<&ExactModel>) -> Option<EquationReport> {
         let names = self.surrogate.library().term_names();
         compare_with_model(&names, self.surrogate.weights(), exact?, DEFAULT_TAU).ok()

@@ -302,7 +302,6 @@ mod tests {
     use crate::agents;
     use crate::library::{CONSTANT_NAME, action_variable_name};
     use lcrl_physics::Problem;
-    use safetensors::tensor::{Dtype, TensorView};
     use std::path::Path;
 
     /// A freshly built agent's checkpoint with some tensors replaced.
@@ -318,21 +317,7 @@ mod tests {
         for (name, _, values) in &mut tensors {
             replace(name, values);
         }
-        let bytes: Vec<Vec<u8>> = tensors
-            .iter()
-            .map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
-            .collect();
-        let views: Vec<(String, TensorView<'_>)> = tensors
-            .iter()
-            .zip(&bytes)
-            .map(|((n, shape, _), b)| {
-                (
-                    n.clone(),
-                    TensorView::new(Dtype::F32, shape.clone(), b).unwrap(),
-                )
-            })
-            .collect();
-        let data = safetensors::serialize(views, None).unwrap();
+        let data = lcrl_nn::policy_file::write_tensors(&tensors, Vec::new()).unwrap();
         Checkpoint::from_bytes(&data, Path::new("test")).unwrap()
     }
 

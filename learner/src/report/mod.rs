@@ -39,8 +39,8 @@ pub enum ReportError {
     },
     #[error("{path}: {message}")]
     Parse { path: PathBuf, message: String },
-    #[error("{path}: {message}")]
-    Checkpoint { path: PathBuf, message: String },
+    #[error(transparent)]
+    Checkpoint(#[from] lcrl_nn::PolicyFileError),
     #[error(transparent)]
     Registry(#[from] lcrl_physics::registry::RegistryError),
     #[error(transparent)]
