@@ -100,7 +100,8 @@ pub struct Actor {
     /// Conditional multi-objective agents: objectives to draw fresh preference weights α
     /// for at the start of every episode (0: α stays as [`Actor::set_alpha`] left it).
     preferences: usize,
-    // Reused buffers: one step allocates nothing once warm.
+    // Reused across steps: the policy's action and its env-unit copy (the env's `Step` is
+    // still allocated per step).
     action: Vec<f32>,
     env_action: Vec<f64>,
 }

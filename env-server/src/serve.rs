@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use lcrl_physics::{Env, EnvError, Objective};
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::*;
+use lcrl_proto::iceoryx2::service::port_factory::server::ServerCreateError;
 use lcrl_proto::run::service_name;
 use lcrl_proto::{
     Band, EnvRequest, EnvResponse, EnvServiceNames, EnvSpecMsg, EnvStatusMsg, Envelope,
@@ -790,15 +791,12 @@ fn serve_on(
         .max_response_buffer_size(4)
         .open_or_create()
         .map_err(|e| ipc(format!("creating {}", names.step), e))?;
-    let server = step.server_builder().create().map_err(|e| {
-        if format!("{e:?}").contains("ExceedsMaxSupportedServers") {
-            ServeError::AlreadyServed {
-                problem: problem.clone(),
-                run: run.to_string(),
-            }
-        } else {
-            ipc("creating the step server", e)
-        }
+    let server = step.server_builder().create().map_err(|e| match e {
+        ServerCreateError::ExceedsMaxSupportedServers => ServeError::AlreadyServed {
+            problem: problem.clone(),
+            run: run.to_string(),
+        },
+        e => ipc("creating the step server", e),
     })?;
     let publish = |name: &str| {
         node.service_builder(&service_name(name)?)

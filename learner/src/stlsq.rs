@@ -13,8 +13,8 @@
 //! `terms³` and not `rows · terms²`. Each solve scales the columns to unit RMS, tries Cholesky
 //! and falls back to an SVD pseudo-inverse when the system is singular or nearly so
 //! (duplicate or collinear columns, e.g. `a_i` and `a_i²` on a buffer of near-identical
-//! actions). Matrices are owned, column-major `DMatrix` values: no strided views enter
-//! nalgebra's products (see the architecture note).
+//! actions). Matrices are owned, column-major `DMatrix` values, so every product nalgebra
+//! computes here runs on contiguous storage.
 
 use nalgebra::{DMatrix, DVector, linalg::Cholesky};
 use serde::{Deserialize, Serialize};

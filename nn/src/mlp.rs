@@ -68,9 +68,10 @@ impl std::fmt::Debug for Mlp {
 
 /// Buffers for one batched forward and backward pass, sized for at most `max_batch` rows.
 ///
-/// Several networks of the same layout may share one workspace (the twin critics), but a
-/// backward pass must follow a forward pass of the *same* network with unchanged
-/// parameters; otherwise it returns [`NnError::StaleWorkspace`].
+/// Networks of the same layout may take turns with one workspace, but a backward pass must
+/// follow a forward pass of the *same* network with unchanged parameters; otherwise it
+/// returns [`NnError::StaleWorkspace`]. (The twin critics keep one each, so that both
+/// forward passes stay available for their backward passes.)
 #[derive(Clone, Debug)]
 pub struct Workspace {
     sizes: Vec<usize>,

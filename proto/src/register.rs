@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::request_response::PortFactory;
+use iceoryx2::service::port_factory::server::ServerCreateError;
 
 use crate::layout::{MESSAGE_LEN, read_text, write_text};
 use crate::run::service_name;
@@ -209,16 +210,12 @@ pub enum ServerRefused {
 pub fn registration_server(
     service: &PortFactory<Ipc, RegisterRequest, (), RegisterResponse, ()>,
 ) -> Result<Server<Ipc, RegisterRequest, (), RegisterResponse, ()>, ServerRefused> {
-    service.server_builder().create().map_err(|e| {
-        let text = format!("{e:?}");
-        if text.contains("ExceedsMaxSupportedServers") {
-            ServerRefused::Taken
-        } else {
-            ServerRefused::Other(RuntimeError::Ipc {
-                during: "creating the registration server".into(),
-                reason: text,
-            })
-        }
+    service.server_builder().create().map_err(|e| match e {
+        ServerCreateError::ExceedsMaxSupportedServers => ServerRefused::Taken,
+        e => ServerRefused::Other(RuntimeError::Ipc {
+            during: "creating the registration server".into(),
+            reason: format!("{e:?}"),
+        }),
     })
 }
 
