@@ -1,15 +1,15 @@
 #!/usr/bin/env python3
-"""The learner update of `cargo bench -p lcrl-nn`, in PyTorch, on one thread.
+"""The learner update of `cargo bench -p lcrl-learner --bench update`, in PyTorch, on one thread.
 
 Optional and not part of CI (PyTorch is a large install). Usage:
 
     python3 -m venv .venv-torch && .venv-torch/bin/pip install torch
     .venv-torch/bin/python bench/torch_update.py          # prints ms per update
-    cargo bench -p lcrl-nn                                 # the same table for lcrl-nn
+    cargo bench -p lcrl-learner --bench update             # the agents' own update in lcrl
 
 Run both in one session on an otherwise idle machine and compare the ms columns.
 
-One update is the same as in nn/benches/update.rs: twin critics Q1, Q2 on [s, a] (forward,
+One update is the one learner/benches/update.rs times (with policy_delay 1): twin critics Q1, Q2 on [s, a] (forward,
 MSE against y = r, backward, Adam), for lc-td3 also the surrogate O(s, a) -> E, then the
 actor step through Q1 (and O for lc-td3: beta * C(O)), Adam, and Polyak averaging of the
 targets. Batch 256, hidden 256-256, state and action dimension n.

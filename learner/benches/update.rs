@@ -1,25 +1,28 @@
-//! One learner update, timed on one thread: `cargo bench -p lcrl-nn`.
+//! The agents' own update, timed on one thread: `cargo bench -p lcrl-learner --bench update`.
 //!
-//! What one update contains (batch B = 256, hidden 256-256, state dim n, action dim n):
+//! Each row builds the agent `learner train` would build for the problem (its shipped
+//! defaults, `TrainConfig::defaults`), with `td3.policy_delay = 1` so that the actor steps on
+//! every update (TD3's worst case, and the shape the floor below counts), fills a replay
+//! buffer with 4,096 transitions of random actions on the problem's simulator, samples one
+//! batch and times `Agent::update` on it. What one update contains (batch B = 256, hidden
+//! 256-256, state and action dim n), as the agents compute it:
 //!
-//! 1. Write the batch's [s, a] rows into the critics' shared workspace; for each twin
-//!    critic Q1, Q2 (input width 2n, output 1): forward, dL/dQ = 2(Q − y)/B, backward (parameter
-//!    gradients), Adam step. The target y = r: CEBAF episodes are one step (d = 1), so the
-//!    target networks' forward passes are skipped, as the learner does for all-terminal
-//!    batches.
-//! 2. `lc-td3` only: the same for the surrogate O(s, a) → E (input 2n, output 1).
-//! 3. Actor step (every update here, the worst case of TD3's policy delay): π(s) forward,
-//!    [s, π(s)] into Q1's workspace, Q1 forward, dL/da from Q1's action columns (no
-//!    critic parameter gradients); `lc-td3` adds O(s, π(s)) forward and β·dC/dO back to
-//!    its action columns; actor backward, Adam step.
-//! 4. Polyak averaging of the targets Q1', Q2', π' (τ = 0.005).
+//! 1. Twin critics Q1, Q2 (input 2n, output 1): forward, MSE gradient, backward, Adam. The
+//!    target y = r: CEBAF episodes are one step, so the target networks are not evaluated
+//!    for an all-terminal batch.
+//! 2. LC-TD3: the same for the neural surrogate O(s, a) → E. Sparse-LC-TD3: one
+//!    gradient step of the polynomial library's weights (elementwise, no matrix product).
+//! 3. Actor step: π(s) forward, Q1 forward on [s, π(s)] and its action-column input
+//!    gradient; LC-TD3 adds the surrogate's forward and input gradient, Sparse-LC-TD3 the
+//!    library's gradient (elementwise); actor backward, Adam.
+//! 4. Polyak averaging of Q1', Q2', π'.
 //!
 //! FLOPs counted are those of the matrix products (2·m·k·n each), from the layouts:
 //! a layer of `i → o` costs F = 2·B·i·o per product; a training pass is forward F,
 //! weight gradient F, and input gradient F for every layer but the first; the actor
 //! loss's pass through a critic is forward F for every layer, input gradient F for layers
 //! after the first and 2·B·o·n for the first (action columns only). Elementwise work
-//! (bias, activations, Adam, Polyak, copies) is not counted but is in the time.
+//! (bias, activations, Adam, Polyak, copies, the library) is not counted but is in the time.
 //!
 //! The floor is those FLOPs at this machine's single-thread sgemm rate, measured here:
 //! (a) at the rate of the dominant 256×256×256 product; (b) each product at the rate
@@ -30,14 +33,21 @@
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace, polyak};
+use lcrl_learner::agents::{self, Agent};
+use lcrl_learner::config::{AgentKind, TrainConfig};
+use lcrl_learner::replay::{Batch, ReplayBuffer, TransitionShape};
+use lcrl_learner::train::agent_shape;
+use lcrl_nn::{Activation, Layout, Mlp};
+use lcrl_physics::registry::{EnvOptions, build_env};
+use lcrl_proto::runtime::TransitionView;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 const BATCH: usize = 256;
 const HIDDEN: [usize; 2] = [256, 256];
-const DIMS: [usize; 4] = [8, 16, 32, 197];
-const TAU: f32 = 0.005;
+const PROBLEMS: [&str; 4] = ["8d", "16d", "32d", "north-linac"];
+const AGENTS: [AgentKind; 3] = [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3];
+const TRANSITIONS: usize = 4096;
 
 /// How the operands of one product are laid out, as `lcrl-nn` calls sgemm.
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
@@ -97,9 +107,11 @@ fn products(layout: &Layout, weight_grads: bool, input_cols: Option<usize>) -> V
     out
 }
 
-fn update_products(n: usize, with_surrogate: bool) -> Vec<Product> {
+fn update_products(n: usize, agent: AgentKind) -> Vec<Product> {
     let critic = Layout::mlp(2 * n, &HIDDEN, 1, Activation::Identity).expect("layout");
     let actor = Layout::mlp(n, &HIDDEN, n, Activation::Tanh).expect("layout");
+    // Only LC-TD3's surrogate is a network; the library's products are elementwise.
+    let with_surrogate = agent == AgentKind::LcTd3;
     let trained = if with_surrogate { 3 } else { 2 };
     let through = if with_surrogate { 2 } else { 1 };
     let mut all = Vec::new();
@@ -207,148 +219,94 @@ fn run_rounds(timers: &mut [&mut Timer]) {
 }
 
 /// Networks, optimisers, workspaces and a fixed batch for one agent at one dim.
+/// One agent, its replay buffer and one sampled batch.
 struct Bench {
-    n: usize,
-    critics: [Mlp; 2],
-    critic_targets: [Mlp; 2],
-    critic_opts: [Adam; 2],
-    surrogate: Option<(Mlp, Adam, Workspace)>,
-    actor: Mlp,
-    actor_target: Mlp,
-    actor_opt: Adam,
-    critic_ws: Workspace,
-    actor_ws: Workspace,
-    states: Vec<f32>,
-    actions: Vec<f32>,
-    rewards: Vec<f32>,
-    energies: Vec<f32>,
-    d_out: Vec<f32>,
-    d_actions: Vec<f32>,
+    agent: Box<dyn Agent>,
+    replay: ReplayBuffer,
+    batch: Batch,
 }
 
 impl Bench {
-    fn new(n: usize, with_surrogate: bool) -> Self {
-        let critic_layout = Layout::mlp(2 * n, &HIDDEN, 1, Activation::Identity).expect("layout");
-        let actor_layout = Layout::mlp(n, &HIDDEN, n, Activation::Tanh).expect("layout");
-        let critics = [
-            Mlp::new(critic_layout.clone(), 1),
-            Mlp::new(critic_layout.clone(), 2),
-        ];
-        let actor = Mlp::new(actor_layout, 3);
-        let p = critics[0].params().len();
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let mut uniform = |len: usize| -> Vec<f32> {
-            (0..len).map(|_| 2.0 * rng.random::<f32>() - 1.0).collect()
-        };
-        Bench {
-            n,
-            critic_targets: critics.clone(),
-            critic_opts: [Adam::new(p, 3e-4), Adam::new(p, 3e-4)],
-            surrogate: with_surrogate.then(|| {
-                let s = Mlp::new(critic_layout.clone(), 5);
-                let opt = Adam::new(s.params().len(), 3e-4);
-                let ws = s.workspace(BATCH);
-                (s, opt, ws)
-            }),
-            critic_ws: critics[0].workspace(BATCH),
-            critics,
-            actor_target: actor.clone(),
-            actor_opt: Adam::new(actor.params().len(), 3e-4),
-            actor_ws: actor.workspace(BATCH),
-            actor,
-            states: uniform(BATCH * n),
-            actions: uniform(BATCH * n),
-            rewards: uniform(BATCH),
-            energies: uniform(BATCH),
-            d_out: vec![0.0; BATCH],
-            d_actions: vec![0.0; BATCH * n],
+    fn new(problem: &str, kind: AgentKind) -> (Self, usize) {
+        let mut cfg = TrainConfig::defaults(problem, kind);
+        cfg.td3.policy_delay = 1;
+        assert_eq!(
+            (cfg.td3.batch_size, cfg.td3.hidden.as_slice()),
+            (BATCH, &HIDDEN[..])
+        );
+        let (mut env, _) = build_env(&EnvOptions {
+            problem,
+            objective: Some(cfg.objective),
+            seed: 1,
+            ..EnvOptions::default()
+        })
+        .expect("shipped problem");
+        let spec = env.spec().clone();
+        let shape = agent_shape(&spec, &cfg);
+        let agent = agents::build(&cfg, &shape).expect("agent");
+        let mut replay = ReplayBuffer::new(
+            TransitionShape {
+                obs: spec.obs_dim,
+                action: spec.action_dim,
+                reward: spec.objective_names.len(),
+                observables: spec.observable_names.len(),
+                alpha: 0,
+            },
+            TRANSITIONS,
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        for _ in 0..TRANSITIONS {
+            let obs = f32s(&env.reset(None));
+            let action: Vec<f64> = (0..spec.action_dim)
+                .map(|_| rng.random_range(-1.0..=1.0))
+                .collect();
+            let step = env.step(&action).expect("step");
+            replay
+                .push(&TransitionView {
+                    obs: &obs,
+                    action: &f32s(&action),
+                    reward: &f32s(&step.reward),
+                    next_obs: &f32s(&step.next_obs),
+                    done: 1.0,
+                    observables: &f32s(&step.observables),
+                    alpha: &[],
+                })
+                .expect("transition fits");
         }
-    }
-
-    /// Writes the rows [s, a] into a critic-shaped workspace.
-    fn stage(ws: &mut Workspace, n: usize, states: &[f32], actions: &[f32]) {
-        let input = ws.input_mut(BATCH).expect("batch fits");
-        for ((row, s), a) in input
-            .chunks_exact_mut(2 * n)
-            .zip(states.chunks_exact(n))
-            .zip(actions.chunks_exact(n))
-        {
-            row[..n].copy_from_slice(s);
-            row[n..].copy_from_slice(a);
-        }
-    }
-
-    /// One regression step of `net` towards `targets` by MSE, inputs already staged.
-    fn regress(net: &mut Mlp, opt: &mut Adam, ws: &mut Workspace, targets: &[f32], d: &mut [f32]) {
-        let out = net.forward_in_place(ws).expect("forward");
-        for ((d, q), y) in d.iter_mut().zip(out).zip(targets) {
-            *d = 2.0 * (q - y) / BATCH as f32;
-        }
-        net.zero_grad();
-        net.backward(ws, d).expect("backward");
-        let (p, g) = net.params_and_grads_mut();
-        opt.step(p, g).expect("adam");
+        let mut batch = Batch::default();
+        let mut rows = Vec::new();
+        replay
+            .sample_into(BATCH, &mut rng, &mut rows, &mut batch)
+            .expect("batch");
+        (
+            Self {
+                agent,
+                replay,
+                batch,
+            },
+            spec.action_dim,
+        )
     }
 
     fn update(&mut self) {
-        let n = self.n;
-        // Both critics read the same staged [s, a] rows (a backward pass leaves them).
-        Self::stage(&mut self.critic_ws, n, &self.states, &self.actions);
-        for (q, opt) in self.critics.iter_mut().zip(&mut self.critic_opts) {
-            Self::regress(q, opt, &mut self.critic_ws, &self.rewards, &mut self.d_out);
-        }
-        if let Some((sur, opt, ws)) = &mut self.surrogate {
-            Self::stage(ws, n, &self.states, &self.actions);
-            Self::regress(sur, opt, ws, &self.energies, &mut self.d_out);
-        }
-
-        // Actor: maximise mean Q1(s, π(s)) (+ β C(O(s, π(s))) for lc-td3).
-        let pi = self
-            .actor
-            .forward(&mut self.actor_ws, &self.states, BATCH)
-            .expect("forward");
-        Self::stage(&mut self.critic_ws, n, &self.states, pi);
-        self.critics[0]
-            .forward_in_place(&mut self.critic_ws)
-            .expect("forward");
-        self.d_out.fill(-1.0 / BATCH as f32);
-        let d_a = self.critics[0]
-            .input_grad(&mut self.critic_ws, &self.d_out, n..2 * n)
-            .expect("input grad");
-        self.d_actions.copy_from_slice(d_a);
-        if let Some((sur, _, ws)) = &mut self.surrogate {
-            Self::stage(ws, n, &self.states, self.actor_ws.output());
-            let o = sur.forward_in_place(ws).expect("forward");
-            // A quadratic penalty C(o) = −o², β = 1: dL/do = 2o/B.
-            for (d, o) in self.d_out.iter_mut().zip(o) {
-                *d = 2.0 * o / BATCH as f32;
-            }
-            let d_a = sur
-                .input_grad(ws, &self.d_out, n..2 * n)
-                .expect("input grad");
-            for (acc, d) in self.d_actions.iter_mut().zip(d_a) {
-                *acc += d;
-            }
-        }
-        self.actor.zero_grad();
-        self.actor
-            .backward(&mut self.actor_ws, &self.d_actions)
-            .expect("backward");
-        let (p, g) = self.actor.params_and_grads_mut();
-        self.actor_opt.step(p, g).expect("adam");
-
-        for (t, q) in self.critic_targets.iter_mut().zip(&self.critics) {
-            polyak(t.params_mut(), q.params(), TAU).expect("polyak");
-        }
-        polyak(self.actor_target.params_mut(), self.actor.params(), TAU).expect("polyak");
+        black_box(
+            self.agent
+                .update(&self.batch, &self.replay)
+                .expect("update"),
+        );
     }
 }
 
 fn main() {
-    // `cargo bench -p lcrl-nn -- 197` runs only the dims given (cargo adds `--bench`).
-    let mut dims: Vec<usize> = std::env::args().filter_map(|a| a.parse().ok()).collect();
-    if dims.is_empty() {
-        dims = DIMS.to_vec();
+    // `cargo bench -p lcrl-learner --bench update -- 32d north-linac` runs only the problems
+    // given (cargo adds `--bench`).
+    let mut problems: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| PROBLEMS.contains(&a.as_str()))
+        .collect();
+    if problems.is_empty() {
+        problems = PROBLEMS.iter().map(|p| p.to_string()).collect();
     }
     let square = Product {
         m: BATCH,
@@ -362,18 +320,20 @@ fn main() {
     // floor counts them at the 256³ rate).
     let mut shapes = vec![square];
     let mut rows = Vec::new();
-    for &n in &dims {
-        for with_surrogate in [false, true] {
-            let prods = update_products(n, with_surrogate);
+    let mut dims = Vec::new();
+    for problem in &problems {
+        for kind in AGENTS {
+            let (mut bench, n) = Bench::new(problem, kind);
+            let prods = update_products(n, kind);
             for p in &prods {
                 if p.m > 1 && p.k > 1 && p.n > 1 && !shapes.contains(p) {
                     shapes.push(*p);
                 }
             }
-            let mut bench = Bench::new(n, with_surrogate);
             let timer = Timer::new(move || bench.update(), Duration::from_millis(50));
-            rows.push((n, with_surrogate, prods, timer));
+            rows.push((problem.as_str(), n, kind, prods, timer));
         }
+        dims.push(rows.last().map_or(0, |r| r.1));
     }
     let mut sgemm: Vec<(Product, Timer)> = shapes.iter().map(|&p| (p, sgemm_timer(p))).collect();
     let mut acts: Vec<(usize, Timer)> = dims
@@ -395,7 +355,7 @@ fn main() {
         .collect();
 
     let mut all: Vec<&mut Timer> = sgemm.iter_mut().map(|(_, t)| t).collect();
-    all.extend(rows.iter_mut().map(|(_, _, _, t)| t));
+    all.extend(rows.iter_mut().map(|(_, _, _, _, t)| t));
     all.extend(acts.iter_mut().map(|(_, t)| t));
     run_rounds(&mut all);
 
@@ -409,26 +369,26 @@ fn main() {
         shape.flops() / t.best
     };
     let peak = rate(&square);
-    println!("lcrl-nn update benchmark: batch {BATCH}, hidden 256-256, one thread");
+    println!(
+        "lcrl agents' update (Agent::update, policy_delay 1): batch {BATCH}, hidden 256-256, one thread"
+    );
     println!(
         "sgemm 256x256x256 (x Wt pattern): {:.1} GFLOP/s",
         peak / 1e9
     );
     println!();
     println!(
-        "| dim | agent  | MFLOP/update | ms/update | GFLOP/s | floor ms (a) | ratio (a) | floor ms (b) | ratio (b) |"
+        "| problem | dim | agent | MFLOP/update | ms/update | GFLOP/s | floor ms (a) | ratio (a) | floor ms (b) | ratio (b) |"
     );
-    println!(
-        "|-----|--------|--------------|-----------|---------|--------------|-----------|--------------|-----------|"
-    );
-    for (n, with_surrogate, prods, timer) in &rows {
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for (problem, n, kind, prods, timer) in &rows {
         let flops: f64 = prods.iter().map(Product::flops).sum();
         let floor_a = flops / peak;
         let floor_b: f64 = prods.iter().map(|p| p.flops() / rate(p)).sum();
         let secs = timer.best;
         println!(
-            "| {n:>3} | {:<6} | {:>12.1} | {:>9.3} | {:>7.1} | {:>12.3} | {:>9.2} | {:>12.3} | {:>9.2} |",
-            if *with_surrogate { "lc-td3" } else { "td3" },
+            "| {problem} | {n} | {} | {:.1} | {:.3} | {:.1} | {:.3} | {:.2} | {:.3} | {:.2} |",
+            kind.name(),
             flops / 1e6,
             secs * 1e3,
             flops / secs / 1e9,
