@@ -382,6 +382,18 @@ fn shell_quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', r"'\''"))
 }
 
+/// Escaped for the inside of a double-quoted bash string (text only: no expansion).
+fn shell_double_quoted(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        if matches!(c, '"' | '\\' | '$' | '`') {
+            out.push('\\');
+        }
+        out.push(c);
+    }
+    out
+}
+
 fn absolute(p: &Path) -> PathBuf {
     std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
 }
@@ -389,9 +401,12 @@ fn absolute(p: &Path) -> PathBuf {
 /// A Slurm array job running the plan, one trial per array task: task i runs the i-th line
 /// of the script's trial table, into the same directory layout as [`run_sweep`], skipping a
 /// trial that already has `summary.json`. `learner summarize OUT` gathers the results.
-pub fn slurm_script(plan: &SweepPlan, exe: &Path, opts: &SlurmOptions) -> String {
+/// `script` is where the script will be written: its messages name it (under `sbatch`, `$0`
+/// is Slurm's spool copy, not the file the user submitted).
+pub fn slurm_script(plan: &SweepPlan, exe: &Path, opts: &SlurmOptions, script: &Path) -> String {
     let trials = plan.trials();
     let out = absolute(&plan.out);
+    let script = absolute(script);
     let mut s = String::new();
     let _ = writeln!(s, "#!/bin/bash");
     let _ = writeln!(
@@ -410,7 +425,8 @@ pub fn slurm_script(plan: &SweepPlan, exe: &Path, opts: &SlurmOptions) -> String
     );
     let _ = writeln!(
         s,
-        "# Submit with `sbatch {{this file}}`; when the array is done, `learner summarize {}`",
+        "# Submit with `sbatch {}`; when the array is done, `learner summarize {}`",
+        script.display(),
         out.display()
     );
     let _ = writeln!(
@@ -473,13 +489,23 @@ pub fn slurm_script(plan: &SweepPlan, exe: &Path, opts: &SlurmOptions) -> String
         );
     }
     let _ = writeln!(s, ")");
+    // The index is checked before it is used: under `set -u` an index past the table aborts
+    // the expansion with bash's own message, and a negative one would count from the end.
+    let _ = writeln!(s, "task=\"$SLURM_ARRAY_TASK_ID\"");
     let _ = writeln!(
         s,
-        "read -r problem objective agent trial seed <<< \"${{TRIALS[$SLURM_ARRAY_TASK_ID]}}\""
+        "if ! [[ \"$task\" =~ ^[0-9]+$ ]] || (( 10#$task >= ${{#TRIALS[@]}} )); then"
     );
     let _ = writeln!(
         s,
-        "[[ -n \"${{problem:-}}\" ]] || {{ echo \"no trial $SLURM_ARRAY_TASK_ID in this script\" >&2; exit 1; }}"
+        "  echo \"no trial $task in {}: its array indices are 0-$(( ${{#TRIALS[@]}} - 1 ))\" >&2",
+        shell_double_quoted(&script.display().to_string())
+    );
+    let _ = writeln!(s, "  exit 1");
+    let _ = writeln!(s, "fi");
+    let _ = writeln!(
+        s,
+        "read -r problem objective agent trial seed <<< \"${{TRIALS[10#$task]}}\""
     );
     let _ = writeln!(s, "dir=\"$OUT/$problem/$objective/$agent/trial-$trial\"");
     let _ = writeln!(
@@ -510,7 +536,7 @@ pub fn write_slurm_script(
     plan.validate()?;
     let logs = plan.out.join("slurm");
     std::fs::create_dir_all(&logs).map_err(io(&logs))?;
-    std::fs::write(path, slurm_script(plan, exe, opts)).map_err(io(path))?;
+    std::fs::write(path, slurm_script(plan, exe, opts, path)).map_err(io(path))?;
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
@@ -1068,6 +1094,7 @@ mod tests {
                 max_running: Some(4),
                 time: Some("01:00:00".into()),
             },
+            Path::new("/jobs/sweep.sbatch"),
         );
         let trials = p.trials();
         assert!(script.contains(&format!("#SBATCH --array=0-{}%4", trials.len() - 1)));
@@ -1093,6 +1120,81 @@ mod tests {
         // Every #SBATCH line precedes the first command (Slurm stops reading them there).
         let first_command = script.find("set -euo").unwrap();
         assert!(script.rfind("#SBATCH").unwrap() < first_command);
+    }
+
+    /// The script of [`plan`] written to `dir/sweep "1".sbatch` (a path needing quotes), run
+    /// as array task `task` with `echo` for the learner: (exit code, stdout, stderr).
+    #[cfg(unix)]
+    fn run_slurm_task(dir: &Path, task: &str) -> (Option<i32>, String, String, PathBuf) {
+        let p = plan(&dir.join("out"));
+        let script = dir.join("sweep \"1\".sbatch");
+        write_slurm_script(
+            &p,
+            Path::new("/bin/echo"),
+            &SlurmOptions::default(),
+            &script,
+        )
+        .unwrap();
+        let o = Command::new("bash")
+            .arg(&script)
+            .env("SLURM_ARRAY_TASK_ID", task)
+            .env("LEARNER", "/bin/echo")
+            .output()
+            .unwrap();
+        let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+        (o.status.code(), text(&o.stdout), text(&o.stderr), script)
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn slurm_task_past_the_table_is_refused_with_the_scripts_path() {
+        let dir = tempfile::tempdir().unwrap();
+        let n = plan(Path::new("/sweep")).trials().len();
+        for task in [n.to_string(), "-1".into(), "x".into()] {
+            let (code, _, err, script) = run_slurm_task(dir.path(), &task);
+            assert_eq!(code, Some(1), "task {task}: {err}");
+            let wanted = format!(
+                "no trial {task} in {}: its array indices are 0-{}",
+                script.display(),
+                n - 1
+            );
+            assert!(err.contains(&wanted), "task {task}: {err}");
+        }
+        // Nothing was run for them.
+        assert!(!dir.path().join("out/8d").exists());
+        // The last index is still in the table: its trial runs (echo stands in for learner).
+        let (code, _, err, _) = run_slurm_task(dir.path(), &(n - 1).to_string());
+        assert_eq!(code, Some(0), "{err}");
+        let last = &plan(&dir.path().join("out")).trials()[n - 1];
+        let args = std::fs::read_to_string(last.dir.join("train.log")).unwrap();
+        assert!(
+            args.contains(&format!(
+                "--seed {} --out {}",
+                last.seed,
+                last.dir.display()
+            )),
+            "{args}"
+        );
+    }
+
+    #[test]
+    fn slurm_script_names_the_file_to_submit() {
+        let dir = tempfile::tempdir().unwrap();
+        let script = dir.path().join("north.sbatch");
+        let p = plan(&dir.path().join("out"));
+        write_slurm_script(
+            &p,
+            Path::new("/bin/learner"),
+            &SlurmOptions::default(),
+            &script,
+        )
+        .unwrap();
+        let text = std::fs::read_to_string(&script).unwrap();
+        assert!(!text.contains("{this file}"), "{text}");
+        assert!(
+            text.contains(&format!("# Submit with `sbatch {}`", script.display())),
+            "{text}"
+        );
     }
 
     #[test]
