@@ -55,9 +55,19 @@ fn skip(why: &str) {
     let _ = writeln!(std::io::stderr(), "SKIP {TEST}: {why}");
 }
 
-fn on_path(name: &str) -> bool {
-    std::env::var_os("PATH")
-        .is_some_and(|paths| std::env::split_paths(&paths).any(|dir| dir.join(name).is_file()))
+/// `name` on PATH, or in the system directories (a root shell without /usr/sbin on PATH still
+/// finds the daemons).
+fn find(name: &str) -> Option<PathBuf> {
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    std::env::split_paths(&path)
+        .chain(["/usr/sbin", "/usr/bin", "/sbin", "/bin"].map(PathBuf::from))
+        .map(|dir| dir.join(name))
+        .find(|p| p.is_file())
+}
+
+/// A Slurm or munge program (checked by [`install_slurm`]).
+fn tool(name: &str) -> Command {
+    Command::new(find(name).unwrap_or_else(|| PathBuf::from(name)))
 }
 
 /// While it lives, Debian packages do not start their services on installation (the standard
@@ -115,7 +125,7 @@ fn apt_get(args: &[&str]) -> Result<(), String> {
 
 /// Slurm and munge from Debian's packages, unless `sbatch` is there already.
 fn install_slurm() -> Result<(), String> {
-    if !on_path("sbatch") {
+    if find("sbatch").is_none() {
         let _policy = NoServiceStarts::new();
         let install = [
             "install",
@@ -130,7 +140,7 @@ fn install_slurm() -> Result<(), String> {
             apt_get(&install)?;
         }
     }
-    match BINARIES.iter().find(|b| !on_path(b)) {
+    match BINARIES.iter().find(|b| find(b).is_none()) {
         Some(missing) => Err(format!("{missing} is not on PATH")),
         None => Ok(()),
     }
@@ -214,7 +224,7 @@ impl Cluster {
         let munge = root.join("munge");
         let key = munge.join("munge.key");
         let socket = munge.join("munge.socket");
-        let o = Command::new("mungekey")
+        let o = tool("mungekey")
             .arg("--create")
             .arg(format!("--keyfile={}", key.display()))
             .output()
@@ -222,7 +232,7 @@ impl Cluster {
         if !o.status.success() {
             return Err(format!("mungekey failed: {}", both(&o)));
         }
-        let mut munged = Command::new("munged");
+        let mut munged = tool("munged");
         munged
             .arg("--foreground")
             .arg(format!("--socket={}", socket.display()))
@@ -240,10 +250,10 @@ impl Cluster {
 
         std::fs::write(&cluster.conf, slurm_conf(&root, &socket)?)
             .map_err(|e| format!("slurm.conf: {e}"))?;
-        let mut ctld = Command::new("slurmctld");
+        let mut ctld = tool("slurmctld");
         ctld.arg("-D").arg("-f").arg(&cluster.conf);
         cluster.spawn("slurmctld", ctld)?;
-        let mut slurmd = Command::new("slurmd");
+        let mut slurmd = tool("slurmd");
         slurmd.args(["-D", "-N", NODE, "-f"]).arg(&cluster.conf);
         cluster.spawn("slurmd", slurmd)?;
         cluster.wait("the node idle in sinfo", Duration::from_secs(60), |c| {
@@ -257,7 +267,7 @@ impl Cluster {
 
     /// `program` of this cluster: its slurm.conf, and the marker its processes carry.
     fn command(&self, program: &str) -> Command {
-        let mut c = Command::new(program);
+        let mut c = tool(program);
         c.env("SLURM_CONF", &self.conf)
             .env(MARKER, self.dir.path())
             .stdin(Stdio::null());
@@ -487,7 +497,7 @@ impl Drop for Cluster {
 /// The cluster's slurm.conf: one node (this machine's CPUs and memory, as `slurmd -C`
 /// reports them) at 127.0.0.1, one partition, free ports, no accounting, no cgroups.
 fn slurm_conf(root: &Path, socket: &Path) -> Result<String, String> {
-    let o = Command::new("slurmd")
+    let o = tool("slurmd")
         .arg("-C")
         .output()
         .map_err(|e| format!("slurmd -C: {e}"))?;
