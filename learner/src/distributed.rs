@@ -708,7 +708,7 @@ struct TrainingLink {
 }
 
 /// Check the env-server's spec against the learner's local model of the problem.
-fn handshake(
+pub(crate) fn handshake(
     options: &DistributedOptions,
     cfg: &TrainConfig,
     local: &lcrl_physics::EnvSpec,

@@ -306,3 +306,204 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+pub const EVALUATE_ABOUT: &str = "\
+Score a run's deterministic policy again, without training: on the learner's model of the
+problem (default) or on a running env-server (--on env-server --run-id R, a machine of its own).
+
+RUN_DIR must hold config.toml (the run's configuration: problem, objective, table, evaluation
+settings) and checkpoint.safetensors (the policy). The evaluation is the training loop's own:
+with the run's eval.seed and eval.configurations it gives the numbers of the run's final
+evaluation (summary.json). Writes, in --out (default RUN_DIR/evaluation):
+
+  evaluation.csv   one row per configuration: index, seed, the policy's inputs (named as the
+                   checkpoint's policy card names them), each cavity's gradient setting in MV/m
+                   (named by cavity id), reward, energy (MeV), heat (W), trip (/h), in_band
+                   (0/1); pareto runs one row per preference (the inputs end with alpha.heat,
+                   alpha.trip), plus on_front; Pendulum one row per episode: its start state,
+                   return, steps, in_band_fraction
+  evaluation.json  the means, converged, the reference optimum and the gap in %, NH (pareto),
+                   the count, the seed and where it was evaluated
+
+Exit status: 0 done; 1 a failure while scoring (an env-server lost or refusing); 2 bad input
+(no such directory, no config.toml or checkpoint.safetensors, a checkpoint of another problem
+or table, a table whose hash is not the checkpoint's, an env-server of another problem).";
+
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    /// The run directory (config.toml, checkpoint.safetensors).
+    run_dir: PathBuf,
+    /// Cavity table CSV to evaluate on instead of the run's; its hash must be the
+    /// checkpoint's (the table the policy was trained on).
+    #[arg(long, value_name = "FILE")]
+    table: Option<PathBuf>,
+    /// Start states to score (CEBAF; episodes on Pendulum) [default: the run's
+    /// eval.configurations, or eval.episodes].
+    #[arg(long, value_name = "N")]
+    configurations: Option<usize>,
+    /// Seed of the first start state; configuration k is reset with S + k [default: the run's
+    /// eval.seed].
+    #[arg(long, value_name = "S")]
+    seed: Option<u64>,
+    /// Where to score the policy.
+    #[arg(long, value_enum, value_name = "WHERE", default_value = "model")]
+    on: lcrl_learner::distributed::EvaluateOn,
+    /// With --on env-server: the env-server's run id.
+    #[arg(long, value_name = "R")]
+    run_id: Option<String>,
+    /// With --on env-server: seconds to wait for the server, and for each round trip.
+    #[arg(long, value_name = "SECONDS", default_value_t = 60.0)]
+    timeout_s: f64,
+    /// Pareto runs: evaluation preferences [default: the run's eval.preferences].
+    #[arg(long, value_name = "K")]
+    preferences: Option<usize>,
+    /// Directory of evaluation.csv and evaluation.json [default: RUN_DIR/evaluation].
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
+pub fn evaluate(args: &EvaluateArgs) -> anyhow::Result<()> {
+    use lcrl_learner::distributed::EvaluateOn;
+    use lcrl_learner::evaluate::{EvaluateOptions, Target, evaluate_run};
+    let target = match (args.on, &args.run_id) {
+        (EvaluateOn::Model, None) => Target::Model,
+        (EvaluateOn::Model, Some(_)) => {
+            return Err(BadInput(
+                "--run-id names an env-server to evaluate on: give --on env-server too".into(),
+            )
+            .into());
+        }
+        (EvaluateOn::EnvServer, None) => {
+            return Err(BadInput(
+                "--on env-server needs --run-id R, the run id of the env-server".into(),
+            )
+            .into());
+        }
+        (EvaluateOn::EnvServer, Some(id)) => Target::EnvServer {
+            run: lcrl_proto::RunId::new(id).map_err(|e| BadInput(format!("--run-id: {e}")))?,
+            timeout: std::time::Duration::try_from_secs_f64(args.timeout_s)
+                .ok()
+                .filter(|t| !t.is_zero())
+                .ok_or_else(|| {
+                    BadInput(format!(
+                        "--timeout-s must be a positive number of seconds, got {}",
+                        args.timeout_s
+                    ))
+                })?,
+        },
+    };
+    let options = EvaluateOptions {
+        table: args.table.clone(),
+        configurations: args.configurations,
+        seed: args.seed,
+        preferences: args.preferences,
+        out: args.out.clone(),
+    };
+    let done = match evaluate_run(&args.run_dir, &target, &options) {
+        Ok(done) => done,
+        Err(e) if e.is_bad_input() => return Err(BadInput(e.to_string()).into()),
+        Err(e) => {
+            return Err(e).with_context(|| format!("evaluating {}", args.run_dir.display()));
+        }
+    };
+    print!("{}", evaluation_table(&done));
+    Ok(())
+}
+
+/// Rows of the stdout table at most: the files hold them all.
+const TABLE_ROWS: usize = 8;
+
+/// The summary and the first rows, as a plain-text table.
+fn evaluation_table(done: &lcrl_learner::evaluate::Evaluated) -> String {
+    use std::fmt::Write as _;
+    let s = &done.summary;
+    let mut t = String::new();
+    let step = s.step.map_or(String::new(), |n| format!(" at step {n}"));
+    let _ = writeln!(
+        t,
+        "{} {} {}{step}: {} rows (seed {}), evaluated on {}{}",
+        s.problem,
+        s.agent,
+        s.objective,
+        s.configurations,
+        s.eval_seed,
+        s.evaluated_on,
+        s.run_id
+            .as_ref()
+            .map_or(String::new(), |r| format!(" of run {r}"))
+    );
+    let pareto = done.rows.iter().any(|r| r.alpha_heat.is_some());
+    let episodic = s.heat.is_none();
+    if episodic {
+        let _ = writeln!(
+            t,
+            "{:>6} {:>8} {:>10} {:>8}",
+            "row", "seed", "return", "in band"
+        );
+    } else {
+        let alpha = if pareto { "  α_heat" } else { "" };
+        let _ = writeln!(
+            t,
+            "{:>6} {:>8}{alpha} {:>10} {:>10} {:>9} {:>7}",
+            "row", "seed", "energy", "heat", "trip", "in band"
+        );
+    }
+    for (i, r) in done.rows.iter().enumerate().take(TABLE_ROWS) {
+        if episodic {
+            let _ = writeln!(
+                t,
+                "{i:>6} {:>8} {:>10.2} {:>7.0}%",
+                r.seed,
+                r.reward,
+                100.0 * r.in_band
+            );
+        } else {
+            let alpha = r.alpha_heat.map_or(String::new(), |u| format!(" {u:>7.3}"));
+            let _ = writeln!(
+                t,
+                "{i:>6} {:>8}{alpha} {:>10.3} {:>10.3} {:>9.5} {:>7}",
+                r.seed,
+                r.energy,
+                r.heat,
+                r.trip,
+                if r.in_band >= 1.0 { "yes" } else { "no" }
+            );
+        }
+    }
+    if done.rows.len() > TABLE_ROWS {
+        let _ = writeln!(t, "{:>6}", "…");
+    }
+    let opt = s.optimum.as_ref();
+    match (s.heat, s.trip, s.energy) {
+        (Some(heat), Some(trip), Some(energy)) => {
+            let gap = |g: Option<f64>| g.map_or(String::new(), |g| format!(", gap {g:.2}%"));
+            let _ = writeln!(
+                t,
+                "mean heat {heat:.3} W (optimum {}{}), trip {trip:.5} /h (optimum {}{}), energy \
+                 {energy:.3} MeV",
+                opt.map_or("n/a".into(), |o| format!("{:.3}", o.min_heat)),
+                gap(s.gap_heat_pct),
+                opt.map_or("n/a".into(), |o| format!("{:.5}", o.min_trip)),
+                gap(s.gap_trip_pct),
+            );
+        }
+        _ => {
+            let _ = writeln!(t, "mean return {:.2}", s.reward);
+        }
+    }
+    let nh = match (s.nh, s.optimum_nh) {
+        (Some(nh), Some(o)) => format!(", NH {nh:.2} (optimiser front {o:.2})"),
+        (Some(nh), None) => format!(", NH {nh:.2}"),
+        _ => String::new(),
+    };
+    let _ = writeln!(
+        t,
+        "in band {:.0}%, converged {}{}{nh}",
+        100.0 * s.in_band,
+        s.converged,
+        s.gap_pct
+            .map_or(String::new(), |g| format!(", gap {g:.2}%")),
+    );
+    let _ = writeln!(t, "results: {}", done.out.display());
+    t
+}

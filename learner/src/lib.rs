@@ -7,6 +7,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod distributed;
 pub mod equation;
+pub mod evaluate;
 pub mod hypervolume;
 pub mod intake;
 pub mod library;

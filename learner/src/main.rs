@@ -59,6 +59,10 @@ enum Command {
     Summarize(experiments_cli::SummarizeArgs),
     /// Figures (PNG, SVG) and index.html for a run or sweep directory.
     Report(experiments_cli::ReportArgs),
+    /// Score a run's policy again without training, on the model or an env-server; write
+    /// evaluation.csv (per configuration) and evaluation.json (see --help).
+    #[command(long_about = experiments_cli::EVALUATE_ABOUT)]
+    Evaluate(experiments_cli::EvaluateArgs),
 }
 
 #[derive(Debug, Args)]
@@ -497,6 +501,7 @@ fn main() -> ExitCode {
         Command::Sweep(args) => experiments_cli::sweep(args),
         Command::Summarize(args) => experiments_cli::summarize(args),
         Command::Report(args) => experiments_cli::report(args),
+        Command::Evaluate(args) => experiments_cli::evaluate(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

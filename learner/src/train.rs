@@ -369,6 +369,39 @@ pub fn check_memory(
     )))
 }
 
+/// What one evaluation configuration (CEBAF) or episode (Pendulum) of the deterministic
+/// policy gave: `learner evaluate` writes one row of `evaluation.csv` per row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalRow {
+    /// The seed its start state was reset with.
+    pub seed: u64,
+    /// The start state, as the policy read it (without α).
+    pub state: Vec<f32>,
+    /// CEBAF: the policy's action, in `[-1, 1]`; empty for an episode of many steps.
+    pub action: Vec<f32>,
+    /// CEBAF: the configuration's reward; Pendulum: the episode's return.
+    pub reward: f64,
+    /// CEBAF observables (NaN for Pendulum).
+    pub energy: f64,
+    pub heat: f64,
+    pub trip: f64,
+    pub steps: usize,
+    /// Steps inside the true constraint band (CEBAF: 1 or 0).
+    pub in_band_steps: usize,
+}
+
+/// An evaluation's means with its rows, before the surrogate's error is known.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scored {
+    /// `surrogate_error` is NaN: scoring needs no agent.
+    pub eval: Evaluation,
+    pub rows: Vec<EvalRow>,
+    /// The states, actions and true constrained observable the surrogate is checked on.
+    states: Vec<f32>,
+    actions: Vec<f32>,
+    observed: Vec<f64>,
+}
+
 /// Score the deterministic policy (see [`Evaluation`]).
 pub fn evaluate(
     env: &mut dyn Env,
@@ -377,6 +410,20 @@ pub fn evaluate(
     cfg: &TrainConfig,
     band: &BandConstraint,
 ) -> Result<Evaluation, TrainError> {
+    let scored = score(env, policy, cfg, band)?;
+    let mut eval = scored.eval;
+    eval.surrogate_error =
+        surrogate_error(agent, &scored.states, &scored.actions, &scored.observed);
+    Ok(eval)
+}
+
+/// [`evaluate`] without an agent: the means and every configuration's (or episode's) row.
+pub fn score(
+    env: &mut dyn Env,
+    policy: &Mlp,
+    cfg: &TrainConfig,
+    band: &BandConstraint,
+) -> Result<Scored, TrainError> {
     let spec = env.spec().clone();
     let mut action = vec![0.0f32; spec.action_dim];
     let mut env_action = Vec::new();
@@ -384,18 +431,17 @@ pub fn evaluate(
         heat: f64::NAN,
         trip: f64::NAN,
         energy: f64::NAN,
+        surrogate_error: f64::NAN,
         ..Default::default()
     };
+    let (mut states, mut actions, mut observed) = (Vec::new(), Vec::new(), Vec::new());
+    let mut rows = Vec::new();
     if spec.episode_len == 1 {
         let n = cfg.eval.configurations;
-        let (mut states, mut actions, mut observed) = (Vec::new(), Vec::new(), Vec::new());
         let (mut reward, mut heat, mut trip, mut energy, mut inside) = (0.0, 0.0, 0.0, 0.0, 0usize);
         for i in 0..n {
-            let obs: Vec<f32> = env
-                .reset(Some(cfg.eval.seed + i as u64))
-                .iter()
-                .map(|&x| x as f32)
-                .collect();
+            let seed = cfg.eval.seed + i as u64;
+            let obs: Vec<f32> = env.reset(Some(seed)).iter().map(|&x| x as f32).collect();
             policy.act(&obs, &mut action)?;
             lcrl_actor::to_env_units(
                 &action,
@@ -405,14 +451,27 @@ pub fn evaluate(
             );
             let step = env.step(&env_action)?;
             let o = step.observables[band.observable];
-            reward += step.reward.iter().sum::<f64>();
-            energy += step.observables[0];
-            heat += step.observables.get(1).copied().unwrap_or(f64::NAN);
-            trip += step.observables.get(2).copied().unwrap_or(f64::NAN);
-            inside += usize::from(band.contains(o));
-            states.extend_from_slice(&obs);
+            let r = step.reward.iter().sum::<f64>();
+            let row = EvalRow {
+                seed,
+                state: obs,
+                action: action.clone(),
+                reward: r,
+                energy: step.observables[0],
+                heat: step.observables.get(1).copied().unwrap_or(f64::NAN),
+                trip: step.observables.get(2).copied().unwrap_or(f64::NAN),
+                steps: 1,
+                in_band_steps: usize::from(band.contains(o)),
+            };
+            reward += r;
+            energy += row.energy;
+            heat += row.heat;
+            trip += row.trip;
+            inside += row.in_band_steps;
+            states.extend_from_slice(&row.state);
             actions.extend_from_slice(&action);
             observed.push(o);
+            rows.push(row);
         }
         let nf = n as f64;
         eval.reward = reward / nf;
@@ -420,16 +479,22 @@ pub fn evaluate(
         eval.trip = trip / nf;
         eval.energy = energy / nf;
         eval.in_band = inside as f64 / nf;
-        eval.surrogate_error = surrogate_error(agent, &states, &actions, &observed);
     } else {
         let (mut total, mut inside, mut steps) = (0.0, 0usize, 0usize);
-        let (mut states, mut actions, mut observed) = (Vec::new(), Vec::new(), Vec::new());
         for i in 0..cfg.eval.episodes {
-            let mut obs: Vec<f32> = env
-                .reset(Some(cfg.eval.seed + i as u64))
-                .iter()
-                .map(|&x| x as f32)
-                .collect();
+            let seed = cfg.eval.seed + i as u64;
+            let mut obs: Vec<f32> = env.reset(Some(seed)).iter().map(|&x| x as f32).collect();
+            let mut row = EvalRow {
+                seed,
+                state: obs.clone(),
+                action: Vec::new(),
+                reward: 0.0,
+                energy: f64::NAN,
+                heat: f64::NAN,
+                trip: f64::NAN,
+                steps: 0,
+                in_band_steps: 0,
+            };
             loop {
                 policy.act(&obs, &mut action)?;
                 lcrl_actor::to_env_units(
@@ -440,9 +505,13 @@ pub fn evaluate(
                 );
                 let step = env.step(&env_action)?;
                 let o = step.observables[band.observable];
-                total += step.reward.iter().sum::<f64>();
+                let r = step.reward.iter().sum::<f64>();
+                total += r;
+                row.reward += r;
                 inside += usize::from(band.contains(o));
+                row.in_band_steps += usize::from(band.contains(o));
                 steps += 1;
+                row.steps += 1;
                 if i == 0 {
                     states.extend_from_slice(&obs);
                     actions.extend_from_slice(&action);
@@ -453,12 +522,18 @@ pub fn evaluate(
                 }
                 obs = step.next_obs.iter().map(|&x| x as f32).collect();
             }
+            rows.push(row);
         }
         eval.reward = total / cfg.eval.episodes.max(1) as f64;
         eval.in_band = inside as f64 / steps.max(1) as f64;
-        eval.surrogate_error = surrogate_error(agent, &states, &actions, &observed);
     }
-    Ok(eval)
+    Ok(Scored {
+        eval,
+        rows,
+        states,
+        actions,
+        observed,
+    })
 }
 
 /// Score a conditional policy at every evaluation preference ([`crate::pareto`]); the
@@ -467,6 +542,20 @@ pub fn evaluate_pareto(
     env: &mut dyn Env,
     policy: &Mlp,
     agent: &mut dyn Agent,
+    cfg: &TrainConfig,
+    problem: &Problem,
+    band: &BandConstraint,
+) -> Result<(Evaluation, ParetoEvaluation), TrainError> {
+    let (mut eval, front) = score_pareto(env, policy, cfg, problem, band)?;
+    let observed: Vec<f64> = front.points.iter().map(|p| p.energy).collect();
+    eval.surrogate_error = surrogate_error(agent, &front.states, &front.actions, &observed);
+    Ok((eval, front))
+}
+
+/// [`evaluate_pareto`] without an agent (`surrogate_error` NaN).
+pub fn score_pareto(
+    env: &mut dyn Env,
+    policy: &Mlp,
     cfg: &TrainConfig,
     problem: &Problem,
     band: &BandConstraint,
@@ -482,14 +571,13 @@ pub fn evaluate_pareto(
     let n = front.points.len().max(1) as f64;
     let mean =
         |f: fn(&crate::pareto::PolicyPoint) -> f64| front.points.iter().map(f).sum::<f64>() / n;
-    let observed: Vec<f64> = front.points.iter().map(|p| p.energy).collect();
     let eval = Evaluation {
         reward: mean(|p| p.scalarised_reward),
         heat: mean(|p| p.heat),
         trip: mean(|p| p.trip),
         energy: mean(|p| p.energy),
         in_band: front.in_band_fraction(),
-        surrogate_error: surrogate_error(agent, &front.states, &front.actions, &observed),
+        surrogate_error: f64::NAN,
         nh: Some(front.nh),
         ..Default::default()
     };
@@ -1104,6 +1192,51 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
     Ok(summary)
 }
 
+/// Gaps of an evaluation to the reference optimum, in % ([`Summary`]'s `gap_*_pct`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gaps {
+    /// Of the run's objective.
+    pub objective: Option<f64>,
+    pub heat: Option<f64>,
+    pub trip: Option<f64>,
+}
+
+impl Gaps {
+    pub fn new(cfg: &TrainConfig, eval: &Evaluation, optimum: Option<&ReferenceOptimum>) -> Self {
+        // A pareto run's means span every preference: no single optimum to compare them with
+        // (its NH beside the optimiser front's is the comparison).
+        let optimum_gaps = optimum.filter(|_| cfg.objective != Objective::Vector);
+        let heat = optimum_gaps.map(|o| pct(eval.heat, o.min_heat.heat));
+        let trip = optimum_gaps.map(|o| pct(eval.trip, o.min_trip.trip));
+        let objective = match cfg.objective {
+            Objective::Heat => heat,
+            Objective::Trip => trip,
+            // The multi objective's cost 0.5 (Ĥ + T̂) is compared in the problem's box
+            // units; the evaluation's reward is minus that cost.
+            Objective::Multi => optimum.map(|o| pct(-eval.reward, multi_cost(cfg, &o.min_multi))),
+            Objective::Vector | Objective::Reward => None,
+        };
+        Self {
+            objective,
+            heat,
+            trip,
+        }
+    }
+}
+
+impl OptimumSummary {
+    pub fn new(o: &ReferenceOptimum) -> Self {
+        Self {
+            min_heat: o.min_heat.heat,
+            trip_at_min_heat: o.min_heat.trip,
+            min_trip: o.min_trip.trip,
+            heat_at_min_trip: o.min_trip.heat,
+            multi_heat: o.min_multi.heat,
+            multi_trip: o.min_multi.trip,
+        }
+    }
+}
+
 fn pct(value: f64, best: f64) -> f64 {
     100.0 * (value - best) / best.abs().max(1e-12)
 }
@@ -1116,20 +1249,7 @@ fn summarise(
     equation: Option<&crate::equation::EquationReport>,
     started: Instant,
 ) -> Summary {
-    // A pareto run's means span every preference: no single optimum to compare them with
-    // (its NH beside the optimiser front's is the comparison).
-    let optimum_gaps = optimum.filter(|_| cfg.objective != Objective::Vector);
-    let gap_heat = optimum_gaps.map(|o| pct(eval.heat, o.min_heat.heat));
-    let gap_trip = optimum_gaps.map(|o| pct(eval.trip, o.min_trip.trip));
-    let gap = match cfg.objective {
-        Objective::Heat => gap_heat,
-        Objective::Trip => gap_trip,
-        // The multi objective's cost 0.5 (Ĥ + T̂) is compared in the problem's box units.
-        // The multi objective's cost 0.5 (Ĥ + T̂) is compared in the problem's box units; the
-        // evaluation's reward is minus that cost.
-        Objective::Multi => optimum.map(|o| pct(-eval.reward, multi_cost(cfg, &o.min_multi))),
-        Objective::Vector | Objective::Reward => None,
-    };
+    let gaps = Gaps::new(cfg, eval, optimum);
     Summary {
         problem: cfg.problem.clone(),
         agent: cfg.agent.name().to_string(),
@@ -1140,17 +1260,10 @@ fn summarise(
         wall_s: started.elapsed().as_secs_f64(),
         converged: eval.converged(),
         final_eval: eval.clone(),
-        gap_pct: gap,
-        gap_heat_pct: gap_heat,
-        gap_trip_pct: gap_trip,
-        optimum: optimum.map(|o| OptimumSummary {
-            min_heat: o.min_heat.heat,
-            trip_at_min_heat: o.min_heat.trip,
-            min_trip: o.min_trip.trip,
-            heat_at_min_trip: o.min_trip.heat,
-            multi_heat: o.min_multi.heat,
-            multi_trip: o.min_multi.trip,
-        }),
+        gap_pct: gaps.objective,
+        gap_heat_pct: gaps.heat,
+        gap_trip_pct: gaps.trip,
+        optimum: optimum.map(OptimumSummary::new),
         equation: equation.map(|r| EquationSummary {
             learned: r.learned_equation.clone(),
             exact: r.exact_equation.clone(),
