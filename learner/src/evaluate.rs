@@ -154,7 +154,7 @@ pub struct EvaluationSummary {
 pub struct Evaluated {
     pub summary: EvaluationSummary,
     pub out: PathBuf,
-    /// The first rows of `evaluation.csv`, for a table on stdout.
+    /// Each row of `evaluation.csv` in brief, for a table on stdout.
     pub rows: Vec<RowView>,
 }
 
@@ -174,8 +174,13 @@ pub struct RowView {
 /// The run's configuration with the command line's changes, checked.
 fn run_config(dir: &Path, options: &EvaluateOptions) -> Result<TrainConfig, EvaluateError> {
     if !dir.is_dir() {
+        let what = if dir.exists() {
+            "not a directory"
+        } else {
+            "no such directory"
+        };
         return Err(bad(format!(
-            "{}: no such directory (expected a run directory holding config.toml and \
+            "{}: {what} (expected a run directory holding config.toml and \
              checkpoint.safetensors)",
             dir.display()
         )));
@@ -291,14 +296,20 @@ fn read_policy(
 ) -> Result<Policy, EvaluateError> {
     let file = TensorFile::read(path).map_err(bad)?;
     let meta = |key: &str| file.metadata.get(key).map(String::as_str);
-    if let Some(problem) = meta("problem")
-        && problem != cfg.problem
-    {
-        return Err(bad(format!(
-            "{}: a policy of problem {problem}, but the run's config.toml says {}",
-            path.display(),
-            cfg.problem
-        )));
+    // Another run's checkpoint copied in (or a config.toml edited since).
+    for (key, ours) in [
+        ("problem", cfg.problem.as_str()),
+        ("agent", cfg.agent.name()),
+        ("objective", objective_name(cfg.objective)),
+    ] {
+        if let Some(theirs) = meta(key)
+            && theirs != ours
+        {
+            return Err(bad(format!(
+                "{}: a policy of {key} {theirs}, but the run's config.toml says {ours}",
+                path.display()
+            )));
+        }
     }
     let ours = format!("{:016x}", m.spec.table_hash);
     if let Some(theirs) = meta("table_hash")

@@ -236,6 +236,22 @@ fn a_runs_policy_scored_again_gives_its_final_evaluation_and_bad_run_dirs_are_re
         &evaluate(&[run.as_os_str(), os("--on"), os("env-server")]),
         "--run-id",
     );
+    // Another run's checkpoint: here, a configuration edited to another objective.
+    let foreign = dir.path().join("foreign");
+    std::fs::create_dir(&foreign).expect("dir");
+    let config = std::fs::read_to_string(run.join("config.toml")).expect("config");
+    let edited = config.replacen("objective = \"heat\"", "objective = \"trip\"", 1);
+    assert_ne!(edited, config, "config.toml's objective line changed");
+    std::fs::write(foreign.join("config.toml"), edited).expect("config");
+    std::fs::copy(
+        run.join("checkpoint.safetensors"),
+        foreign.join("checkpoint.safetensors"),
+    )
+    .expect("copy");
+    refused(
+        &evaluate(&[foreign.as_os_str()]),
+        "a policy of objective heat, but the run's config.toml says trip",
+    );
 
     // A checkpoint without a policy card (as lcrl wrote before cards): the configuration's
     // layout, the same numbers.
@@ -459,4 +475,22 @@ fn load_policy_py_gives_the_settings_of_evaluation_csv() {
         .output()
         .expect("python load_policy.py");
     refused(&output, "1L10-1 gradient");
+
+    // A checkpoint without a policy card: exit 2, saying so.
+    let bytes = std::fs::read(run.join("checkpoint.safetensors")).expect("checkpoint");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    let plain = dir.path().join("plain.safetensors");
+    std::fs::write(
+        &plain,
+        safetensors::serialize(st.tensors(), None).expect("serialise"),
+    )
+    .expect("write");
+    let output = Command::new(&python)
+        .arg(workspace_root().join("deploy/python/load_policy.py"))
+        .arg(&plain)
+        .arg("--obs-csv")
+        .arg(&csv_path)
+        .output()
+        .expect("python load_policy.py");
+    refused(&output, "no policy card");
 }
