@@ -315,6 +315,26 @@ impl Default for RuntimeConfig {
     }
 }
 
+/// Training diagnostics: `train.csv` and TensorBoard event files. They change no result,
+/// so a resume may change them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Updates between rows of `train.csv` (and TensorBoard's training scalars).
+    pub train_every: u64,
+    /// Write TensorBoard event files under `tensorboard/` (`--no-tensorboard` turns it off).
+    pub tensorboard: bool,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self {
+            train_every: 100,
+            tensorboard: true,
+        }
+    }
+}
+
 /// Everything a training run needs; written to `config.toml` in the run directory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -345,6 +365,8 @@ pub struct TrainConfig {
     pub eval: EvalConfig,
     #[serde(default)]
     pub runtime: RuntimeConfig,
+    #[serde(default)]
+    pub log: LogConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -397,6 +419,7 @@ impl TrainConfig {
             constraint: ConstraintConfig::default(),
             eval: EvalConfig::default(),
             runtime: RuntimeConfig::default(),
+            log: LogConfig::default(),
         };
         if pendulum {
             // Pendulum is a 200-step control task, not a one-step configuration choice:
@@ -626,6 +649,9 @@ impl TrainConfig {
                 "td3.replay_capacity ({}) must be at least td3.batch_size ({})",
                 t.replay_capacity, t.batch_size
             ));
+        }
+        if self.log.train_every == 0 {
+            return bad("log.train_every must be at least 1".into());
         }
         if self.runtime.publish_every == 0 {
             return bad("runtime.publish_every must be at least 1".into());

@@ -1214,6 +1214,10 @@ fn train_loop(
         };
     }
     let mut since_publish = 0u64;
+    // Training episodes' returns and the exploration σ, as the actors' own schedules give
+    // it after their latest transition (its sequence number is the actor's step count).
+    let mut returns = crate::diagnostics::EpisodeReturns::new(spec.episode_len);
+    let exploration = crate::train::exploration(cfg);
     let mut last_refresh = Instant::now();
     let status = &link.status;
     status.inserted.store(inserted, Ordering::Relaxed);
@@ -1320,13 +1324,24 @@ fn train_loop(
         *stats.received_per_actor.entry(msg.actor_id).or_insert(0) += 1;
         inserted += 1;
         stats.inserted = inserted;
+        if let Some(r) =
+            returns.transition(msg.actor_id, msg.incarnation, view.reward, view.done >= 0.5)
+        {
+            run.diagnostics.episode_return(r);
+        }
 
         let step = inserted;
         if step >= cfg.td3.warmup {
+            let at = crate::diagnostics::LoopState {
+                step,
+                explore_sigma: exploration.sigma_at(msg.sequence),
+                replay_size: replay.len(),
+            };
             for _ in 0..cfg.td3.updates_per_step {
                 replay.sample_into(cfg.td3.batch_size, &mut sample_rng, &mut rows, &mut batch)?;
-                agent.update(&batch, &replay)?;
+                let update = agent.update(&batch, &replay)?;
                 scorer.count_update();
+                run.diagnostics.update(&update, agent.as_ref(), at)?;
                 since_publish += 1;
             }
         }

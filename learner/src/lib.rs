@@ -5,6 +5,7 @@ pub mod admission;
 pub mod agents;
 pub mod checkpoint;
 pub mod config;
+pub mod diagnostics;
 pub mod distributed;
 pub mod equation;
 pub mod hypervolume;

@@ -44,8 +44,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Train an agent and write a run directory (config.toml, metrics.csv, summary.json,
-    /// equation.txt for sparse agents, checkpoint.safetensors).
+    /// Train an agent and write a run directory (config.toml, metrics.csv, train.csv,
+    /// tensorboard/, summary.json, equation.txt for sparse agents, checkpoint.safetensors).
     #[command(after_help = TRAIN_EXIT_STATUS)]
     Train(TrainArgs),
     /// Normalised hypervolume (NH) of heat,trip points in a CSV file; points outside the box
@@ -140,6 +140,11 @@ struct TrainArgs {
     /// Pendulum: kinetic-energy bound T_max of the constraint.
     #[arg(long)]
     tmax: Option<f64>,
+    /// Write no TensorBoard event files (RUN_DIR/tensorboard/; config key log.tensorboard);
+    /// train.csv is written either way [default: written; a resumed run keeps its
+    /// checkpoint's choice unless given].
+    #[arg(long)]
+    no_tensorboard: bool,
 }
 
 const TRAIN_EXIT_STATUS: &str = "\
@@ -258,6 +263,9 @@ fn apply_overrides(args: &TrainArgs, cfg: &mut TrainConfig) -> anyhow::Result<()
     }
     if args.lockstep {
         cfg.runtime.lockstep = true;
+    }
+    if args.no_tensorboard {
+        cfg.log.tensorboard = false;
     }
     Ok(())
 }

@@ -153,6 +153,11 @@ impl NeuralSurrogate {
         &self.net
     }
 
+    /// The learning rate of its optimiser (constant).
+    pub fn lr(&self) -> f64 {
+        self.adam.lr()
+    }
+
     /// The target normalisation, once the first batch has fixed it.
     pub fn scale(&self) -> Option<TargetScale> {
         self.scale
@@ -356,6 +361,11 @@ impl LibrarySurrogate {
 
     pub fn library(&self) -> &PolynomialLibrary {
         &self.library
+    }
+
+    /// The learning rate of its gradient fit (constant).
+    pub fn lr(&self) -> f64 {
+        self.adam.lr()
     }
 
     /// The weight vector `w`, one per library term.

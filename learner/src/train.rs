@@ -508,11 +508,31 @@ fn surrogate_error(
     }
 }
 
-/// Run directory: `config.toml`, `metrics.csv`, `summary.json`, `equation.txt` (sparse
-/// agents), `checkpoint.safetensors`.
+/// Run directory: `config.toml`, `metrics.csv`, `train.csv` and `tensorboard/`
+/// ([`crate::diagnostics`]), `summary.json`, `equation.txt` (sparse agents),
+/// `checkpoint.safetensors`.
 pub struct RunDir {
     pub path: PathBuf,
     metrics: std::fs::File,
+    pub diagnostics: crate::diagnostics::TrainLog,
+}
+
+/// Cuts a CSV log back to its header and its rows of steps up to `step` (the first column),
+/// rewritten whole before it is reopened for appending, so the handle is the new file's.
+pub(crate) fn keep_rows_up_to(path: &Path, step: u64) -> Result<(), TrainError> {
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    let mut kept = String::new();
+    for (i, line) in text.lines().enumerate() {
+        let row_step = line.split(',').next().and_then(|x| x.parse::<u64>().ok());
+        if i == 0 || row_step.is_some_and(|s| s <= step) {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+    let tmp = path.with_file_name(format!(".{}.tmp", name.unwrap_or_default()));
+    std::fs::write(&tmp, kept).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
 impl RunDir {
@@ -537,27 +557,16 @@ impl RunDir {
         Ok(Self {
             path: path.to_path_buf(),
             metrics,
+            diagnostics: crate::diagnostics::TrainLog::create(path, &cfg.log)?,
         })
     }
 
     /// Reopen a run directory to resume it after `step`: `config.toml` rewritten (a resume
-    /// may change `steps`), `metrics.csv` cut back to its rows up to `step` (later ones were
-    /// logged by the run after its checkpoint) and appended to.
+    /// may change `steps`), `metrics.csv` and `train.csv` cut back to their rows up to
+    /// `step` (later ones were logged by the run after its checkpoint) and appended to.
     pub fn reopen(path: &Path, cfg: &TrainConfig, step: u64) -> Result<Self, TrainError> {
         let metrics_path = path.join("metrics.csv");
-        let text = std::fs::read_to_string(&metrics_path).map_err(io_err(&metrics_path))?;
-        let mut kept = String::new();
-        for (i, line) in text.lines().enumerate() {
-            let row_step = line.split(',').next().and_then(|x| x.parse::<u64>().ok());
-            if i == 0 || row_step.is_some_and(|s| s <= step) {
-                kept.push_str(line);
-                kept.push('\n');
-            }
-        }
-        // Rewritten before it is opened for appending, so the handle is the new file's.
-        let tmp = path.join(".metrics.csv.tmp");
-        std::fs::write(&tmp, kept).map_err(io_err(&tmp))?;
-        std::fs::rename(&tmp, &metrics_path).map_err(io_err(&metrics_path))?;
+        keep_rows_up_to(&metrics_path, step)?;
         let config_path = path.join("config.toml");
         std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
         let metrics = std::fs::OpenOptions::new()
@@ -567,13 +576,15 @@ impl RunDir {
         Ok(Self {
             path: path.to_path_buf(),
             metrics,
+            diagnostics: crate::diagnostics::TrainLog::reopen(path, &cfg.log, step)?,
         })
     }
 
     pub fn log(&mut self, eval: &Evaluation) -> Result<(), TrainError> {
         let p = self.path.join("metrics.csv");
         writeln!(self.metrics, "{}", eval.csv_row()).map_err(io_err(&p))?;
-        self.metrics.flush().map_err(io_err(&p))
+        self.metrics.flush().map_err(io_err(&p))?;
+        self.diagnostics.evaluation(eval)
     }
 
     pub fn write(&self, name: &str, contents: &[u8]) -> Result<(), TrainError> {
@@ -691,6 +702,16 @@ pub(crate) fn pareto_problem(
             format!("pareto runs need a CEBAF problem, not {}", cfg.problem),
         ))),
         _ => Ok(None),
+    }
+}
+
+/// The actors' exploration schedule of a configuration.
+pub(crate) fn exploration(cfg: &TrainConfig) -> Exploration {
+    Exploration {
+        warmup: cfg.td3.warmup,
+        sigma: cfg.td3.exploration_noise,
+        decay: cfg.td3.exploration_decay,
+        decay_every: cfg.td3.exploration_decay_every,
     }
 }
 
@@ -820,12 +841,7 @@ fn serial(
     let pareto = pareto_problem(cfg, &cebaf)?;
     let mut agent = agents::build(cfg, &shape)?;
 
-    let exploration = Exploration {
-        warmup: cfg.td3.warmup,
-        sigma: cfg.td3.exploration_noise,
-        decay: cfg.td3.exploration_decay,
-        decay_every: cfg.td3.exploration_decay_every,
-    };
+    let exploration = exploration(cfg);
     // Conditional agents: α drawn per episode from the actor's own stream.
     let mut actor = Actor::new(
         agent.policy().clone(),
@@ -868,20 +884,38 @@ fn serial(
     let started = Instant::now();
     let last_eval = resumed.and_then(|r| r.last_eval).unwrap_or_default();
     let mut scorer = Scorer::new(eval_env, &spec, pareto, last_eval);
+    // A resume starts between episodes (its checkpoint was written at an episode's end).
+    let mut episode_return = 0.0f64;
     for step in first_step..=cfg.steps {
         if !actor.in_episode() {
             episodes += 1;
         }
-        actor.step(env.as_mut(), &mut replay).map_err(|e| match e {
+        let outcome = actor.step(env.as_mut(), &mut replay).map_err(|e| match e {
             lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
             lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
             lcrl_actor::ActorError::Adder(e) => TrainError::Replay(e),
         })?;
+        // The rewards as the replay buffer holds them (f32), as distributed mode sums them.
+        episode_return += outcome
+            .reward
+            .iter()
+            .map(|&r| f64::from(r as f32))
+            .sum::<f64>();
+        if outcome.episode_done {
+            run.diagnostics.episode_return(episode_return);
+            episode_return = 0.0;
+        }
         if step >= cfg.td3.warmup {
+            let at = crate::diagnostics::LoopState {
+                step,
+                explore_sigma: exploration.sigma_at(actor.steps()),
+                replay_size: replay.len(),
+            };
             for _ in 0..cfg.td3.updates_per_step {
                 replay.sample_into(cfg.td3.batch_size, &mut sample_rng, &mut rows, &mut batch)?;
-                agent.update(&batch, &replay)?;
+                let stats = agent.update(&batch, &replay)?;
                 scorer.count_update();
+                run.diagnostics.update(&stats, agent.as_ref(), at)?;
             }
             actor.load_policy(agent.policy().params())?;
         }

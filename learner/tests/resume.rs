@@ -55,7 +55,12 @@ fn weights(dir: &Path) -> Vec<(String, Vec<usize>, Vec<u8>)> {
 
 /// `metrics.csv` without the wall-clock column (updates/s).
 fn metrics(dir: &Path) -> Vec<Vec<String>> {
-    let text = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    csv_without_rate(dir, "metrics.csv")
+}
+
+/// A CSV log of the run directory without its wall-clock column (updates/s).
+fn csv_without_rate(dir: &Path, name: &str) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(dir.join(name)).expect(name);
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().expect("header").split(',').collect();
     let skip = header
@@ -152,6 +157,23 @@ fn a_resumed_run_ends_bit_identical_to_an_uninterrupted_one() {
         );
         // The rows the dead run logged after its checkpoint were dropped, not duplicated.
         assert_eq!(metrics(&straight), metrics(&broken), "{name}: metrics");
+        let (a, b) = (
+            csv_without_rate(&straight, "train.csv"),
+            csv_without_rate(&broken, "train.csv"),
+        );
+        match cfg.problem.as_str() {
+            // The checkpoint (update 800) fell between rows: the first row after the resume
+            // averages the updates since, and no episode has ended yet there. The same
+            // rows, neither lost nor repeated.
+            "pendulum" => {
+                let updates = |rows: &[Vec<String>]| -> Vec<String> {
+                    rows.iter().map(|r| r[1].clone()).collect()
+                };
+                assert_eq!(updates(&a), updates(&b), "{name}: train.csv rows");
+            }
+            // At a row's update (800, log.train_every 100): the same numbers, bit for bit.
+            _ => assert_eq!(a, b, "{name}: train.csv"),
+        }
         // The final checkpoint is at the run's end, or its last episode end (Pendulum).
         let last = match cfg.problem.as_str() {
             "pendulum" => 1500 / 200 * 200,

@@ -319,6 +319,19 @@ pub fn gym_python(test: &str) -> Option<PathBuf> {
     )
 }
 
+/// The interpreter of `target/tensorboard-venv`, with TensorBoard
+/// (`deploy/python/requirements-tensorboard.txt`, installed by
+/// `deploy/python/setup_tensorboard_venv.sh`); `None` after a SKIP line as for [`python`].
+pub fn tensorboard_python(test: &str) -> Option<PathBuf> {
+    static VENV: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    venv_python(
+        &VENV,
+        "deploy/python/setup_tensorboard_venv.sh",
+        "target/tensorboard-venv",
+        test,
+    )
+}
+
 /// Runs `script` once per test binary (the README's test command alone sets the venvs up;
 /// each script is quick when its venv is already there) and gives `dir`'s interpreter.
 fn venv_python(

@@ -96,6 +96,22 @@ fn lockstep_with_one_actor_reproduces_the_serial_weights_bit_for_bit() {
             .collect()
     };
     assert_eq!(metrics(&serial), metrics(&dist));
+    // And the same training log (updates/s aside): losses, rates, σ and episode returns as
+    // the learner sees them from the actor's transitions.
+    let train_log = |p: &Path| -> Vec<String> {
+        std::fs::read_to_string(p.join("train.csv"))
+            .expect("train.csv")
+            .lines()
+            .map(|l| {
+                let mut f: Vec<&str> = l.split(',').collect();
+                f.remove(12);
+                f.join(",")
+            })
+            .collect()
+    };
+    let log = train_log(&dist);
+    assert!(log.len() > 1, "train.csv has rows");
+    assert_eq!(train_log(&serial), log);
 }
 
 #[test]

@@ -6,7 +6,9 @@
 use lcrl_physics::BandConstraint;
 
 use super::td3::{ConstraintTerm, Td3Core, derive_seed};
-use super::{Agent, AgentError, AgentShape, UpdateStats, check_constraint, named_tensors};
+use super::{
+    Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint, named_tensors,
+};
 use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, Td3Config};
 use crate::replay::{Batch, ReplayBuffer};
@@ -83,7 +85,7 @@ impl Agent for LcTd3 {
             self.surrogate
                 .fit(&batch.obs, &batch.action, &self.observed, batch.size)?;
         // Q_i ← argmin mean (Q_i(s, a) − y)²
-        let critic_loss = self.core.update_critics(batch, &self.y)?;
+        let critics = self.core.update_critics(batch, &self.y)?;
         // every policy_delay updates: π ← argmax mean [Q1(s, π(s)) + β C(O_ξ(s, π(s)))];
         // soft target update
         let mut actor_loss = None;
@@ -97,11 +99,16 @@ impl Agent for LcTd3 {
             self.core.update_targets()?;
         }
         self.core.count_update();
-        Ok(UpdateStats {
-            critic_loss,
-            actor_loss,
-            surrogate_loss: Some(surrogate_loss),
-        })
+        Ok(UpdateStats::new(critics, actor_loss, Some(surrogate_loss)))
+    }
+
+    fn learning_rates(&self) -> LearningRates {
+        let (actor, critic) = self.core.learning_rates();
+        LearningRates {
+            actor,
+            critic,
+            surrogate: Some(self.surrogate.lr()),
+        }
     }
 
     fn predict_observable(

@@ -16,7 +16,7 @@ mod tests;
 
 pub use lc_td3::LcTd3;
 pub use sparse_lc_td3::SparseLcTd3;
-pub use td3::{ConstraintTerm, Td3, Td3Core, preference_dim};
+pub use td3::{ConstraintTerm, CriticStats, Td3, Td3Core, preference_dim};
 
 use lcrl_nn::Mlp;
 use lcrl_physics::BandConstraint;
@@ -39,14 +39,44 @@ pub struct AgentShape {
     pub constraint: BandConstraint,
 }
 
-/// Losses of one update, for the metrics.
+/// What one update measured, for `train.csv` and TensorBoard: values the update computes
+/// anyway (no forward pass of its own).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct UpdateStats {
-    pub critic_loss: f32,
-    /// Present on updates where the (delayed) actor step ran.
+    /// Each critic's `mean (Q_i(s, a) − y)²` on the batch.
+    pub critic1_loss: f32,
+    pub critic2_loss: f32,
+    /// Mean Q1(s, a) of the batch (before the critic step).
+    pub q_mean: f32,
+    /// Present on updates where the (delayed) actor step ran: `−J(π(s))`.
     pub actor_loss: Option<f32>,
     /// Surrogate MSE on the batch (LC agents).
     pub surrogate_loss: Option<f32>,
+}
+
+impl UpdateStats {
+    pub fn new(
+        critics: td3::CriticStats,
+        actor_loss: Option<f32>,
+        surrogate_loss: Option<f32>,
+    ) -> Self {
+        Self {
+            critic1_loss: critics.critic1_loss,
+            critic2_loss: critics.critic2_loss,
+            q_mean: critics.q_mean,
+            actor_loss,
+            surrogate_loss,
+        }
+    }
+}
+
+/// The learning rates an agent's latest update used.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LearningRates {
+    pub actor: f64,
+    pub critic: f64,
+    /// The surrogate's optimiser (LC agents with a gradient fit); `None` otherwise.
+    pub surrogate: Option<f64>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -110,6 +140,15 @@ pub trait Agent: Send {
     /// Every learnable tensor by name (`actor.layers.0.weight`, `critic1...`, `surrogate...`,
     /// `library.weights`), with its shape, for safetensors checkpoints.
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)>;
+    /// The learning rates of the latest update (the schedule's, after its decay).
+    fn learning_rates(&self) -> LearningRates {
+        let (actor, critic) = self.core().learning_rates();
+        LearningRates {
+            actor,
+            critic,
+            surrogate: None,
+        }
+    }
     /// Updates done so far.
     fn updates(&self) -> u64 {
         self.core().updates()

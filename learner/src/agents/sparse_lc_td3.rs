@@ -9,7 +9,7 @@
 use lcrl_physics::BandConstraint;
 
 use super::td3::{ConstraintTerm, Td3Core};
-use super::{Agent, AgentError, AgentShape, UpdateStats, check_constraint};
+use super::{Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint};
 use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, LibraryFit, Td3Config};
 use crate::equation::{
@@ -114,7 +114,7 @@ impl Agent for SparseLcTd3 {
         )?;
         let surrogate_loss = self.fit_weights(batch, replay)?;
         // Q_i ← argmin mean (Q_i(s, a) − y)²
-        let critic_loss = self.core.update_critics(batch, &self.y)?;
+        let critics = self.core.update_critics(batch, &self.y)?;
         // every policy_delay updates: π ← argmax mean [Q1(s, π(s)) + β C(L(s, π(s)) w)];
         // soft target update
         let mut actor_loss = None;
@@ -128,11 +128,21 @@ impl Agent for SparseLcTd3 {
             self.core.update_targets()?;
         }
         self.core.count_update();
-        Ok(UpdateStats {
-            critic_loss,
-            actor_loss,
-            surrogate_loss: Some(surrogate_loss),
-        })
+        Ok(UpdateStats::new(critics, actor_loss, Some(surrogate_loss)))
+    }
+
+    fn learning_rates(&self) -> LearningRates {
+        let (actor, critic) = self.core.learning_rates();
+        // STLSQ solves for the weights: no rate.
+        let surrogate = match self.fit {
+            LibraryFit::GradientDescent => Some(self.surrogate.lr()),
+            LibraryFit::Stlsq => None,
+        };
+        LearningRates {
+            actor,
+            critic,
+            surrogate,
+        }
     }
 
     fn predict_observable(

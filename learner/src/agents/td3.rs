@@ -125,6 +125,15 @@ pub struct ConstraintTerm<'a> {
     pub surrogate: &'a mut dyn Surrogate,
 }
 
+/// What [`Td3Core::update_critics`] measured on its batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CriticStats {
+    pub critic1_loss: f32,
+    pub critic2_loss: f32,
+    /// Mean of Q1(s, a) over the batch's rows (and reward components), before the step.
+    pub q_mean: f32,
+}
+
 /// TD3's networks, optimisers and buffers, preallocated for one batch size.
 pub struct Td3Core {
     state_dim: usize,
@@ -404,8 +413,9 @@ impl Td3Core {
     }
 
     /// One Adam step of each critic on `mean (Q_i(s, a) − y)²` (mean over rows and reward
-    /// components); returns the sum of the two losses, as PyTorch's `mse(q1) + mse(q2)`.
-    pub fn update_critics(&mut self, batch: &Batch, y: &[f32]) -> Result<f32, AgentError> {
+    /// components); returns each critic's loss and the batch's mean Q1(s, a), read off the
+    /// forward passes the step makes anyway.
+    pub fn update_critics(&mut self, batch: &Batch, y: &[f32]) -> Result<CriticStats, AgentError> {
         self.check_batch(batch)?;
         let b = batch.size;
         let n = (b * self.reward_dim) as f32;
@@ -417,8 +427,9 @@ impl Td3Core {
             )));
         }
         let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
-        let mut loss = 0.0f32;
-        for (critic, adam, ws) in [
+        let mut losses = [0.0f32; 2];
+        let mut q_sum = 0.0f64;
+        for (i, (critic, adam, ws)) in [
             (
                 &mut self.critic1,
                 &mut self.critic1_adam,
@@ -429,7 +440,10 @@ impl Td3Core {
                 &mut self.critic2_adam,
                 &mut self.critic2_ws,
             ),
-        ] {
+        ]
+        .into_iter()
+        .enumerate()
+        {
             stage_critic_input(ws, &batch.obs, &batch.action, &batch.alpha, b, sd, ad, kd)?;
             let q = critic.forward_in_place(ws)?;
             self.d_q.clear();
@@ -439,13 +453,20 @@ impl Td3Core {
                 sse += f64::from(r) * f64::from(r);
                 self.d_q.push(2.0 * r / n);
             }
-            loss += (sse / f64::from(n)) as f32;
+            if i == 0 {
+                q_sum = q.iter().map(|&q| f64::from(q)).sum();
+            }
+            losses[i] = (sse / f64::from(n)) as f32;
             critic.zero_grad();
             critic.backward(ws, &self.d_q)?;
             let (params, grads) = critic.params_and_grads_mut();
             adam.step(params, grads)?;
         }
-        Ok(loss)
+        Ok(CriticStats {
+            critic1_loss: losses[0],
+            critic2_loss: losses[1],
+            q_mean: (q_sum / f64::from(n)) as f32,
+        })
     }
 
     /// The actor's objective `J(a) = mean_b [α_b · Q1(s_b, a_b, α_b) + β C(Ô(s_b, a_b))]` at
@@ -796,7 +817,7 @@ impl Agent for Td3 {
         self.core
             .critic_targets(batch, &self.rewards, &mut self.y)?;
         // Q_i ← argmin mean (Q_i(s, a) − y)²
-        let critic_loss = self.core.update_critics(batch, &self.y)?;
+        let critics = self.core.update_critics(batch, &self.y)?;
         // every policy_delay updates: π ← argmax mean Q1(s, π(s)); soft target update
         let mut actor_loss = None;
         if self.core.policy_update_due() {
@@ -804,11 +825,7 @@ impl Agent for Td3 {
             self.core.update_targets()?;
         }
         self.core.count_update();
-        Ok(UpdateStats {
-            critic_loss,
-            actor_loss,
-            surrogate_loss: None,
-        })
+        Ok(UpdateStats::new(critics, actor_loss, None))
     }
 
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
