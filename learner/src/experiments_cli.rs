@@ -7,6 +7,7 @@ use anyhow::Context;
 use clap::Args;
 use lcrl_learner::config::AgentKind;
 use lcrl_learner::hypervolume::{normalised_hypervolume, pareto_front};
+use lcrl_learner::plots::{PlotError, RenderOptions};
 use lcrl_learner::report::data::read_points_csv;
 use lcrl_learner::report::local_accuracy::LocalAccuracyOptions;
 use lcrl_learner::report::{ReportError, ReportOptions, write_report};
@@ -281,6 +282,13 @@ pub struct ReportArgs {
     /// Local-accuracy study: start states (the evaluation states).
     #[arg(long, default_value_t = 8)]
     states: usize,
+    /// Width of every figure in inches (text is 8 pt or more at this width); 3.5 is one
+    /// column of a two-column paper, 7 a full page width.
+    #[arg(long, default_value_t = 3.5, value_name = "INCHES")]
+    figure_width_in: f64,
+    /// Resolution of the PNG figures, pixels per inch.
+    #[arg(long, default_value_t = 300.0)]
+    dpi: f64,
 }
 
 pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
@@ -291,9 +299,15 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
             states: args.states.max(1),
             ..LocalAccuracyOptions::default()
         }),
+        render: RenderOptions {
+            width_in: args.figure_width_in,
+            dpi: args.dpi,
+        },
     };
     let out = write_report(&args.dir, &opts).map_err(|e| match e {
-        ReportError::NotARunOrSweep(_) => anyhow::Error::from(BadInput(e.to_string())),
+        ReportError::NotARunOrSweep(_) | ReportError::Plot(PlotError::BadSize(_)) => {
+            anyhow::Error::from(BadInput(e.to_string()))
+        }
         other => other.into(),
     })?;
     for n in &out.notes {

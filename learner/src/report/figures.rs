@@ -10,7 +10,9 @@ use lcrl_physics::Problem;
 use super::data::{Coefficient, RunData};
 use super::local_accuracy::LocalAccuracy;
 use crate::hypervolume::pareto_front;
-use crate::plots::{Figure, Panel, Point, REFERENCE_COLOR, Scale, Series, Style};
+use crate::plots::{
+    Band, Figure, Panel, Point, REFERENCE_COLOR, RefBox, RefLine, Scale, Series, Style,
+};
 use crate::sweep::{Stat, agent_label};
 
 /// An agent's colour, the same in every figure.
@@ -57,91 +59,250 @@ fn title(problem: &str, objective: &str) -> String {
     format!("{problem}, {objective} objective")
 }
 
-/// Training curves: reward, heat, trip, energy (the band shaded), in-band fraction, and NH
-/// when the runs log it.
+/// Clamps each spread into `[lo, hi]`, the quantity's valid range (a fraction cannot exceed
+/// one, a heat load cannot be negative, however wide the ± std).
+fn clip(points: Vec<Point>, lo: f64, hi: f64) -> Vec<Point> {
+    points
+        .into_iter()
+        .map(|p| Point {
+            spread: p.spread.map(|(l, h)| (l.clamp(lo, hi), h.clamp(lo, hi))),
+            ..p
+        })
+        .collect()
+}
+
+/// On a log axis a spread's low end must stay positive: at least a thousandth of the mean.
+fn clip_log(points: Vec<Point>) -> Vec<Point> {
+    points
+        .into_iter()
+        .map(|p| Point {
+            spread: p.spread.map(|(l, h)| (l.max(p.y * 1e-3), h)),
+            ..p
+        })
+        .collect()
+}
+
+/// "mean ± std, n = 3 trials per agent" (or each agent's n where they differ).
+pub fn trials_note(counts: &[(String, usize)]) -> String {
+    let Some((_, first)) = counts.first() else {
+        return String::new();
+    };
+    if counts.iter().all(|(_, n)| n == first) {
+        match (*first, counts.len()) {
+            (1, 1) => "one trial (n = 1), no spread".into(),
+            (1, _) => "one trial per agent (n = 1), no spread".into(),
+            (n, 1) => format!("mean ± std, n = {n} trials"),
+            (n, _) => format!("mean ± std, n = {n} trials per agent"),
+        }
+    } else {
+        let each: Vec<String> = counts
+            .iter()
+            .map(|(a, n)| format!("{} n = {n}", agent_label(a)))
+            .collect();
+        format!("mean ± std over trials: {}", each.join(", "))
+    }
+}
+
+fn counts(agents: &[AgentRuns<'_>]) -> Vec<(String, usize)> {
+    agents
+        .iter()
+        .map(|a| (a.agent.clone(), a.runs.len()))
+        .collect()
+}
+
+/// A number with two significant digits of `scale` after the point (no trailing zeros).
+fn limit(v: f64, scale: f64) -> String {
+    let decimals = (1 - scale.abs().log10().floor() as i32).clamp(0, 6) as usize;
+    let s = format!("{v:.decimals$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
+/// The energy band of a problem, labelled with its limits.
+pub fn energy_band(problem: &str) -> Option<Band> {
+    let p = Problem::by_name(problem).ok()?;
+    let (lo, hi) = (
+        p.energy_target - p.energy_half_width,
+        p.energy_target + p.energy_half_width,
+    );
+    Some(Band {
+        label: format!(
+            "band {}–{} MeV",
+            limit(lo, p.energy_half_width),
+            limit(hi, p.energy_half_width)
+        ),
+        low: lo,
+        high: hi,
+    })
+}
+
+/// The reference optimum's (heat, trip) for a trained objective, from the runs' summaries.
+fn optimum_for(objective: &str, agents: &[AgentRuns<'_>]) -> Option<(f64, f64)> {
+    let o = agents
+        .iter()
+        .flat_map(|a| &a.runs)
+        .find_map(|r| r.summary.as_ref()?.optimum.clone())?;
+    match objective {
+        "heat" => Some((o.min_heat, o.trip_at_min_heat)),
+        "trip" => Some((o.heat_at_min_trip, o.min_trip)),
+        "multi" => Some((o.multi_heat, o.multi_trip)),
+        _ => None,
+    }
+}
+
+pub const OPTIMUM_LABEL: &str = "reference optimum";
+
+/// Training curves: reward, heat and trip (with the reference optimum's), energy (with the
+/// band), in-band fraction, and NH (with the optimiser's) when the runs log it.
 pub fn training_curves(problem: &str, objective: &str, agents: &[AgentRuns<'_>]) -> Option<Figure> {
-    let band = Problem::by_name(problem).ok().map(|p| {
+    let optimum = optimum_for(objective, agents);
+    let optimiser_nh = agents
+        .iter()
+        .flat_map(|a| &a.runs)
+        .find_map(|r| r.optimum_nh());
+    let reference = |v: Option<f64>, label: String| -> Vec<RefLine> {
+        v.filter(|v| v.is_finite())
+            .map(|y| RefLine { label, y })
+            .into_iter()
+            .collect()
+    };
+    // (metrics column, panel title, y label, valid range, band, reference lines)
+    type Spec = (
+        &'static str,
+        &'static str,
+        &'static str,
+        (f64, f64),
+        Option<Band>,
+        Vec<RefLine>,
+    );
+    let inf = f64::INFINITY;
+    let specs: Vec<Spec> = vec![
+        ("reward", "Reward", "mean reward", (-inf, inf), None, vec![]),
         (
-            p.energy_target - p.energy_half_width,
-            p.energy_target + p.energy_half_width,
-        )
-    });
-    // (metrics column, panel title, y label, shaded band)
-    type Spec<'a> = (&'a str, &'a str, &'a str, Option<(f64, f64)>);
-    let specs: [Spec<'_>; 6] = [
-        ("reward", "Evaluation reward", "mean reward", None),
-        ("heat", "Heat load", "heat (W)", None),
-        ("trip", "Trip rate", "trip (/h)", None),
-        ("energy", "Energy gain (band shaded)", "energy (MeV)", band),
-        ("in_band", "Configurations in band", "fraction", None),
-        ("nh", "Pareto coverage", "NH", None),
+            "heat",
+            "Heat load",
+            "heat (W)",
+            (0.0, inf),
+            None,
+            reference(optimum.map(|o| o.0), OPTIMUM_LABEL.into()),
+        ),
+        (
+            "trip",
+            "Trip rate",
+            "trip (/h)",
+            (0.0, inf),
+            None,
+            reference(optimum.map(|o| o.1), OPTIMUM_LABEL.into()),
+        ),
+        (
+            "energy",
+            "Energy gain",
+            "energy (MeV)",
+            (-inf, inf),
+            energy_band(problem),
+            vec![],
+        ),
+        ("in_band", "In band", "fraction", (0.0, 1.0), None, vec![]),
+        (
+            "nh",
+            "Pareto coverage",
+            "NH",
+            (0.0, 100.0),
+            None,
+            reference(
+                optimiser_nh,
+                format!("optimiser NH {:.1}", optimiser_nh.unwrap_or(f64::NAN)),
+            ),
+        ),
     ];
     let panels: Vec<Panel> = specs
-        .iter()
-        .map(|(column, name, y_label, y_band)| Panel {
-            title: (*name).into(),
-            x_label: "step".into(),
-            y_label: (*y_label).into(),
-            series: agents
-                .iter()
-                .map(|a| Series {
-                    label: agent_label(&a.agent),
-                    style: Style::Line,
-                    color: agent_color(&a.agent),
-                    points: aggregate(
-                        a.runs
-                            .iter()
-                            .filter_map(|r| r.metrics.as_ref())
-                            .map(|m| m.series(column))
-                            .collect(),
-                    ),
-                })
-                .collect(),
-            y_band: *y_band,
-            ..Panel::default()
-        })
+        .into_iter()
+        .map(
+            |(column, name, y_label, (lo, hi), y_band, ref_lines)| Panel {
+                title: name.into(),
+                x_label: "step".into(),
+                y_label: y_label.into(),
+                series: agents
+                    .iter()
+                    .map(|a| Series {
+                        label: agent_label(&a.agent),
+                        style: Style::Line,
+                        color: agent_color(&a.agent),
+                        points: clip(
+                            aggregate(
+                                a.runs
+                                    .iter()
+                                    .filter_map(|r| r.metrics.as_ref())
+                                    .map(|m| m.series(column))
+                                    .collect(),
+                            ),
+                            lo,
+                            hi,
+                        ),
+                    })
+                    .collect(),
+                y_band,
+                ref_lines,
+                ..Panel::default()
+            },
+        )
         .filter(Panel::has_data)
         .collect();
     (!panels.is_empty()).then(|| {
-        Figure::new(
+        let mut fig = Figure::new(
             format!("Training curves: {}", title(problem, objective)),
             panels,
             2,
         )
+        .with_note(trials_note(&counts(agents)));
+        fig.aspect = 0.85;
+        fig
     })
 }
 
 /// The surrogate's relative error on the evaluation configurations over training.
 pub fn surrogate_error(problem: &str, objective: &str, agents: &[AgentRuns<'_>]) -> Option<Figure> {
+    let with: Vec<(String, usize)> = counts(agents);
+    let series: Vec<Series> = agents
+        .iter()
+        .map(|a| Series {
+            label: agent_label(&a.agent),
+            style: Style::Line,
+            color: agent_color(&a.agent),
+            points: clip_log(aggregate(
+                a.runs
+                    .iter()
+                    .filter_map(|r| r.metrics.as_ref())
+                    .map(|m| m.series("surrogate_error"))
+                    .collect(),
+            )),
+        })
+        .filter(|s| !s.points.is_empty())
+        .collect();
+    let shown: Vec<(String, usize)> = with
+        .into_iter()
+        .filter(|(a, _)| series.iter().any(|s| s.label == agent_label(a)))
+        .collect();
     let panel = Panel {
-        title: "Surrogate relative error |Ô − E| / |E|".into(),
+        title: String::new(),
         x_label: "step".into(),
-        y_label: "relative error".into(),
+        y_label: "relative error |Ô − E| / |E|".into(),
         y_scale: Scale::Log,
-        series: agents
-            .iter()
-            .map(|a| Series {
-                label: agent_label(&a.agent),
-                style: Style::Line,
-                color: agent_color(&a.agent),
-                points: aggregate(
-                    a.runs
-                        .iter()
-                        .filter_map(|r| r.metrics.as_ref())
-                        .map(|m| m.series("surrogate_error"))
-                        .collect(),
-                ),
-            })
-            .filter(|s| !s.points.is_empty())
-            .collect(),
+        series,
         ..Panel::default()
     };
     panel.has_data().then(|| {
-        Figure::new(
+        let mut fig = Figure::new(
             format!("Surrogate error: {}", title(problem, objective)),
             vec![panel],
             1,
         )
+        .with_note(trials_note(&shown));
+        fig.aspect = 0.6;
+        fig
     })
 }
 
@@ -202,18 +363,39 @@ pub fn pareto_fronts(problem: &str, agents: &[AgentRuns<'_>]) -> Option<Figure> 
                 .collect(),
         });
     }
+    let ref_boxes = Problem::by_name(problem)
+        .ok()
+        .map(|p| RefBox {
+            label: "hypervolume box".into(),
+            x: (p.hv_ideal[0], p.hv_ref[0]),
+            y: (p.hv_ideal[1], p.hv_ref[1]),
+        })
+        .into_iter()
+        .collect();
     let panel = Panel {
-        title: "In-band configurations and Pareto fronts".into(),
+        title: String::new(),
         x_label: "heat (W)".into(),
         y_label: "trip (/h)".into(),
         series,
+        ref_boxes,
         ..Panel::default()
     };
-    panel.has_data().then(|| {
-        let mut fig = Figure::new(format!("Pareto fronts: {problem}"), vec![panel], 1);
-        fig.panel_size = (760, 540);
-        fig
-    })
+    let n = counts(agents);
+    let note = match n.first() {
+        Some((_, k)) if n.iter().all(|(_, m)| m == k) => {
+            format!("dots: in-band configurations; median-NH trial of n = {k} per agent")
+        }
+        _ => format!(
+            "dots: in-band configurations; median-NH trial ({})",
+            n.iter()
+                .map(|(a, k)| format!("{} n = {k}", agent_label(a)))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    };
+    panel
+        .has_data()
+        .then(|| Figure::new(format!("Pareto fronts: {problem}"), vec![panel], 1).with_note(note))
 }
 
 /// Sparse-LC-TD3's learned coefficients against the exact model's (mean ± std over trials),
@@ -265,7 +447,7 @@ pub fn coefficients(problem: &str, objective: &str, agents: &[AgentRuns<'_>]) ->
             .collect(),
     };
     let by_term_exact = Series {
-        label: "exact".into(),
+        label: "exact model".into(),
         style: Style::OpenMarkers,
         color: REFERENCE_COLOR,
         points: others
@@ -284,22 +466,29 @@ pub fn coefficients(problem: &str, objective: &str, agents: &[AgentRuns<'_>]) ->
     };
     let panels = vec![
         Panel {
-            title: "Coefficients: learned vs exact (spurious terms at exact = 0)".into(),
-            x_label: "exact coefficient (MeV per unit action)".into(),
-            y_label: "learned coefficient".into(),
+            title: "Learned vs exact".into(),
+            x_label: "exact (MeV)".into(),
+            y_label: "learned (MeV)".into(),
             series: vec![scatter],
-            diagonal: true,
+            diagonal: Some("learned = exact".into()),
             ..Panel::default()
         },
         Panel {
-            title: "Coefficients by term (a0, a1, ..., then spurious terms)".into(),
+            title: "By term".into(),
             x_label: "term".into(),
-            y_label: "coefficient".into(),
+            y_label: "coefficient (MeV)".into(),
             series: vec![by_term_exact, by_term_learned],
+            x_tick_names: others.iter().map(|(t, _)| t.clone()).collect(),
             ..Panel::default()
         },
     ];
-    Some(Figure::new(header, panels, 2))
+    // One column: the by-term panel then has the width to name every term (a0, a1, …).
+    let mut fig = Figure::new(header, panels, 1).with_note(format!(
+        "Sparse-LC-TD3, {}",
+        trials_note(&[(a.agent.clone(), tables.len())])
+    ));
+    fig.aspect = 0.55;
+    Some(fig)
 }
 
 /// The local-accuracy study: critic and surrogate relative errors against δ, per agent
@@ -353,26 +542,37 @@ pub fn local_accuracy(
     };
     let panel = |name: &str, critic: bool| Panel {
         title: name.into(),
-        x_label: "distance δ from the chosen configuration".into(),
+        x_label: "distance δ".into(),
         y_label: "relative error".into(),
         x_scale: Scale::Log,
         y_scale: Scale::Log,
         series: series_of(critic),
         ..Panel::default()
     };
-    let panels: Vec<Panel> = [
-        panel("Critic: |Q1 − R| / max(|R|, 1)", true),
-        panel("Surrogate: |Ô − E| / |E|", false),
-    ]
-    .into_iter()
-    .filter(Panel::has_data)
-    .collect();
+    let panels: Vec<Panel> = [panel("Critic", true), panel("Surrogate", false)]
+        .into_iter()
+        .filter(Panel::has_data)
+        .collect();
+    let n: Vec<(String, usize)> = studies.iter().map(|(a, r)| (a.clone(), r.len())).collect();
+    let note = if n.iter().all(|(_, k)| *k == 1) {
+        format!(
+            "mean ± std over sampled actions, {}",
+            trials_note(&n).replace(", no spread", "")
+        )
+    } else {
+        format!("{} (of the per-trial means)", trials_note(&n))
+    };
+    // One column: at a single column's width, side by side would leave the δ axis room for
+    // only two powers of ten.
     (!panels.is_empty()).then(|| {
-        Figure::new(
+        let mut fig = Figure::new(
             format!("Local accuracy: {}", title(problem, objective)),
             panels,
-            2,
+            1,
         )
+        .with_note(note);
+        fig.aspect = 0.55;
+        fig
     })
 }
 

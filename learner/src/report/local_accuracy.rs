@@ -19,6 +19,8 @@
 //! critic and simulator on the same actions (the simulator clips too), so at large δ the
 //! actual distance can be less than δ.
 
+use std::path::Path;
+
 use lcrl_nn::{Activation, Mlp};
 use lcrl_physics::registry::{EnvOptions, build_env};
 use rand::SeedableRng;
@@ -119,6 +121,79 @@ impl LocalAccuracy {
             ));
         }
         out
+    }
+
+    /// The studies in a report's `local-accuracy-*.csv` (columns `agent,trial,` then
+    /// [`Self::CSV_HEADER`]), per (agent, trial) in the file's order: a report can be redrawn
+    /// from it where the checkpoints that made it are gone.
+    pub fn read_report_csv(path: &Path) -> Result<Vec<(String, usize, Self)>, ReportError> {
+        let bad = |line: usize, message: String| ReportError::Csv {
+            path: path.to_path_buf(),
+            line: line as u64,
+            message,
+        };
+        let text = std::fs::read_to_string(path).map_err(|error| ReportError::Io {
+            path: path.to_path_buf(),
+            error,
+        })?;
+        let mut lines = text.lines().enumerate();
+        let expected = format!("agent,trial,{}", Self::CSV_HEADER);
+        match lines.next() {
+            Some((_, h)) if h.trim() == expected => {}
+            _ => return Err(bad(1, format!("the header is not {expected:?}"))),
+        }
+        let mut out: Vec<(String, usize, Self)> = Vec::new();
+        for (k, line) in lines {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+            if cells.len() != 9 {
+                return Err(bad(k + 1, format!("{} cells, expected 9", cells.len())));
+            }
+            let agent = [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3]
+                .into_iter()
+                .find(|a| a.name() == cells[0])
+                .ok_or_else(|| bad(k + 1, format!("unknown agent {:?}", cells[0])))?;
+            let trial: usize = cells[1]
+                .parse()
+                .map_err(|_| bad(k + 1, format!("trial {:?} is not a number", cells[1])))?;
+            // Empty cells are values the agent does not have (TD3's surrogate).
+            let num = |c: &str| -> Result<f64, ReportError> {
+                if c.is_empty() {
+                    Ok(f64::NAN)
+                } else {
+                    c.parse()
+                        .map_err(|_| bad(k + 1, format!("{c:?} is not a number")))
+                }
+            };
+            let point = AccuracyPoint {
+                delta: num(cells[2])?,
+                critic_mean: num(cells[3])?,
+                critic_std: num(cells[4])?,
+                surrogate_mean: num(cells[5])?,
+                surrogate_std: num(cells[6])?,
+                in_band: num(cells[7])?,
+                samples: cells[8]
+                    .parse()
+                    .map_err(|_| bad(k + 1, format!("samples {:?} is not a number", cells[8])))?,
+            };
+            match out
+                .iter_mut()
+                .find(|(a, t, _)| a == cells[0] && *t == trial)
+            {
+                Some((_, _, study)) => study.points.push(point),
+                None => out.push((
+                    cells[0].to_string(),
+                    trial,
+                    Self {
+                        agent,
+                        points: vec![point],
+                    },
+                )),
+            }
+        }
+        Ok(out)
     }
 }
 

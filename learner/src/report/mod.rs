@@ -20,7 +20,7 @@ use figures::AgentRuns;
 use html::Block;
 use local_accuracy::{LocalAccuracy, LocalAccuracyOptions};
 
-use crate::plots::{Figure, PlotError};
+use crate::plots::{Figure, PlotError, RenderOptions};
 use crate::sweep::{SweepError, SweepSummary, TrialRecord, agent_label, gather};
 
 #[derive(Debug, thiserror::Error)]
@@ -73,6 +73,8 @@ pub struct ReportOptions {
     pub out: Option<PathBuf>,
     /// `None` skips the local-accuracy study.
     pub local_accuracy: Option<LocalAccuracyOptions>,
+    /// Figure width and PNG resolution.
+    pub render: RenderOptions,
 }
 
 impl Default for ReportOptions {
@@ -80,6 +82,7 @@ impl Default for ReportOptions {
         Self {
             out: None,
             local_accuracy: Some(LocalAccuracyOptions::default()),
+            render: RenderOptions::default(),
         }
     }
 }
@@ -134,6 +137,7 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
     if !source.is_dir() {
         return Err(ReportError::NotARunOrSweep(source.to_path_buf()));
     }
+    opts.render.validate()?;
     let out = opts.out.clone().unwrap_or_else(|| source.join("report"));
     let mut notes = Vec::new();
     let (entries, records, title) = if RunData::is_run_dir(source) {
@@ -221,26 +225,36 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
             |fig: Option<Figure>, name: &str, caption: String| -> Result<(), ReportError> {
                 if let Some(fig) = fig {
                     let s = stem(&[name, problem, objective]);
-                    files.extend(fig.write(&out, &s)?);
-                    blocks.push(Block::Figure { stem: s, caption });
+                    files.extend(fig.write(&out, &s, &opts.render)?);
+                    blocks.push(Block::Figure {
+                        stem: s,
+                        caption: format!("{}. {caption}", fig.title),
+                    });
                 }
                 Ok(())
             };
         figure(
             figures::training_curves(problem, objective, &agents),
             "curves",
-            "Training curves of the deterministic policy's evaluations (mean ± std over trials)"
+            "The deterministic policy's evaluations over training (mean ± std over trials; \
+             dashed: the reference optimum's heat and trip, or the optimiser's NH; shaded: the \
+             energy band)"
                 .into(),
         )?;
         figure(
             figures::surrogate_error(problem, objective, &agents),
             "surrogate-error",
-            "Surrogate relative error on the evaluation configurations over training".into(),
+            "Relative error |Ô − E| / |E| of the surrogate on the evaluation configurations \
+             over training"
+                .into(),
         )?;
         figure(
             figures::coefficients(problem, objective, &agents),
             "coefficients",
-            "Sparse-LC-TD3's learned energy model against the simulator's exact one".into(),
+            "Sparse-LC-TD3's learned energy coefficients against the simulator's exact ones \
+             (left: learned against exact, spurious terms at exact = 0; right: by term, a0, a1, \
+             … then spurious terms)"
+                .into(),
         )?;
 
         if let Some(la) = &opts.local_accuracy {
@@ -269,9 +283,32 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
                     }
                 }
             }
-            if let Some(why) = skipped {
+            let csv_path = out.join(format!(
+                "{}.csv",
+                stem(&["local-accuracy", problem, objective])
+            ));
+            // No run has its checkpoint here (results/ keeps none), but an earlier report's
+            // table does: redraw from that instead of dropping the figure.
+            let mut redrawn = false;
+            if studies.is_empty() && csv_path.is_file() {
+                for (agent, _, study) in LocalAccuracy::read_report_csv(&csv_path)? {
+                    match studies.iter_mut().find(|(a, _)| a == &agent) {
+                        Some((_, v)) => v.push(study),
+                        None => studies.push((agent, vec![study])),
+                    }
+                }
+                redrawn = !studies.is_empty();
+            }
+            if let Some(why) = skipped.filter(|_| !redrawn) {
                 notes.push(format!(
                     "{problem}, {objective}: local accuracy skipped for some runs: {why}"
+                ));
+            }
+            if redrawn {
+                notes.push(format!(
+                    "{problem}, {objective}: local accuracy redrawn from {} (the runs have no \
+                     checkpoint here)",
+                    csv_path.display()
                 ));
             }
             if !studies.is_empty() {
@@ -283,16 +320,25 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
                     figures::local_accuracy(problem, objective, &refs),
                     "local-accuracy",
                     format!(
-                        "Relative errors of critic and surrogate for random actions at distance δ \
-                         from the final configuration ({} start states × {} actions per δ)",
-                        la.states, la.samples
+                        "Relative errors of the critic, |Q1 − R| / max(|R|, 1), and of the \
+                         surrogate, |Ô − E| / |E|, for random actions at distance δ from the \
+                         final configuration ({})",
+                        if redrawn {
+                            let n = studies
+                                .first()
+                                .and_then(|(_, v)| v.first())
+                                .and_then(|s| s.points.first())
+                                .map_or(0, |p| p.samples);
+                            format!("{n} sampled actions per δ and trial; redrawn from the table")
+                        } else {
+                            format!("{} start states × {} actions per δ", la.states, la.samples)
+                        }
                     ),
                 )?;
-                let path = out.join(format!(
-                    "{}.csv",
-                    stem(&["local-accuracy", problem, objective])
-                ));
-                std::fs::write(&path, csv).map_err(io(&path))?;
+                let path = csv_path;
+                if !redrawn {
+                    std::fs::write(&path, csv).map_err(io(&path))?;
+                }
                 blocks.push(Block::Link {
                     href: path
                         .file_name()
@@ -334,14 +380,16 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
             }
             if let Some(fig) = figures::pareto_fronts(problem, &with_fronts) {
                 let s = stem(&["pareto", problem]);
-                files.extend(fig.write(&out, &s)?);
+                files.extend(fig.write(&out, &s, &opts.render)?);
                 blocks.push(Block::Heading(format!("{problem}: Pareto fronts")));
                 blocks.push(Block::Figure {
                     stem: s,
-                    caption: "In-band configurations of the conditional policies over the \
-                              preferences, their Pareto fronts (median-NH trial per agent) and \
-                              the reference optimiser's front"
-                        .into(),
+                    caption: format!(
+                        "{}. In-band configurations of the conditional policies over the \
+                         preferences, their Pareto fronts (median-NH trial per agent), the \
+                         reference optimiser's front and the box NH is measured in",
+                        fig.title
+                    ),
                 });
             }
         }
