@@ -3,11 +3,14 @@
 # and the learner, talking over iceoryx2 shared memory under a run id of their own.
 #
 # With no arguments: Sparse-LC-TD3 on the 8-cavity problem (8d), heat objective, two actors.
+# With --policy RUN_DIR: that run's trained policy against the simulator's env-server, no
+# learner (docs/deploy.md).
 set -euo pipefail
 
 usage() {
     cat <<'USAGE'
 Usage: deploy/run_local.sh [options]
+       deploy/run_local.sh --policy RUN_DIR [--episodes N] [--preference U] [--log FILE]
 
 Starts an env-server, the actors and the learner for one run, shows a live progress line,
 stops every process on Ctrl-C or when training ends, checks that none is left and that no
@@ -32,7 +35,8 @@ Options:
                   with it is refused); --steps N extends it, --checkpoint-every M changes
                   the interval. A finished run resumed without new --steps says so and exits 0.
   --serial        run environment, actor and learner in one process instead (no IPC, no
-                  progress line: the learner logs each evaluation)
+                  env-server or actor processes; the learner's own progress line shows
+                  each evaluation)
   --evaluate-on W model or env-server: where the learner scores its evaluations (default
                   model; env-server, as a real machine needs, costs machine time: see
                   learner train --help). Refused with --serial
@@ -40,6 +44,18 @@ Options:
                   bash -c "exec CMD --run-id RUN_ID" with LCRL_RUN_ID exported; e.g.
                   --env-cmd "target/python-venv/bin/python -m lcrl_env Pendulum-v1"
                   (docs/python-env-server.md). It must serve --problem.
+  --policy DIR    run the trained policy of run directory DIR (its checkpoint.safetensors)
+                  against the simulator's env-server instead of training: one frozen-policy
+                  actor (actor --policy), no learner, no exploration noise. The problem,
+                  objective and table are DIR's (--problem, --agent, --objective, --seed,
+                  --steps, --config or --resume with it is refused). Its log (every setting
+                  applied and what the server returned) goes to DIR/deploy/<time>.csv
+  --episodes N    with --policy: episodes to run (a CEBAF episode is one setting) (default 1)
+  --preference U  with --policy, for a Pareto policy: preference weights (U, 1 - U)
+  --log FILE      with --policy: the CSV log instead of DIR/deploy/<time>.csv
+  --no-build      do not run cargo: use the binaries in target/release as they are (an
+                  error if one is missing). Without it the script builds only when a binary
+                  is missing or older than the Rust sources or Cargo.lock
   -h, --help      this text
 
 A short run that converges (5000 steps; about 20 s of training on 2 cores):
@@ -56,7 +72,9 @@ Environment: CARGO (default cargo; the build step runs "$CARGO build --release")
 CARGO_TARGET_DIR (default target/; the binaries are taken from its release/),
 RUST_LOG (default info for the learner, warn otherwise).
 Exit status: 0 when training ended and nothing of the run was left; the learner's status
-when it failed; 1 when the build failed; 2 for bad options; 3 when training ended but a
+when it failed (with --policy: the frozen-policy actor's status, and 5 when the env-server
+refused some of its settings); 1 when the build failed or --no-build found no binaries; 2
+for bad options; 3 when training ended but a
 process or shared-memory file of the run was left; 4 when every actor failed (killed, say)
 while the learner still waited for transitions (the message names them); 130 after Ctrl-C
 (143 after SIGTERM).
@@ -64,7 +82,8 @@ USAGE
 }
 
 problem=8d agent=sparse-lc-td3 objective="" steps="" actors=2 seed=0 run_dir="" config="" serial=0
-env_cmd="" evaluate_on="" checkpoint_every="" resume="" fixed=()
+env_cmd="" evaluate_on="" checkpoint_every="" resume="" fixed=() policy="" episodes="" preference=""
+policy_log="" no_build=0
 need() { [ $# -ge 2 ] || { echo "run_local.sh: $1 needs a value" >&2; usage >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -72,7 +91,7 @@ while [ $# -gt 0 ]; do
         --problem) need "$@"; problem="$2"; fixed+=("$1"); shift 2 ;;
         --agent) need "$@"; agent="$2"; fixed+=("$1"); shift 2 ;;
         --objective) need "$@"; objective="$2"; fixed+=("$1"); shift 2 ;;
-        --steps) need "$@"; steps="$2"; shift 2 ;;
+        --steps) need "$@"; steps="$2"; fixed+=(--steps); shift 2 ;;
         --actors) need "$@"; actors="$2"; shift 2 ;;
         --seed) need "$@"; seed="$2"; fixed+=("$1"); shift 2 ;;
         --run-dir) need "$@"; run_dir="$2"; fixed+=("$1"); shift 2 ;;
@@ -82,6 +101,11 @@ while [ $# -gt 0 ]; do
         --serial) serial=1; shift ;;
         --env-cmd) need "$@"; env_cmd="$2"; shift 2 ;;
         --evaluate-on) need "$@"; evaluate_on="$2"; shift 2 ;;
+        --policy) need "$@"; policy="$2"; shift 2 ;;
+        --episodes) need "$@"; episodes="$2"; shift 2 ;;
+        --preference) need "$@"; preference="$2"; shift 2 ;;
+        --log) need "$@"; policy_log="$2"; shift 2 ;;
+        --no-build) no_build=1; shift ;;
         *) echo "run_local.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
     esac
 done
@@ -89,9 +113,27 @@ case "$actors" in ''|*[!0-9]*|0) echo "run_local.sh: --actors must be a positive
 case "$steps" in *[!0-9]*|0) echo "run_local.sh: --steps must be a positive integer, got '$steps'" >&2; exit 2 ;; esac
 case "$seed" in ''|*[!0-9]*) echo "run_local.sh: --seed must be a non-negative integer, got '$seed'" >&2; exit 2 ;; esac
 case "$checkpoint_every" in *[!0-9]*) echo "run_local.sh: --checkpoint-every must be a non-negative integer, got '$checkpoint_every'" >&2; exit 2 ;; esac
+if [ -z "$policy" ] && { [ -n "$episodes" ] || [ -n "$preference" ] || [ -n "$policy_log" ]; }; then
+    echo "run_local.sh: --episodes, --preference and --log go with --policy" >&2
+    exit 2
+fi
+if [ -n "$policy" ]; then
+    if [ ${#fixed[@]} != 0 ] || [ -n "$resume" ] || [ "$serial" = 1 ]; then
+        echo "run_local.sh: --policy $policy runs that run's policy on its own problem and table; drop ${fixed[*]}${resume:+ --resume}$([ "$serial" = 1 ] && echo ' --serial')" >&2
+        exit 2
+    fi
+    if [ ! -r "$policy/checkpoint.safetensors" ] || [ ! -r "$policy/config.toml" ]; then
+        echo "run_local.sh: --policy $policy: no trained run there (config.toml and checkpoint.safetensors)" >&2
+        exit 2
+    fi
+    case "$episodes" in *[!0-9]*|0) echo "run_local.sh: --episodes must be a positive integer, got '$episodes'" >&2; exit 2 ;; esac
+fi
+# --steps extends a resumed run: not a setting --resume refuses.
+fixed_for_resume=()
+for f in ${fixed[@]+"${fixed[@]}"}; do [ "$f" != --steps ] && fixed_for_resume+=("$f"); done
 if [ -n "$resume" ]; then
-    if [ ${#fixed[@]} != 0 ]; then
-        echo "run_local.sh: --resume continues the run in $resume with its own settings; drop ${fixed[*]}" >&2
+    if [ ${#fixed_for_resume[@]} != 0 ]; then
+        echo "run_local.sh: --resume continues the run in $resume with its own settings; drop ${fixed_for_resume[*]}" >&2
         exit 2
     fi
     if [ ! -r "$resume/config.toml" ] || [ ! -r "$resume/state.bin" ]; then
@@ -106,24 +148,58 @@ if [ -n "$resume" ]; then
     seed=$(sed -n 's/^seed = \([0-9]*\)$/\1/p' "$resume/config.toml" | head -n 1)
     run_dir=$resume
 fi
+if [ -n "$policy" ]; then
+    # The simulator of the run that trained the policy: its problem, objective and table.
+    key() { sed -n "s/^$1 = \"\(.*\)\"\$/\1/p" "$policy/config.toml" | head -n 1; }
+    problem=$(key problem) agent=$(key agent) objective=$(key objective) table=$(key table)
+    [ "$objective" = reward ] && objective=""
+    run_dir=$policy
+fi
 if [ -n "$config" ] && [ ! -r "$config" ]; then
     echo "run_local.sh: --config $config: no such readable file" >&2
     exit 2
 fi
 
 root="$(cd "$(dirname "$0")/.." && pwd)"
-if ! "${CARGO:-cargo}" build --release --quiet --manifest-path "$root/Cargo.toml" \
-    -p lcrl-learner -p lcrl-actor -p lcrl-env-server; then
-    echo "run_local.sh: the build failed" >&2
-    exit 1
-fi
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
+# Whether a binary is missing or older than a Rust source, manifest or Cargo.lock of the
+# crates the three binaries are built from (cargo itself would take seconds to say so, or
+# minutes to rebuild on a shared machine).
+stale() {
+    local b newer
+    for b in learner actor env-server; do
+        [ -x "$bin/$b" ] || return 0
+        newer=$(find "$root/Cargo.toml" "$root/Cargo.lock" "$root"/{proto,physics,nn,env-server,actor,learner} \
+            -newer "$bin/$b" \( -name '*.rs' -o -name Cargo.toml -o -name Cargo.lock \) -print -quit 2>/dev/null)
+        [ -n "$newer" ] && return 0
+    done
+    return 1
+}
+if [ "$no_build" = 1 ]; then
+    for b in learner actor env-server; do
+        if [ ! -x "$bin/$b" ]; then
+            echo "run_local.sh: --no-build: $bin/$b is missing; build with cargo build --release --workspace" >&2
+            exit 1
+        fi
+    done
+elif stale; then
+    if ! "${CARGO:-cargo}" build --release --quiet --manifest-path "$root/Cargo.toml" \
+        -p lcrl-learner -p lcrl-actor -p lcrl-env-server; then
+        echo "run_local.sh: the build failed" >&2
+        exit 1
+    fi
+fi
 
 # A run id of its own (at most 16 characters: iceoryx2's socket paths are short).
 run_id="r$(date +%s | tail -c 7)$$"
 run_id="${run_id:0:16}"
+# The objective the learner resolves when none is given: the run is named by it.
+named=$objective
+if [ -z "$named" ]; then
+    if [ "$problem" = pendulum ]; then named=reward; else named=heat; fi
+fi
 if [ -z "$run_dir" ]; then
-    run_dir="runs/${problem}-${agent}-${objective:-default}-s${seed}-$(date +%Y%m%d-%H%M%S)"
+    run_dir="runs/${problem}-${agent}-${named}-s${seed}-$(date +%Y%m%d-%H%M%S)"
 fi
 if [ -n "$resume" ]; then
     # Everything else comes from the checkpoint, --checkpoint-every included unless given.
@@ -152,7 +228,7 @@ pids=()
 name_of() {
     case "$1" in
         0) echo env-server ;;
-        1) echo learner ;;
+        1) if [ -n "$policy" ]; then echo actor-policy; else echo learner; fi ;;
         *) echo "actor-$(($1 - 2))" ;;
     esac
 }
@@ -210,12 +286,6 @@ trap 'stopped interrupted 130' INT
 trap 'stopped terminated 143' TERM
 trap 'stopped "hung up" 129' HUP
 
-echo "run $run_id: $problem, $agent, ${objective:-default objective}, $actors actors; logs in $logs"
-# Each process in a process group of its own (job control on while they start): a
-# terminal's Ctrl-C then reaches this script only, which stops each process with one
-# SIGTERM. Had they got the SIGINT too, that SIGTERM would be their second signal, on which
-# an lcrl process exits at once, without removing its shared memory.
-set -m
 # The env-server serves the reward the learner trains on (pareto agents: the vector).
 server_args=(--problem "$problem" --run-id "$run_id")
 [ -n "${table:-}" ] && server_args+=(--table "$table")
@@ -224,6 +294,45 @@ case "$objective" in
     pareto) server_args+=(--objective vector) ;;
     *) server_args+=(--objective "$objective") ;;
 esac
+if [ -n "$policy" ]; then
+    echo "run $run_id: the trained policy of $policy ($problem, $agent, $named) against the simulator, no learner; logs in $logs"
+    set -m
+    RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" >> "$logs/env-server.log" 2>&1 &
+    pids+=($!)
+    actor_args=(--policy "$policy" --run-id "$run_id" --problem "$problem")
+    [ -n "$episodes" ] && actor_args+=(--episodes "$episodes")
+    [ -n "$preference" ] && actor_args+=(--preference "$preference")
+    [ -n "$policy_log" ] && actor_args+=(--log "$policy_log")
+    # Its episode lines and summary on the terminal, and in its log.
+    RUST_LOG="${RUST_LOG:-warn}" "$bin/actor" "${actor_args[@]}" \
+        > >(tee -a "$logs/actor-policy.log") 2>&1 &
+    pids+=($!)
+    set +m
+    status=0
+    wait "${pids[1]}" || status=$?
+    trap - INT TERM HUP
+    clean=0
+    cleanup || clean=1
+    case "$status" in
+        0) ;;
+        3) echo "run_local.sh: the env-server refused some of the policy's settings (each is in the log, with its reason)" >&2
+           exit 5 ;;
+        *) echo "run_local.sh: the frozen-policy actor failed with status $status; the end of $logs/actor-policy.log:" >&2
+           log_tail 1 10
+           exit "$status" ;;
+    esac
+    if [ $clean != 0 ]; then exit 3; fi
+    exit 0
+fi
+
+plural=s
+[ "$actors" = 1 ] && plural=""
+echo "run $run_id: $problem, $agent, $named, $actors actor$plural; logs in $logs"
+# Each process in a process group of its own (job control on while they start): a
+# terminal's Ctrl-C then reaches this script only, which stops each process with one
+# SIGTERM. Had they got the SIGINT too, that SIGTERM would be their second signal, on which
+# an lcrl process exits at once, without removing its shared memory.
+set -m
 if [ -n "$env_cmd" ]; then
     # exec: the PID cleanup signals is the user's server itself, not a shell around it.
     LCRL_RUN_ID="$run_id" RUST_LOG="${RUST_LOG:-warn}" bash -c "exec $env_cmd --run-id $run_id" \
@@ -252,7 +361,7 @@ progress() {
         step*|"") echo "waiting for the first evaluation..." ;;
         *) awk -F, -v total="$steps" '{
                step = (total == "") ? $1 : $1 "/" total
-               if ($3 == "")   # Pendulum: no heat, trip or energy
+               if ($3 == "" || tolower($3) == "nan")   # Pendulum: no heat, trip or energy
                    printf "step %s  %.0f updates/s  return %.1f  in-band %.0f%%", step, $8, $2, 100 * $6
                else
                    printf "step %s  %.0f updates/s  heat %.3f W  trip %.4f /h  energy %.3f MeV  in-band %.0f%%",

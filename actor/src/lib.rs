@@ -4,6 +4,7 @@
 //! env-server across iceoryx2, nor whether the adder writes the replay buffer directly or
 //! publishes to a learner process.
 
+pub mod frozen;
 pub mod mailbox;
 pub mod process;
 pub mod remote;

@@ -33,11 +33,19 @@
 //! - 2: a mismatch (policy layout, env spec, also of a restarted env-server; protocol
 //!   version), an actor id a live actor of the run holds already (the learner refuses its
 //!   registration), or bad input.
+//!
+//! With `--policy RUN_DIR` the actor runs that run's trained policy instead, deterministic
+//! and without a learner ([`lcrl_actor::frozen`]): exit status 0 when its episodes (or a
+//! signal) ended it with every request applied, 3 when it ended but the env-server refused
+//! some (each shown and logged with the server's reason), 1 and 2 as above (2 also for a
+//! checkpoint whose problem, table, sizes or card do not fit).
 
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::Parser;
+use lcrl_actor::frozen::{self, FrozenOptions};
 use lcrl_actor::process::{self, ActorOptions};
 use lcrl_actor::remote::RemoteError;
 use lcrl_proto::{RunId, Termination};
@@ -85,6 +93,26 @@ struct Cli {
     /// Seconds between status lines (steps/s, policy version, env-server state); 0: none.
     #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
     status_every_s: f64,
+    /// Run the trained policy of RUN_DIR (its checkpoint.safetensors) deterministically,
+    /// without a learner: no exploration noise, no transitions published. Its problem and
+    /// cavity table must be the env-server's. A refused request ends its episode and is not
+    /// sent again. --seed seeds the resets (default 0).
+    #[arg(long, value_name = "RUN_DIR")]
+    policy: Option<PathBuf>,
+    /// With --policy: episodes to run (a CEBAF episode is one setting, a Pendulum one 200
+    /// steps) before exiting 0.
+    #[arg(long, default_value_t = 1, value_name = "N", requires = "policy",
+          value_parser = clap::value_parser!(u64).range(1..))]
+    episodes: u64,
+    /// With --policy, for a Pareto (conditional) policy: the preference weights
+    /// α = (U, 1 − U) over its two objectives. Required by such a policy, refused by others.
+    #[arg(long, value_name = "U", requires = "policy")]
+    preference: Option<f64>,
+    /// With --policy: the CSV log of every request (episode, step, applied or refused, each
+    /// output's setting in the policy card's units, the observables and rewards the server
+    /// returned, the server's reason for a refusal). Default: RUN_DIR/deploy/<UTC time>.csv.
+    #[arg(long, value_name = "FILE", requires = "policy")]
+    log: Option<PathBuf>,
 }
 
 /// A duration from a command-line number of seconds, refusing negative or non-finite ones.
@@ -113,6 +141,53 @@ fn options(cli: &Cli) -> Result<ActorOptions, String> {
     })
 }
 
+fn frozen_options(cli: &Cli, policy: &std::path::Path) -> Result<FrozenOptions, String> {
+    if cli.lockstep {
+        return Err("--lockstep waits for a learner; --policy runs without one".into());
+    }
+    Ok(FrozenOptions {
+        run: RunId::new(&cli.run_id).map_err(|e| e.to_string())?,
+        problem: cli.problem.clone(),
+        policy: policy.to_path_buf(),
+        actor_id: cli.actor_id,
+        episodes: cli.episodes,
+        preference: cli.preference,
+        log: cli.log.clone(),
+        seed: cli.seed.unwrap_or(0),
+        timeout: seconds("--timeout-s", cli.timeout_s)?,
+        env_wait: cli
+            .env_wait_s
+            .map(|s| seconds("--env-wait-s", s))
+            .transpose()?,
+        max_refusals: cli.max_consecutive_refusals,
+    })
+}
+
+/// `actor --policy`: the frozen policy against the env-server, no learner.
+fn main_frozen(cli: &Cli, policy: &std::path::Path, termination: Termination) -> ExitCode {
+    let options = match frozen_options(cli, policy) {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("actor: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let result = frozen::run(&options, termination);
+    let _ = options.run.release();
+    match result {
+        Ok(summary) if summary.refused > 0 => ExitCode::from(3),
+        Ok(_) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("actor: {e}");
+            if e.is_mismatch() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::from(1)
+            }
+        }
+    }
+}
+
 fn main() -> ExitCode {
     // Before anything is written: a run's files are its user's alone.
     lcrl_proto::restrict_new_files_to_owner();
@@ -133,6 +208,9 @@ fn main() -> ExitCode {
             return ExitCode::from(1);
         }
     };
+    if let Some(policy) = &cli.policy {
+        return main_frozen(&cli, policy, termination);
+    }
     let options = match options(&cli) {
         Ok(o) => o,
         Err(e) => {

@@ -513,6 +513,9 @@ fn step_loop(
         o.actor_id, o.incarnation, current.version, o.lockstep
     );
 
+    // The steps the learner still wants from this actor (its share of the run's budget),
+    // counted from the step count when its header arrived.
+    let mut allowance = (current.step_allowance(), actor.steps());
     // Requests the env-server refused in a row.
     let mut refusals = 0u32;
     // MachineFault answers in a row, and when the first of them came.
@@ -520,6 +523,28 @@ fn step_loop(
     loop {
         if termination.requested() || mailbox.stopped().is_some() {
             return Ok(actor.steps());
+        }
+        // At its share of the step budget the actor waits for the learner: for the end of
+        // training, or a header that wants more (the learner's other transitions fell short).
+        if let (Some(allowed), since) = allowance
+            && actor.steps() - since >= allowed
+        {
+            debug!(
+                "actor {}: {allowed} step(s) since the last policy, its share of the run's \
+                 step budget; waiting for the learner",
+                o.actor_id
+            );
+            match mailbox.wait_for(None, |_| true) {
+                Wake::Policy(update) => {
+                    if !swap_in(&mut actor, &layout, &mut current, &update, progress)? {
+                        return Ok(actor.steps());
+                    }
+                    allowance = (update.header.step_allowance(), actor.steps());
+                }
+                Wake::Stop(_) => return Ok(actor.steps()),
+                Wake::TimedOut => {}
+            }
+            continue;
         }
         progress.begin(&progress.round_trip);
         let stepped = actor.step(&mut env, &mut adder);
@@ -666,10 +691,11 @@ fn step_loop(
         } else {
             mailbox.take()
         };
-        if let Some(update) = update
-            && !swap_in(&mut actor, &layout, &mut current, &update, progress)?
-        {
-            return Ok(actor.steps());
+        if let Some(update) = update {
+            if !swap_in(&mut actor, &layout, &mut current, &update, progress)? {
+                return Ok(actor.steps());
+            }
+            allowance = (update.header.step_allowance(), actor.steps());
         }
     }
 }

@@ -169,6 +169,9 @@ const EVALUATION_RESTARTS: u32 = 3;
 /// Longest single attempt to rejoin a lost env-server (between attempts the loop reads the
 /// termination flag).
 const RECONNECT_SLICE: Duration = Duration::from_secs(1);
+/// With no transition arriving for this long, the learner publishes its policy again with
+/// the steps it still wants: actors that used up their share of the budget wait for one.
+const BUDGET_REFRESH: Duration = Duration::from_millis(100);
 
 impl From<crate::replay::ReplayError> for DistributedError {
     fn from(e: crate::replay::ReplayError) -> Self {
@@ -280,6 +283,46 @@ pub struct TransportStats {
     #[serde(default)]
     pub resumed_from: Vec<u64>,
     pub policies_published: u64,
+}
+
+type TransitionSubscriber = lcrl_proto::iceoryx2::port::subscriber::Subscriber<
+    lcrl_proto::iceoryx2::prelude::ipc::Service,
+    runtime::TransitionMsg,
+    (),
+>;
+
+/// Set the header's step budget: the steps the run still wants beyond the transitions the
+/// learner holds, shared among the live actors. Near the end (when what the actors may
+/// have queued could cover the rest) the subscriber is drained into the intake first, so
+/// that the steps already taken count and the actors stop at the budget; earlier the
+/// subscriber's bounded buffer keeps holding back actors that run ahead.
+fn set_budget(
+    header: &mut PolicyHeader,
+    steps: u64,
+    inserted: u64,
+    intake: &mut Intake,
+    subscriber: &TransitionSubscriber,
+    actors: u64,
+) -> Result<(), RuntimeError> {
+    let actors = actors.max(1);
+    let queued_at_most = actors.saturating_mul(runtime::TRANSITION_BUFFER as u64 + 1);
+    if inserted + intake.len() as u64 + queued_at_most >= steps {
+        loop {
+            match subscriber.receive() {
+                Ok(Some(sample)) => intake.push(*sample.payload()),
+                Ok(None) => break,
+                Err(e) => {
+                    return Err(RuntimeError::Ipc {
+                        during: "receiving transitions".into(),
+                        reason: format!("{e:?}"),
+                    });
+                }
+            }
+        }
+    }
+    header.steps_left = steps.saturating_sub(inserted + intake.len() as u64);
+    header.actors = u32::try_from(actors).unwrap_or(u32::MAX);
+    Ok(())
 }
 
 /// What to do with an arriving transition.
@@ -437,7 +480,8 @@ impl LearnerStatus {
         let alive = self.actors.load(Ordering::Relaxed);
         let since = self.alone_since.load(Ordering::Relaxed);
         if alive > 0 || since == 0 {
-            return format!("{alive} actors alive");
+            let s = if alive == 1 { "" } else { "s" };
+            return format!("{alive} actor{s} alive");
         }
         let since_ms = since - 1;
         let now_ms = unix_ms();
@@ -1154,6 +1198,14 @@ fn train_loop(
         true => u64::MAX,
         false => accounted(&stats),
     };
+    set_budget(
+        &mut header,
+        cfg.steps,
+        inserted,
+        &mut intake,
+        &transition_sub,
+        link.status.actors.load(Ordering::Relaxed),
+    )?;
     publish(
         &mut header,
         &mut stats,
@@ -1218,6 +1270,7 @@ fn train_loop(
     }
     let mut since_publish = 0u64;
     let mut last_refresh = Instant::now();
+    let mut last_publish = Instant::now();
     let status = &link.status;
     status.inserted.store(inserted, Ordering::Relaxed);
     status.updates.store(agent.updates(), Ordering::Relaxed);
@@ -1273,6 +1326,29 @@ fn train_loop(
                         .into());
                     }
                 }
+            }
+            // Actors at their share of the step budget wait for a policy that wants more:
+            // when transitions fell short (refused, or an actor gone), say how many.
+            if took == 0 && last_publish.elapsed() >= BUDGET_REFRESH {
+                set_budget(
+                    &mut header,
+                    cfg.steps,
+                    inserted,
+                    &mut intake,
+                    &transition_sub,
+                    status.actors.load(Ordering::Relaxed),
+                )?;
+                if intake.is_empty() {
+                    let accounted = accounted(&stats);
+                    publish(
+                        &mut header,
+                        &mut stats,
+                        agent.policy().params(),
+                        agent.updates(),
+                        accounted,
+                    )?;
+                }
+                last_publish = Instant::now();
             }
             if took == 0 {
                 match transitions_ready.timed_wait(|_| {}, Duration::from_millis(10)) {
@@ -1337,6 +1413,15 @@ fn train_loop(
         status.updates.store(agent.updates(), Ordering::Relaxed);
         // The last step's weights go out with the final flag below.
         if inserted < cfg.steps && (options.lockstep || since_publish >= publish_every) {
+            set_budget(
+                &mut header,
+                cfg.steps,
+                inserted,
+                &mut intake,
+                &transition_sub,
+                status.actors.load(Ordering::Relaxed),
+            )?;
+            last_publish = Instant::now();
             let accounted = accounted(&stats);
             publish(
                 &mut header,
@@ -1368,6 +1453,7 @@ fn train_loop(
     // The final policy tells actors to stop; dropping the subscriber releases any actor
     // blocked in a retrying send.
     header.final_flag = 1;
+    header.steps_left = 0;
     let accounted = accounted(&stats);
     publish(
         &mut header,

@@ -87,10 +87,15 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
         n => format!(", {n} lost with a restarted learner"),
     };
     println!(
-        "{}; {} transitions from {} actors, {} gaps, {} duplicates{lost}",
+        "{}; {} transitions from {} actor{}, {} gaps, {} duplicates{lost}",
         outcome(&summary),
         stats.inserted,
         stats.received_per_actor.len(),
+        if stats.received_per_actor.len() == 1 {
+            ""
+        } else {
+            "s"
+        },
         stats.gaps,
         stats.duplicates
     );

@@ -40,8 +40,10 @@ type Ipc = ipc::Service;
 
 /// Version of the runtime protocol (transitions, policies, registration). Bump it whenever
 /// one of their layouts or meanings changes (2: transitions carry the registration token,
-/// and actors register). Version 1 was the env-server protocol's number, used for both.
-pub const RUNTIME_VERSION: u32 = 2;
+/// and actors register; 3: the policy header carries the steps the run still wants, so
+/// actors stop at its step budget). Version 1 was the env-server protocol's number, used
+/// for both.
+pub const RUNTIME_VERSION: u32 = 3;
 
 /// Most layers of a policy network the header can describe.
 pub const MAX_LAYERS: usize = 8;
@@ -240,6 +242,12 @@ pub struct PolicyHeader {
     /// every `decay_every` steps.
     pub warmup: u64,
     pub decay_every: u64,
+    /// Environment steps the run still wants beyond the transitions the learner holds
+    /// (inserted, or received and waiting), shared among `actors`: after this header an
+    /// actor takes at most [`PolicyHeader::step_allowance`] steps until the next one, so
+    /// the run's actors stop at its step budget instead of stepping on into the learner's
+    /// buffers (steps a real machine would pay for and no one uses).
+    pub steps_left: u64,
     pub sigma: f32,
     pub decay: f32,
     pub protocol_version: u32,
@@ -251,7 +259,17 @@ pub struct PolicyHeader {
     pub layers: u32,
     pub sizes: [u32; MAX_LAYERS + 1],
     pub activations: [u32; MAX_LAYERS],
-    pub _pad: u32,
+    /// Live actors the learner counted when it published; 0: `steps_left` sets no limit.
+    pub actors: u32,
+}
+
+impl PolicyHeader {
+    /// Steps an actor may take after receiving this header, until the next one: its share
+    /// of `steps_left` (rounded up, so a run that wants a step always gets one); `None`
+    /// for no limit.
+    pub fn step_allowance(&self) -> Option<u64> {
+        (self.actors > 0).then(|| self.steps_left.div_ceil(u64::from(self.actors)))
+    }
 }
 
 /// Spread a base seed over actors: actor 0 keeps `base` (so a one-actor run reproduces the
@@ -627,6 +645,20 @@ mod tests {
     }
 
     #[test]
+    fn the_step_budget_is_shared_among_the_actors() {
+        let h = |steps_left, actors| PolicyHeader {
+            steps_left,
+            actors,
+            ..PolicyHeader::default()
+        };
+        assert_eq!(h(10, 0).step_allowance(), None);
+        assert_eq!(h(10, 2).step_allowance(), Some(5));
+        assert_eq!(h(11, 2).step_allowance(), Some(6));
+        assert_eq!(h(1, 3).step_allowance(), Some(1));
+        assert_eq!(h(0, 3).step_allowance(), Some(0));
+    }
+
+    #[test]
     fn layouts_have_no_implicit_padding() {
         let t = std::mem::size_of::<TransitionMsg>();
         assert_eq!(
@@ -634,7 +666,7 @@ mod tests {
             8 * 4 + 4 * 8 + 4 * (3 * MAX_DIM + 2 * MAX_OBJECTIVES + MAX_OBSERVABLES)
         );
         let h = std::mem::size_of::<PolicyHeader>();
-        assert_eq!(h, 8 * 8 + 4 * 6 + 4 * (2 * MAX_LAYERS + 1) + 4);
+        assert_eq!(h, 8 * 9 + 4 * 6 + 4 * (2 * MAX_LAYERS + 1) + 4);
     }
 
     #[test]

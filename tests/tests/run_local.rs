@@ -34,6 +34,12 @@ struct Script {
 
 impl Script {
     fn start(args: &[&str], logs: &Path) -> Self {
+        Self::start_in(args, logs, &workspace_root())
+    }
+
+    /// As [`Script::start`], from the working directory `cwd` (where a default run
+    /// directory, `runs/…`, goes).
+    fn start_in(args: &[&str], logs: &Path, cwd: &Path) -> Self {
         let stdout = logs.join("script.out");
         let stderr = logs.join("script.err");
         // <target>/release/learner → <target>
@@ -44,7 +50,7 @@ impl Script {
             .to_path_buf();
         let child = Command::new(workspace_root().join("deploy/run_local.sh"))
             .args(args)
-            .current_dir(workspace_root())
+            .current_dir(cwd)
             .env("CARGO", "true")
             .env("CARGO_TARGET_DIR", target)
             .env_remove("RUST_LOG")
@@ -462,5 +468,125 @@ fn killing_every_actor_ends_the_script_naming_them_instead_of_hanging() {
         "{err}"
     );
     assert!(!script.out().contains("results: "), "{}", script.out());
+    assert_nothing_left(&script, &run);
+}
+
+/// A tiny serial 8d run into `dir/trained`: its run directory.
+fn train_tiny(dir: &Path) -> PathBuf {
+    let out = dir.join("trained");
+    let config = lcrl_tests::small_config(dir);
+    let status = lcrl_tests::learner(None, 300, 2, &config, &out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .expect("learner");
+    assert!(status.success(), "training the tiny policy");
+    out
+}
+
+#[test]
+fn policy_runs_the_trained_policy_against_the_simulator_without_a_learner() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let trained = train_tiny(dir.path());
+    let trained_arg = trained.to_str().expect("utf-8 path");
+    let mut script = Script::start(
+        &["--policy", trained_arg, "--episodes", "3", "--no-build"],
+        dir.path(),
+    );
+    let run = script.run_id();
+    let code = script.wait(Duration::from_secs(60));
+    let out = script.out();
+    assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{}", script.err());
+    assert!(out.contains("no learner"), "{out}");
+    assert!(
+        out.contains("frozen policy on 8d: 3 episodes completed, 0 refused, 3 steps applied"),
+        "{out}"
+    );
+    // The log went to the run directory's deploy/: a header and one row per setting.
+    let logs: Vec<PathBuf> = std::fs::read_dir(trained.join("deploy"))
+        .expect("RUN_DIR/deploy")
+        .map(|e| e.expect("entry").path())
+        .collect();
+    assert_eq!(logs.len(), 1, "{logs:?}");
+    assert_eq!(log_of(&logs[0]).lines().count(), 4, "{}", log_of(&logs[0]));
+    // Only the env-server and the frozen-policy actor ran.
+    let actor_log = log_of(&trained.join("logs/actor-policy.log"));
+    assert!(actor_log.contains("3 episodes completed"), "{actor_log}");
+    assert!(!trained.join("logs/learner.log").exists());
+    assert_nothing_left(&script, &run);
+
+    // Settings of the training run are the checkpoint's, not the command line's.
+    let mut script = Script::start(&["--policy", trained_arg, "--problem", "16d"], dir.path());
+    assert_eq!(script.wait(Duration::from_secs(10)), 2);
+    assert!(script.err().contains("drop --problem"), "{}", script.err());
+}
+
+#[test]
+fn no_build_uses_the_binaries_as_they_are_and_fails_without_them() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // CARGO fails if called: with --no-build the script must not call it, even for
+    // binaries older than the sources.
+    let empty = dir.path().join("empty-target");
+    std::fs::create_dir_all(empty.join("release")).expect("mkdir");
+    let out = Command::new(workspace_root().join("deploy/run_local.sh"))
+        .args(["--no-build", "--steps", "10"])
+        .current_dir(dir.path())
+        .env("CARGO", "false")
+        .env("CARGO_TARGET_DIR", &empty)
+        .output()
+        .expect("run_local.sh");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("--no-build") && err.contains("release/learner is missing"),
+        "{err}"
+    );
+    // Without --no-build a missing binary means a build, and a failing one is reported.
+    let out = Command::new(workspace_root().join("deploy/run_local.sh"))
+        .args(["--steps", "10"])
+        .current_dir(dir.path())
+        .env("CARGO", "false")
+        .env("CARGO_TARGET_DIR", &empty)
+        .output()
+        .expect("run_local.sh");
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("the build failed"));
+}
+
+#[test]
+fn one_actor_is_one_actor_and_the_run_is_named_by_its_resolved_objective() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = lcrl_tests::small_config(dir.path());
+    let config = config.to_str().expect("utf-8 path");
+    // Up-to-date binaries and --no-build: no cargo at all (CARGO would fail).
+    let mut script = Script::start_in(
+        &[
+            "--config",
+            config,
+            "--actors",
+            "1",
+            "--steps",
+            "300",
+            "--no-build",
+        ],
+        dir.path(),
+        dir.path(),
+    );
+    let run = script.run_id();
+    let code = script.wait(Duration::from_secs(120));
+    let out = script.out();
+    assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{}", script.err());
+    assert!(
+        out.contains(", 8d, sparse-lc-td3, heat, 1 actor; logs in runs/8d-sparse-lc-td3-heat-s0-"),
+        "{out}"
+    );
+    assert!(out.contains("transitions from 1 actor,"), "{out}");
+    assert!(!out.contains(" 1 actors"), "{out}");
+    let runs: Vec<String> = std::fs::read_dir(dir.path().join("runs"))
+        .expect("runs/")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    assert!(runs[0].starts_with("8d-sparse-lc-td3-heat-s0-"), "{runs:?}");
     assert_nothing_left(&script, &run);
 }

@@ -62,8 +62,9 @@ fn table(out: &mut String, header: &[String], rows: &[Vec<String>]) {
 pub fn summary_blocks(summary: &SweepSummary) -> Vec<Block> {
     let header: Vec<String> = TABLE_HEADER.iter().map(|s| s.to_string()).collect();
     let mut blocks = vec![Block::Paragraph(
-        "Mean (standard deviation) over each row's finished trials. Convergence: the share of \
-         trials whose evaluation configurations all lie in the energy band. Gap: the trained \
+        "Mean (standard deviation) over each row's finished runs (a single run: its own \
+         values). Convergence: the share of runs whose evaluation configurations all lie in the \
+         energy band. Gap: the trained \
          objective's distance to the reference optimiser's. Steps to convergence: the first \
          evaluation from which every later one is in band and within 2 % of the final value. \
          NH: normalised hypervolume of the in-band Pareto front."
