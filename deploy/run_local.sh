@@ -35,8 +35,8 @@ Options:
                   with it is refused); --steps N extends it, --checkpoint-every M changes
                   the interval. A finished run resumed without new --steps says so and exits 0.
   --serial        run environment, actor and learner in one process instead (no IPC, no
-                  env-server or actor processes; the learner's own progress line shows
-                  each evaluation)
+                  env-server or actor processes, no check for leftovers): the learner's own
+                  progress bar on a terminal, one log line per evaluation otherwise
   --evaluate-on W model or env-server: where the learner scores its evaluations (default
                   model; env-server, as a real machine needs, costs machine time: see
                   learner train --help). Refused with --serial
@@ -48,8 +48,9 @@ Options:
                   against the simulator's env-server instead of training: one frozen-policy
                   actor (actor --policy), no learner, no exploration noise. The problem,
                   objective and table are DIR's (--problem, --agent, --objective, --seed,
-                  --steps, --config or --resume with it is refused). Its log (every setting
-                  applied and what the server returned) goes to DIR/deploy/<time>.csv
+                  --steps, --config or --resume with it is refused; --env-cmd serves it
+                  another way). Its log (every setting applied and what the server
+                  returned) goes to DIR/deploy/<time>.csv
   --episodes N    with --policy: episodes to run (a CEBAF episode is one setting) (default 1)
   --preference U  with --policy, for a Pareto policy: preference weights (U, 1 - U)
   --log FILE      with --policy: the CSV log instead of DIR/deploy/<time>.csv
@@ -297,7 +298,12 @@ esac
 if [ -n "$policy" ]; then
     echo "run $run_id: the trained policy of $policy ($problem, $agent, $named) against the simulator, no learner; logs in $logs"
     set -m
-    RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" >> "$logs/env-server.log" 2>&1 &
+    if [ -n "$env_cmd" ]; then
+        LCRL_RUN_ID="$run_id" RUST_LOG="${RUST_LOG:-warn}" bash -c "exec $env_cmd --run-id $run_id" \
+            >> "$logs/env-server.log" 2>&1 &
+    else
+        RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" >> "$logs/env-server.log" 2>&1 &
+    fi
     pids+=($!)
     actor_args=(--policy "$policy" --run-id "$run_id" --problem "$problem")
     [ -n "$episodes" ] && actor_args+=(--episodes "$episodes")

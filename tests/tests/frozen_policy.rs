@@ -64,13 +64,33 @@ fn steps_served(run: &RunId, at_least: u64) -> u64 {
     latest.or(status).map_or(0, |s| s.steps_served)
 }
 
-/// The CSV log as rows of fields (none of this test's fields is quoted).
+/// One CSV line's fields (a quoted field may hold commas and doubled quotes).
+fn split(line: &str) -> Vec<String> {
+    let (mut fields, mut field, mut quoted) = (Vec::new(), String::new(), false);
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match (c, quoted) {
+            ('"', true) if chars.peek() == Some(&'"') => {
+                field.push('"');
+                chars.next();
+            }
+            ('"', _) => quoted = !quoted,
+            (',', false) => fields.push(std::mem::take(&mut field)),
+            (c, _) => field.push(c),
+        }
+    }
+    fields.push(field);
+    fields
+}
+
+/// The CSV log: its header and rows.
 fn rows(log: &Path) -> (Vec<String>, Vec<Vec<String>>) {
     let text = log_of(log);
     let mut lines = text.lines();
-    let split = |l: &str| l.split(',').map(str::to_string).collect::<Vec<_>>();
     let header = split(lines.next().expect("a header"));
-    (header, lines.map(split).collect())
+    let rows: Vec<Vec<String>> = lines.map(split).collect();
+    assert!(rows.iter().all(|r| r.len() == header.len()), "{text}");
+    (header, rows)
 }
 
 #[test]
@@ -220,22 +240,18 @@ fn a_step_the_protection_refuses_is_shown_logged_and_not_sent_again() {
         &["--episodes", "2", "--log", log.to_str().unwrap()],
     );
     assert_eq!(code, 3, "ended with refusals: {text}");
-    assert_eq!(
-        text.matches("REFUSED by the env-server").count(),
-        2,
-        "{text}"
-    );
-    assert!(text.contains("change_limited"), "{text}");
+    // The first episode's step, then the second episode's random reset (a change-limited
+    // machine refuses those once it has a setting): each shown with the server's reason.
+    assert_eq!(text.matches("REFUSED by the env-server").count(), 1, "{text}");
+    assert!(text.contains("refused step: change_limited"), "{text}");
+    assert!(text.contains("refused reset: change_limited"), "{text}");
     assert!(text.contains("0 episodes completed, 2 refused"), "{text}");
     let (_, rows) = rows(&log);
     let status: Vec<&str> = rows.iter().map(|r| r[2].as_str()).collect();
-    assert_eq!(status, ["refused", "refused"], "{rows:?}");
-    // The server's reason is the row's last field (quoted if it holds a comma).
+    assert_eq!(status, ["refused", "reset_refused"], "{rows:?}");
+    // The server's reason is the row's last field.
     assert!(
-        log_of(&log)
-            .lines()
-            .skip(1)
-            .all(|l| l.contains("change_limited")),
+        rows.iter().all(|r| r.last().unwrap().contains("change_limited")),
         "{rows:?}"
     );
     assert_eq!(steps_served(&run, 0), 0);
