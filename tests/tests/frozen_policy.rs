@@ -242,7 +242,11 @@ fn a_step_the_protection_refuses_is_shown_logged_and_not_sent_again() {
     assert_eq!(code, 3, "ended with refusals: {text}");
     // The first episode's step, then the second episode's random reset (a change-limited
     // machine refuses those once it has a setting): each shown with the server's reason.
-    assert_eq!(text.matches("REFUSED by the env-server").count(), 1, "{text}");
+    assert_eq!(
+        text.matches("REFUSED by the env-server").count(),
+        1,
+        "{text}"
+    );
     assert!(text.contains("refused step: change_limited"), "{text}");
     assert!(text.contains("refused reset: change_limited"), "{text}");
     assert!(text.contains("0 episodes completed, 2 refused"), "{text}");
@@ -251,7 +255,8 @@ fn a_step_the_protection_refuses_is_shown_logged_and_not_sent_again() {
     assert_eq!(status, ["refused", "reset_refused"], "{rows:?}");
     // The server's reason is the row's last field.
     assert!(
-        rows.iter().all(|r| r.last().unwrap().contains("change_limited")),
+        rows.iter()
+            .all(|r| r.last().unwrap().contains("change_limited")),
         "{rows:?}"
     );
     assert_eq!(steps_served(&run, 0), 0);

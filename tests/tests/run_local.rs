@@ -577,7 +577,7 @@ fn one_actor_is_one_actor_and_the_run_is_named_by_its_resolved_objective() {
     let out = script.out();
     assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{}", script.err());
     assert!(
-        out.contains(", 8d, sparse-lc-td3, heat, 1 actor; logs in runs/8d-sparse-lc-td3-heat-s0-"),
+        out.contains(": 8d, sparse-lc-td3, heat, 1 actor; logs in runs/8d-sparse-lc-td3-heat-s0-"),
         "{out}"
     );
     assert!(out.contains("transitions from 1 actor,"), "{out}");

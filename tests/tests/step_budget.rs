@@ -37,7 +37,10 @@ fn two_actors_stop_at_the_budget_and_the_server_serves_no_step_after_it() {
     }
     assert_eq!(procs.wait("learner", Duration::from_secs(180)), 0);
     for k in 0..ACTORS {
-        assert_eq!(procs.wait(&format!("actor-{k}"), Duration::from_secs(30)), 0);
+        assert_eq!(
+            procs.wait(&format!("actor-{k}"), Duration::from_secs(30)),
+            0
+        );
     }
     let stats = transport(&out);
     assert_eq!(stats.inserted, STEPS);
