@@ -813,7 +813,15 @@ mod tests {
 
         // No card: refused, naming the missing key.
         let old = plain.join("old.safetensors");
-        let bytes = lcrl_nn::policy_file::write_tensors(&[], vec![]).unwrap();
+        let file = lcrl_nn::policy_file::TensorFile::read(&dep.path).unwrap();
+        let tensors: Vec<_> = file
+            .names()
+            .map(|n| {
+                let (shape, values) = file.tensor(n).unwrap();
+                (n.to_string(), shape.to_vec(), values.to_vec())
+            })
+            .collect();
+        let bytes = lcrl_nn::policy_file::write_tensors(&tensors, vec![]).unwrap();
         std::fs::write(&old, bytes).unwrap();
         assert!(refusal(load(&options(&old, "8d", None))).contains("no policy card"));
         for dir in [plain, pareto] {
