@@ -9,6 +9,7 @@
 //! candidates run round-robin, one chunk each per round, so a burst of load elsewhere on
 //! the shared machine slows one round of everyone rather than every chunk of one.
 //!
+//! Before timing, each row checks that both candidates give the same C to rounding.
 //! A counting global allocator reports how many allocations (and bytes) one call of each
 //! candidate makes, and the "alloc" column times replaying exactly those allocations
 //! (allocate all, free all) without the product: the per-call allocation's own cost.
@@ -273,6 +274,17 @@ fn main() {
             continue;
         }
         let mut ops = Operands::new(m, k, n, pattern);
+        // Both candidates must compute the same product (to rounding) from the same C.
+        ops.c.fill(0.25);
+        ops.matrixmultiply();
+        let want = std::mem::replace(&mut ops.c, vec![0.25; m * n]);
+        ops.gemm();
+        let diff = want
+            .iter()
+            .zip(&ops.c)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(diff < 1e-4, "{label}: candidates differ by {diff}");
         let mm_allocs = allocations(|| ops.matrixmultiply());
         let gemm_allocs = allocations(|| ops.gemm());
         // The candidates and the allocation replays share `ops`/`ptrs`, so each timed
