@@ -295,16 +295,21 @@ case "$objective" in
     pareto) server_args+=(--objective vector) ;;
     *) server_args+=(--objective "$objective") ;;
 esac
-if [ -n "$policy" ]; then
-    echo "run $run_id: the trained policy of $policy ($problem, $agent, $named) against the simulator, no learner; logs in $logs"
-    set -m
+# The run's env-server (the simulator, or --env-cmd's), in the background; its PID joins pids.
+start_env_server() {
     if [ -n "$env_cmd" ]; then
+        # exec: the PID cleanup signals is the user's server itself, not a shell around it.
         LCRL_RUN_ID="$run_id" RUST_LOG="${RUST_LOG:-warn}" bash -c "exec $env_cmd --run-id $run_id" \
             >> "$logs/env-server.log" 2>&1 &
     else
         RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" >> "$logs/env-server.log" 2>&1 &
     fi
     pids+=($!)
+}
+if [ -n "$policy" ]; then
+    echo "run $run_id: the trained policy of $policy ($problem, $agent, $named) against the simulator, no learner; logs in $logs"
+    set -m
+    start_env_server
     actor_args=(--policy "$policy" --run-id "$run_id" --problem "$problem")
     [ -n "$episodes" ] && actor_args+=(--episodes "$episodes")
     [ -n "$preference" ] && actor_args+=(--preference "$preference")
@@ -339,14 +344,7 @@ echo "run $run_id: $problem, $agent, $named, $actors actor$plural; logs in $logs
 # SIGTERM. Had they got the SIGINT too, that SIGTERM would be their second signal, on which
 # an lcrl process exits at once, without removing its shared memory.
 set -m
-if [ -n "$env_cmd" ]; then
-    # exec: the PID cleanup signals is the user's server itself, not a shell around it.
-    LCRL_RUN_ID="$run_id" RUST_LOG="${RUST_LOG:-warn}" bash -c "exec $env_cmd --run-id $run_id" \
-        >> "$logs/env-server.log" 2>&1 &
-else
-    RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" >> "$logs/env-server.log" 2>&1 &
-fi
-pids+=($!)
+start_env_server
 RUST_LOG="${RUST_LOG:-info}" "$bin/learner" train --run-id "$run_id" "${train_args[@]}" \
     >> "$logs/learner.log" 2>&1 &
 learner=$!

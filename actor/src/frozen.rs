@@ -27,9 +27,6 @@ use crate::to_env_units;
 
 /// One attempt to find a restarted env-server's spec.
 const RECONNECT_SLICE: Duration = Duration::from_millis(500);
-/// The first pause after a `MachineFault`; it doubles with each one in a row.
-const FAULT_PAUSE: Duration = Duration::from_millis(100);
-const FAULT_PAUSE_MAX: Duration = Duration::from_secs(2);
 
 /// What a frozen-policy run is asked to do.
 #[derive(Debug, Clone)]
@@ -654,10 +651,7 @@ fn refused(
 /// the next episode, longer with each one in a row.
 fn pause_after(faults: &mut u32, termination: Termination) {
     if *faults > 0 {
-        let wait = FAULT_PAUSE
-            .saturating_mul(1 << (*faults - 1).min(5))
-            .min(FAULT_PAUSE_MAX);
-        pause(wait, termination);
+        pause(crate::remote::fault_pause(*faults), termination);
     }
 }
 

@@ -47,10 +47,6 @@ const RECONNECT_SLICE: Duration = Duration::from_millis(500);
 const RETRY_PENDING: Duration = Duration::from_millis(20);
 /// The status line says what holds the step thread once it has been held this long.
 const HELD_AFTER: Duration = Duration::from_secs(1);
-/// The first pause after a `MachineFault`; it doubles with each one in a row, up to
-/// [`FAULT_PAUSE_MAX`].
-const FAULT_PAUSE: Duration = Duration::from_millis(100);
-const FAULT_PAUSE_MAX: Duration = Duration::from_secs(2);
 
 /// What an actor process is asked to do.
 #[derive(Debug, Clone)]
@@ -603,9 +599,7 @@ fn step_loop(
                         );
                     }
                     progress.set_env(EnvState::Waiting);
-                    let pause = FAULT_PAUSE
-                        .saturating_mul(1 << (*count - 1).min(5))
-                        .min(FAULT_PAUSE_MAX);
+                    let pause = crate::remote::fault_pause(*count);
                     match mailbox.wait_for(Some(pause), |_| false) {
                         // Only a stop or the final policy wakes it: training is over.
                         Wake::Stop(_) | Wake::Policy(_) => return Ok(actor.steps()),

@@ -103,6 +103,14 @@ impl RemoteError {
     }
 }
 
+/// How long an actor waits after the `faults`-th `MachineFault` in a row (1-based) before
+/// it resets again: 0.1 s, doubling with each, at most 2 s (a trip recovering takes time).
+pub fn fault_pause(faults: u32) -> Duration {
+    Duration::from_millis(100)
+        .saturating_mul(1 << faults.saturating_sub(1).min(5))
+        .min(Duration::from_secs(2))
+}
+
 /// Whether `error` means the env-server went away (killed, restarting, not answering in
 /// time, its shared memory gone) rather than that it disagrees with this actor.
 pub fn server_lost(error: &ClientError) -> bool {
@@ -560,5 +568,18 @@ pub fn latest_policy(
                 }));
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_pause_after_machine_faults_doubles_up_to_two_seconds() {
+        let ms = |n| fault_pause(n).as_millis();
+        assert_eq!((ms(1), ms(2), ms(3), ms(5)), (100, 200, 400, 1600));
+        assert_eq!((ms(6), ms(7), ms(u32::MAX)), (2000, 2000, 2000));
+        assert_eq!(ms(0), 100);
     }
 }
