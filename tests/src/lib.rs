@@ -370,3 +370,17 @@ fn venv_python(
         }
     }
 }
+
+/// Whether `pid` is running (a zombie has exited; only its parent's wait is missing).
+pub fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|stat| {
+            !stat
+                .rsplit(')')
+                .next()
+                .unwrap_or("")
+                .trim_start()
+                .starts_with('Z')
+        })
+        .unwrap_or(false)
+}

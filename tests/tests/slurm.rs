@@ -15,7 +15,7 @@ use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use lcrl_learner::sweep::SweepSummary;
-use lcrl_tests::{bin, log_of, small_config};
+use lcrl_tests::{alive, bin, log_of, small_config};
 
 const TEST: &str = "a_sweep_runs_as_a_slurm_array_job_on_a_one_node_cluster";
 
@@ -161,20 +161,6 @@ fn free_ports() -> Result<[u16; 2], String> {
 fn environ_holds(pid: u32, needle: &[u8]) -> bool {
     std::fs::read(format!("/proc/{pid}/environ"))
         .map(|env| env.split(|&b| b == 0).any(|var| var == needle))
-        .unwrap_or(false)
-}
-
-/// Whether `pid` is running (a zombie has exited; only its parent's wait is missing).
-fn alive(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .map(|stat| {
-            !stat
-                .rsplit(')')
-                .next()
-                .unwrap_or("")
-                .trim_start()
-                .starts_with('Z')
-        })
         .unwrap_or(false)
 }
 

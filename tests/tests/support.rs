@@ -6,21 +6,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use lcrl_tests::{Processes, run_id, wait_until};
-
-fn alive(pid: u32) -> bool {
-    // A zombie has exited; only its parent's wait is missing.
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .map(|stat| {
-            !stat
-                .rsplit(')')
-                .next()
-                .unwrap_or("")
-                .trim_start()
-                .starts_with('Z')
-        })
-        .unwrap_or(false)
-}
+use lcrl_tests::{Processes, alive, run_id, wait_until};
 
 #[test]
 fn a_script_left_running_stops_its_children_when_the_test_ends() {
