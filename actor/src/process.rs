@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use lcrl_nn::Layout;
 use lcrl_proto::register;
-use lcrl_proto::runtime::{self, PolicyHeader, RuntimeServiceNames, per_actor_seed};
+use lcrl_proto::runtime::{self, PolicyHeader, RuntimeServiceNames, StepLimit, per_actor_seed};
 use lcrl_proto::wake::{AsyncListener, terminated};
 use lcrl_proto::{ClientError, RunId, Status, Termination};
 use tracing::{debug, error, info, warn};
@@ -509,9 +509,8 @@ fn step_loop(
         o.actor_id, o.incarnation, current.version, o.lockstep
     );
 
-    // The steps the learner still wants from this actor (its share of the run's budget),
-    // counted from the step count when its header arrived.
-    let mut allowance = (current.step_allowance(), actor.steps());
+    // The steps the learner still wants from this actor (its grant of the run's budget).
+    let mut allowance = Allowance::new(&current, o.actor_id, o.incarnation, actor.steps());
     // Requests the env-server refused in a row.
     let mut refusals = 0u32;
     // MachineFault answers in a row, and when the first of them came.
@@ -520,22 +519,31 @@ fn step_loop(
         if termination.requested() || mailbox.stopped().is_some() {
             return Ok(actor.steps());
         }
+        // The newest policy before each step, also after a step that failed (a machine
+        // fault waited out): its grant may have been withdrawn meanwhile.
+        if !o.lockstep
+            && let Some(update) = mailbox.take()
+        {
+            if !swap_in(&mut actor, &layout, &mut current, &update, progress)? {
+                return Ok(actor.steps());
+            }
+            allowance = Allowance::new(&update.header, o.actor_id, o.incarnation, actor.steps());
+        }
         // At its share of the step budget the actor waits for the learner: for the end of
         // training, or a header that wants more (the learner's other transitions fell short).
-        if let (Some(allowed), since) = allowance
-            && actor.steps() - since >= allowed
-        {
+        if allowance.reached(actor.steps(), adder.sent) {
             debug!(
-                "actor {}: {allowed} step(s) since the last policy, its share of the run's \
-                 step budget; waiting for the learner",
-                o.actor_id
+                "actor {}: at its share of the run's step budget ({:?}, {} sent); waiting for \
+                 the learner",
+                o.actor_id, allowance.limit, adder.sent
             );
             match mailbox.wait_for(None, |_| true) {
                 Wake::Policy(update) => {
                     if !swap_in(&mut actor, &layout, &mut current, &update, progress)? {
                         return Ok(actor.steps());
                     }
-                    allowance = (update.header.step_allowance(), actor.steps());
+                    allowance =
+                        Allowance::new(&update.header, o.actor_id, o.incarnation, actor.steps());
                 }
                 Wake::Stop(_) => return Ok(actor.steps()),
                 Wake::TimedOut => {}
@@ -689,7 +697,33 @@ fn step_loop(
             if !swap_in(&mut actor, &layout, &mut current, &update, progress)? {
                 return Ok(actor.steps());
             }
-            allowance = (update.header.step_allowance(), actor.steps());
+            allowance = Allowance::new(&update.header, o.actor_id, o.incarnation, actor.steps());
+        }
+    }
+}
+
+/// This actor's place in the run's step budget: the latest header's limit, and the actor's
+/// step count when that header came (for a limit counted from then).
+struct Allowance {
+    limit: StepLimit,
+    since: u64,
+}
+
+impl Allowance {
+    fn new(header: &PolicyHeader, actor_id: u64, incarnation: u64, steps: u64) -> Self {
+        Self {
+            limit: header.step_limit(actor_id, incarnation),
+            since: steps,
+        }
+    }
+
+    /// Whether the next step would go past it. `sent`: the sequence number of this
+    /// incarnation's last transition (no transition is pending here).
+    fn reached(&self, steps: u64, sent: u64) -> bool {
+        match self.limit {
+            StepLimit::Unlimited => false,
+            StepLimit::Until(until) => sent >= until,
+            StepLimit::Steps(n) => steps - self.since >= n,
         }
     }
 }

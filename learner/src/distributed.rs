@@ -60,6 +60,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::admission::{self, Refusal, Registry};
 use crate::agents::{self, Agent};
+use crate::budget::{Candidate, StepBudget};
 use crate::checkpoint::{self, CheckpointError, DistributedCounters, DistributedView};
 use crate::config::TrainConfig;
 use crate::intake::Intake;
@@ -172,6 +173,9 @@ const RECONNECT_SLICE: Duration = Duration::from_secs(1);
 /// With no transition arriving for this long, the learner publishes its policy again with
 /// the steps it still wants: actors that used up their share of the budget wait for one.
 const BUDGET_REFRESH: Duration = Duration::from_millis(100);
+/// An actor not heard from for this long is idle: once the step budget is all granted, its
+/// unused grant goes to the others.
+const IDLE: Duration = Duration::from_secs(2);
 
 impl From<crate::replay::ReplayError> for DistributedError {
     fn from(e: crate::replay::ReplayError) -> Self {
@@ -291,22 +295,19 @@ type TransitionSubscriber = lcrl_proto::iceoryx2::port::subscriber::Subscriber<
     (),
 >;
 
-/// Set the header's step budget: the steps the run still wants beyond the transitions the
-/// learner holds, shared among the live actors. Near the end (when what the actors may
-/// have queued could cover the rest) the subscriber is drained into the intake first, so
-/// that the steps already taken count and the actors stop at the budget; earlier the
-/// subscriber's bounded buffer keeps holding back actors that run ahead.
+/// Top up the actors' step grants in `header` ([`StepBudget`]). When a grant is released
+/// (its actor dead or restarted), the subscriber is drained into the intake first, so that
+/// what that actor sent counts as held; otherwise the subscriber's bounded buffer stays the
+/// backpressure on actors that run ahead.
 fn set_budget(
     header: &mut PolicyHeader,
-    steps: u64,
+    budget: &mut StepBudget,
     inserted: u64,
     intake: &mut Intake,
     subscriber: &TransitionSubscriber,
-    actors: u64,
+    candidates: &[Candidate],
 ) -> Result<(), RuntimeError> {
-    let actors = actors.max(1);
-    let queued_at_most = actors.saturating_mul(runtime::TRANSITION_BUFFER as u64 + 1);
-    if inserted + intake.len() as u64 + queued_at_most >= steps {
+    if budget.may_release(candidates) {
         loop {
             match subscriber.receive() {
                 Ok(Some(sample)) => intake.push(*sample.payload()),
@@ -320,9 +321,53 @@ fn set_budget(
             }
         }
     }
-    header.steps_left = steps.saturating_sub(inserted + intake.len() as u64);
-    header.actors = u32::try_from(actors).unwrap_or(u32::MAX);
+    budget.grant(header, inserted, intake.len() as u64, candidates);
     Ok(())
+}
+
+/// Which actors the learner can place in the step budget, and where.
+struct Placement {
+    /// A resumed learner does not know how far the actors that outlived its predecessor
+    /// went: it places each once it hears from it.
+    resuming: bool,
+    /// Actors heard from since this process started.
+    heard: BTreeSet<u64>,
+    /// Incarnations that registered with this process.
+    registered_here: BTreeSet<(u64, u64)>,
+}
+
+impl Placement {
+    /// The live registered incarnations (`gone`: ids whose process is gone), each with the
+    /// last sequence number this learner has seen of it, 0 for one that sent nothing yet.
+    fn candidates(&self, stats: &TransportStats, liveness: &Liveness) -> Vec<Candidate> {
+        let now = Instant::now();
+        stats
+            .registry
+            .actors
+            .iter()
+            .filter(|(id, _)| !liveness.gone.contains(id))
+            .map(|(&actor_id, r)| {
+                let taken = match stats.incarnation.get(&actor_id) {
+                    Some(&seen) if seen == r.incarnation => (!self.resuming
+                        || self.heard.contains(&actor_id))
+                    .then(|| stats.last_sequence.get(&actor_id).copied().unwrap_or(0)),
+                    // Registered, nothing heard yet: a new incarnation starts at 0.
+                    _ => (!self.resuming
+                        || self.registered_here.contains(&(actor_id, r.incarnation)))
+                    .then_some(0),
+                };
+                Candidate {
+                    actor_id,
+                    incarnation: r.incarnation,
+                    taken,
+                    idle: liveness
+                        .last_heard
+                        .get(&actor_id)
+                        .is_none_or(|t| now.duration_since(*t) >= IDLE),
+                }
+            })
+            .collect()
+    }
 }
 
 /// What to do with an arriving transition.
@@ -525,6 +570,8 @@ struct Liveness {
     /// When the last live actor was seen (the learner's start, before any).
     alone_since: Option<(Instant, u64)>,
     last_heard: BTreeMap<u64, Instant>,
+    /// Registered actor ids whose process was gone at the last look.
+    gone: BTreeSet<u64>,
 }
 
 impl Liveness {
@@ -533,6 +580,7 @@ impl Liveness {
             next_look: Instant::now(),
             alone_since: Some((Instant::now(), unix_ms())),
             last_heard: BTreeMap::new(),
+            gone: BTreeSet::new(),
         }
     }
 
@@ -562,6 +610,7 @@ impl Liveness {
             .collect::<Vec<_>>()
             .join(", ");
         *status.gone.lock().unwrap_or_else(PoisonError::into_inner) = gone_text.clone();
+        self.gone = gone.into_iter().collect();
         if !alive.is_empty() {
             self.alone_since = None;
             status.alone_since.store(0, Ordering::Relaxed);
@@ -1198,13 +1247,27 @@ fn train_loop(
         true => u64::MAX,
         false => accounted(&stats),
     };
+    // A window of two transition buffers and one per actor: one more than the subscriber's
+    // buffer and the learner's intake (filled from it when it runs dry) hold, so a learner
+    // that stops leaves its actors blocked in a send, as the backpressure rules expect, not
+    // idle at their grant.
+    let mut budget = StepBudget::new(
+        cfg.steps,
+        2 * runtime::TRANSITION_BUFFER as u64 + 1,
+        resuming,
+    );
+    let mut placement = Placement {
+        resuming,
+        heard: BTreeSet::new(),
+        registered_here: BTreeSet::new(),
+    };
     set_budget(
         &mut header,
-        cfg.steps,
+        &mut budget,
         inserted,
         &mut intake,
         &transition_sub,
-        link.status.actors.load(Ordering::Relaxed),
+        &placement.candidates(&stats, &liveness),
     )?;
     publish(
         &mut header,
@@ -1231,9 +1294,6 @@ fn train_loop(
         0 => u64::MAX,
         _ => (agent.updates() / every + 1) * every,
     };
-    // Actors heard from since this process started: after a resume, an actor's first jump
-    // in sequence numbers is what died with the previous learner.
-    let mut heard: BTreeSet<u64> = BTreeSet::new();
     let started = Instant::now();
     // Connected here, on the training thread: the connection is thread-local.
     let (eval_env, served): (Box<dyn Env>, _) = match evaluate_on {
@@ -1300,20 +1360,32 @@ fn train_loop(
         // out taking turns over the actors (see [`Intake`]).
         let Some(msg) = intake.pop() else {
             let run_name = options.run.as_str();
+            let mut joined = Vec::new();
             register::serve_registrations(&registration_server, |request| {
                 let outcome = stats.registry.register(run_name, request);
                 match &outcome {
-                    Ok(_) => tracing::info!(
-                        "actor {} registered (incarnation {:#018x}, pid {})",
-                        request.actor_id,
-                        request.incarnation,
-                        request.pid
-                    ),
+                    Ok(_) => {
+                        tracing::info!(
+                            "actor {} registered (incarnation {:#018x}, pid {})",
+                            request.actor_id,
+                            request.incarnation,
+                            request.pid
+                        );
+                        joined.push((request.actor_id, request.incarnation));
+                    }
                     Err((_, why)) => tracing::warn!("registration refused: {why}"),
                 }
                 outcome
             })?;
             liveness.look(&stats.registry, status, options)?;
+            // A new actor waits for its first grant: publish one now.
+            let regrant = !joined.is_empty();
+            for (id, incarnation) in joined {
+                liveness.gone.remove(&id);
+                // Not idle until it had time to step.
+                liveness.last_heard.insert(id, Instant::now());
+                placement.registered_here.insert((id, incarnation));
+            }
             let mut took = 0usize;
             loop {
                 match transition_sub.receive() {
@@ -1333,14 +1405,14 @@ fn train_loop(
             }
             // Actors at their share of the step budget wait for a policy that wants more:
             // when transitions fell short (refused, or an actor gone), say how many.
-            if took == 0 && last_publish.elapsed() >= BUDGET_REFRESH {
+            if took == 0 && (regrant || last_publish.elapsed() >= BUDGET_REFRESH) {
                 set_budget(
                     &mut header,
-                    cfg.steps,
+                    &mut budget,
                     inserted,
                     &mut intake,
                     &transition_sub,
-                    status.actors.load(Ordering::Relaxed),
+                    &placement.candidates(&stats, &liveness),
                 )?;
                 if intake.is_empty() {
                     let accounted = accounted(&stats);
@@ -1382,7 +1454,7 @@ fn train_loop(
             continue;
         }
         liveness.last_heard.insert(msg.actor_id, Instant::now());
-        let first_since_resume = resuming && !heard.contains(&msg.actor_id);
+        let first_since_resume = resuming && !placement.heard.contains(&msg.actor_id);
         if stats.arrival(
             msg.actor_id,
             msg.incarnation,
@@ -1392,7 +1464,7 @@ fn train_loop(
         {
             continue;
         }
-        heard.insert(msg.actor_id);
+        placement.heard.insert(msg.actor_id);
         // A registered sender's refused transition still counts for its sequence numbers
         // (above): a lockstep actor waits for weights accounting for it.
         if let Err(reason) = admission::check_values(&view) {
@@ -1430,11 +1502,11 @@ fn train_loop(
         if inserted < cfg.steps && (options.lockstep || since_publish >= publish_every) {
             set_budget(
                 &mut header,
-                cfg.steps,
+                &mut budget,
                 inserted,
                 &mut intake,
                 &transition_sub,
-                status.actors.load(Ordering::Relaxed),
+                &placement.candidates(&stats, &liveness),
             )?;
             last_publish = Instant::now();
             let accounted = accounted(&stats);
@@ -1468,7 +1540,7 @@ fn train_loop(
     // The final policy tells actors to stop; dropping the subscriber releases any actor
     // blocked in a retrying send.
     header.final_flag = 1;
-    header.steps_left = 0;
+    budget.close(&mut header);
     let accounted = accounted(&stats);
     publish(
         &mut header,

@@ -3,6 +3,7 @@
 
 pub mod admission;
 pub mod agents;
+pub mod budget;
 pub mod checkpoint;
 pub mod config;
 pub mod diagnostics;

@@ -41,9 +41,9 @@ type Ipc = ipc::Service;
 /// Version of the runtime protocol (transitions, policies, registration). Bump it whenever
 /// one of their layouts or meanings changes (2: transitions carry the registration token,
 /// and actors register; 3: the policy header carries the steps the run still wants, so
-/// actors stop at its step budget). Version 1 was the env-server protocol's number, used
-/// for both.
-pub const RUNTIME_VERSION: u32 = 3;
+/// actors stop at its step budget; 4: that budget is granted per actor, as a sequence number
+/// to stop at). Version 1 was the env-server protocol's number, used for both.
+pub const RUNTIME_VERSION: u32 = 4;
 
 /// Most layers of a policy network the header can describe.
 pub const MAX_LAYERS: usize = 8;
@@ -214,10 +214,34 @@ impl TransitionMsg {
     }
 }
 
+/// One actor's share of the run's step budget: the incarnation `incarnation` of actor
+/// `actor_id` may send transitions up to sequence number `until` (its first is 1).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("lcrl::StepGrant")]
+pub struct StepGrant {
+    pub actor_id: u64,
+    pub incarnation: u64,
+    pub until: u64,
+}
+
+/// How far an actor may step after reading a policy header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepLimit {
+    /// No budget: step until the final policy.
+    Unlimited,
+    /// Until the actor's transitions reach this sequence number. Counted from the actor's
+    /// own sequence numbers, so steps it took after the learner's count (transitions on
+    /// their way) are inside the grant rather than on top of it.
+    Until(u64),
+    /// This many steps from now: for an actor the learner cannot place yet (not listed).
+    Steps(u64),
+}
+
 /// The user header of a policy publication; the payload is the policy's `param_count`
 /// parameters (`f32`, in the network's own order).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("lcrl::PolicyHeader")]
 pub struct PolicyHeader {
     /// Updates the learner had made when it published these weights.
@@ -242,12 +266,11 @@ pub struct PolicyHeader {
     /// every `decay_every` steps.
     pub warmup: u64,
     pub decay_every: u64,
-    /// Environment steps the run still wants beyond the transitions the learner holds
-    /// (inserted, or received and waiting), shared among `actors`: after this header an
-    /// actor takes at most [`PolicyHeader::step_allowance`] steps until the next one, so
-    /// the run's actors stop at its step budget instead of stepping on into the learner's
-    /// buffers (steps a real machine would pay for and no one uses).
-    pub steps_left: u64,
+    /// The step budget's grants, one per live actor the learner can place, in
+    /// `grants[..grant_count]`: together with the transitions the learner holds they never
+    /// exceed the run's steps, so the actors stop at its budget instead of stepping on into
+    /// the learner's buffers (steps a real machine would pay for and no one uses).
+    pub grants: [StepGrant; MAX_ACTORS],
     pub sigma: f32,
     pub decay: f32,
     pub protocol_version: u32,
@@ -259,16 +282,61 @@ pub struct PolicyHeader {
     pub layers: u32,
     pub sizes: [u32; MAX_LAYERS + 1],
     pub activations: [u32; MAX_LAYERS],
-    /// Live actors the learner counted when it published; 0: `steps_left` sets no limit.
-    pub actors: u32,
+    /// 1: the grants apply; 0: no step budget.
+    pub budget: u32,
+    pub grant_count: u32,
+    /// Steps an actor not in the grants may take after this header (0 or 1): enough for
+    /// the learner to hear from an actor it cannot place (one that registered with a
+    /// learner it replaced), too few to overrun the budget.
+    pub unlisted_steps: u32,
+}
+
+impl Default for PolicyHeader {
+    fn default() -> Self {
+        Self {
+            version: 0,
+            transitions: 0,
+            layout_hash: 0,
+            param_count: 0,
+            actor_seed: 0,
+            env_seed: 0,
+            warmup: 0,
+            decay_every: 0,
+            grants: [StepGrant::default(); MAX_ACTORS],
+            sigma: 0.0,
+            decay: 0.0,
+            protocol_version: 0,
+            final_flag: 0,
+            preferences: 0,
+            layers: 0,
+            sizes: [0; MAX_LAYERS + 1],
+            activations: [0; MAX_LAYERS],
+            budget: 0,
+            grant_count: 0,
+            unlisted_steps: 0,
+        }
+    }
 }
 
 impl PolicyHeader {
-    /// Steps an actor may take after receiving this header, until the next one: its share
-    /// of `steps_left` (rounded up, so a run that wants a step always gets one); `None`
-    /// for no limit.
-    pub fn step_allowance(&self) -> Option<u64> {
-        (self.actors > 0).then(|| self.steps_left.div_ceil(u64::from(self.actors)))
+    /// The grants this header carries (a `grant_count` beyond the table is read as full).
+    pub fn grants(&self) -> &[StepGrant] {
+        &self.grants[..(self.grant_count as usize).min(MAX_ACTORS)]
+    }
+
+    /// How far incarnation `incarnation` of actor `actor_id` may step after this header.
+    pub fn step_limit(&self, actor_id: u64, incarnation: u64) -> StepLimit {
+        if self.budget == 0 {
+            return StepLimit::Unlimited;
+        }
+        match self
+            .grants()
+            .iter()
+            .find(|g| g.actor_id == actor_id && g.incarnation == incarnation)
+        {
+            Some(g) => StepLimit::Until(g.until),
+            None => StepLimit::Steps(u64::from(self.unlisted_steps.min(1))),
+        }
     }
 }
 
@@ -645,17 +713,31 @@ mod tests {
     }
 
     #[test]
-    fn the_step_budget_is_shared_among_the_actors() {
-        let h = |steps_left, actors| PolicyHeader {
-            steps_left,
-            actors,
-            ..PolicyHeader::default()
+    fn an_actor_reads_its_own_grant() {
+        let mut h = PolicyHeader::default();
+        assert_eq!(h.step_limit(1, 7), StepLimit::Unlimited);
+        h.budget = 1;
+        h.grants[0] = StepGrant {
+            actor_id: 1,
+            incarnation: 7,
+            until: 40,
         };
-        assert_eq!(h(10, 0).step_allowance(), None);
-        assert_eq!(h(10, 2).step_allowance(), Some(5));
-        assert_eq!(h(11, 2).step_allowance(), Some(6));
-        assert_eq!(h(1, 3).step_allowance(), Some(1));
-        assert_eq!(h(0, 3).step_allowance(), Some(0));
+        h.grants[1] = StepGrant {
+            actor_id: 2,
+            incarnation: 9,
+            until: 12,
+        };
+        h.grant_count = 2;
+        assert_eq!(h.step_limit(1, 7), StepLimit::Until(40));
+        assert_eq!(h.step_limit(2, 9), StepLimit::Until(12));
+        // Another incarnation of a listed id (a restart the learner has not seen) is not it.
+        assert_eq!(h.step_limit(1, 8), StepLimit::Steps(0));
+        h.unlisted_steps = 5;
+        assert_eq!(h.step_limit(3, 1), StepLimit::Steps(1));
+        // A count past the table (a malformed header) reads the whole table, no further.
+        h.grant_count = u32::MAX;
+        assert_eq!(h.grants().len(), MAX_ACTORS);
+        assert_eq!(h.step_limit(2, 9), StepLimit::Until(12));
     }
 
     #[test]
@@ -666,7 +748,10 @@ mod tests {
             8 * 4 + 4 * 8 + 4 * (3 * MAX_DIM + 2 * MAX_OBJECTIVES + MAX_OBSERVABLES)
         );
         let h = std::mem::size_of::<PolicyHeader>();
-        assert_eq!(h, 8 * 9 + 4 * 6 + 4 * (2 * MAX_LAYERS + 1) + 4);
+        assert_eq!(
+            h,
+            8 * 8 + 3 * 8 * MAX_ACTORS + 4 * 6 + 4 * (2 * MAX_LAYERS + 1) + 4 * 3
+        );
     }
 
     #[test]

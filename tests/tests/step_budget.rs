@@ -1,14 +1,13 @@
-//! Actors stop at the run's step budget: the env-server serves (almost) no step after the
-//! learner's last one. Without the budget in the policy header each actor ran up to a full
+//! Actors stop at the run's step budget: the env-server serves not one step after the
+//! learner's last one. Without a budget in the policy header each actor ran up to a full
 //! transition buffer (128) ahead of the learner, and every one of those steps, served after
 //! the end, would cost a real machine time.
 //!
-//! The learner here has the shipped networks (256-256, batch 256), so that, as in a real
-//! run, it is the slow side. A learner much faster than its actors' round trips publishes
-//! while an actor's latest transitions are still on their way; the header's count misses
-//! them and that actor's next share repeats them (tens of steps with the toy networks of
-//! the other tests). Anchoring each actor's share on its own accounted sequence number would
-//! remove that; see docs/distributed-runtime.md.
+//! Each actor's grant is a sequence number of its own, so the steps it takes while its
+//! transitions are on their way count against it. A learner that shares out "the steps
+//! left" instead counts those steps twice whenever it publishes before they arrive; the
+//! faster the learner, the more often: so the learner here has small networks, and
+//! publishes after every update.
 
 use std::time::Duration;
 
@@ -32,7 +31,8 @@ fn two_actors_stop_at_the_budget_and_the_server_serves_no_step_after_it() {
     let config = dir.path().join("config.toml");
     std::fs::write(
         &config,
-        "[td3]\nwarmup = 100\n\n[eval]\nevery = 500\nconfigurations = 10\n",
+        "[td3]\nwarmup = 100\nhidden = [16, 16]\nbatch_size = 16\n\n\
+         [constraint]\nsurrogate_hidden = [16, 16]\n\n[eval]\nevery = 500\nconfigurations = 10\n",
     )
     .expect("config");
     procs.spawn(
@@ -56,13 +56,10 @@ fn two_actors_stop_at_the_budget_and_the_server_serves_no_step_after_it() {
     }
     let stats = transport(&out);
     assert_eq!(stats.inserted, STEPS);
-    // Without the budget both actors' buffers, 2 × 129 transitions, arrive after the end. With
-    // it, what an actor took between the learner's count and its reading of a header, and
-    // the rounding up of each share: a few steps when the learner is the slow side, up to
-    // about fifty seen on an idle 2-core machine; less than one actor's buffer.
-    let slack = lcrl_proto::runtime::TRANSITION_BUFFER as u64;
-    assert!(
-        stats.after_end <= slack,
+    // Without the budget both actors' buffers, 2 × 129 transitions, arrive after the end;
+    // with shares of "the steps left", tens to a hundred.
+    assert_eq!(
+        stats.after_end, 0,
         "{} transitions arrived after the end",
         stats.after_end
     );
@@ -73,9 +70,11 @@ fn two_actors_stop_at_the_budget_and_the_server_serves_no_step_after_it() {
         .expect("status")
         .expect("the server's counters")
         .steps_served;
-    assert!(
-        (STEPS..=STEPS + slack).contains(&served),
-        "the env-server served {served} steps for a budget of {STEPS}"
+    assert_eq!(
+        served,
+        STEPS + stats.refused,
+        "the env-server served {served} steps for a budget of {STEPS}; the learner's \
+         counts: {stats:?}"
     );
     drop(client);
     lcrl_tests::stop_env_server(&mut procs, &run);
