@@ -10,7 +10,7 @@ pub mod process;
 pub mod remote;
 
 use lcrl_nn::Mlp;
-use lcrl_physics::{Env, EnvError};
+use lcrl_physics::{Env, EnvError, Step};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -65,12 +65,13 @@ pub fn to_env_units(action: &[f32], low: &[f64], high: &[f64], out: &mut Vec<f64
     );
 }
 
-/// What one step produced, for the caller's bookkeeping.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepOutcome {
-    pub reward: Vec<f64>,
+/// What one step produced, for the caller's bookkeeping: lent from the actor's own
+/// buffers, which the next step reuses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutcome<'a> {
+    pub reward: &'a [f64],
     pub constraint: f64,
-    pub observables: Vec<f64>,
+    pub observables: &'a [f64],
     pub episode_done: bool,
 }
 
@@ -94,17 +95,26 @@ pub struct Actor {
     exploration: Exploration,
     rng: ChaCha8Rng,
     steps: u64,
-    /// Observation of the episode in progress; `None` before the first reset and after an
-    /// episode ends.
-    obs: Option<Vec<f32>>,
+    /// Observation of the episode in progress while `in_episode` (not before the first
+    /// reset, nor after an episode ends or a step failed).
+    obs: Vec<f32>,
+    in_episode: bool,
     alpha: Vec<f32>,
     /// Conditional multi-objective agents: objectives to draw fresh preference weights α
     /// for at the start of every episode (0: α stays as [`Actor::set_alpha`] left it).
     preferences: usize,
-    // Reused across steps: the policy's action and its env-unit copy (the env's `Step` is
-    // still allocated per step).
+    // Reused across steps, so a step allocates nothing of its own once they have grown
+    // (an env that fills them in place, such as `RemoteEnv`, allocates nothing either):
+    // the policy's action and its env-unit copy, the env's reset and step, their `f32`
+    // copies for the transition, and the policy's input with α appended.
     action: Vec<f32>,
     env_action: Vec<f64>,
+    reset_obs: Vec<f64>,
+    step: Step,
+    next_obs: Vec<f32>,
+    reward: Vec<f32>,
+    observables: Vec<f32>,
+    input: Vec<f32>,
 }
 
 impl Actor {
@@ -115,11 +125,18 @@ impl Actor {
             exploration,
             rng: ChaCha8Rng::seed_from_u64(seed),
             steps: 0,
-            obs: None,
+            obs: Vec::new(),
+            in_episode: false,
             alpha: Vec::new(),
             preferences: 0,
             action: vec![0.0; action_dim],
             env_action: Vec::with_capacity(action_dim),
+            reset_obs: Vec::new(),
+            step: Step::empty(),
+            next_obs: Vec::new(),
+            reward: Vec::new(),
+            observables: Vec::new(),
+            input: Vec::new(),
         }
     }
 
@@ -139,7 +156,7 @@ impl Actor {
 
     /// Whether an episode is in progress (the next step continues it rather than resetting).
     pub fn in_episode(&self) -> bool {
-        self.obs.is_some()
+        self.in_episode
     }
 
     /// The generator, step count and episode in progress, for a checkpoint.
@@ -147,7 +164,7 @@ impl Actor {
         ActorState {
             rng: self.rng.clone(),
             steps: self.steps,
-            obs: self.obs.clone(),
+            obs: self.in_episode.then(|| self.obs.clone()),
             alpha: self.alpha.clone(),
         }
     }
@@ -168,7 +185,8 @@ impl Actor {
         }
         self.rng = state.rng;
         self.steps = state.steps;
-        self.obs = state.obs;
+        self.in_episode = state.obs.is_some();
+        self.obs = state.obs.unwrap_or_default();
         self.alpha = state.alpha;
         Ok(())
     }
@@ -214,12 +232,7 @@ impl Actor {
 
     /// Deterministic policy action for `obs` (with α appended when set), in `[−1, 1]`.
     pub fn greedy(&self, obs: &[f32], out: &mut [f32]) -> Result<(), lcrl_nn::NnError> {
-        if self.alpha.is_empty() {
-            self.policy.act(obs, out)
-        } else {
-            let input: Vec<f32> = obs.iter().chain(&self.alpha).copied().collect();
-            self.policy.act(&input, out)
-        }
+        act(&self.policy, obs, &self.alpha, &mut Vec::new(), out)
     }
 
     /// Gaussian exploration noise of the current σ, clamped to `[−1, 1]`.
@@ -241,26 +254,32 @@ impl Actor {
         &mut self,
         env: &mut dyn Env,
         adder: &mut A,
-    ) -> Result<StepOutcome, ActorError<A::Error>> {
-        let obs = match self.obs.take() {
-            Some(obs) => obs,
-            None => {
-                // A new episode: a new preference for conditional policies.
-                if self.preferences > 0 {
-                    self.draw_alpha();
-                }
-                to_f32(&env.reset(None))
+    ) -> Result<StepOutcome<'_>, ActorError<A::Error>> {
+        if !self.in_episode {
+            // A new episode: a new preference for conditional policies.
+            if self.preferences > 0 {
+                self.draw_alpha();
             }
-        };
+            env.reset_into(None, &mut self.reset_obs);
+            copy_to_f32(&mut self.obs, &self.reset_obs);
+        }
+        // Until this step has handed its transition over: a failed step ends the episode,
+        // and the next one resets.
+        self.in_episode = false;
         if self.steps < self.exploration.warmup {
             for a in &mut self.action {
                 *a = self.rng.random_range(-1.0..=1.0);
             }
         } else {
             let mut action = std::mem::take(&mut self.action);
-            let acted = self
-                .greedy(&obs, &mut action)
-                .and_then(|()| self.add_noise(&mut action));
+            let acted = act(
+                &self.policy,
+                &self.obs,
+                &self.alpha,
+                &mut self.input,
+                &mut action,
+            )
+            .and_then(|()| self.add_noise(&mut action));
             // The buffer goes back even on failure: the actor must survive a failed step
             // (an env-server lost mid-reset leaves no observation) and step again.
             self.action = action;
@@ -273,35 +292,59 @@ impl Actor {
             &spec.action_high,
             &mut self.env_action,
         );
-        let step = env.step(&self.env_action)?;
+        env.step_into(&self.env_action, &mut self.step)?;
         self.steps += 1;
-        let next_obs = to_f32(&step.next_obs);
+        let step = &self.step;
+        copy_to_f32(&mut self.next_obs, &step.next_obs);
+        copy_to_f32(&mut self.reward, &step.reward);
+        copy_to_f32(&mut self.observables, &step.observables);
         adder
             .add(&Transition {
-                obs: &obs,
+                obs: &self.obs,
                 action: &self.action,
-                reward: &to_f32(&step.reward),
-                next_obs: &next_obs,
+                reward: &self.reward,
+                next_obs: &self.next_obs,
                 done: if step.terminated { 1.0 } else { 0.0 },
-                observables: &to_f32(&step.observables),
+                observables: &self.observables,
                 alpha: &self.alpha,
             })
             .map_err(ActorError::Adder)?;
         let episode_done = step.done();
         if !episode_done {
-            self.obs = Some(next_obs);
+            // The next observation becomes the current one; the old buffer is reused.
+            std::mem::swap(&mut self.obs, &mut self.next_obs);
+            self.in_episode = true;
         }
         Ok(StepOutcome {
-            reward: step.reward,
+            reward: &step.reward,
             constraint: step.constraint,
-            observables: step.observables,
+            observables: &step.observables,
             episode_done,
         })
     }
 }
 
-fn to_f32(v: &[f64]) -> Vec<f32> {
-    v.iter().map(|&x| x as f32).collect()
+/// The policy's action for `obs`, with `alpha` appended (in `input`) when there is one.
+fn act(
+    policy: &Mlp,
+    obs: &[f32],
+    alpha: &[f32],
+    input: &mut Vec<f32>,
+    out: &mut [f32],
+) -> Result<(), lcrl_nn::NnError> {
+    if alpha.is_empty() {
+        return policy.act(obs, out);
+    }
+    input.clear();
+    input.extend_from_slice(obs);
+    input.extend_from_slice(alpha);
+    policy.act(input, out)
+}
+
+/// `src` as `f32` in `dst`, reusing its capacity.
+fn copy_to_f32(dst: &mut Vec<f32>, src: &[f64]) {
+    dst.clear();
+    dst.extend(src.iter().map(|&x| x as f32));
 }
 
 #[cfg(test)]

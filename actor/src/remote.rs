@@ -13,7 +13,7 @@ use lcrl_proto::iceoryx2::prelude::ipc;
 use lcrl_proto::register::RegisterError;
 use lcrl_proto::runtime::{
     ACTIVATION_IDENTITY, ACTIVATION_RELU, ACTIVATION_TANH, MAX_LAYERS, PolicyHeader, RuntimeError,
-    TransitionMsg, per_actor_seed,
+    TransitionMsg, TransitionSample, loan_transition, per_actor_seed,
 };
 use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo};
 
@@ -316,13 +316,18 @@ impl Env for RemoteEnv {
     }
 
     fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+        let mut obs = Vec::new();
+        self.reset_into(seed, &mut obs);
+        obs
+    }
+
+    fn reset_into(&mut self, seed: Option<u64>, obs: &mut Vec<f64>) {
         let seed = seed.or(self.first_seed);
         self.first_seed = None;
+        obs.clear();
         // A failed reset returns no observation; the following step then fails and the
         // caller reads the cause with `take_failure`.
-        self.with_client(|c| c.reset(seed))
-            .map(|r| r.obs)
-            .unwrap_or_default()
+        self.with_client(|c| c.reset_reply(seed).map(|r| obs.extend_from_slice(&r.obs)));
     }
 
     fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
@@ -332,27 +337,40 @@ impl Env for RemoteEnv {
     }
 
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        let mut step = Step::empty();
+        self.step_into(action, &mut step)?;
+        Ok(step)
+    }
+
+    /// The reply is decoded in the client's own buffers and copied into `out`'s: no
+    /// allocation once both have grown to the server's lengths.
+    fn step_into(&mut self, action: &[f64], out: &mut Step) -> Result<(), EnvError> {
         // After a failed reset there is no episode to step: keep that failure for the caller.
         if self.failure.is_some() {
             return Err(EnvError::NotReset);
         }
-        let reply = self
-            .with_client(|c| c.step(action))
-            .ok_or(EnvError::NotReset)?;
-        Ok(Step {
-            next_obs: reply.obs,
-            reward: reply.reward,
-            constraint: reply.constraint,
-            terminated: reply.terminated,
-            truncated: reply.truncated,
-            observables: reply.observables,
+        self.with_client(|c| {
+            c.step_reply(action).map(|reply| {
+                let refill = |dst: &mut Vec<f64>, src: &[f64]| {
+                    dst.clear();
+                    dst.extend_from_slice(src);
+                };
+                refill(&mut out.next_obs, &reply.obs);
+                refill(&mut out.reward, &reply.reward);
+                refill(&mut out.observables, &reply.observables);
+                out.constraint = reply.constraint;
+                out.terminated = reply.terminated;
+                out.truncated = reply.truncated;
+            })
         })
+        .ok_or(EnvError::NotReset)
     }
 }
 
 /// Publishes each transition with the actor's id, this process's incarnation, its
-/// registration token and the next sequence number. A transition that reached no learner (none connected: not yet,
-/// restarting, or finished), or whose send a signal interrupted
+/// registration token and the next sequence number, written in place into a sample loaned
+/// from the publisher's shared memory. A transition that reached no learner (none
+/// connected: not yet, restarting, or finished), or whose send a signal interrupted
 /// ([`lcrl_proto::runtime::send_retryable`]), is kept as pending; the caller retries it
 /// with [`PublishAdder::retry_pending`] before stepping again, so nothing is lost and
 /// nothing is sent twice.
@@ -364,7 +382,12 @@ pub struct PublishAdder {
     token: u64,
     /// Sequence number of the last transition delivered (the first is 1).
     pub sent: u64,
-    pending: Option<Box<TransitionMsg>>,
+    /// The transition waiting for a learner, when `has_pending`. iceoryx2's `send` consumes
+    /// the loaned sample whatever it returns (an undelivered one goes back to the
+    /// publisher's pool), so a pending transition cannot stay loaned: its data waits here,
+    /// allocated once, and each retry loans a fresh sample and copies it in.
+    pending: Box<TransitionMsg>,
+    has_pending: bool,
     /// Sends cut short by a signal so far (each retried).
     pub interrupted: u64,
 }
@@ -384,38 +407,56 @@ impl PublishAdder {
             incarnation,
             token,
             sent: 0,
-            pending: None,
+            pending: Box::new(TransitionMsg::zeroed()),
+            has_pending: false,
             interrupted: 0,
         }
     }
 
     /// True while a transition waits for a learner.
     pub fn has_pending(&self) -> bool {
-        self.pending.is_some()
+        self.has_pending
     }
 
     /// Send the pending transition again; true once it was delivered (or none waited).
     pub fn retry_pending(&mut self) -> Result<bool, RemoteError> {
-        let Some(msg) = self.pending.take() else {
+        if !self.has_pending {
             return Ok(true);
-        };
+        }
         let _ = self.publisher.update_connections();
-        self.deliver(msg)
+        let pending = &*self.pending;
+        let sample = loan_transition(&self.publisher, |msg| {
+            *msg = *pending;
+            Ok(())
+        })?;
+        // `deliver` marks it pending again if this send fails too; the data stays in
+        // `pending` either way, so there is nothing to keep.
+        self.has_pending = false;
+        let sequence = self.pending.sequence;
+        self.deliver(sample, sequence, |_| {})
     }
 
-    fn deliver(&mut self, msg: Box<TransitionMsg>) -> Result<bool, RemoteError> {
+    /// Send a filled sample. Undelivered, it is gone (see `pending`): `keep` then writes
+    /// the transition into `pending` for the retries.
+    fn deliver(
+        &mut self,
+        sample: TransitionSample,
+        sequence: u64,
+        keep: impl FnOnce(&mut TransitionMsg),
+    ) -> Result<bool, RemoteError> {
         // Blocks (retrying) while the learner's buffer is full.
-        let receivers = match self.publisher.send_copy(*msg) {
+        let receivers = match sample.send() {
             Ok(n) => n,
             Err(e) if lcrl_proto::runtime::send_retryable(&e) => {
                 // A signal cut the wait for room short: the transition did not go out.
                 self.interrupted += 1;
                 tracing::debug!(
                     actor = self.actor_id,
-                    sequence = msg.sequence,
+                    sequence,
                     "transition send interrupted ({e:?}); retrying"
                 );
-                self.pending = Some(msg);
+                keep(&mut self.pending);
+                self.has_pending = true;
                 return Ok(false);
             }
             Err(e) => {
@@ -427,24 +468,42 @@ impl PublishAdder {
             }
         };
         if receivers == 0 {
-            self.pending = Some(msg);
+            keep(&mut self.pending);
+            self.has_pending = true;
             return Ok(false);
         }
-        self.sent = msg.sequence;
+        self.sent = sequence;
         // A missed wake-up only delays the learner to its next wait slice.
         let _ = self.notifier.notify();
         Ok(true)
     }
 }
 
+/// Write `t` into `msg` as the transition number `sequence` of the sender `ids` (actor id,
+/// incarnation, token).
+fn write_transition(
+    msg: &mut TransitionMsg,
+    (actor_id, incarnation, token): (u64, u64, u64),
+    sequence: u64,
+    t: &Transition<'_>,
+) -> Result<(), RuntimeError> {
+    msg.incarnation = incarnation;
+    msg.token = token;
+    msg.fill(actor_id, sequence, t)
+}
+
 impl Adder for PublishAdder {
     type Error = RemoteError;
     fn add(&mut self, t: &Transition<'_>) -> Result<(), RemoteError> {
-        let mut msg = Box::new(TransitionMsg::zeroed());
-        msg.incarnation = self.incarnation;
-        msg.token = self.token;
-        msg.fill(self.actor_id, self.sent + 1, t)?;
-        self.deliver(msg)?;
+        let ids = (self.actor_id, self.incarnation, self.token);
+        let sequence = self.sent + 1;
+        let sample = loan_transition(&self.publisher, |msg| {
+            write_transition(msg, ids, sequence, t)
+        })?;
+        self.deliver(sample, sequence, |msg| {
+            // The same `t` filled the sample without error just above.
+            let _ = write_transition(msg, ids, sequence, t);
+        })?;
         Ok(())
     }
 }

@@ -7,12 +7,16 @@
 //! them. So the learner takes everything waiting whenever its intake runs dry, and the
 //! intake hands it out round-robin over the actors: each gets an equal share of the
 //! inserts. One actor's transitions keep their order (sequence numbers, lockstep).
+//!
+//! An actor's queue stays when it runs empty: it refills on the next drain, and keeping
+//! it keeps its memory (some hundred kB at the learner's buffer of 3 kB transitions)
+//! instead of freeing and growing it again every drain.
 
 use std::collections::{BTreeMap, VecDeque};
 
-use lcrl_proto::runtime::TransitionMsg;
+use lcrl_proto::runtime::{MAX_ACTORS, TransitionMsg};
 
-/// Transitions received but not yet inserted, one queue per actor id.
+/// Transitions received but not yet inserted, one queue per actor id (empty ones kept).
 #[derive(Debug, Default)]
 pub struct Intake {
     queues: BTreeMap<u64, VecDeque<TransitionMsg>>,
@@ -35,26 +39,38 @@ impl Intake {
     }
 
     pub fn push(&mut self, msg: TransitionMsg) {
+        if !self.queues.contains_key(&msg.actor_id) && self.queues.len() >= 2 * MAX_ACTORS {
+            // Actor ids come and go (restarts under new ids): forget the idle ones' queues
+            // rather than keep one per id ever seen. Rare, so their memory may go.
+            self.queues.retain(|_, queue| !queue.is_empty());
+        }
         self.queues.entry(msg.actor_id).or_default().push_back(msg);
         self.len += 1;
     }
 
-    /// The oldest transition of the next actor in turn.
+    /// The oldest transition of the next actor in turn: the first with one from `next` up,
+    /// else from the smallest id up.
     pub fn pop(&mut self) -> Option<TransitionMsg> {
+        if self.len == 0 {
+            return None;
+        }
+        let waiting =
+            |(&id, queue): (&u64, &VecDeque<TransitionMsg>)| (!queue.is_empty()).then_some(id);
         let actor = self
             .queues
             .range(self.next..)
-            .next()
-            .or_else(|| self.queues.iter().next())
-            .map(|(&id, _)| id)?;
-        let queue = self.queues.get_mut(&actor)?;
-        let msg = queue.pop_front()?;
-        if queue.is_empty() {
-            self.queues.remove(&actor);
-        }
+            .find_map(waiting)
+            .or_else(|| self.queues.iter().find_map(waiting))?;
+        let msg = self.queues.get_mut(&actor)?.pop_front()?;
         self.next = actor.wrapping_add(1);
         self.len -= 1;
         Some(msg)
+    }
+
+    /// Transitions the queue of `actor` has room for without growing (0 without a queue).
+    #[cfg(test)]
+    fn capacity(&self, actor: u64) -> usize {
+        self.queues.get(&actor).map_or(0, VecDeque::capacity)
     }
 }
 
@@ -131,5 +147,59 @@ mod tests {
             }
         }
         assert_eq!(inserted, [100, 100]);
+    }
+
+    #[test]
+    fn an_emptied_queue_keeps_its_turn_and_its_memory() {
+        let mut intake = Intake::new();
+        for s in 1..=3 {
+            intake.push(msg(1, s));
+        }
+        intake.push(msg(4, 1));
+        intake.push(msg(9, 1));
+        // One round: 1, 4, 9; then actor 4 and 9 are empty and actor 1 is next.
+        let take = |intake: &mut Intake, n: usize| -> Vec<(u64, u64)> {
+            (0..n)
+                .filter_map(|_| intake.pop())
+                .map(|m| (m.actor_id, m.sequence))
+                .collect()
+        };
+        assert_eq!(take(&mut intake, 3), vec![(1, 1), (4, 1), (9, 1)]);
+        assert!(intake.capacity(4) > 0, "actor 4's emptied queue is kept");
+        // Actor 4 refills while actor 1 is in turn: 1 goes first, then 4, and the empty
+        // queue of 9 neither stalls the turn nor takes one.
+        intake.push(msg(4, 2));
+        intake.push(msg(4, 3));
+        let grown = intake.capacity(4);
+        assert_eq!(take(&mut intake, 2), vec![(1, 2), (4, 2)]);
+        // Past the largest id with data (9 is empty) the turn wraps around to 1.
+        assert_eq!(take(&mut intake, 2), vec![(1, 3), (4, 3)]);
+        assert!(intake.is_empty() && intake.pop().is_none());
+        // Refilled after running dry, the turn goes on from where it was: 9 (after 4),
+        // then 1, then 4; the queue of 4 was not made again.
+        intake.push(msg(1, 4));
+        intake.push(msg(4, 4));
+        intake.push(msg(9, 2));
+        assert_eq!(take(&mut intake, 4), vec![(9, 2), (1, 4), (4, 4)]);
+        assert_eq!(intake.capacity(4), grown);
+        assert_eq!(intake.len(), 0);
+    }
+
+    #[test]
+    fn idle_queues_are_forgotten_once_many_ids_were_seen() {
+        let mut intake = Intake::new();
+        for id in 0..2 * MAX_ACTORS as u64 {
+            intake.push(msg(id, 1));
+            assert!(intake.pop().is_some());
+        }
+        intake.push(msg(0, 2));
+        assert_eq!(intake.queues.len(), 2 * MAX_ACTORS);
+        // A new id beyond the bound: the empty queues go, actor 0's waiting one stays.
+        intake.push(msg(1000, 1));
+        assert_eq!(intake.queues.len(), 2);
+        let order: Vec<u64> = std::iter::from_fn(|| intake.pop())
+            .map(|m| m.actor_id)
+            .collect();
+        assert_eq!(order, vec![1000, 0]);
     }
 }

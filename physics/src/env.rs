@@ -98,6 +98,18 @@ pub struct Step {
 }
 
 impl Step {
+    /// A step with nothing in it, to [`Env::step_into`] into.
+    pub fn empty() -> Self {
+        Self {
+            next_obs: Vec::new(),
+            reward: Vec::new(),
+            constraint: 0.0,
+            terminated: false,
+            truncated: false,
+            observables: Vec::new(),
+        }
+    }
+
     pub fn done(&self) -> bool {
         self.terminated || self.truncated
     }
@@ -117,6 +129,18 @@ pub trait Env: Send {
     /// Apply an action. Out-of-range components are clipped; non-finite ones are an error
     /// (machine protection refuses them before they get here).
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError>;
+
+    /// [`Env::reset`] into `obs`. An environment that can fill a caller's buffer overrides
+    /// it, so an actor's reset allocates nothing once `obs` has grown.
+    fn reset_into(&mut self, seed: Option<u64>, obs: &mut Vec<f64>) {
+        *obs = self.reset(seed);
+    }
+
+    /// [`Env::step`] into `out`, the same way: on an error `out` may hold anything.
+    fn step_into(&mut self, action: &[f64], out: &mut Step) -> Result<(), EnvError> {
+        *out = self.step(action)?;
+        Ok(())
+    }
 }
 
 /// Check a vector's length and finiteness: shared by every `Env` implementation.

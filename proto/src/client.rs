@@ -20,7 +20,7 @@ use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 
 use crate::layout::{
     EnvRequest, EnvResponse, EnvSpecMsg, EnvStatusMsg, Envelope, MAX_DIM, MAX_OBJECTIVES,
-    MAX_OBSERVABLES, PROTOCOL_VERSION, RequestKind, Status, read_text,
+    MAX_OBSERVABLES, PROTOCOL_VERSION, RequestKind, Status, read_text_into,
 };
 use crate::run::{EnvServiceNames, RunId, service_name};
 use crate::spec::{SpecInfo, StatusInfo};
@@ -50,6 +50,31 @@ pub struct Reply {
 impl Reply {
     /// Decode a response, refusing unknown status codes and lengths beyond the capacities.
     pub fn decode(response: &EnvResponse) -> Result<Self, ProtoError> {
+        let mut reply = Self::empty();
+        reply.decode_into(response)?;
+        Ok(reply)
+    }
+
+    /// A reply with nothing in it, to [`Reply::decode_into`] into.
+    pub fn empty() -> Self {
+        Self {
+            envelope: Envelope::default(),
+            status: Status::Ok,
+            obs: Vec::new(),
+            reward: Vec::new(),
+            observables: Vec::new(),
+            constraint: 0.0,
+            terminated: false,
+            truncated: false,
+            message: String::new(),
+        }
+    }
+
+    /// [`Reply::decode`] into `self`, reusing its vectors and message: once they have grown
+    /// to a server's lengths, decoding allocates nothing (the actor decodes a reply per
+    /// step). Everything is checked before anything is written, so a refused response
+    /// leaves `self` as it was.
+    pub fn decode_into(&mut self, response: &EnvResponse) -> Result<(), ProtoError> {
         let status =
             Status::from_code(response.status).ok_or(ProtoError::UnknownStatus(response.status))?;
         let len = |what, got: u32, max| {
@@ -66,17 +91,23 @@ impl Reply {
         let obs_len = len("obs_len", response.obs_len, MAX_DIM)?;
         let reward_len = len("reward_len", response.reward_len, MAX_OBJECTIVES)?;
         let observables_len = len("observables_len", response.observables_len, MAX_OBSERVABLES)?;
-        Ok(Self {
-            envelope: response.envelope,
-            status,
-            obs: response.obs[..obs_len].to_vec(),
-            reward: response.reward[..reward_len].to_vec(),
-            observables: response.observables[..observables_len].to_vec(),
-            constraint: response.constraint,
-            terminated: response.terminated != 0,
-            truncated: response.truncated != 0,
-            message: read_text(&response.message),
-        })
+        let refill = |dst: &mut Vec<f64>, src: &[f64]| {
+            dst.clear();
+            dst.extend_from_slice(src);
+        };
+        self.envelope = response.envelope;
+        self.status = status;
+        refill(&mut self.obs, &response.obs[..obs_len]);
+        refill(&mut self.reward, &response.reward[..reward_len]);
+        refill(
+            &mut self.observables,
+            &response.observables[..observables_len],
+        );
+        self.constraint = response.constraint;
+        self.terminated = response.terminated != 0;
+        self.truncated = response.truncated != 0;
+        read_text_into(&response.message, &mut self.message);
+        Ok(())
     }
 
     pub fn done(&self) -> bool {
@@ -100,6 +131,9 @@ pub struct EnvClient {
     sequence: u64,
     timeout: Duration,
     latest_status: Option<StatusInfo>,
+    /// The last reply, decoded in place: the `*_reply` calls lend it out, so a step
+    /// allocates nothing once its vectors have grown.
+    reply: Reply,
     /// This client's node id as [`EnvRequest::client_node`] carries it: what the server
     /// ties this actor id's machine to while the node is alive.
     client_node: [u64; 2],
@@ -243,6 +277,7 @@ impl EnvClient {
             sequence: 0,
             timeout,
             latest_status: None,
+            reply: Reply::empty(),
             client,
             request_ready,
             response_ready,
@@ -272,27 +307,37 @@ impl EnvClient {
 
     /// Start an episode from a random state (reseeded first with `Some(seed)`).
     pub fn reset(&mut self, seed: Option<u64>) -> Result<Reply, ClientError> {
+        self.reset_reply(seed).cloned()
+    }
+
+    /// [`EnvClient::reset`], the reply lent from the client (valid until its next request).
+    pub fn reset_reply(&mut self, seed: Option<u64>) -> Result<&Reply, ClientError> {
         let envelope = self.next_envelope(RequestKind::Reset, self.episode_id + 1);
         let mut request = EnvRequest::new(envelope);
         if let Some(seed) = seed {
             request.seed = seed;
             request.has_seed = 1;
         }
-        let reply = self.accepted(request)?;
+        self.accepted(request)?;
         self.episode_id = envelope.episode_id;
-        Ok(reply)
+        Ok(&self.reply)
     }
 
     /// Start an episode from `state` (CEBAF: normalised gradients; Pendulum: `[θ, θ̇]`).
     pub fn reset_to(&mut self, state: &[f64]) -> Result<Reply, ClientError> {
         let envelope = self.next_envelope(RequestKind::ResetTo, self.episode_id + 1);
-        let reply = self.accepted(EnvRequest::with_values(envelope, state)?)?;
+        self.accepted(EnvRequest::with_values(envelope, state)?)?;
         self.episode_id = envelope.episode_id;
-        Ok(reply)
+        Ok(self.reply.clone())
     }
 
     /// Apply `action` in the current episode.
     pub fn step(&mut self, action: &[f64]) -> Result<Reply, ClientError> {
+        self.step_reply(action).cloned()
+    }
+
+    /// [`EnvClient::step`], the reply lent from the client (valid until its next request).
+    pub fn step_reply(&mut self, action: &[f64]) -> Result<&Reply, ClientError> {
         let envelope = self.next_envelope(RequestKind::Step, self.episode_id);
         self.accepted(EnvRequest::with_values(envelope, action)?)
     }
@@ -308,6 +353,12 @@ impl EnvClient {
     /// echoes the request, which iceoryx2's matching guarantees of a correct server. The
     /// request goes out with this client's node id in `client_node`.
     pub fn request(&mut self, request: &EnvRequest) -> Result<Reply, ClientError> {
+        self.request_reply(request).cloned()
+    }
+
+    /// [`EnvClient::request`], the reply lent from the client (valid until its next
+    /// request); a reply refused by its decoding leaves the previous one there.
+    pub fn request_reply(&mut self, request: &EnvRequest) -> Result<&Reply, ClientError> {
         let what =
             RequestKind::from_code(request.envelope.kind).map_or("request", RequestKind::name);
         let request = &EnvRequest {
@@ -334,8 +385,8 @@ impl EnvClient {
                 .receive()
                 .map_err(|e| ipc_error(format!("receiving {what}"), e))?
             {
-                let reply = Reply::decode(response.payload())?;
-                let echo = reply.envelope;
+                self.reply.decode_into(response.payload())?;
+                let echo = self.reply.envelope;
                 let sent = request.envelope;
                 if (echo.kind, echo.actor_id, echo.episode_id, echo.sequence)
                     != (sent.kind, sent.actor_id, sent.episode_id, sent.sequence)
@@ -345,7 +396,7 @@ impl EnvClient {
                         reason: format!("reply {echo:?} does not echo request {sent:?}"),
                     });
                 }
-                return Ok(reply);
+                return Ok(&self.reply);
             }
             let now = Instant::now();
             if now >= deadline {
@@ -377,19 +428,19 @@ impl EnvClient {
         }
     }
 
-    fn accepted(&mut self, request: EnvRequest) -> Result<Reply, ClientError> {
-        let reply = self.request(&request)?;
-        if reply.status != Status::Ok {
+    fn accepted(&mut self, request: EnvRequest) -> Result<&Reply, ClientError> {
+        let status = self.request_reply(&request)?.status;
+        if status != Status::Ok {
             let what =
                 RequestKind::from_code(request.envelope.kind).map_or("request", RequestKind::name);
             return Err(ClientError::Refused {
                 problem: self.problem.clone(),
                 what,
-                status: reply.status,
-                message: reply.message,
+                status,
+                message: self.reply.message.clone(),
             });
         }
-        Ok(reply)
+        Ok(&self.reply)
     }
 
     /// The server's latest published counters (`None` until one has arrived).

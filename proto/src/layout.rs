@@ -379,8 +379,17 @@ pub fn write_text(dst: &mut [u8], text: &str) {
 /// The text before the first NUL; invalid UTF-8 is replaced rather than refused, since this
 /// is for display.
 pub fn read_text(src: &[u8]) -> String {
+    let mut text = String::new();
+    read_text_into(src, &mut text);
+    text
+}
+
+/// [`read_text`] into `out` (cleared first), reusing its capacity: no allocation for valid
+/// UTF-8 that fits.
+pub fn read_text_into(src: &[u8], out: &mut String) {
     let end = src.iter().position(|&b| b == 0).unwrap_or(src.len());
-    String::from_utf8_lossy(&src[..end]).into_owned()
+    out.clear();
+    out.push_str(&String::from_utf8_lossy(&src[..end]));
 }
 
 #[cfg(test)]

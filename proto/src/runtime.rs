@@ -31,6 +31,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use crate::layout::{MAX_DIM, MAX_OBJECTIVES, MAX_OBSERVABLES};
@@ -484,18 +485,36 @@ pub fn publish_policy(
     Ok(())
 }
 
-/// Publish one transition (blocks while the learner's buffer is full). Returns how many
-/// subscribers received it: 0 means no learner is connected and nothing was delivered.
+/// A transition sample loaned from the publisher's shared memory, filled and ready to send.
+pub type TransitionSample = SampleMut<Ipc, TransitionMsg, ()>;
+
+/// Loan a sample from `publisher` and let `write` fill the message in place, in shared
+/// memory: the transition is written once, where the learner reads it, with no message on
+/// the stack or heap in between. The message starts zeroed (nothing of an earlier sample
+/// shows in the unused capacity); a failed `write` returns the sample to the publisher.
+pub fn loan_transition(
+    publisher: &Publisher<Ipc, TransitionMsg, ()>,
+    write: impl FnOnce(&mut TransitionMsg) -> Result<(), RuntimeError>,
+) -> Result<TransitionSample, RuntimeError> {
+    let mut sample = publisher
+        .loan_uninit()
+        .map_err(|e| ipc("loaning a transition sample", e))?;
+    write(sample.payload_mut().write(TransitionMsg::zeroed()))?;
+    // SAFETY: the payload was initialised by the `write` of a whole message just above.
+    Ok(unsafe { sample.assume_init() })
+}
+
+/// Publish one transition (blocks while the learner's buffer is full), filled in place in
+/// a loaned sample ([`loan_transition`]). Returns how many subscribers received it: 0
+/// means no learner is connected and nothing was delivered.
 pub fn publish_transition(
     publisher: &Publisher<Ipc, TransitionMsg, ()>,
     actor_id: u64,
     sequence: u64,
     t: &TransitionView<'_>,
 ) -> Result<usize, RuntimeError> {
-    let mut msg = TransitionMsg::zeroed();
-    msg.fill(actor_id, sequence, t)?;
-    publisher
-        .send_copy(msg)
+    loan_transition(publisher, |msg| msg.fill(actor_id, sequence, t))?
+        .send()
         .map_err(|e| ipc("sending a transition", e))
 }
 

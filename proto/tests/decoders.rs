@@ -177,8 +177,15 @@ fn check_status(msg: &EnvStatusMsg) -> bool {
 }
 
 fn check_response(msg: &EnvResponse) -> bool {
+    // Decoding into a reused reply (as the client does) gives what a fresh decode gives,
+    // and a refusal leaves the reused reply as it was. Compared as text: NaN ≠ NaN.
+    let mut reused = Reply::decode(&valid_response()).expect("the valid response");
+    let before = format!("{reused:?}");
+    let into = reused.decode_into(msg);
     match Reply::decode(msg) {
         Ok(r) => {
+            assert!(into.is_ok());
+            assert_eq!(format!("{reused:?}"), format!("{r:?}"));
             assert_eq!(r.status.code(), msg.status);
             assert_eq!(r.obs.len(), msg.obs_len as usize);
             assert!(r.obs.len() <= MAX_DIM);
@@ -186,7 +193,9 @@ fn check_response(msg: &EnvResponse) -> bool {
             assert!(r.observables.len() <= MAX_OBSERVABLES);
             true
         }
-        Err(_) => {
+        Err(e) => {
+            assert_eq!(into.map_err(|e| e.to_string()), Err(e.to_string()));
+            assert_eq!(format!("{reused:?}"), before);
             assert!(
                 Status::from_code(msg.status).is_none()
                     || msg.obs_len as usize > MAX_DIM
