@@ -1,7 +1,8 @@
 //! The actor's per-step path allocates nothing of its own once warm: a counting global
 //! allocator counts this thread's heap allocations over many steps of an actor, over many
 //! decodes of env-server replies, and over transitions published through the actor's
-//! adder (which may allocate only what iceoryx2's own loan and send allocate).
+//! adder (which may allocate only what iceoryx2's own loan and send allocate). It also
+//! checks the adder's pending transition, kept across retries.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -346,4 +347,92 @@ fn publishing_a_transition_adds_no_allocation_to_iceoryx2s_own() {
          {iceoryx2_allocations}"
     );
     drop((adder, raw, raw_notifier, subscriber, service, node));
+}
+
+/// A transition no learner took stays pending (its loaned sample is gone with the send), is
+/// retried from the adder's copy until a learner is there, and arrives once, whole, under
+/// its own sequence number; only delivered transitions count as sent.
+#[test]
+fn a_pending_transition_is_sent_once_a_learner_connects() {
+    let run = RunId::new(&format!("pend{}", std::process::id())).expect("run id");
+    struct Release(RunId);
+    impl Drop for Release {
+        fn drop(&mut self) {
+            let _ = self.0.release();
+        }
+    }
+    let _release = Release(run.clone());
+    let names = RuntimeServiceNames::new(&run);
+    let node = runtime::run_node(&run).expect("node");
+    let service = runtime::transition_service(&node, &names).expect("service");
+    let publisher = runtime::transition_publisher(&service).expect("publisher");
+    let notifier = runtime::notifier(&node, &names.transitions_ready).expect("notifier");
+    let mut adder = PublishAdder::new(publisher, notifier, 2, 0xabc, 0xdef);
+    // The values of transition `x`, owned, and the view of them the adder gets.
+    struct Values([f32; 2], [f32; 1], [f32; 1], [f32; 2], [f32; 3]);
+    impl Values {
+        fn new(x: f32) -> Self {
+            Self([x, x + 1.0], [x / 10.0], [-x], [x + 2.0, x + 3.0], [x; 3])
+        }
+        fn view(&self) -> Transition<'_> {
+            Transition {
+                obs: &self.0,
+                action: &self.1,
+                reward: &self.2,
+                next_obs: &self.3,
+                done: 0.0,
+                observables: &self.4,
+                alpha: &[0.25, 0.75],
+            }
+        }
+    }
+    let t = Values::new;
+    adder
+        .add(&t(1.0).view())
+        .expect("no learner is not an error");
+    assert!(adder.has_pending() && adder.sent == 0);
+    assert!(!adder.retry_pending().expect("still no learner"));
+    assert!(adder.has_pending() && adder.sent == 0);
+
+    let subscriber = runtime::transition_subscriber(&service).expect("subscriber");
+    assert!(adder.retry_pending().expect("a learner now"));
+    assert!(!adder.has_pending() && adder.sent == 1);
+    assert!(adder.retry_pending().expect("nothing pending"));
+    adder.add(&t(5.0).view()).expect("publish");
+    assert_eq!(adder.sent, 2);
+    let mut got = Vec::new();
+    while let Some(sample) = subscriber.receive().expect("receive") {
+        got.push(*sample.payload());
+    }
+    assert_eq!(got.len(), 2, "each transition once");
+    for (msg, (sequence, x)) in got.iter().zip([(1, 1.0f32), (2, 5.0)]) {
+        assert_eq!(
+            (msg.actor_id, msg.incarnation, msg.token, msg.sequence),
+            (2, 0xabc, 0xdef, sequence)
+        );
+        let view = msg.view().expect("valid");
+        let values = t(x);
+        let expected = values.view();
+        assert_eq!(
+            (view.obs, view.action, view.reward, view.next_obs),
+            (
+                expected.obs,
+                expected.action,
+                expected.reward,
+                expected.next_obs
+            )
+        );
+        assert_eq!(
+            (view.observables, view.alpha),
+            (expected.observables, expected.alpha)
+        );
+        // Nothing but zeros past the valid lengths.
+        assert!(
+            msg.obs[2..]
+                .iter()
+                .chain(&msg.next_obs[2..])
+                .all(|&v| v == 0.0)
+        );
+    }
+    drop((adder, subscriber, service, node));
 }
