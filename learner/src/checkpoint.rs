@@ -56,12 +56,14 @@ const MAGIC: &[u8; 8] = b"LCRLSTAT";
 /// Magic, version (u32), payload length (u64), payload hash (u64).
 const HEADER_LEN: usize = 8 + 4 + 8 + 8;
 /// Configuration keys a resume may change: the run's length (to extend a run), how often
-/// it writes checkpoints and what it logs (which change no result).
+/// it writes checkpoints, what it logs and how many threads an update uses (which change no
+/// result).
 pub const RESUMABLE_KEYS: &[&str] = &[
     "steps",
     "runtime.checkpoint_every",
     "log.train_every",
     "log.tensorboard",
+    "td3.threads",
 ];
 
 #[derive(Debug, thiserror::Error)]

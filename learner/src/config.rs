@@ -116,7 +116,18 @@ pub struct Td3Config {
     /// there, right or wrong; 0 turns it off.
     pub preactivation_penalty: f32,
     pub replay_capacity: usize,
+    /// Threads one update runs on: 1, or 2 to run the twin critics' steps (and the LC
+    /// agents' surrogate fit and constraint gradient) beside each other. The results are
+    /// bit-identical either way; only the time differs (docs/benchmarks.md).
+    pub threads: usize,
 }
+
+/// `td3.threads` when neither a config file nor `--threads` sets it. One thread: the
+/// learner shares its machine with the actors and env-server of a distributed run, with a
+/// sweep's other trials, or with other runs, and the second thread only pays where a whole
+/// core is idle (docs/benchmarks.md, "Two threads per update"). `learner sweep --jobs N`
+/// with N > 1 gives every trial one thread whatever this is.
+pub const DEFAULT_THREADS: usize = 1;
 
 impl Default for Td3Config {
     fn default() -> Self {
@@ -140,6 +151,7 @@ impl Default for Td3Config {
             updates_per_step: 1,
             preactivation_penalty: 0.0,
             replay_capacity: 1_000_000,
+            threads: DEFAULT_THREADS,
         }
     }
 }
@@ -572,6 +584,9 @@ impl TrainConfig {
                 "constraint.penalty_weight must be a positive number, got {}",
                 self.constraint.penalty_weight
             ));
+        }
+        if !(1..=2).contains(&t.threads) {
+            return bad(format!("td3.threads must be 1 or 2, got {}", t.threads));
         }
         if t.policy_delay == 0 || t.updates_per_step == 0 {
             return bad("td3.policy_delay and td3.updates_per_step must be at least 1".into());

@@ -149,6 +149,19 @@ struct TrainArgs {
     /// checkpoint's choice unless given].
     #[arg(long)]
     no_tensorboard: bool,
+    /// Threads per update (config key td3.threads): 1, or 2 to step the twin critics (and
+    /// the LC agents' surrogate) on two cores at once; the results are the same bits either
+    /// way [default: 1; a resumed run keeps its checkpoint's unless given].
+    #[arg(long, value_name = "N", value_parser = parse_threads)]
+    threads: Option<usize>,
+}
+
+/// `--threads`: 1 or 2, anything else refused naming it (clap exits with status 2).
+fn parse_threads(text: &str) -> Result<usize, String> {
+    match text.trim().parse::<usize>() {
+        Ok(n @ 1..=2) => Ok(n),
+        _ => Err(format!("{text:?}: an update runs on 1 or 2 threads")),
+    }
 }
 
 const TRAIN_EXIT_STATUS: &str = "\
@@ -270,6 +283,9 @@ fn apply_overrides(args: &TrainArgs, cfg: &mut TrainConfig) -> anyhow::Result<()
     }
     if args.no_tensorboard {
         cfg.log.tensorboard = false;
+    }
+    if let Some(n) = args.threads {
+        cfg.td3.threads = n;
     }
     Ok(())
 }

@@ -17,8 +17,9 @@ use crate::library::{LibraryConfig, PolynomialLibrary, WeightFit};
 use crate::replay::ReplayBuffer;
 use crate::stlsq::{NormalEquations, StlsqConfig};
 
-/// What the actor's constraint term `β · C(Ô(s, π(s)))` needs of a surrogate.
-pub trait Surrogate {
+/// What the actor's constraint term `β · C(Ô(s, π(s)))` needs of a surrogate. `Send`: the
+/// term may be evaluated on a second thread beside the critic's pass (`td3.threads = 2`).
+pub trait Surrogate: Send {
     /// `Ô(s, a)` for `rows` rows (`states`: `rows × state_dim`, `actions`: `rows ×
     /// action_dim`, row-major).
     fn predict(
@@ -28,16 +29,17 @@ pub trait Surrogate {
         rows: usize,
     ) -> Result<&[f32], AgentError>;
 
-    /// After [`Surrogate::predict`] on the same rows: adds `d_o[b] · ∂Ô_b/∂a` into row `b` of
-    /// `d_actions` (`rows × action_dim`), the chain rule from the prediction to the action.
-    fn add_action_vjp(
+    /// After [`Surrogate::predict`] on the same rows: `d_o[b] · ∂Ô_b/∂a` in row `b`
+    /// (`rows × action_dim`), the chain rule from the prediction to the action. The caller
+    /// adds it to the critic's action gradient; returning it rather than adding it in place
+    /// lets the two be computed at once on two threads with the same bits.
+    fn action_vjp(
         &mut self,
         states: &[f32],
         actions: &[f32],
         rows: usize,
         d_o: &[f32],
-        d_actions: &mut [f32],
-    ) -> Result<(), AgentError>;
+    ) -> Result<&[f32], AgentError>;
 }
 
 /// The constrained observable's column of row-major `observables` (`rows × observable_dim`).
@@ -230,26 +232,20 @@ impl Surrogate for NeuralSurrogate {
         Ok(&self.prediction)
     }
 
-    fn add_action_vjp(
+    fn action_vjp(
         &mut self,
         _states: &[f32],
         _actions: &[f32],
         rows: usize,
         d_o: &[f32],
-        d_actions: &mut [f32],
-    ) -> Result<(), AgentError> {
+    ) -> Result<&[f32], AgentError> {
         check_len("surrogate upstream gradient", rows, d_o.len())?;
-        check_len("action gradient", rows * self.action_dim, d_actions.len())?;
         // Ô = mean + std · z, so dL/dz = std · dL/dÔ.
         let std = self.scale_or_identity().std;
         self.d_z.clear();
         self.d_z.extend(d_o.iter().map(|&d| std * d));
         let cols = self.state_dim..self.state_dim + self.action_dim;
-        let d_a = self.net.input_grad(&mut self.ws, &self.d_z, cols)?;
-        for (acc, &g) in d_actions.iter_mut().zip(d_a) {
-            *acc += g;
-        }
-        Ok(())
+        Ok(self.net.input_grad(&mut self.ws, &self.d_z, cols)?)
     }
 }
 
@@ -515,29 +511,23 @@ impl Surrogate for LibrarySurrogate {
         Ok(&self.prediction)
     }
 
-    fn add_action_vjp(
+    fn action_vjp(
         &mut self,
         states: &[f32],
         actions: &[f32],
         rows: usize,
         d_o: &[f32],
-        d_actions: &mut [f32],
-    ) -> Result<(), AgentError> {
+    ) -> Result<&[f32], AgentError> {
         let ad = self.library.action_dim();
         check_len("surrogate upstream gradient", rows, d_o.len())?;
-        check_len("action gradient", rows * ad, d_actions.len())?;
         self.d_o_da.resize(rows * ad, 0.0);
         self.library
             .action_gradient(&self.w, states, actions, rows, &mut self.d_o_da)?;
-        for ((acc, g), &d) in d_actions
-            .chunks_exact_mut(ad)
-            .zip(self.d_o_da.chunks_exact(ad))
-            .zip(d_o)
-        {
-            for (a, &gj) in acc.iter_mut().zip(g) {
-                *a += d * gj;
+        for (g, &d) in self.d_o_da.chunks_exact_mut(ad).zip(d_o) {
+            for gj in g {
+                *gj *= d;
             }
         }
-        Ok(())
+        Ok(&self.d_o_da)
     }
 }

@@ -212,6 +212,17 @@ impl SweepPlan {
         args
     }
 
+    /// [`SweepPlan::train_args`] of a trial run `jobs` at a time: with more than one at once,
+    /// `--threads 1` (over any `td3.threads` of the config file), so that the trials, not
+    /// the threads of one update, share the cores.
+    pub fn trial_args(&self, trial: &Trial, jobs: usize) -> Vec<OsString> {
+        let mut args = self.train_args(trial);
+        if jobs > 1 {
+            args.extend(["--threads", "1"].map(OsString::from));
+        }
+        args
+    }
+
     /// Refuses to resume over finished trials that were run with other settings.
     pub fn check_finished(&self) -> Result<(), SweepError> {
         for t in self.trials().iter().filter(|t| t.is_done()) {
@@ -307,7 +318,7 @@ pub fn run_sweep(
                     let _ = tx.send(SweepEvent::Started {
                         trial: trial.clone(),
                     });
-                    let status = run_trial(plan, exe, &trial);
+                    let status = run_trial(plan, exe, &trial, jobs);
                     let _ = tx.send(SweepEvent::Done { trial, status });
                 }
             });
@@ -330,7 +341,7 @@ pub fn run_sweep(
 }
 
 /// One trial from scratch: a fresh directory, the process, its exit status.
-fn run_trial(plan: &SweepPlan, exe: &Path, trial: &Trial) -> TrialStatus {
+fn run_trial(plan: &SweepPlan, exe: &Path, trial: &Trial, jobs: usize) -> TrialStatus {
     let log = trial.log_path();
     let failed = |reason: String| TrialStatus::Failed {
         reason,
@@ -350,7 +361,7 @@ fn run_trial(plan: &SweepPlan, exe: &Path, trial: &Trial) -> TrialStatus {
     };
     let started = Instant::now();
     let status = Command::new(exe)
-        .args(plan.train_args(trial))
+        .args(plan.trial_args(trial, jobs))
         .stdin(Stdio::null())
         .stdout(out)
         .stderr(err)
@@ -1065,6 +1076,29 @@ mod tests {
         assert_eq!(args[pos("--seed") + 1], trials[4].seed.to_string());
         assert_eq!(args[pos("--agent") + 1], trials[4].agent.name());
         assert_eq!(args[pos("--out") + 1], trials[4].dir.display().to_string());
+    }
+
+    #[test]
+    fn trials_run_side_by_side_get_one_thread_each() {
+        let p = plan(Path::new("/sweep"));
+        let t = &p.trials()[0];
+        let strings = |jobs| -> Vec<String> {
+            p.trial_args(t, jobs)
+                .iter()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect()
+        };
+        let base: Vec<String> = p
+            .train_args(t)
+            .iter()
+            .map(|a| a.to_string_lossy().into_owned())
+            .collect();
+        // One at a time: the trial's own setting (config file or default) stands.
+        assert_eq!(strings(1), base);
+        // Several at once: `--threads 1`, after any --config so that it overrides the file.
+        let two = strings(2);
+        assert_eq!(two[..base.len()], base[..]);
+        assert_eq!(two[base.len()..], ["--threads", "1"]);
     }
 
     #[test]

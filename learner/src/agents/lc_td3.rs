@@ -74,18 +74,20 @@ impl Agent for LcTd3 {
         // y ← r + γ (1 − d) min_i Q'_i(s', a'), r without penalty
         self.core
             .critic_targets(batch, &batch.reward, &mut self.y)?;
-        // ξ ← argmin mean (O_ξ(s, a) − o)²
+        // ξ ← argmin mean (O_ξ(s, a) − o)², below
         observable_column(
             &batch.observables,
             self.observable_dim,
             self.constraint.observable,
             &mut self.observed,
         )?;
-        let surrogate_loss =
-            self.surrogate
-                .fit(&batch.obs, &batch.action, &self.observed, batch.size)?;
-        // Q_i ← argmin mean (Q_i(s, a) − y)²
-        let critics = self.core.update_critics(batch, &self.y)?;
+        // Q_i ← argmin mean (Q_i(s, a) − y)², beside the surrogate's step (neither reads the
+        // other's networks: with td3.threads = 2 they share the two threads).
+        let (surrogate, observed) = (&mut self.surrogate, &self.observed);
+        let (critics, surrogate_loss) = self.core.update_critics_beside(batch, &self.y, || {
+            surrogate.fit(&batch.obs, &batch.action, observed, batch.size)
+        })?;
+        let surrogate_loss = surrogate_loss?;
         // every policy_delay updates: π ← argmax mean [Q1(s, π(s)) + β C(O_ξ(s, π(s)))];
         // soft target update
         let mut actor_loss = None;

@@ -191,6 +191,47 @@ pub fn build(cfg: &TrainConfig, shape: &AgentShape) -> Result<Box<dyn Agent>, Ag
     })
 }
 
+/// Runs `a` and `b`: on this thread and a scoped second one when `threads > 1`, else `a`
+/// then `b` here. Returns both results and whether a second thread ran `b`. A thread that
+/// cannot be started runs `b` here instead: the results are the same either way, only the
+/// time differs.
+///
+/// A scoped thread per section rather than a pool: starting and joining one costs tens of
+/// microseconds (the update benchmark prints it), against 1 to 10 ms of work per section.
+pub(crate) fn join<A, B: Send>(
+    threads: usize,
+    a: impl FnOnce() -> A,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B, bool) {
+    if threads < 2 {
+        let ra = a();
+        return (ra, b(), false);
+    }
+    // `b` moves into the thread only if one starts; it waits here for the fallback.
+    let slot = std::sync::Mutex::new(Some(b));
+    let take = || slot.lock().ok().and_then(|mut f| f.take());
+    let (ra, on_thread) = std::thread::scope(|scope| {
+        let spawned = std::thread::Builder::new()
+            .name("learner-update".into())
+            .spawn_scoped(scope, || take().map(|f| f()));
+        let ra = a();
+        let on_thread = match spawned {
+            Ok(handle) => handle
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic)),
+            Err(_) => None,
+        };
+        (ra, on_thread)
+    });
+    match on_thread {
+        Some(rb) => (ra, rb, true),
+        None => {
+            let f = take().expect("the closure runs on the second thread or here");
+            (ra, f(), false)
+        }
+    }
+}
+
 /// The constrained observable must be one of the observables.
 fn check_constraint(shape: &AgentShape) -> Result<(), AgentError> {
     let k = shape.constraint.observable;

@@ -70,19 +70,29 @@ impl SparseLcTd3 {
     pub fn surrogate(&self) -> &LibrarySurrogate {
         &self.surrogate
     }
+}
 
-    /// `w ← argmin mean (L(s, a) w − o)²`, by the configured fit; returns the batch MSE.
-    fn fit_weights(&mut self, batch: &Batch, replay: &ReplayBuffer) -> Result<f32, AgentError> {
-        let (s, a, o, rows) = (&batch.obs, &batch.action, &self.observed, batch.size);
-        match self.fit {
-            LibraryFit::GradientDescent => self.surrogate.fit_gradient_step(s, a, o, rows),
-            LibraryFit::Stlsq => {
-                if self.core.updates().is_multiple_of(self.stlsq_every) {
-                    self.surrogate
-                        .refit_stlsq(replay, self.constraint.observable, &self.stlsq)?;
-                }
-                self.surrogate.mse(s, a, o, rows)
+/// `w ← argmin mean (L(s, a) w − o)²`, by the configured fit (`refit`: this update is an
+/// STLSQ refit's); returns the batch MSE. Reads neither critic, so it can run beside them.
+#[allow(clippy::too_many_arguments)]
+fn fit_weights(
+    surrogate: &mut LibrarySurrogate,
+    fit: LibraryFit,
+    stlsq: &StlsqConfig,
+    refit: bool,
+    observable: usize,
+    batch: &Batch,
+    observed: &[f32],
+    replay: &ReplayBuffer,
+) -> Result<f32, AgentError> {
+    let (s, a, o, rows) = (&batch.obs, &batch.action, observed, batch.size);
+    match fit {
+        LibraryFit::GradientDescent => surrogate.fit_gradient_step(s, a, o, rows),
+        LibraryFit::Stlsq => {
+            if refit {
+                surrogate.refit_stlsq(replay, observable, stlsq)?;
             }
+            surrogate.mse(s, a, o, rows)
         }
     }
 }
@@ -105,16 +115,24 @@ impl Agent for SparseLcTd3 {
         // y ← r + γ (1 − d) min_i Q'_i(s', a'), r without penalty
         self.core
             .critic_targets(batch, &batch.reward, &mut self.y)?;
-        // w ← argmin mean (L(s, a) w − o)²
+        // w ← argmin mean (L(s, a) w − o)², below
         observable_column(
             &batch.observables,
             self.observable_dim,
             self.constraint.observable,
             &mut self.observed,
         )?;
-        let surrogate_loss = self.fit_weights(batch, replay)?;
-        // Q_i ← argmin mean (Q_i(s, a) − y)²
-        let critics = self.core.update_critics(batch, &self.y)?;
+        // Q_i ← argmin mean (Q_i(s, a) − y)², beside the weights' fit (with td3.threads = 2
+        // they share the two threads).
+        let refit = self.core.updates().is_multiple_of(self.stlsq_every);
+        let (surrogate, observed) = (&mut self.surrogate, &self.observed);
+        let (fit, stlsq, observable) = (self.fit, &self.stlsq, self.constraint.observable);
+        let (critics, surrogate_loss) = self.core.update_critics_beside(batch, &self.y, || {
+            fit_weights(
+                surrogate, fit, stlsq, refit, observable, batch, observed, replay,
+            )
+        })?;
+        let surrogate_loss = surrogate_loss?;
         // every policy_delay updates: π ← argmax mean [Q1(s, π(s)) + β C(L(s, π(s)) w)];
         // soft target update
         let mut actor_loss = None;

@@ -27,7 +27,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::{Agent, AgentError, AgentShape, UpdateStats, named_tensors};
+use super::{Agent, AgentError, AgentShape, UpdateStats, join, named_tensors};
 use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, Td3Config};
 use crate::replay::{Batch, ReplayBuffer};
@@ -104,6 +104,38 @@ fn conditioned_states(
     Ok(())
 }
 
+/// One critic's Adam step on `mean (Q(s, a) − y)²` with its own network, optimiser,
+/// workspace and gradient buffer `d_q`; returns its loss and `Σ Q(s, a)` before the step.
+#[allow(clippy::too_many_arguments)]
+fn critic_step(
+    critic: &mut Mlp,
+    adam: &mut Adam,
+    ws: &mut Workspace,
+    d_q: &mut Vec<f32>,
+    batch: &Batch,
+    y: &[f32],
+    (sd, ad, kd): (usize, usize, usize),
+) -> Result<(f32, f64), AgentError> {
+    let b = batch.size;
+    let n = y.len() as f32;
+    stage_critic_input(ws, &batch.obs, &batch.action, &batch.alpha, b, sd, ad, kd)?;
+    let q = critic.forward_in_place(ws)?;
+    d_q.clear();
+    let mut sse = 0.0f64;
+    for (&q, &y) in q.iter().zip(y) {
+        let r = q - y;
+        sse += f64::from(r) * f64::from(r);
+        d_q.push(2.0 * r / n);
+    }
+    let q_sum = q.iter().map(|&q| f64::from(q)).sum();
+    let loss = (sse / f64::from(n)) as f32;
+    critic.zero_grad();
+    critic.backward(ws, d_q)?;
+    let (params, grads) = critic.params_and_grads_mut();
+    adam.step(params, grads)?;
+    Ok((loss, q_sum))
+}
+
 /// Seeds of the networks and the target-noise stream, derived from the run's seed:
 /// SplitMix64 of (SplitMix64 of `seed`) + k. Hashing the seed first keeps these streams
 /// apart from other roles' streams derived from the same seed by a one-level mix.
@@ -157,6 +189,12 @@ pub struct Td3Core {
     actor_ws: Workspace,
     critic1_ws: Workspace,
     critic2_ws: Workspace,
+    /// `td3.threads`: 2 runs the independent halves of an update (the two critics' steps,
+    /// the critic's and the surrogate's parts of the actor gradient) on two threads. Each
+    /// half's arithmetic and buffers are its own, so the bits do not depend on it.
+    threads: usize,
+    /// Parallel sections that ran on a second thread (tests check the two-thread path ran).
+    parallel_sections: u64,
 
     /// Base of the target-policy noise: update k draws from stream k of this generator,
     /// from its start (see [`Td3Core::critic_targets`]).
@@ -171,9 +209,10 @@ pub struct Td3Core {
     /// a' = π'(s') + noise, then π(s) for the actor step; and dL/da.
     actions: Vec<f32>,
     d_actions: Vec<f32>,
-    /// min_i Q'_i(s', a'), dL/dQ, dL/dÔ.
+    /// min_i Q'_i(s', a'), dL/dQ (Q1, and Q2's of its own for its thread), dL/dÔ.
     q_min: Vec<f32>,
     d_q: Vec<f32>,
+    d_q2: Vec<f32>,
     d_o: Vec<f32>,
     /// Conditional agents: the actor's input rows `[s, α]` (or `[s', α]`).
     actor_input: Vec<f32>,
@@ -191,6 +230,12 @@ impl Td3Core {
             return Err(AgentError::Config(
                 "td3.batch_size and td3.policy_delay must be at least 1".into(),
             ));
+        }
+        if !(1..=2).contains(&cfg.threads) {
+            return Err(AgentError::Config(format!(
+                "td3.threads must be 1 or 2, got {}",
+                cfg.threads
+            )));
         }
         let b = cfg.batch_size;
         let kd = preference_dim(rd);
@@ -218,6 +263,8 @@ impl Td3Core {
             actor_ws: actor.workspace(b),
             critic1_ws: critic1.workspace(b),
             critic2_ws: critic2.workspace(b),
+            threads: cfg.threads,
+            parallel_sections: 0,
             // θ' ← θ, φ' ← φ.
             actor_target: actor.clone(),
             critic1_target: critic1.clone(),
@@ -233,6 +280,7 @@ impl Td3Core {
             d_actions: Vec::with_capacity(b * ad),
             q_min: Vec::with_capacity(b * rd),
             d_q: Vec::with_capacity(b * rd),
+            d_q2: Vec::with_capacity(b * rd),
             d_o: Vec::with_capacity(b),
             actor_input: Vec::with_capacity(b * (sd + kd)),
         })
@@ -253,6 +301,16 @@ impl Td3Core {
 
     pub fn updates(&self) -> u64 {
         self.updates
+    }
+
+    /// Threads an update runs on (`td3.threads`: 1 or 2).
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// Parallel sections of updates so far that ran their second half on a second thread.
+    pub fn parallel_sections(&self) -> u64 {
+        self.parallel_sections
     }
 
     /// Most rows one batch may have (the workspaces' size).
@@ -387,10 +445,17 @@ impl Td3Core {
                 kd,
             )?;
         }
-        let q1 = self.critic1_target.forward_in_place(&mut self.critic1_ws)?;
+        let (target1, target2) = (&self.critic1_target, &self.critic2_target);
+        let (ws1, ws2) = (&mut self.critic1_ws, &mut self.critic2_ws);
+        let (q1, q2, two) = join(
+            self.threads,
+            || target1.forward_in_place(ws1),
+            || target2.forward_in_place(ws2),
+        );
+        self.parallel_sections += u64::from(two);
+        let (q1, q2) = (q1?, q2?);
         self.q_min.clear();
         self.q_min.extend_from_slice(q1);
-        let q2 = self.critic2_target.forward_in_place(&mut self.critic2_ws)?;
         for (m, &q) in self.q_min.iter_mut().zip(q2) {
             *m = m.min(q);
         }
@@ -416,9 +481,23 @@ impl Td3Core {
     /// components); returns each critic's loss and the batch's mean Q1(s, a), read off the
     /// forward passes the step makes anyway.
     pub fn update_critics(&mut self, batch: &Batch, y: &[f32]) -> Result<CriticStats, AgentError> {
+        self.update_critics_beside(batch, y, || ())
+            .map(|(stats, ())| stats)
+    }
+
+    /// [`Td3Core::update_critics`], with `side` (work that reads neither critic, such as the
+    /// LC agents' surrogate fit) run after Q2's step, on Q2's thread when `td3.threads = 2`.
+    /// With one thread the order is Q1, Q2, `side`; the two critics' steps are independent
+    /// given the batch and `y` (each its own network, optimiser, workspace and gradient
+    /// buffer), so either way every number is the same.
+    pub fn update_critics_beside<R: Send>(
+        &mut self,
+        batch: &Batch,
+        y: &[f32],
+        side: impl FnOnce() -> R + Send,
+    ) -> Result<(CriticStats, R), AgentError> {
         self.check_batch(batch)?;
         let b = batch.size;
-        let n = (b * self.reward_dim) as f32;
         if y.len() != b * self.reward_dim {
             return Err(AgentError::Config(format!(
                 "critic targets: expected {} values, got {}",
@@ -426,47 +505,39 @@ impl Td3Core {
                 y.len()
             )));
         }
-        let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
-        let mut losses = [0.0f32; 2];
-        let mut q_sum = 0.0f64;
-        for (i, (critic, adam, ws)) in [
-            (
-                &mut self.critic1,
-                &mut self.critic1_adam,
-                &mut self.critic1_ws,
-            ),
-            (
-                &mut self.critic2,
-                &mut self.critic2_adam,
-                &mut self.critic2_ws,
-            ),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            stage_critic_input(ws, &batch.obs, &batch.action, &batch.alpha, b, sd, ad, kd)?;
-            let q = critic.forward_in_place(ws)?;
-            self.d_q.clear();
-            let mut sse = 0.0f64;
-            for (&q, &y) in q.iter().zip(y) {
-                let r = q - y;
-                sse += f64::from(r) * f64::from(r);
-                self.d_q.push(2.0 * r / n);
-            }
-            if i == 0 {
-                q_sum = q.iter().map(|&q| f64::from(q)).sum();
-            }
-            losses[i] = (sse / f64::from(n)) as f32;
-            critic.zero_grad();
-            critic.backward(ws, &self.d_q)?;
-            let (params, grads) = critic.params_and_grads_mut();
-            adam.step(params, grads)?;
-        }
-        Ok(CriticStats {
-            critic1_loss: losses[0],
-            critic2_loss: losses[1],
-            q_mean: (q_sum / f64::from(n)) as f32,
-        })
+        let dims = (self.state_dim, self.action_dim, self.alpha_dim);
+        let Self {
+            critic1,
+            critic2,
+            critic1_adam,
+            critic2_adam,
+            critic1_ws,
+            critic2_ws,
+            d_q,
+            d_q2,
+            threads,
+            parallel_sections,
+            ..
+        } = self;
+        let (first, (second, side), two) = join(
+            *threads,
+            || critic_step(critic1, critic1_adam, critic1_ws, d_q, batch, y, dims),
+            || {
+                let step = critic_step(critic2, critic2_adam, critic2_ws, d_q2, batch, y, dims);
+                (step, side())
+            },
+        );
+        *parallel_sections += u64::from(two);
+        let ((loss1, q_sum), (loss2, _)) = (first?, second?);
+        let n = (b * self.reward_dim) as f32;
+        Ok((
+            CriticStats {
+                critic1_loss: loss1,
+                critic2_loss: loss2,
+                q_mean: (q_sum / f64::from(n)) as f32,
+            },
+            side,
+        ))
     }
 
     /// The actor's objective `J(a) = mean_b [α_b · Q1(s_b, a_b, α_b) + β C(Ô(s_b, a_b))]` at
@@ -486,57 +557,77 @@ impl Td3Core {
     ) -> Result<(f32, &[f32]), AgentError> {
         let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
         check_rows("preference rows", alpha.len(), rows * kd)?;
-        stage_critic_input(
-            &mut self.critic1_ws,
-            states,
-            actions,
-            alpha,
-            rows,
-            sd,
-            ad,
-            kd,
-        )?;
-        let q = self.critic1.forward_in_place(&mut self.critic1_ws)?;
-        let mut objective;
-        self.d_q.clear();
-        if kd == 0 {
-            // mean Q1(s, a) and d(−mean Q1)/da through Q1's action columns.
-            objective = q.iter().map(|&q| f64::from(q)).sum::<f64>() / rows as f64;
-            self.d_q.resize(rows, -1.0 / rows as f32);
+        // Q1's part and the constraint's part read the same actions and nothing of each
+        // other's: with two threads they run at once, and the constraint's gradient is added
+        // afterwards, as one thread adds it.
+        let threads = if constraint.is_some() {
+            self.threads
         } else {
-            // mean α · Q1(s, a, α): component j of row b has weight α_bj, so its upstream
-            // gradient in the loss −J is −α_bj / B.
-            objective = q
-                .iter()
-                .zip(alpha)
-                .map(|(&q, &w)| f64::from(w) * f64::from(q))
-                .sum::<f64>()
-                / rows as f64;
-            self.d_q.extend(alpha.iter().map(|&w| -w / rows as f32));
-        }
-        let d_a = self
-            .critic1
-            .input_grad(&mut self.critic1_ws, &self.d_q, sd..sd + ad)?;
-        self.d_actions.clear();
-        self.d_actions.extend_from_slice(d_a);
-
-        // + β C(Ô(s, a)): d(−β C/B)/da = −(β/B) C'(Ô) ∂Ô/∂a.
-        if let Some(term) = constraint {
-            let o_hat = term.surrogate.predict(states, actions, rows)?;
+            1
+        };
+        let Self {
+            critic1,
+            critic1_ws,
+            d_q,
+            d_o,
+            d_actions,
+            parallel_sections,
+            ..
+        } = self;
+        let critic_part = || -> Result<f64, AgentError> {
+            stage_critic_input(critic1_ws, states, actions, alpha, rows, sd, ad, kd)?;
+            let q = critic1.forward_in_place(critic1_ws)?;
+            let objective;
+            d_q.clear();
+            if kd == 0 {
+                // mean Q1(s, a) and d(−mean Q1)/da through Q1's action columns.
+                objective = q.iter().map(|&q| f64::from(q)).sum::<f64>() / rows as f64;
+                d_q.resize(rows, -1.0 / rows as f32);
+            } else {
+                // mean α · Q1(s, a, α): component j of row b has weight α_bj, so its
+                // upstream gradient in the loss −J is −α_bj / B.
+                objective = q
+                    .iter()
+                    .zip(alpha)
+                    .map(|(&q, &w)| f64::from(w) * f64::from(q))
+                    .sum::<f64>()
+                    / rows as f64;
+                d_q.extend(alpha.iter().map(|&w| -w / rows as f32));
+            }
+            let d_a = critic1.input_grad(critic1_ws, d_q, sd..sd + ad)?;
+            d_actions.clear();
+            d_actions.extend_from_slice(d_a);
+            Ok(objective)
+        };
+        // β C(Ô(s, a)): d(−β C/B)/da = −(β/B) C'(Ô) ∂Ô/∂a.
+        let constraint_part = move || -> Result<Option<(f64, &[f32])>, AgentError> {
+            let Some(term) = constraint else {
+                return Ok(None);
+            };
+            let surrogate = term.surrogate;
+            let o_hat = surrogate.predict(states, actions, rows)?;
             let beta = f64::from(term.beta);
             let mut penalty = 0.0f64;
-            self.d_o.clear();
+            d_o.clear();
             for &o in o_hat {
                 let o = f64::from(o);
                 penalty += term.constraint.value(o);
-                self.d_o
-                    .push((-beta * term.constraint.derivative(o) / rows as f64) as f32);
+                d_o.push((-beta * term.constraint.derivative(o) / rows as f64) as f32);
             }
-            objective += beta * penalty / rows as f64;
-            term.surrogate
-                .add_action_vjp(states, actions, rows, &self.d_o, &mut self.d_actions)?;
+            let vjp = surrogate.action_vjp(states, actions, rows, d_o)?;
+            Ok(Some((beta * penalty / rows as f64, vjp)))
+        };
+        let (critic, constraint, two) = join(threads, critic_part, constraint_part);
+        *parallel_sections += u64::from(two);
+        let mut objective = critic?;
+        if let Some((term, vjp)) = constraint? {
+            check_rows("constraint action gradient", vjp.len(), d_actions.len())?;
+            objective += term;
+            for (acc, &g) in d_actions.iter_mut().zip(vjp) {
+                *acc += g;
+            }
         }
-        Ok((objective as f32, &self.d_actions))
+        Ok((objective as f32, d_actions))
     }
 
     /// One Adam step of the actor on `−J(π(s))` ([`Td3Core::actor_objective_gradient`]);

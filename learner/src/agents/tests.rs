@@ -1036,3 +1036,111 @@ fn td3_penalty_weight_scales_the_penalty_in_its_reward() {
     assert!(Td3::new(&cfg.td3, &shape(), 0.0, 1).is_err());
     assert!(Td3::new(&cfg.td3, &shape(), f64::NAN, 1).is_err());
 }
+
+/// Every tensor of two agents, bit for bit (`to_bits`: −0 and NaN payloads count), naming
+/// the first that differs.
+fn assert_same_bits(a: &dyn Agent, b: &dyn Agent, label: &str) {
+    let (x, y) = (a.tensors(), b.tensors());
+    assert_eq!(x.len(), y.len(), "{label}");
+    for ((name, shape, p), (other, other_shape, q)) in x.iter().zip(&y) {
+        assert_eq!((name, shape), (other, other_shape), "{label}");
+        let first = p
+            .iter()
+            .zip(q)
+            .position(|(p, q)| p.to_bits() != q.to_bits());
+        assert!(first.is_none(), "{label}: {name}[{first:?}] differs");
+    }
+}
+
+/// `td3.threads = 2` runs the critics' steps, the surrogate's fit and the two parts of the
+/// actor gradient on two threads; every agent must end, from the same seed and batches, with
+/// the same bits as with one thread: networks and targets, Adam's moments, generators and
+/// counters. Batches mix terminal and continuing rows (the target networks run, and their
+/// two forward passes go on two threads), and the default policy delay of 2 alternates
+/// updates with and without the actor's step.
+#[test]
+fn two_threads_per_update_give_the_same_bits_as_one() {
+    let cases = [
+        (AgentKind::Td3, LibraryFit::GradientDescent),
+        (AgentKind::LcTd3, LibraryFit::GradientDescent),
+        (AgentKind::SparseLcTd3, LibraryFit::GradientDescent),
+        (AgentKind::SparseLcTd3, LibraryFit::Stlsq),
+    ];
+    for (kind, fit) in cases {
+        let label = format!("{kind:?} {fit:?}");
+        let mut cfg = config(kind, 17);
+        cfg.constraint.library_fit = fit;
+        cfg.constraint.stlsq_every = 3;
+        let with = |threads: usize| {
+            let mut cfg = cfg.clone();
+            cfg.td3.threads = threads;
+            build(&cfg, &shape()).unwrap()
+        };
+        let (mut one, mut two) = (with(1), with(2));
+        let initial = one.tensors();
+        // A buffer for the STLSQ refits (which read all of it) and the batches' source.
+        let mut replay = ReplayBuffer::new(transition_shape(), 512);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..512 {
+            let s: Vec<f32> = (0..STATE_DIM)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let a: Vec<f32> = (0..ACTION_DIM)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            push_step(&mut replay, &s, &a, 1.0);
+        }
+        for i in 0..12 {
+            let batch = random_batch(&mut rng, 64, i % 3 == 0);
+            let stats = (
+                one.update(&batch, &replay).unwrap(),
+                two.update(&batch, &replay).unwrap(),
+            );
+            assert_eq!(
+                format!("{:?}", stats.0),
+                format!("{:?}", stats.1),
+                "{label}"
+            );
+        }
+        assert_same_bits(one.as_ref(), two.as_ref(), &label);
+        // Debug prints every f32 and f64 so that it reads back exactly (−0 included).
+        let state = |a: &dyn Agent| format!("{:?}", a.save_state());
+        assert_eq!(state(one.as_ref()), state(two.as_ref()), "{label}");
+
+        // The comparison has something to find: the updates moved the networks, the twin
+        // critics differ (swapping their work would show), and the second agent's parallel
+        // sections did run on a second thread.
+        let moved = |t: &[(String, Vec<usize>, Vec<f32>)], name: &str| {
+            let i = t.iter().position(|(n, _, _)| n == name).unwrap();
+            (t[i].2.clone(), initial[i].2.clone())
+        };
+        let tensors = one.tensors();
+        for name in ["actor.layers.0.weight", "critic1.layers.0.weight"] {
+            let (now, before) = moved(&tensors, name);
+            assert_ne!(now, before, "{label}: {name} did not move");
+        }
+        let (c1, _) = moved(&tensors, "critic1.layers.1.weight");
+        let (c2, _) = moved(&tensors, "critic2.layers.1.weight");
+        assert_ne!(c1, c2, "{label}");
+        assert_eq!(one.core().parallel_sections(), 0, "{label}");
+        // Two sections per update at least: the critics, and the actor's gradient (LC
+        // agents) or the target critics (continuing rows).
+        assert!(two.core().parallel_sections() >= 12, "{label}");
+        assert_eq!(two.core().threads(), 2);
+    }
+}
+
+#[test]
+fn a_thread_count_other_than_one_or_two_is_refused_naming_it() {
+    for threads in [0, 3] {
+        let mut cfg = config(AgentKind::Td3, 1);
+        cfg.td3.threads = threads;
+        let e = cfg.validate().expect_err("outside 1..=2").to_string();
+        assert!(
+            e.contains("td3.threads") && e.contains(&threads.to_string()),
+            "{e}"
+        );
+        let e = build(&cfg, &shape()).err().expect("refused").to_string();
+        assert!(e.contains(&format!("got {threads}")), "{e}");
+    }
+}
