@@ -1,4 +1,5 @@
-//! The agents' own update, timed on one thread: `cargo bench -p lcrl-learner --bench update`.
+//! The agents' own update, timed at `td3.threads = 1` and `2`:
+//! `cargo bench -p lcrl-learner --bench update`.
 //!
 //! Each row builds the agent `learner train` would build for the problem (its shipped
 //! defaults, `TrainConfig::defaults`), with `td3.policy_delay = 1` so that the actor steps on
@@ -29,6 +30,12 @@
 //! measured for its own shape and stride pattern (products with a dimension of 1, which
 //! lcrl-nn computes without sgemm, at the 256³ rate). Times are the fastest of 20 chunks,
 //! for the updates and the sgemm rates alike, all taken round-robin (see `Timer`).
+//!
+//! The same update is timed again with `td3.threads = 2` (the critics' steps, the LC
+//! agents' surrogate fit and the two parts of the actor gradient on two threads; same
+//! results) beside the one-thread time, with the speedup. The two-thread column needs two
+//! idle cores to mean anything: run it pinned, e.g. `taskset -c 0,1 cargo bench ...`. The
+//! last lines time starting and joining one scoped thread, what each parallel section pays.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -227,9 +234,10 @@ struct Bench {
 }
 
 impl Bench {
-    fn new(problem: &str, kind: AgentKind) -> (Self, usize) {
+    fn new(problem: &str, kind: AgentKind, threads: usize) -> (Self, usize) {
         let mut cfg = TrainConfig::defaults(problem, kind);
         cfg.td3.policy_delay = 1;
+        cfg.td3.threads = threads;
         assert_eq!(
             (cfg.td3.batch_size, cfg.td3.hidden.as_slice()),
             (BATCH, &HIDDEN[..])
@@ -323,15 +331,17 @@ fn main() {
     let mut dims = Vec::new();
     for problem in &problems {
         for kind in AGENTS {
-            let (mut bench, n) = Bench::new(problem, kind);
+            let (mut bench, n) = Bench::new(problem, kind, 1);
+            let (mut bench2, _) = Bench::new(problem, kind, 2);
             let prods = update_products(n, kind);
             for p in &prods {
                 if p.m > 1 && p.k > 1 && p.n > 1 && !shapes.contains(p) {
                     shapes.push(*p);
                 }
             }
-            let timer = Timer::new(move || bench.update(), Duration::from_millis(50));
-            rows.push((problem.as_str(), n, kind, prods, timer));
+            let timer = Timer::new(move || bench.update(), Duration::from_millis(40));
+            let timer2 = Timer::new(move || bench2.update(), Duration::from_millis(40));
+            rows.push((problem.as_str(), n, kind, prods, timer, timer2));
         }
         dims.push(rows.last().map_or(0, |r| r.1));
     }
@@ -354,9 +364,23 @@ fn main() {
         })
         .collect();
 
+    // What a parallel section pays on top of its work: start one scoped thread, join it.
+    let mut spawn = Timer::new(
+        || {
+            std::thread::scope(|s| {
+                s.spawn(|| black_box(1u32));
+            })
+        },
+        Duration::from_millis(5),
+    );
+
     let mut all: Vec<&mut Timer> = sgemm.iter_mut().map(|(_, t)| t).collect();
-    all.extend(rows.iter_mut().map(|(_, _, _, _, t)| t));
+    for (_, _, _, _, t1, t2) in rows.iter_mut() {
+        all.push(t1);
+        all.push(t2);
+    }
     all.extend(acts.iter_mut().map(|(_, t)| t));
+    all.push(&mut spawn);
     run_rounds(&mut all);
 
     let rate = |p: &Product| -> f64 {
@@ -370,7 +394,8 @@ fn main() {
     };
     let peak = rate(&square);
     println!(
-        "lcrl agents' update (Agent::update, policy_delay 1): batch {BATCH}, hidden 256-256, one thread"
+        "lcrl agents' update (Agent::update, policy_delay 1): batch {BATCH}, hidden 256-256; \
+         GFLOP/s and floors at td3.threads = 1"
     );
     println!(
         "sgemm 256x256x256 (x Wt pattern): {:.1} GFLOP/s",
@@ -378,19 +403,21 @@ fn main() {
     );
     println!();
     println!(
-        "| problem | dim | agent | MFLOP/update | ms/update | GFLOP/s | floor ms (a) | ratio (a) | floor ms (b) | ratio (b) |"
+        "| problem | dim | agent | MFLOP/update | ms/update 1 thread | ms/update 2 threads | speedup | GFLOP/s | floor ms (a) | ratio (a) | floor ms (b) | ratio (b) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
-    for (problem, n, kind, prods, timer) in &rows {
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for (problem, n, kind, prods, timer, timer2) in &rows {
         let flops: f64 = prods.iter().map(Product::flops).sum();
         let floor_a = flops / peak;
         let floor_b: f64 = prods.iter().map(|p| p.flops() / rate(p)).sum();
-        let secs = timer.best;
+        let (secs, secs2) = (timer.best, timer2.best);
         println!(
-            "| {problem} | {n} | {} | {:.1} | {:.3} | {:.1} | {:.3} | {:.2} | {:.3} | {:.2} |",
+            "| {problem} | {n} | {} | {:.1} | {:.3} | {:.3} | {:.2} | {:.1} | {:.3} | {:.2} | {:.3} | {:.2} |",
             kind.name(),
             flops / 1e6,
             secs * 1e3,
+            secs2 * 1e3,
+            secs / secs2,
             flops / secs / 1e9,
             floor_a * 1e3,
             secs / floor_a,
@@ -404,6 +431,12 @@ fn main() {
     for (n, t) in &acts {
         println!("  n = {n:>3}: {:.1} us", t.best * 1e6);
     }
+
+    println!();
+    println!(
+        "one scoped thread started and joined: {:.1} us",
+        spawn.best * 1e6
+    );
 
     println!();
     println!("sgemm rate per product (m x k x n, pattern): GFLOP/s");

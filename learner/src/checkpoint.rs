@@ -1065,6 +1065,8 @@ mod tests {
         let state = sample_state();
         let mut cfg = TrainConfig::defaults("8d", crate::config::AgentKind::Td3);
         cfg.steps += 100;
+        // Threads per update change the time, not the bits: a resume may choose them.
+        cfg.td3.threads = 3 - cfg.td3.threads;
         assert!(
             config_differences(&state, &cfg, Path::new("s"))
                 .expect("diff")

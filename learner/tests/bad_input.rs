@@ -80,8 +80,36 @@ fn every_out_of_range_number_exits_2_naming_its_key() {
         ("pendulum", "[constraint]\ntmax = 0.0\n", "constraint.tmax"),
         ("pendulum", "[constraint]\ntmax = -2.0\n", "constraint.tmax"),
         ("pendulum", "[constraint]\ntmax = nan\n", "constraint.tmax"),
+        (
+            "8d",
+            "[td3]\nthreads = 3\n",
+            "td3.threads must be 1 or 2, got 3",
+        ),
+        (
+            "8d",
+            "[td3]\nthreads = 0\n",
+            "td3.threads must be 1 or 2, got 0",
+        ),
     ] {
         assert_refused(dir, problem, toml, key);
+    }
+}
+
+#[test]
+fn a_threads_flag_other_than_1_or_2_exits_2_naming_the_value() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    for bad in ["3", "0", "two"] {
+        let o = learner(
+            tmp.path(),
+            &["--steps", "20", "--threads", bad, "--out", "run"],
+        );
+        assert_eq!(o.status.code(), Some(2), "--threads {bad}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(
+            e.contains("--threads") && e.contains(&format!("\"{bad}\"")),
+            "{e}"
+        );
+        assert!(!tmp.path().join("run").exists());
     }
 }
 
