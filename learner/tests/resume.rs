@@ -115,7 +115,7 @@ fn a_resumed_run_ends_bit_identical_to_an_uninterrupted_one() {
         config("pendulum", AgentKind::Td3, 1500),
     ];
     let every = 400;
-    for cfg in cases {
+    for (i, cfg) in cases.into_iter().enumerate() {
         let name = format!("{} {}", cfg.problem, cfg.agent.name());
         let tmp = tempfile::tempdir().expect("tempdir");
         let (straight, broken) = (tmp.path().join("straight"), tmp.path().join("broken"));
@@ -147,8 +147,17 @@ fn a_resumed_run_ends_bit_identical_to_an_uninterrupted_one() {
         assert_eq!(state.replay.inserted(), expected_step, "{name}");
         assert!(metrics(&broken).iter().any(|r| r[0] == "1250"));
 
-        let resumed = train_serial_with(&cfg, &broken, &mut CrashAt(None), &options(every, true))
-            .unwrap_or_else(|e| panic!("{name}: resume: {e}"));
+        // Every other case resumes with two threads per update: a resume may change them,
+        // and the bits must not depend on them.
+        let mut resume_cfg = cfg.clone();
+        resume_cfg.td3.threads = 1 + i % 2;
+        let resumed = train_serial_with(
+            &resume_cfg,
+            &broken,
+            &mut CrashAt(None),
+            &options(every, true),
+        )
+        .unwrap_or_else(|e| panic!("{name}: resume: {e}"));
         same_summary(&reference, &resumed);
         assert_eq!(
             weights(&straight),
@@ -326,8 +335,18 @@ fn a_resume_with_a_different_flag_is_refused_naming_it() {
     let stderr = String::from_utf8_lossy(&other_seed.stderr);
     assert_eq!(other_seed.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("seed: 3 → 4"), "{stderr}");
-    // Nothing was changed by the refused resume: the same flags (or none) continue it.
-    let same = learner(&["--resume", dir_arg, "--steps", "300", "--seed", "3"]);
+    // Nothing was changed by the refused resume: the same flags (or none) continue it, with
+    // any threads per update (they change the time, not the results).
+    let same = learner(&[
+        "--resume",
+        dir_arg,
+        "--steps",
+        "300",
+        "--seed",
+        "3",
+        "--threads",
+        "2",
+    ]);
     assert!(
         same.status.success(),
         "{}",
