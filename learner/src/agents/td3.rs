@@ -14,6 +14,11 @@
 //!
 //! Actions are in the normalised units `[−1, 1]` of the actor's tanh output.
 //!
+//! With `td3.threads = 2` the steps of Q1 and Q2 (with the LC agents' surrogate fit beside
+//! Q2's), the two target critics, and the critic's and constraint's parts of the actor
+//! gradient run on two threads (`agents::join`); each part keeps its own buffers, so the
+//! results are the same bits as with one thread.
+//!
 //! **Conditional multi-objective agents** (`reward_dim = k > 1`): every transition carries the
 //! preference weights α of its episode (one per objective, on the simplex). α is appended to
 //! the actor's input, `π(s | α)` reads `[s, α]`, and to the critics', `Q(s, a, α)` reads
