@@ -4,7 +4,8 @@
 Optional and not part of CI (PyTorch is a large install). Usage:
 
     python3 -m venv .venv-torch && .venv-torch/bin/pip install torch
-    .venv-torch/bin/python bench/torch_update.py          # prints ms per update
+    .venv-torch/bin/python bench/torch_update.py          # prints ms per update, 1 thread
+    .venv-torch/bin/python bench/torch_update.py --threads 2
     cargo bench -p lcrl-learner --bench update             # the agents' own update in lcrl
 
 Run both in one session on an otherwise idle machine and compare the ms columns.
@@ -14,13 +15,13 @@ MSE against y = r, backward, Adam), for lc-td3 also the surrogate O(s, a) -> E, 
 actor step through Q1 (and O for lc-td3: beta * C(O)), Adam, and Polyak averaging of the
 targets. Batch 256, hidden 256-256, state and action dimension n.
 """
+import argparse
 import copy
 import time
 
 import torch
 from torch import nn
 
-torch.set_num_threads(1)
 BATCH, HIDDEN, DIMS, TAU, BETA = 256, 256, (8, 16, 32, 197), 0.005, 20.0
 
 
@@ -74,6 +75,9 @@ def update(nets, targets, opts, s, a, r, e, lo, hi):
 
 
 def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--threads", type=int, default=1, help="intra-op threads (default 1)")
+    torch.set_num_threads(parser.parse_args().threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
     print("| dim | agent | ms/update |")
     print("|---|---|---|")
