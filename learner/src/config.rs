@@ -125,7 +125,8 @@ pub struct Td3Config {
 /// `td3.threads` when neither a config file nor `--threads` sets it. One thread: the
 /// learner shares its machine with the actors and env-server of a distributed run, with a
 /// sweep's other trials, or with other runs, and the second thread only pays where a whole
-/// core is idle (docs/benchmarks.md, "Two threads per update"). `learner sweep --jobs N`
+/// core is idle: 1.2–1.36× per update on two idle cores, 1.05–1.12× end to end, and mostly
+/// slower with the second core busy (docs/benchmarks.md, "Two threads per update"). `learner sweep --jobs N`
 /// with N > 1 gives every trial one thread whatever this is.
 pub const DEFAULT_THREADS: usize = 1;
 
