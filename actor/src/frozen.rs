@@ -23,7 +23,7 @@ use lcrl_proto::{ClientError, RunId, SpecInfo, Status, Termination};
 use tracing::{info, warn};
 
 use crate::remote::{Rejoin, RemoteEnv, RemoteError, server_lost};
-use crate::to_env_units;
+use lcrl_physics::to_env_units;
 
 /// One attempt to find a restarted env-server's spec.
 const RECONNECT_SLICE: Duration = Duration::from_millis(500);

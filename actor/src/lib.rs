@@ -10,7 +10,7 @@ pub mod process;
 pub mod remote;
 
 use lcrl_nn::Mlp;
-use lcrl_physics::{Env, EnvError, Step};
+use lcrl_physics::{Env, EnvError, Step, to_env_units};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -52,17 +52,6 @@ impl Exploration {
         let decays = steps.checked_div(self.decay_every).unwrap_or(0);
         self.sigma * self.decay.powi(decays.min(i32::MAX as u64) as i32)
     }
-}
-
-/// Map a normalised action in `[−1, 1]` to the environment's bounds.
-pub fn to_env_units(action: &[f32], low: &[f64], high: &[f64], out: &mut Vec<f64>) {
-    out.clear();
-    out.extend(
-        action
-            .iter()
-            .zip(low.iter().zip(high))
-            .map(|(&a, (&lo, &hi))| lo + (f64::from(a) + 1.0) / 2.0 * (hi - lo)),
-    );
 }
 
 /// What one step produced, for the caller's bookkeeping: lent from the actor's own

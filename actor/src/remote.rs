@@ -5,15 +5,14 @@
 use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
-use lcrl_nn::{Activation, Layout, Mlp};
+use lcrl_nn::{Layout, Mlp};
 use lcrl_physics::{BandConstraint, Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::publisher::Publisher;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::ipc;
 use lcrl_proto::register::RegisterError;
 use lcrl_proto::runtime::{
-    ACTIVATION_IDENTITY, ACTIVATION_RELU, ACTIVATION_TANH, MAX_LAYERS, PolicyHeader, RuntimeError,
-    TransitionMsg, TransitionSample, loan_transition, per_actor_seed,
+    PolicyHeader, RuntimeError, TransitionMsg, TransitionSample, loan_transition, per_actor_seed,
 };
 use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo};
 
@@ -522,27 +521,9 @@ impl PolicyUpdate {
 
     /// The network layout the header describes.
     pub fn layout(&self) -> Result<Layout, RemoteError> {
-        let h = &self.header;
-        let layers = h.layers as usize;
-        if layers == 0 || layers > MAX_LAYERS {
-            return Err(RemoteError::Mismatch(format!(
-                "policy header has {layers} layers (1 to {MAX_LAYERS} supported)"
-            )));
-        }
-        let sizes = h.sizes[..=layers].iter().map(|&s| s as usize).collect();
-        let activations = h.activations[..layers]
-            .iter()
-            .map(|&a| match a {
-                ACTIVATION_IDENTITY => Ok(Activation::Identity),
-                ACTIVATION_RELU => Ok(Activation::Relu),
-                ACTIVATION_TANH => Ok(Activation::Tanh),
-                other => Err(RemoteError::Mismatch(format!(
-                    "unknown activation code {other} in the policy header"
-                ))),
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        Layout::new(sizes, activations)
-            .map_err(|e| RemoteError::Mismatch(format!("policy header layout: {e}")))
+        self.header
+            .layout()
+            .map_err(|e| RemoteError::Mismatch(e.to_string()))
     }
 
     /// Build the policy, refusing weights whose layout hash is not the layout's.
@@ -573,32 +554,6 @@ pub fn check_hash(layout: &Layout, header: &PolicyHeader) -> Result<(), RemoteEr
             header.layout_hash
         )));
     }
-    Ok(())
-}
-
-/// The header fields describing `layout` (sizes, activation codes, hash).
-pub fn describe_layout(layout: &Layout, header: &mut PolicyHeader) -> Result<(), RuntimeError> {
-    let layers = layout.activations().len();
-    if layers > MAX_LAYERS {
-        return Err(RuntimeError::TooLarge {
-            what: "policy layers",
-            got: layers,
-            max: MAX_LAYERS,
-        });
-    }
-    header.layers = layers as u32;
-    for (slot, &s) in header.sizes.iter_mut().zip(layout.sizes()) {
-        *slot = s as u32;
-    }
-    for (slot, &a) in header.activations.iter_mut().zip(layout.activations()) {
-        *slot = match a {
-            Activation::Identity => ACTIVATION_IDENTITY,
-            Activation::Relu => ACTIVATION_RELU,
-            Activation::Tanh => ACTIVATION_TANH,
-        };
-    }
-    header.layout_hash = layout.hash();
-    header.param_count = layout.param_count() as u64;
     Ok(())
 }
 

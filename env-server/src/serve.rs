@@ -215,10 +215,7 @@ pub struct EnvService {
 /// A per-actor seed: the server's seed and the actor id mixed (splitmix64), so actors draw
 /// different but reproducible start states.
 fn actor_seed(seed: u64, actor_id: u64) -> u64 {
-    let mut z = seed ^ actor_id.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
+    lcrl_proto::seed::stream(seed, actor_id)
 }
 
 impl EnvService {

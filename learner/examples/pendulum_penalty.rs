@@ -45,7 +45,7 @@ fn main() -> anyhow::Result<()> {
         loop {
             let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
             actor.act(&o, &mut action)?;
-            lcrl_actor::to_env_units(&action, &spec.action_low, &spec.action_high, &mut torque);
+            lcrl_physics::to_env_units(&action, &spec.action_low, &spec.action_high, &mut torque);
             let step = env.step(&torque)?;
             ret += step.reward[0];
             penalty += step.constraint;

@@ -13,6 +13,7 @@ use std::collections::BTreeMap;
 
 use lcrl_proto::register::{RegisterRequest, RegisterStatus};
 use lcrl_proto::runtime::{MAX_ACTORS, RUNTIME_VERSION, TransitionMsg, TransitionView};
+use lcrl_proto::seed::mix64;
 use serde::{Deserialize, Serialize};
 
 use crate::replay::ReplayBuffer;
@@ -107,13 +108,6 @@ pub struct Registry {
     pub actors: BTreeMap<u64, Registration>,
 }
 
-/// SplitMix64's finaliser: a bijective mix of 64 bits.
-fn mix(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 impl Registry {
     /// A registry with a fresh random key (from the operating system's generator).
     pub fn new() -> Self {
@@ -126,7 +120,7 @@ impl Registry {
     /// The token of `actor_id`'s `incarnation` in this run. Never 0, which a sender that
     /// did not register leaves in its messages.
     pub fn token(&self, actor_id: u64, incarnation: u64) -> u64 {
-        let t = mix(self.key ^ mix(actor_id.wrapping_add(mix(incarnation))));
+        let t = mix64(self.key ^ mix64(actor_id.wrapping_add(mix64(incarnation))));
         t.max(1)
     }
 

@@ -31,7 +31,6 @@
 //! previous checkpoint or the new one. Distributed mode encodes the bytes on its training
 //! thread ([`distributed_state_bytes`]) and writes them from another ([`write_files`]).
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use lcrl_actor::{Actor, ActorState};
@@ -41,6 +40,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::agents::{Agent, AgentError};
+use crate::atomic_file;
 use crate::config::TrainConfig;
 use crate::distributed::TransportStats;
 use crate::replay::ReplayBuffer;
@@ -464,19 +464,10 @@ pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<TrainingState, Checkpoint
     Ok(state)
 }
 
-/// Writes `bytes` to `dir/name` atomically: a temporary file in the same directory,
-/// synced, then renamed over the old one. The temporary name is this process's and
-/// thread's own, so a writer thread and the training thread never share one.
+/// Writes `bytes` to `dir/name` atomically ([`atomic_file::replace`]).
 fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let thread = format!("{:?}", std::thread::current().id());
-    let thread: String = thread.chars().filter(char::is_ascii_digit).collect();
-    let tmp = dir.join(format!(".{name}.{}-{thread}.tmp", std::process::id()));
     let path = dir.join(name);
-    let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
-    f.write_all(bytes).map_err(io_err(&tmp))?;
-    f.sync_all().map_err(io_err(&tmp))?;
-    drop(f);
-    std::fs::rename(&tmp, &path).map_err(io_err(&path))
+    atomic_file::replace(&path, bytes).map_err(io_err(&path))
 }
 
 /// Writes each `(name, bytes)` into `dir` atomically, in order, then syncs the directory so
@@ -487,9 +478,7 @@ pub fn write_files(dir: &Path, files: &[(&str, &[u8])]) -> Result<(), Checkpoint
     for (name, bytes) in files {
         write_atomic(dir, name, bytes)?;
     }
-    std::fs::File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(io_err(dir))
+    atomic_file::sync_dir(dir).map_err(io_err(dir))
 }
 
 /// Writes `dir/state.bin` atomically.

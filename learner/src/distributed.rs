@@ -46,7 +46,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
-use lcrl_actor::remote::{Rejoin, RemoteEnv, RemoteError, describe_layout, server_lost};
+use lcrl_actor::remote::{Rejoin, RemoteEnv, RemoteError, server_lost};
 use lcrl_physics::{Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
@@ -1219,7 +1219,7 @@ fn train_loop(
         preferences: shape.reward_dim as u32,
         ..Default::default()
     };
-    describe_layout(agent.policy().layout(), &mut header)?;
+    header.set_layout(agent.policy().layout())?;
     // `transitions` of a publication: the sequence numbers it accounts for, summed over
     // actors (inserted, and refused or lost ones: a lockstep actor waiting for weights
     // that account for its transition must not wait for one that will never be inserted).

@@ -3,6 +3,7 @@
 
 pub mod admission;
 pub mod agents;
+pub mod atomic_file;
 pub mod budget;
 pub mod checkpoint;
 pub mod config;

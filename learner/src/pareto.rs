@@ -162,7 +162,7 @@ pub fn evaluate_front(
         eval.states.extend_from_slice(&conditioned);
         conditioned.extend_from_slice(&alpha);
         policy.act(&conditioned, &mut action)?;
-        lcrl_actor::to_env_units(
+        lcrl_physics::to_env_units(
             &action,
             &spec.action_low,
             &spec.action_high,

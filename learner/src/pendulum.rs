@@ -3,7 +3,7 @@
 //!
 //! The library sees the observation `(s0, s1, s2) = (cos θ, sin θ, θ̇)` and the actor's action
 //! `a0 ∈ [−1, 1]`, which the learner maps to the torque `u = low + (a0 + 1)/2 · (high − low)`
-//! (`lcrl_actor::to_env_units`; `u = 2 a0` for Pendulum's `[−2, 2]`). The environment steps
+//! (`lcrl_physics::to_env_units`; `u = 2 a0` for Pendulum's `[−2, 2]`). The environment steps
 //! `θ̇' = clip(θ̇ + (3g/(2l) sin θ + 3/(m l²) u) dt, −8, 8)` and observes the kinetic energy
 //! `KE' = ½ I θ̇'²`, so off the clip
 //!

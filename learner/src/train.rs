@@ -88,12 +88,7 @@ pub mod seeds {
     pub const REPLAY: u64 = 4;
 
     /// SplitMix64 of `seed` and a stream number.
-    pub fn stream(seed: u64, stream: u64) -> u64 {
-        let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
+    pub use lcrl_proto::seed::stream;
 }
 
 /// One evaluation of the deterministic policy.
@@ -443,7 +438,7 @@ pub fn score(
             let seed = cfg.eval.seed + i as u64;
             let obs: Vec<f32> = env.reset(Some(seed)).iter().map(|&x| x as f32).collect();
             policy.act(&obs, &mut action)?;
-            lcrl_actor::to_env_units(
+            lcrl_physics::to_env_units(
                 &action,
                 &spec.action_low,
                 &spec.action_high,
@@ -497,7 +492,7 @@ pub fn score(
             };
             loop {
                 policy.act(&obs, &mut action)?;
-                lcrl_actor::to_env_units(
+                lcrl_physics::to_env_units(
                     &action,
                     &spec.action_low,
                     &spec.action_high,
@@ -624,10 +619,7 @@ pub(crate) fn keep_rows_up_to(path: &Path, step: u64) -> Result<(), TrainError> 
             kept.push('\n');
         }
     }
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
-    let tmp = path.with_file_name(format!(".{}.tmp", name.unwrap_or_default()));
-    std::fs::write(&tmp, kept).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
+    crate::atomic_file::write(path, kept.as_bytes()).map_err(io_err(path))
 }
 
 impl RunDir {
@@ -684,10 +676,7 @@ impl RunDir {
 
     pub fn write(&self, name: &str, contents: &[u8]) -> Result<(), TrainError> {
         let p = self.path.join(name);
-        // Write then rename, so a reader (or a crash) never sees half a file.
-        let tmp = self.path.join(format!(".{name}.tmp"));
-        std::fs::write(&tmp, contents).map_err(io_err(&tmp))?;
-        std::fs::rename(&tmp, &p).map_err(io_err(&p))
+        crate::atomic_file::write(&p, contents).map_err(io_err(&p))
     }
 }
 

@@ -60,7 +60,7 @@ fn random_action_episodes(episodes: usize, seed: u64) -> Transitions {
         let mut obs = env.reset(None);
         loop {
             let a = rng.random_range(-1.0f32..1.0);
-            lcrl_actor::to_env_units(&[a], &spec.action_low, &spec.action_high, &mut torque);
+            lcrl_physics::to_env_units(&[a], &spec.action_low, &spec.action_high, &mut torque);
             let step = env.step(&torque).expect("step");
             // The clamp returns the limit itself; a free speed hits it with probability 0.
             let [_, speed] = env.state().expect("reset");

@@ -157,3 +157,15 @@ pub fn check_vector(what: &'static str, v: &[f64], expected: usize) -> Result<()
     }
     Ok(())
 }
+
+/// Map a normalised action in `[−1, 1]` to the environment's bounds (`EnvSpec::action_low`
+/// and `action_high`): what every policy's output goes through before a step.
+pub fn to_env_units(action: &[f32], low: &[f64], high: &[f64], out: &mut Vec<f64>) {
+    out.clear();
+    out.extend(
+        action
+            .iter()
+            .zip(low.iter().zip(high))
+            .map(|(&a, (&lo, &hi))| lo + (f64::from(a) + 1.0) / 2.0 * (hi - lo)),
+    );
+}

@@ -44,6 +44,7 @@ pub mod layout;
 pub mod register;
 pub mod run;
 pub mod runtime;
+pub mod seed;
 pub mod signals;
 pub mod spec;
 pub mod wake;

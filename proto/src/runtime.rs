@@ -34,6 +34,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
+use lcrl_nn::{Activation, Layout};
+
 use crate::layout::{MAX_DIM, MAX_OBJECTIVES, MAX_OBSERVABLES};
 use crate::run::{RunId, service_name};
 
@@ -320,6 +322,58 @@ impl Default for PolicyHeader {
 }
 
 impl PolicyHeader {
+    /// Describe `layout` in the header: sizes, activation codes, layout hash and parameter
+    /// count.
+    pub fn set_layout(&mut self, layout: &Layout) -> Result<(), RuntimeError> {
+        let layers = layout.activations().len();
+        if layers > MAX_LAYERS {
+            return Err(RuntimeError::TooLarge {
+                what: "policy layers",
+                got: layers,
+                max: MAX_LAYERS,
+            });
+        }
+        self.layers = layers as u32;
+        for (slot, &s) in self.sizes.iter_mut().zip(layout.sizes()) {
+            *slot = s as u32;
+        }
+        for (slot, &a) in self.activations.iter_mut().zip(layout.activations()) {
+            *slot = match a {
+                Activation::Identity => ACTIVATION_IDENTITY,
+                Activation::Relu => ACTIVATION_RELU,
+                Activation::Tanh => ACTIVATION_TANH,
+            };
+        }
+        self.layout_hash = layout.hash();
+        self.param_count = layout.param_count() as u64;
+        Ok(())
+    }
+
+    /// The network layout the header describes (another process's: every field checked).
+    pub fn layout(&self) -> Result<Layout, RuntimeError> {
+        let malformed = |reason: String| RuntimeError::Malformed {
+            what: "policy header",
+            reason,
+        };
+        let layers = self.layers as usize;
+        if layers == 0 || layers > MAX_LAYERS {
+            return Err(malformed(format!(
+                "{layers} layers (1 to {MAX_LAYERS} supported)"
+            )));
+        }
+        let sizes = self.sizes[..=layers].iter().map(|&s| s as usize).collect();
+        let activations = self.activations[..layers]
+            .iter()
+            .map(|&a| match a {
+                ACTIVATION_IDENTITY => Ok(Activation::Identity),
+                ACTIVATION_RELU => Ok(Activation::Relu),
+                ACTIVATION_TANH => Ok(Activation::Tanh),
+                other => Err(malformed(format!("unknown activation code {other}"))),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Layout::new(sizes, activations).map_err(|e| malformed(format!("layout: {e}")))
+    }
+
     /// The grants this header carries (a `grant_count` beyond the table is read as full).
     pub fn grants(&self) -> &[StepGrant] {
         &self.grants[..(self.grant_count as usize).min(MAX_ACTORS)]
@@ -347,10 +401,7 @@ pub fn per_actor_seed(base: u64, actor_id: u64) -> u64 {
     if actor_id == 0 {
         return base;
     }
-    let mut z = base ^ actor_id.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    crate::seed::stream(base, actor_id)
 }
 
 /// Service names of a run's runtime: `lcrl/<run>/…`.

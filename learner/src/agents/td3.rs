@@ -145,12 +145,7 @@ fn critic_step(
 /// SplitMix64 of (SplitMix64 of `seed`) + k. Hashing the seed first keeps these streams
 /// apart from other roles' streams derived from the same seed by a one-level mix.
 pub(crate) fn derive_seed(seed: u64, k: u64) -> u64 {
-    fn splitmix64(x: u64) -> u64 {
-        let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
+    use lcrl_proto::seed::splitmix64;
     splitmix64(splitmix64(seed).wrapping_add(k))
 }
 

@@ -334,7 +334,12 @@ pub fn local_accuracy(
                     *ai = (f64::from(a0) + delta * ui / norm).clamp(-1.0, 1.0) as f32;
                 }
                 env.reset_to(start).map_err(|e| study(&e))?;
-                lcrl_actor::to_env_units(&a, &spec.action_low, &spec.action_high, &mut env_action);
+                lcrl_physics::to_env_units(
+                    &a,
+                    &spec.action_low,
+                    &spec.action_high,
+                    &mut env_action,
+                );
                 let step = env.step(&env_action).map_err(|e| study(&e))?;
                 let o = step.observables[k];
                 let mut target = step.reward[0];
