@@ -1247,15 +1247,11 @@ fn train_loop(
         true => u64::MAX,
         false => accounted(&stats),
     };
-    // A window of two transition buffers and one per actor: one more than the subscriber's
-    // buffer and the learner's intake (filled from it when it runs dry) hold, so a learner
-    // that stops leaves its actors blocked in a send, as the backpressure rules expect, not
-    // idle at their grant.
-    let mut budget = StepBudget::new(
-        cfg.steps,
-        2 * runtime::TRANSITION_BUFFER as u64 + 1,
-        resuming,
-    );
+    // A window of four transition buffers per actor: more than the subscriber's buffer and
+    // the learner's intake (filled from it when it runs dry) hold, so a learner that stops
+    // leaves its actors blocked in a send, as the backpressure rules expect, not idle at
+    // their grant; the subscriber's buffer, not the window, keeps actors near the policy.
+    let mut budget = StepBudget::new(cfg.steps, 4 * runtime::TRANSITION_BUFFER as u64, resuming);
     let mut placement = Placement {
         resuming,
         heard: BTreeSet::new(),
