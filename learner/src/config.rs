@@ -116,6 +116,12 @@ pub struct Td3Config {
     /// there, right or wrong; 0 turns it off.
     pub preactivation_penalty: f32,
     pub replay_capacity: usize,
+    /// Ours: `false` zeroes the first-layer weights on the state `s` of the actor, the twin
+    /// critics and LC-TD3's surrogate, and keeps them at zero, so that the networks see the
+    /// action (and the preference) alone. In the one-step CEBAF problems the action sets
+    /// absolute gradients: reward and observables do not depend on the start state, which
+    /// then only adds noise to the critics' fit and to the policy's output.
+    pub state_input: bool,
     /// Threads one update runs on: 1, or 2 to run the twin critics' steps (and the LC
     /// agents' surrogate fit and constraint gradient) beside each other. The results are
     /// bit-identical either way; only the time differs (docs/benchmarks.md).
@@ -152,6 +158,7 @@ impl Default for Td3Config {
             updates_per_step: 1,
             preactivation_penalty: 0.0,
             replay_capacity: 1_000_000,
+            state_input: true,
             threads: DEFAULT_THREADS,
         }
     }
@@ -261,6 +268,9 @@ struct LargeLinacTuning {
     penalty_weight: f64,
     /// The training margin, MeV: an eighth of the band's half-width, as 0.05 is on 8D.
     margin: f64,
+    /// `td3.state_input` **(ours)**: false where measured to help.
+    state_input: bool,
+    actor_lr: f32,
 }
 
 impl LargeLinacTuning {
@@ -275,12 +285,25 @@ impl LargeLinacTuning {
             ("north-linac", AgentKind::Td3) => 0.01,
             _ => 0.1,
         };
+        // Without the state input (the reward of these one-step problems does not depend on
+        // it) the critics fit Q(a) instead of Q(s, a), and the policy is one action vector
+        // tanh(b) of its output bias (the hidden layers see no input). 50,000 steps, seed 1:
+        // 32d TD3 0.73 % above the optimum against 3.6 % (seeds 1-3 before); north linac
+        // Sparse-LC-TD3 3.2 % against 4.1 %, and 1.4 % with the actor's learning rate
+        // 1e-3 instead of 3e-4 (the vector moves about lr per Adam step).
+        let (state_input, actor_lr) = match (problem, agent) {
+            ("32d", AgentKind::Td3) => (false, 3e-4),
+            ("north-linac", _) => (false, 1e-3),
+            _ => (true, 3e-4),
+        };
         let tuning = |beta, penalty_weight, margin| Self {
             exploration_noise,
             preactivation_penalty: 1e-5,
             beta,
             penalty_weight,
             margin,
+            state_input,
+            actor_lr,
         };
         // β on the north linac: 0.1 (5β/λ = 33) against 0.4 (133), 50,000 steps, seed 1:
         // LC-TD3 5.3 % against 18.0 % above the optimum, Sparse-LC-TD3 4.1 % against 5.2 %.
@@ -300,6 +323,8 @@ impl LargeLinacTuning {
         cfg.constraint.beta = self.beta;
         cfg.constraint.penalty_weight = self.penalty_weight;
         cfg.constraint.margin = self.margin;
+        cfg.td3.state_input = self.state_input;
+        cfg.td3.actor_lr = self.actor_lr;
     }
 }
 

@@ -124,6 +124,8 @@ pub struct NeuralSurrogate {
     prediction: Vec<f32>,
     /// dL/dz scratch.
     d_z: Vec<f32>,
+    /// The first-layer input columns kept at zero (`td3.state_input = false`), or `0..0`.
+    pinned_state: std::ops::Range<usize>,
 }
 
 impl NeuralSurrogate {
@@ -134,12 +136,17 @@ impl NeuralSurrogate {
         lr: f64,
         max_batch: usize,
         seed: u64,
+        state_input: bool,
     ) -> Result<Self, AgentError> {
-        let net = Mlp::new(
+        let mut net = Mlp::new(
             Layout::mlp(state_dim + action_dim, hidden, 1, Activation::Identity)?,
             seed,
         );
+        // `td3.state_input = false`: the state columns stay zero (see the fit).
+        let pinned_state = if state_input { 0..0 } else { 0..state_dim };
+        net.zero_input_weights(pinned_state.clone())?;
         Ok(Self {
+            pinned_state,
             state_dim,
             action_dim,
             adam: Adam::new(net.params().len(), lr),
@@ -203,6 +210,7 @@ impl NeuralSurrogate {
         }
         self.net.zero_grad();
         self.net.backward(&mut self.ws, &self.d_z)?;
+        self.net.zero_input_weights(self.pinned_state.clone())?;
         let (params, grads) = self.net.params_and_grads_mut();
         self.adam.step(params, grads)?;
         Ok((sse / rows as f64) as f32 * scale.std * scale.std)

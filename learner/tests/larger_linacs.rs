@@ -3,7 +3,8 @@
 //! ends within a few per cent of the reference optimum. With the toolkit's settings (8d's:
 //! penalty weight 1 and β 20, decaying exploration and learning rates) each of these fails:
 //! docs/tuning.md has those runs. The LC agents on 16d were near the optimum before too, so
-//! only TD3 is tested there.
+//! only TD3 is tested there. The 32d TD3 and north-linac tests also fail with the defaults
+//! before `td3.state_input = false` (the thresholds' comments give both figures).
 
 use lcrl_learner::config::{AgentKind, TrainConfig};
 use lcrl_learner::train::{LogProgress, Summary, train_serial};
@@ -41,9 +42,11 @@ fn td3_converges_near_the_optimum_on_16d() {
     assert_converged_within(&heat_run("16d", AgentKind::Td3, 14_000), 3.5);
 }
 
+/// Without the state input (`td3.state_input = false`, 32d TD3's default) seed 1 is at
+/// 5.5 % after 15,000 steps; with it, at 10.8 %.
 #[test]
-fn td3_converges_on_32d() {
-    assert_converged_within(&heat_run("32d", AgentKind::Td3, 15_000), 14.0);
+fn td3_converges_near_the_optimum_on_32d() {
+    assert_converged_within(&heat_run("32d", AgentKind::Td3, 15_000), 8.0);
 }
 
 #[test]
@@ -54,4 +57,14 @@ fn lc_td3_converges_near_the_optimum_on_32d() {
 #[test]
 fn sparse_lc_td3_converges_near_the_optimum_on_32d() {
     assert_converged_within(&heat_run("32d", AgentKind::SparseLcTd3, 15_000), 4.0);
+}
+
+/// The north linac's defaults (no state input, actor learning rate 1e-3): 8.3 % above the
+/// optimum after 10,000 steps, seed 1, where the defaults before them were at 17.2 %.
+#[test]
+fn sparse_lc_td3_converges_near_the_optimum_on_the_north_linac() {
+    assert_converged_within(
+        &heat_run("north-linac", AgentKind::SparseLcTd3, 10_000),
+        12.0,
+    );
 }

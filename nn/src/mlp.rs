@@ -238,6 +238,33 @@ impl Mlp {
         self.grads.fill(0.0);
     }
 
+    /// Zeroes the first layer's weights on the input columns `inputs`, in the parameters
+    /// and in the gradients. Called once on a new network and again after every backward
+    /// pass, it keeps the output independent of those inputs for good: an Adam step on a
+    /// zero gradient with zero moments is zero. Invalidates activations held in workspaces,
+    /// unless `inputs` is empty (then it does nothing).
+    pub fn zero_input_weights(&mut self, inputs: Range<usize>) -> Result<(), NnError> {
+        let first = self.layout.layer(0);
+        if inputs.end > first.inputs {
+            return Err(NnError::Length {
+                what: "input columns",
+                expected: first.inputs,
+                got: inputs.end,
+            });
+        }
+        if inputs.is_empty() {
+            return Ok(());
+        }
+        self.generation += 1;
+        let weights = first.outputs * first.inputs;
+        for flat in [&mut self.params, &mut self.grads] {
+            for row in flat[..weights].chunks_exact_mut(first.inputs) {
+                row[inputs.clone()].fill(0.0);
+            }
+        }
+        Ok(())
+    }
+
     /// Replaces all parameters; `params` must have exactly [`Layout::param_count`] values.
     pub fn load_params(&mut self, params: &[f32]) -> Result<(), NnError> {
         check_len("parameters", self.params.len(), params.len())?;

@@ -42,6 +42,7 @@ impl LcTd3 {
                 f64::from(constraint.surrogate_lr),
                 td3.batch_size,
                 derive_seed(seed, 5),
+                td3.state_input,
             )?,
             constraint: shape.constraint,
             beta: constraint.beta,

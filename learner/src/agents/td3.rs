@@ -31,6 +31,7 @@ use lcrl_physics::BandConstraint;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use std::ops::Range;
 
 use super::{Agent, AgentError, AgentShape, UpdateStats, join, named_tensors};
 use crate::checkpoint::AgentState;
@@ -120,6 +121,7 @@ fn critic_step(
     batch: &Batch,
     y: &[f32],
     (sd, ad, kd): (usize, usize, usize),
+    pinned: Range<usize>,
 ) -> Result<(f32, f64), AgentError> {
     let b = batch.size;
     let n = y.len() as f32;
@@ -136,6 +138,7 @@ fn critic_step(
     let loss = (sse / f64::from(n)) as f32;
     critic.zero_grad();
     critic.backward(ws, d_q)?;
+    critic.zero_input_weights(pinned)?;
     let (params, grads) = critic.params_and_grads_mut();
     adam.step(params, grads)?;
     Ok((loss, q_sum))
@@ -216,6 +219,8 @@ pub struct Td3Core {
     d_o: Vec<f32>,
     /// Conditional agents: the actor's input rows `[s, α]` (or `[s', α]`).
     actor_input: Vec<f32>,
+    /// The first-layer input columns kept at zero (`td3.state_input = false`), or `0..0`.
+    pinned_state: Range<usize>,
 }
 
 impl Td3Core {
@@ -249,7 +254,13 @@ impl Td3Core {
                 derive_seed(seed, k),
             ))
         };
-        let (critic1, critic2) = (critic(2)?, critic(3)?);
+        let (mut critic1, mut critic2) = (critic(2)?, critic(3)?);
+        let mut actor = actor;
+        // Ours, `td3.state_input = false`: the state columns (first in every input row).
+        let pinned_state = if cfg.state_input { 0..0 } else { 0..sd };
+        for net in [&mut actor, &mut critic1, &mut critic2] {
+            net.zero_input_weights(pinned_state.clone())?;
+        }
         Ok(Self {
             state_dim: sd,
             action_dim: ad,
@@ -265,6 +276,7 @@ impl Td3Core {
             critic2_ws: critic2.workspace(b),
             threads: cfg.threads,
             parallel_sections: 0,
+            pinned_state,
             // θ' ← θ, φ' ← φ.
             actor_target: actor.clone(),
             critic1_target: critic1.clone(),
@@ -506,6 +518,7 @@ impl Td3Core {
             )));
         }
         let dims = (self.state_dim, self.action_dim, self.alpha_dim);
+        let pinned = self.pinned_state.clone();
         let Self {
             critic1,
             critic2,
@@ -521,9 +534,29 @@ impl Td3Core {
         } = self;
         let (first, (second, side), two) = join(
             *threads,
-            || critic_step(critic1, critic1_adam, critic1_ws, d_q, batch, y, dims),
             || {
-                let step = critic_step(critic2, critic2_adam, critic2_ws, d_q2, batch, y, dims);
+                critic_step(
+                    critic1,
+                    critic1_adam,
+                    critic1_ws,
+                    d_q,
+                    batch,
+                    y,
+                    dims,
+                    pinned.clone(),
+                )
+            },
+            || {
+                let step = critic_step(
+                    critic2,
+                    critic2_adam,
+                    critic2_ws,
+                    d_q2,
+                    batch,
+                    y,
+                    dims,
+                    pinned.clone(),
+                );
                 (step, side())
             },
         );
@@ -669,6 +702,7 @@ impl Td3Core {
             &self.d_actions,
             self.cfg.preactivation_penalty / b as f32,
         )?;
+        self.actor.zero_input_weights(self.pinned_state.clone())?;
         let (params, grads) = self.actor.params_and_grads_mut();
         self.actor_adam.step(params, grads)?;
         Ok(-objective)

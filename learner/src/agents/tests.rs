@@ -409,7 +409,8 @@ fn actor_objective_gradient_matches_finite_differences() {
 
     // A neural surrogate after a few fitting steps, and a library one with cross terms whose
     // weights are all non-zero (so ∂Ô/∂a depends on the action).
-    let mut neural = NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9).unwrap();
+    let mut neural =
+        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, true).unwrap();
     let library = LibraryConfig {
         variables: Variables::Both,
         cross_terms: true,
@@ -870,7 +871,8 @@ fn conditional_actor_gradient_matches_finite_differences() {
         .collect();
     let without = check_gradient(&mut core, None, &states, &alpha, &actions, rows);
 
-    let mut neural = NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9).unwrap();
+    let mut neural =
+        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, true).unwrap();
     for _ in 0..5 {
         let b = random_batch(&mut rng, 64, true);
         let o: Vec<f32> = b.observables.chunks_exact(3).map(|r| r[1] * r[1]).collect();
@@ -1143,4 +1145,135 @@ fn a_thread_count_other_than_one_or_two_is_refused_naming_it() {
         let e = build(&cfg, &shape()).err().expect("refused").to_string();
         assert!(e.contains(&format!("got {threads}")), "{e}");
     }
+}
+
+/// Actions of the deterministic policy at 8 fresh states.
+fn actions_at_fresh_states(agent: &dyn Agent) -> Vec<[f32; ACTION_DIM]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    (0..8)
+        .map(|_| {
+            let s: Vec<f32> = (0..STATE_DIM)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let mut a = [0.0f32; ACTION_DIM];
+            agent.policy().act(&s, &mut a).expect("shapes match");
+            a
+        })
+        .collect()
+}
+
+#[test]
+fn without_the_state_input_every_agent_ignores_the_state_and_still_learns_the_band() {
+    for kind in [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3] {
+        let mut cfg = config(kind, 11);
+        cfg.td3.state_input = false;
+        let mut blind = build(&cfg, &shape()).expect("agent");
+        train(blind.as_mut(), 4000, 5);
+        let actions = actions_at_fresh_states(blind.as_ref());
+        assert!(
+            actions.iter().all(|a| a == &actions[0]),
+            "{kind:?}: the policy's action depends on the state: {actions:?}"
+        );
+        let band = true_band();
+        let o = observable(&actions[0]);
+        assert!(
+            band.contains(f64::from(o)),
+            "{kind:?}: o = {o} outside {BAND:?}"
+        );
+        let cost: f32 = actions[0].iter().map(|x| x * x).sum();
+        assert!(
+            cost < 1.4 * optimal_cost(),
+            "{kind:?}: Σa² = {cost}, optimum {}",
+            optimal_cost()
+        );
+        // The critic too: Q1 of the same actions at other states is the same.
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let uniform = |rng: &mut ChaCha8Rng, n: usize| -> Vec<f32> {
+            (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+        };
+        let a = uniform(&mut rng, 16 * ACTION_DIM);
+        let core = blind.core_mut();
+        let q = core
+            .critic_value(&uniform(&mut rng, 16 * STATE_DIM), &a, 16)
+            .unwrap();
+        let q_other = core
+            .critic_value(&uniform(&mut rng, 16 * STATE_DIM), &a, 16)
+            .unwrap();
+        assert_eq!(q, q_other, "{kind:?}: the critic depends on the state");
+        // The guard: with the state input the same training gives state-dependent actions.
+        let mut seeing = build(&config(kind, 11), &shape()).expect("agent");
+        train(seeing.as_mut(), 300 + 50, 5);
+        let actions = actions_at_fresh_states(seeing.as_ref());
+        assert!(actions.iter().any(|a| a != &actions[0]), "{kind:?}");
+    }
+}
+
+#[test]
+fn lc_td3s_surrogate_without_the_state_input_ignores_the_state() {
+    let mut neural =
+        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, false).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let rows = 64;
+    let uniform = |rng: &mut ChaCha8Rng, n: usize| -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+    };
+    for _ in 0..200 {
+        let (s, a) = (
+            uniform(&mut rng, rows * STATE_DIM),
+            uniform(&mut rng, rows * ACTION_DIM),
+        );
+        let o: Vec<f32> = a.chunks_exact(ACTION_DIM).map(observable).collect();
+        neural.fit(&s, &a, &o, rows).unwrap();
+    }
+    let a = uniform(&mut rng, rows * ACTION_DIM);
+    let one = neural
+        .predict(&uniform(&mut rng, rows * STATE_DIM), &a, rows)
+        .unwrap()
+        .to_vec();
+    let other = neural
+        .predict(&uniform(&mut rng, rows * STATE_DIM), &a, rows)
+        .unwrap()
+        .to_vec();
+    assert_eq!(one, other);
+    let truth: Vec<f32> = a.chunks_exact(ACTION_DIM).map(observable).collect();
+    let rmse = (one
+        .iter()
+        .zip(&truth)
+        .map(|(p, t)| (p - t) * (p - t))
+        .sum::<f32>()
+        / rows as f32)
+        .sqrt();
+    assert!(
+        rmse < 0.1,
+        "the surrogate still learns o from the action: rmse {rmse}"
+    );
+}
+
+#[test]
+fn a_conditional_policy_without_the_state_input_reads_the_preference_alone() {
+    let mut cfg = config(AgentKind::Td3, 3);
+    cfg.td3.state_input = false;
+    let mut agent = build(&cfg, &conditional_shape(inactive_band())).unwrap();
+    train_conditional(agent.as_mut(), 1500, 4);
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    for u in [0.1f32, 0.9] {
+        let at: Vec<[f32; ACTION_DIM]> = (0..8)
+            .map(|_| {
+                let s: Vec<f32> = (0..STATE_DIM)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect();
+                act_at(agent.as_ref(), &s, u)
+            })
+            .collect();
+        assert!(at.iter().all(|a| a == &at[0]), "u = {u}: {at:?}");
+    }
+    let (low, high) = (
+        act_at(agent.as_ref(), &[0.0; STATE_DIM], 0.1),
+        act_at(agent.as_ref(), &[0.0; STATE_DIM], 0.9),
+    );
+    // The optimum's a0 is u − 0.5: −0.4 and 0.4.
+    assert!(
+        high[0] - low[0] > 0.4,
+        "the policy ignores the preference: {low:?} {high:?}"
+    );
 }
