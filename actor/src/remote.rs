@@ -370,7 +370,8 @@ impl Env for RemoteEnv {
 /// registration token and the next sequence number, written in place into a sample loaned
 /// from the publisher's shared memory. A transition that reached no learner (none
 /// connected: not yet, restarting, or finished), or whose send a signal interrupted
-/// ([`lcrl_proto::runtime::send_retryable`]), is kept as pending; the caller retries it
+/// ([`lcrl_proto::runtime::Interruptions`]: up to a thousand times in a row), is kept as
+/// pending; the caller retries it
 /// with [`PublishAdder::retry_pending`] before stepping again, so nothing is lost and
 /// nothing is sent twice.
 pub struct PublishAdder {
@@ -389,6 +390,8 @@ pub struct PublishAdder {
     has_pending: bool,
     /// Sends cut short by a signal so far (each retried).
     pub interrupted: u64,
+    /// The same, in a row: too many without a delivery is a fault, not a signal.
+    interruptions: lcrl_proto::runtime::Interruptions,
 }
 
 impl PublishAdder {
@@ -409,6 +412,7 @@ impl PublishAdder {
             pending: Box::new(TransitionMsg::zeroed()),
             has_pending: false,
             interrupted: 0,
+            interruptions: Default::default(),
         }
     }
 
@@ -446,7 +450,7 @@ impl PublishAdder {
         // Blocks (retrying) while the learner's buffer is full.
         let receivers = match sample.send() {
             Ok(n) => n,
-            Err(e) if lcrl_proto::runtime::send_retryable(&e) => {
+            Err(e) if self.interruptions.retry_after(&e) => {
                 // A signal cut the wait for room short: the transition did not go out.
                 self.interrupted += 1;
                 tracing::debug!(
@@ -459,9 +463,17 @@ impl PublishAdder {
                 return Ok(false);
             }
             Err(e) => {
+                let reason = if lcrl_proto::runtime::send_retryable(&e) {
+                    format!(
+                        "{e:?}, {} times in a row",
+                        lcrl_proto::runtime::MAX_INTERRUPTED_SENDS_IN_A_ROW + 1
+                    )
+                } else {
+                    format!("{e:?}")
+                };
                 return Err(RuntimeError::Ipc {
                     during: "sending a transition".into(),
-                    reason: format!("{e:?}"),
+                    reason,
                 }
                 .into());
             }
@@ -472,6 +484,7 @@ impl PublishAdder {
             return Ok(false);
         }
         self.sent = sequence;
+        self.interruptions.delivered();
         // A missed wake-up only delays the learner to its next wait slice.
         let _ = self.notifier.notify();
         Ok(true)

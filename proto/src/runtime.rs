@@ -518,6 +518,36 @@ pub fn send_retryable(e: &iceoryx2::port::SendError) -> bool {
     matches!(e, iceoryx2::port::SendError::InternalError)
 }
 
+/// Sends in a row that may fail as [`send_retryable`] before the sender gives up. One
+/// signal cuts one wait short; a thousand in a row without a delivery between them is not
+/// job control but a fault that iceoryx2 happens to report the same way, and retrying it
+/// forever would hide it.
+pub const MAX_INTERRUPTED_SENDS_IN_A_ROW: u32 = 1000;
+
+/// Counts transition sends cut short in a row, to tell a signal from a lasting fault.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Interruptions {
+    in_a_row: u32,
+}
+
+impl Interruptions {
+    /// A send failed with `e`: whether to keep the transition and retry it ([`send_retryable`]
+    /// and fewer than [`MAX_INTERRUPTED_SENDS_IN_A_ROW`] such failures since the last
+    /// delivery).
+    pub fn retry_after(&mut self, e: &iceoryx2::port::SendError) -> bool {
+        if !send_retryable(e) || self.in_a_row >= MAX_INTERRUPTED_SENDS_IN_A_ROW {
+            return false;
+        }
+        self.in_a_row += 1;
+        true
+    }
+
+    /// A send was delivered: the next interruption is the first in a row.
+    pub fn delivered(&mut self) {
+        self.in_a_row = 0;
+    }
+}
+
 /// How long a blocked transition publisher sleeps before it looks again.
 fn backpressure_backoff(waited: Duration) -> Duration {
     (waited / 4).clamp(Duration::from_micros(20), Duration::from_millis(1))
@@ -664,6 +694,28 @@ impl TransitionMsg {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn interrupted_sends_are_retried_until_too_many_come_in_a_row() {
+        use super::{Interruptions, MAX_INTERRUPTED_SENDS_IN_A_ROW};
+        use iceoryx2::port::SendError;
+        let mut interruptions = Interruptions::default();
+        for _ in 0..3 {
+            for _ in 0..MAX_INTERRUPTED_SENDS_IN_A_ROW {
+                assert!(interruptions.retry_after(&SendError::InternalError));
+            }
+            // A delivery in between: the next signal starts a new row.
+            interruptions.delivered();
+        }
+        for _ in 0..MAX_INTERRUPTED_SENDS_IN_A_ROW {
+            assert!(interruptions.retry_after(&SendError::InternalError));
+        }
+        assert!(!interruptions.retry_after(&SendError::InternalError));
+        assert!(!interruptions.retry_after(&SendError::InternalError));
+        // Other errors are never retried.
+        let mut fresh = Interruptions::default();
+        assert!(!fresh.retry_after(&SendError::ConnectionBrokenSinceSenderNoLongerExists));
+    }
+
     use super::*;
 
     fn thread_cpu_time() -> Duration {
