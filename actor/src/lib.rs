@@ -3,6 +3,10 @@
 //! [`Adder`]. It does not know whether the environment is in-process (serial mode) or an
 //! env-server across iceoryx2, nor whether the adder writes the replay buffer directly or
 //! publishes to a learner process.
+//!
+//! Within lcrl it depends on `lcrl-physics` (the `Env` trait), `lcrl-nn` (the policy) and
+//! `lcrl-proto` (the wire), never on the learner, whose serial mode runs this crate's
+//! [`Actor`] in its own process.
 
 pub mod frozen;
 pub mod mailbox;

@@ -1,5 +1,10 @@
-//! The learner: replay buffer, surrogates, the three agents (TD3, LC-TD3, Sparse-LC-TD3), and
-//! the training loop in serial mode.
+//! The learner: replay buffer, surrogates, the three agents (TD3, LC-TD3, Sparse-LC-TD3),
+//! the serial and distributed training loops with their checkpoints, and the experiment
+//! tools (sweep, summarize, report, hypervolume, Pareto evaluation).
+//!
+//! Within lcrl it depends on `lcrl-physics`, `lcrl-nn`, `lcrl-proto` and `lcrl-actor` (the
+//! in-process actor of serial mode, the remote env of evaluations on an env-server); only
+//! the binaries and the tests depend on it.
 
 pub mod admission;
 pub mod agents;

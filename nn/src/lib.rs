@@ -2,6 +2,8 @@
 //! place the networks' forward pass lives, shared by the actor process (forward only,
 //! [`Mlp::act`]) and the learner (forward and backward through a [`Workspace`]).
 //!
+//! It depends on no other lcrl crate.
+//!
 //! - f32 throughout; batches are row-major `batch × features`.
 //! - Matrix products go through `matrixmultiply::sgemm` on one thread; transposes are
 //!   strides, never copies.

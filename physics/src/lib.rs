@@ -2,6 +2,9 @@
 //! energy), the Pendulum-v1 benchmark, the energy constraint, and the reference optimiser
 //! that every agent result is measured against.
 //!
+//! It depends on no other lcrl crate, and must not: the env-server, the actor and the
+//! learner all build on it.
+//!
 //! Everything here is `f64` and free of I/O except the table loader; the env-server process
 //! wraps it behind the protocol, and the learner's serial mode steps it directly.
 

@@ -2,6 +2,9 @@
 //! status code and protocol version shared by lcrl's processes (env-server, actors,
 //! learner) and by any machine a lab puts behind the same protocol.
 //!
+//! Within lcrl it depends on `lcrl-nn` alone (for the policy header's layout encoding);
+//! the env-server, the actor and the learner depend on it.
+//!
 //! # The env-server protocol in brief
 //!
 //! `docs/env-server-protocol.md` is the full description; in short, an env-server for

@@ -3,6 +3,9 @@
 //! 8d run (env-server, learner, actors), reading what a run wrote, and waiting on files and
 //! logs with deadlines.
 //!
+//! It depends on the library crates as a user's program would, and on the release
+//! binaries through the processes it starts.
+//!
 //! The binaries must be built first (`cargo build --release --workspace`, as the README's
 //! test command does): a test crate cannot ask cargo for another package's binaries.
 
