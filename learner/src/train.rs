@@ -13,7 +13,6 @@
 //! also holds `front.csv` (the final policy's in-band points) and `optimum_front.csv` (the
 //! reference optimiser's front).
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -79,6 +78,10 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     }
 }
 
+fn csv_err(path: &Path) -> impl FnOnce(csv::Error) -> TrainError + '_ {
+    move |e| io_err(path)(std::io::Error::from(e))
+}
+
 /// Independent random streams derived from the run's seed, one per role, so that adding a
 /// draw in one role never shifts another's (and the distributed runtime can reproduce them).
 pub mod seeds {
@@ -115,10 +118,22 @@ pub struct Evaluation {
 }
 
 impl Evaluation {
-    pub const CSV_HEADER: &'static str =
-        "step,reward,heat,trip,energy,in_band,surrogate_error,updates_per_s,nh";
+    /// The columns of `metrics.csv`.
+    pub const CSV_COLUMNS: [&'static str; 9] = [
+        "step",
+        "reward",
+        "heat",
+        "trip",
+        "energy",
+        "in_band",
+        "surrogate_error",
+        "updates_per_s",
+        "nh",
+    ];
 
-    pub fn csv_row(&self) -> String {
+    /// This evaluation's row of `metrics.csv`: fixed decimals, an empty cell for a value
+    /// that is not finite.
+    pub fn csv_cells(&self) -> [String; 9] {
         let f = |x: f64| {
             if x.is_finite() {
                 format!("{x:.6}")
@@ -135,9 +150,8 @@ impl Evaluation {
                 String::new()
             }
         };
-        format!(
-            "{},{},{},{},{},{},{},{},{}",
-            self.step,
+        [
+            self.step.to_string(),
             f(self.reward),
             f(self.heat),
             f(self.trip),
@@ -145,8 +159,8 @@ impl Evaluation {
             f(self.in_band),
             e(self.surrogate_error),
             f(self.updates_per_s),
-            f(self.nh.unwrap_or(f64::NAN))
-        )
+            f(self.nh.unwrap_or(f64::NAN)),
+        ]
     }
 
     pub fn converged(&self) -> bool {
@@ -603,7 +617,7 @@ fn surrogate_error(
 /// `checkpoint.safetensors`.
 pub struct RunDir {
     pub path: PathBuf,
-    metrics: std::fs::File,
+    metrics: csv::Writer<std::fs::File>,
     pub diagnostics: crate::diagnostics::TrainLog,
 }
 
@@ -639,8 +653,12 @@ impl RunDir {
         let metrics_path = path.join("metrics.csv");
         let config_path = path.join("config.toml");
         std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
-        let mut metrics = std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;
-        writeln!(metrics, "{}", Evaluation::CSV_HEADER).map_err(io_err(&metrics_path))?;
+        let file = std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;
+        let mut metrics = csv::Writer::from_writer(file);
+        metrics
+            .write_record(Evaluation::CSV_COLUMNS)
+            .and_then(|()| metrics.flush().map_err(csv::Error::from))
+            .map_err(csv_err(&metrics_path))?;
         Ok(Self {
             path: path.to_path_buf(),
             metrics,
@@ -656,10 +674,11 @@ impl RunDir {
         keep_rows_up_to(&metrics_path, step)?;
         let config_path = path.join("config.toml");
         std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
-        let metrics = std::fs::OpenOptions::new()
+        let file = std::fs::OpenOptions::new()
             .append(true)
             .open(&metrics_path)
             .map_err(io_err(&metrics_path))?;
+        let metrics = csv::Writer::from_writer(file);
         Ok(Self {
             path: path.to_path_buf(),
             metrics,
@@ -669,8 +688,11 @@ impl RunDir {
 
     pub fn log(&mut self, eval: &Evaluation) -> Result<(), TrainError> {
         let p = self.path.join("metrics.csv");
-        writeln!(self.metrics, "{}", eval.csv_row()).map_err(io_err(&p))?;
-        self.metrics.flush().map_err(io_err(&p))?;
+        // Flushed row by row, so that a killed run leaves whole rows.
+        self.metrics
+            .write_record(eval.csv_cells())
+            .and_then(|()| self.metrics.flush().map_err(csv::Error::from))
+            .map_err(csv_err(&p))?;
         self.diagnostics.evaluation(eval)
     }
 
