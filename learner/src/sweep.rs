@@ -23,8 +23,8 @@ use lcrl_physics::PROBLEMS;
 use lcrl_physics::registry::Choice;
 
 use crate::config::AgentKind;
-use crate::report::data::{Metrics, RunSummary, front_nh, read_points_csv};
-use crate::train::OptimumSummary;
+use crate::report::data::{Metrics, front_nh, read_points_csv, read_summary};
+use crate::train::{OptimumSummary, Summary, finite};
 
 /// Objectives a sweep accepts (the CLI's names; `pareto` is the multi-objective agents').
 pub const OBJECTIVES: &[&str] = &["heat", "trip", "multi", "pareto", "reward"];
@@ -227,7 +227,7 @@ impl SweepPlan {
     pub fn check_finished(&self) -> Result<(), SweepError> {
         for t in self.trials().iter().filter(|t| t.is_done()) {
             let path = t.dir.join("summary.json");
-            let s = RunSummary::read(&path)?;
+            let s = read_summary(&path)?;
             if s.steps != self.steps {
                 return Err(SweepError::Mismatch {
                     path,
@@ -568,7 +568,7 @@ pub struct TrialRecord {
     pub index: usize,
     pub dir: PathBuf,
     /// `None`: not finished (running, failed or killed).
-    pub summary: Option<RunSummary>,
+    pub summary: Option<Summary>,
     /// NH of the trial's in-band front (`front.csv`), and of the optimiser's.
     pub nh: Option<f64>,
     pub optimum_nh: Option<f64>,
@@ -637,7 +637,7 @@ impl TrialRecord {
     ) -> Result<Self, SweepError> {
         let summary_path = dir.join("summary.json");
         let summary = if summary_path.is_file() {
-            Some(RunSummary::read(&summary_path)?)
+            Some(read_summary(&summary_path)?)
         } else {
             None
         };
@@ -812,7 +812,7 @@ impl SweepSummary {
         let mut summary = Self::default();
         for trials in groups.values() {
             let first = trials[0];
-            let done: Vec<&RunSummary> = trials.iter().filter_map(|t| t.summary.as_ref()).collect();
+            let done: Vec<&Summary> = trials.iter().filter_map(|t| t.summary.as_ref()).collect();
             let finished = done.len();
             summary.rows.push(GroupRow {
                 problem: first.problem.clone(),
@@ -820,8 +820,8 @@ impl SweepSummary {
                 agent: first.agent.clone(),
                 finished,
                 unfinished: trials.len() - finished,
-                heat: Stat::of(done.iter().filter_map(|s| s.final_eval.heat)),
-                trip: Stat::of(done.iter().filter_map(|s| s.final_eval.trip)),
+                heat: Stat::of(done.iter().filter_map(|s| finite(s.final_eval.heat))),
+                trip: Stat::of(done.iter().filter_map(|s| finite(s.final_eval.trip))),
                 converged_pct: if finished == 0 {
                     f64::NAN
                 } else {

@@ -95,26 +95,55 @@ pub mod seeds {
 }
 
 /// One evaluation of the deterministic policy.
+///
+/// In `summary.json` a value that is not finite is written as `null` (JSON has no NaN) and
+/// read back as NaN, and a field a summary lacks (one from an older build) reads as NaN too.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Evaluation {
     pub step: u64,
     /// Mean objective reward (CEBAF: of the evaluation configurations; Pendulum: mean return).
+    #[serde(default = "nan", deserialize_with = "null_as_nan")]
     pub reward: f64,
     /// Means over the evaluation configurations (CEBAF only; NaN otherwise).
+    #[serde(default = "nan", deserialize_with = "null_as_nan")]
     pub heat: f64,
+    #[serde(default = "nan", deserialize_with = "null_as_nan")]
     pub trip: f64,
+    #[serde(default = "nan", deserialize_with = "null_as_nan")]
     pub energy: f64,
     /// Fraction of configurations (CEBAF) or steps (Pendulum) inside the constraint band.
+    #[serde(default = "nan", deserialize_with = "null_as_nan")]
     pub in_band: f64,
     /// Mean relative error of the surrogate's prediction of the constrained observable on
     /// the evaluation configurations (NaN for TD3).
+    #[serde(default = "nan", deserialize_with = "null_as_nan")]
     pub surrogate_error: f64,
+    #[serde(default = "nan", deserialize_with = "null_as_nan")]
     pub updates_per_s: f64,
     /// `pareto` runs: normalised hypervolume of the in-band front over the evaluation
     /// preferences (the means above are over those preferences' configurations, and
     /// `reward` is the mean of `α · r`).
     #[serde(default)]
     pub nh: Option<f64>,
+}
+
+fn nan() -> f64 {
+    f64::NAN
+}
+
+/// `null` as NaN in `summary.json`; a binary format (the checkpoint's bincode) holds the
+/// plain `f64`, NaN included.
+fn null_as_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    if d.is_human_readable() {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    } else {
+        f64::deserialize(d)
+    }
+}
+
+/// The value when it is finite: what a table prints, "–" otherwise.
+pub fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
 }
 
 impl Evaluation {
@@ -168,8 +197,11 @@ impl Evaluation {
     }
 }
 
-/// `summary.json` of a run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// `summary.json` of a run. Read back leniently (`learner summarize`, `learner report`):
+/// fields added later are ignored and missing ones take their defaults, so summaries from
+/// older or newer builds can be gathered together.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Summary {
     pub problem: String,
     pub agent: String,

@@ -244,7 +244,7 @@ impl Td3Core {
         }
         let b = cfg.batch_size;
         let kd = preference_dim(rd);
-        let actor = Mlp::new(
+        let mut actor = Mlp::new(
             Layout::mlp(sd + kd, &cfg.hidden, ad, Activation::Tanh)?,
             derive_seed(seed, 1),
         );
@@ -255,7 +255,6 @@ impl Td3Core {
             ))
         };
         let (mut critic1, mut critic2) = (critic(2)?, critic(3)?);
-        let mut actor = actor;
         // Ours, `td3.state_input = false`: the state columns (first in every input row).
         let pinned_state = if cfg.state_input { 0..0 } else { 0..sd };
         for net in [&mut actor, &mut critic1, &mut critic2] {

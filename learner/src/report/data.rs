@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 
 use lcrl_physics::Problem;
 use lcrl_physics::registry::load_linac;
-use serde::Deserialize;
 
 use super::ReportError;
 use super::checkpoint::Checkpoint;
@@ -15,7 +14,7 @@ use crate::config::{AgentKind, TrainConfig};
 use crate::equation::{DEFAULT_TAU, compare_with_exact};
 use crate::hypervolume::normalised_hypervolume;
 use crate::library::PolynomialLibrary;
-use crate::train::{EquationSummary, OptimumSummary};
+use crate::train::Summary;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
     move |error| ReportError::Io {
@@ -156,49 +155,13 @@ impl Metrics {
     }
 }
 
-/// The final evaluation in `summary.json`. Values a run does not have are written as
-/// `null` (JSON has no NaN), hence the options.
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
-#[serde(default)]
-pub struct FinalEval {
-    pub step: u64,
-    pub reward: Option<f64>,
-    pub heat: Option<f64>,
-    pub trip: Option<f64>,
-    pub energy: Option<f64>,
-    pub in_band: Option<f64>,
-    pub surrogate_error: Option<f64>,
-}
-
-/// The part of `summary.json` a report reads; fields added later are ignored, missing ones
-/// take their defaults, so summaries from older or newer builds can be gathered together.
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
-#[serde(default)]
-pub struct RunSummary {
-    pub problem: String,
-    pub agent: String,
-    pub objective: String,
-    pub seed: u64,
-    pub steps: u64,
-    pub updates: u64,
-    pub wall_s: f64,
-    pub final_eval: FinalEval,
-    pub converged: bool,
-    pub gap_pct: Option<f64>,
-    pub gap_heat_pct: Option<f64>,
-    pub gap_trip_pct: Option<f64>,
-    pub optimum: Option<OptimumSummary>,
-    pub equation: Option<EquationSummary>,
-}
-
-impl RunSummary {
-    pub fn read(path: &Path) -> Result<Self, ReportError> {
-        let text = std::fs::read_to_string(path).map_err(io(path))?;
-        serde_json::from_str(&text).map_err(|e| ReportError::Parse {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })
-    }
+/// A run's `summary.json` ([`Summary`], read leniently).
+pub fn read_summary(path: &Path) -> Result<Summary, ReportError> {
+    let text = std::fs::read_to_string(path).map_err(io(path))?;
+    serde_json::from_str(&text).map_err(|e| ReportError::Parse {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 /// One coefficient of Sparse-LC-TD3's learned equation beside the exact model's.
@@ -308,7 +271,7 @@ pub fn parse_equation_table(text: &str, path: &Path) -> Result<Vec<Coefficient>,
 pub struct RunData {
     pub dir: PathBuf,
     pub config: Option<TrainConfig>,
-    pub summary: Option<RunSummary>,
+    pub summary: Option<Summary>,
     pub metrics: Option<Metrics>,
     /// In-band `(heat, trip)` points of the policy over the preferences (Pareto runs).
     pub front: Option<Vec<[f64; 2]>>,
@@ -342,7 +305,7 @@ impl RunData {
             None => None,
         };
         let summary = optional("summary.json")
-            .map(|p| RunSummary::read(&p))
+            .map(|p| read_summary(&p))
             .transpose()?;
         let metrics = optional("metrics.csv")
             .map(|p| Metrics::read(&p))
@@ -488,13 +451,14 @@ mod tests {
                "final_eval":{"step":10,"reward":-900.5,"heat":null,"trip":null},
                "converged":false,"gap_pct":null,"a_new_field":[1,2]}"#,
         );
-        let s = RunSummary::read(&p).unwrap();
+        let s = read_summary(&p).unwrap();
         assert_eq!(s.seed, 3);
-        assert_eq!(s.final_eval.reward, Some(-900.5));
-        assert_eq!(s.final_eval.heat, None);
+        assert_eq!(s.final_eval.reward, -900.5);
+        assert!(s.final_eval.heat.is_nan());
+        assert!(s.final_eval.energy.is_nan(), "a missing field reads as NaN");
         let p = write(d.path(), "bad.json", "{");
         assert!(
-            RunSummary::read(&p)
+            read_summary(&p)
                 .unwrap_err()
                 .to_string()
                 .contains("bad.json")

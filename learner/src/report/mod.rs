@@ -22,6 +22,7 @@ use local_accuracy::{LocalAccuracy, LocalAccuracyOptions};
 
 use crate::plots::{Figure, PlotError, RenderOptions};
 use crate::sweep::{SweepError, SweepSummary, TrialRecord, agent_label, gather};
+use crate::train::finite;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -418,26 +419,25 @@ fn run_details(e: &Entry) -> Vec<Block> {
         )];
     };
     let f = |v: Option<f64>, digits: usize| v.map_or("–".into(), |v| format!("{v:.digits$}"));
+    let e = &s.final_eval;
     let rows = vec![
         vec!["seed".into(), s.seed.to_string()],
         vec!["steps".into(), s.steps.to_string()],
         vec!["updates".into(), s.updates.to_string()],
         vec!["wall time (s)".into(), format!("{:.1}", s.wall_s)],
-        vec!["final reward".into(), f(s.final_eval.reward, 4)],
-        vec!["heat (W)".into(), f(s.final_eval.heat, 3)],
-        vec!["trip (/h)".into(), f(s.final_eval.trip, 4)],
-        vec!["energy (MeV)".into(), f(s.final_eval.energy, 3)],
+        vec!["final reward".into(), f(finite(e.reward), 4)],
+        vec!["heat (W)".into(), f(finite(e.heat), 3)],
+        vec!["trip (/h)".into(), f(finite(e.trip), 4)],
+        vec!["energy (MeV)".into(), f(finite(e.energy), 3)],
         vec![
             "configurations in band".into(),
-            s.final_eval
-                .in_band
-                .map_or("–".into(), |v| format!("{:.0} %", 100.0 * v)),
+            finite(e.in_band).map_or("–".into(), |v| format!("{:.0} %", 100.0 * v)),
         ],
         vec!["converged".into(), s.converged.to_string()],
         vec!["gap to optimum (%)".into(), f(s.gap_pct, 2)],
         vec![
             "surrogate relative error".into(),
-            f(s.final_eval.surrogate_error, 5),
+            f(finite(e.surrogate_error), 5),
         ],
     ];
     vec![
