@@ -291,8 +291,12 @@ impl LargeLinacTuning {
         // 32d TD3 0.73 % above the optimum against 3.6 % (seeds 1-3 before); north linac
         // Sparse-LC-TD3 3.2 % against 4.1 %, and 1.4 % with the actor's learning rate
         // 1e-3 instead of 3e-4 (the vector moves about lr per Adam step).
+        // North-linac TD3 keeps the state: without it, it climbed to the band from below
+        // and then settled 2-10 MeV above it in each of four probes (σ 0.01 and 0.1, margin
+        // 1, replay 10,000), 19 % above the optimum at best, none in band at the end.
         let (state_input, actor_lr) = match (problem, agent) {
             ("32d", AgentKind::Td3) => (false, 3e-4),
+            ("north-linac", AgentKind::Td3) => (true, 3e-4),
             ("north-linac", _) => (false, 1e-3),
             _ => (true, 3e-4),
         };
