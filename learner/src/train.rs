@@ -97,8 +97,10 @@ pub mod seeds {
 /// One evaluation of the deterministic policy.
 ///
 /// In `summary.json` a value that is not finite is written as `null` (JSON has no NaN) and
-/// read back as NaN, and a field a summary lacks (one from an older build) reads as NaN too.
+/// read back as NaN, and a field a summary lacks (one from an older build) reads as NaN too
+/// (a missing `step` as 0).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Evaluation {
     pub step: u64,
     /// Mean objective reward (CEBAF: of the evaluation configurations; Pendulum: mean return).

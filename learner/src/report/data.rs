@@ -456,6 +456,9 @@ mod tests {
         assert_eq!(s.final_eval.reward, -900.5);
         assert!(s.final_eval.heat.is_nan());
         assert!(s.final_eval.energy.is_nan(), "a missing field reads as NaN");
+        let p = write(d.path(), "minimal.json", r#"{"final_eval":{"heat":20.5}}"#);
+        let s = read_summary(&p).unwrap();
+        assert_eq!((s.final_eval.step, s.final_eval.heat), (0, 20.5));
         let p = write(d.path(), "bad.json", "{");
         assert!(
             read_summary(&p)
