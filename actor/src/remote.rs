@@ -371,9 +371,8 @@ impl Env for RemoteEnv {
 /// from the publisher's shared memory. A transition that reached no learner (none
 /// connected: not yet, restarting, or finished), or whose send a signal interrupted
 /// ([`lcrl_proto::runtime::Interruptions`]: up to a thousand times in a row), is kept as
-/// pending; the caller retries it
-/// with [`PublishAdder::retry_pending`] before stepping again, so nothing is lost and
-/// nothing is sent twice.
+/// pending; the caller retries it with [`PublishAdder::retry_pending`] before stepping again,
+/// so nothing is lost and nothing is sent twice.
 pub struct PublishAdder {
     publisher: Publisher<ipc::Service, TransitionMsg, ()>,
     notifier: lcrl_proto::iceoryx2::port::notifier::Notifier<ipc::Service>,

@@ -136,6 +136,14 @@ pub struct Td3Config {
 /// with N > 1 gives every trial one thread whatever this is.
 pub const DEFAULT_THREADS: usize = 1;
 
+impl Td3Config {
+    /// The first-layer input columns kept at zero: the state's (first in every input row)
+    /// when `state_input` is off, else none.
+    pub fn pinned_state(&self, state_dim: usize) -> std::ops::Range<usize> {
+        if self.state_input { 0..0 } else { 0..state_dim }
+    }
+}
+
 impl Default for Td3Config {
     fn default() -> Self {
         // The paper authors' public toolkit defaults (algorithms.md, "Defaults").

@@ -136,14 +136,13 @@ impl NeuralSurrogate {
         lr: f64,
         max_batch: usize,
         seed: u64,
-        state_input: bool,
+        pinned_state: std::ops::Range<usize>,
     ) -> Result<Self, AgentError> {
         let mut net = Mlp::new(
             Layout::mlp(state_dim + action_dim, hidden, 1, Activation::Identity)?,
             seed,
         );
-        // `td3.state_input = false`: the state columns stay zero (see the fit).
-        let pinned_state = if state_input { 0..0 } else { 0..state_dim };
+        // `td3.state_input = false` (`Td3Config::pinned_state`): they stay zero (see the fit).
         net.zero_input_weights(pinned_state.clone())?;
         Ok(Self {
             pinned_state,

@@ -165,22 +165,10 @@ impl Evaluation {
     /// This evaluation's row of `metrics.csv`: fixed decimals, an empty cell for a value
     /// that is not finite.
     pub fn csv_cells(&self) -> [String; 9] {
-        let f = |x: f64| {
-            if x.is_finite() {
-                format!("{x:.6}")
-            } else {
-                String::new()
-            }
-        };
+        let f = |x: f64| finite(x).map_or(String::new(), |x| format!("{x:.6}"));
         // The surrogate error spans many decades (1e-7 for an exact sparse model): keep its
         // significant digits.
-        let e = |x: f64| {
-            if x.is_finite() {
-                format!("{x:.4e}")
-            } else {
-                String::new()
-            }
-        };
+        let e = |x: f64| finite(x).map_or(String::new(), |x| format!("{x:.4e}"));
         [
             self.step.to_string(),
             f(self.reward),

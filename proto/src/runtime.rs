@@ -694,9 +694,10 @@ impl TransitionMsg {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn interrupted_sends_are_retried_until_too_many_come_in_a_row() {
-        use super::{Interruptions, MAX_INTERRUPTED_SENDS_IN_A_ROW};
         use iceoryx2::port::SendError;
         let mut interruptions = Interruptions::default();
         for _ in 0..3 {
@@ -715,8 +716,6 @@ mod tests {
         let mut fresh = Interruptions::default();
         assert!(!fresh.retry_after(&SendError::ConnectionBrokenSinceSenderNoLongerExists));
     }
-
-    use super::*;
 
     fn thread_cpu_time() -> Duration {
         let mut ts = libc::timespec {

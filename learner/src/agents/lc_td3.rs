@@ -42,7 +42,7 @@ impl LcTd3 {
                 f64::from(constraint.surrogate_lr),
                 td3.batch_size,
                 derive_seed(seed, 5),
-                td3.state_input,
+                td3.pinned_state(shape.state_dim),
             )?,
             constraint: shape.constraint,
             beta: constraint.beta,

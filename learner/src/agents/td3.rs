@@ -255,8 +255,8 @@ impl Td3Core {
             ))
         };
         let (mut critic1, mut critic2) = (critic(2)?, critic(3)?);
-        // Ours, `td3.state_input = false`: the state columns (first in every input row).
-        let pinned_state = if cfg.state_input { 0..0 } else { 0..sd };
+        // Ours, `td3.state_input = false`.
+        let pinned_state = cfg.pinned_state(sd);
         for net in [&mut actor, &mut critic1, &mut critic2] {
             net.zero_input_weights(pinned_state.clone())?;
         }

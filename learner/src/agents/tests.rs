@@ -410,7 +410,7 @@ fn actor_objective_gradient_matches_finite_differences() {
     // A neural surrogate after a few fitting steps, and a library one with cross terms whose
     // weights are all non-zero (so ∂Ô/∂a depends on the action).
     let mut neural =
-        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, true).unwrap();
+        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, 0..0).unwrap();
     let library = LibraryConfig {
         variables: Variables::Both,
         cross_terms: true,
@@ -872,7 +872,7 @@ fn conditional_actor_gradient_matches_finite_differences() {
     let without = check_gradient(&mut core, None, &states, &alpha, &actions, rows);
 
     let mut neural =
-        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, true).unwrap();
+        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, 0..0).unwrap();
     for _ in 0..5 {
         let b = random_batch(&mut rng, 64, true);
         let o: Vec<f32> = b.observables.chunks_exact(3).map(|r| r[1] * r[1]).collect();
@@ -1211,7 +1211,7 @@ fn without_the_state_input_every_agent_ignores_the_state_and_still_learns_the_ba
 #[test]
 fn lc_td3s_surrogate_without_the_state_input_ignores_the_state() {
     let mut neural =
-        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, false).unwrap();
+        NeuralSurrogate::new(STATE_DIM, ACTION_DIM, &[16, 16], 1e-2, 64, 9, 0..STATE_DIM).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let rows = 64;
     let uniform = |rng: &mut ChaCha8Rng, n: usize| -> Vec<f32> {
