@@ -22,7 +22,7 @@ use serde::Serialize;
 
 use crate::agents::{Agent, UpdateStats};
 use crate::config::LogConfig;
-use crate::train::{Evaluation, TrainError};
+use crate::metrics::{Evaluation, FileError, keep_rows_up_to};
 
 /// The training log's file name in a run directory.
 pub const TRAIN_CSV: &str = "train.csv";
@@ -152,17 +152,14 @@ pub struct TrainLog {
     last_return: Option<f64>,
 }
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
-    move |source| TrainError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> FileError + '_ {
+    FileError::at(path)
 }
 
 impl TrainLog {
     /// A new run's `train.csv` (header only) and, with `log.tensorboard`, its first event
     /// file.
-    pub fn create(dir: &Path, cfg: &LogConfig) -> Result<Self, TrainError> {
+    pub fn create(dir: &Path, cfg: &LogConfig) -> Result<Self, FileError> {
         let path = dir.join(TRAIN_CSV);
         let file = File::create(&path).map_err(io_err(&path))?;
         Self::open(dir, cfg, path, file, true, None)
@@ -172,12 +169,12 @@ impl TrainLog {
     /// written by the run after its checkpoint) and appended to (made afresh if the run
     /// has none), and a new event file that starts with a session start at `step + 1`, so
     /// that TensorBoard drops the old files' points beyond the checkpoint.
-    pub fn reopen(dir: &Path, cfg: &LogConfig, step: u64) -> Result<Self, TrainError> {
+    pub fn reopen(dir: &Path, cfg: &LogConfig, step: u64) -> Result<Self, FileError> {
         let path = dir.join(TRAIN_CSV);
         if !path.exists() {
             return Self::create(dir, cfg);
         }
-        crate::train::keep_rows_up_to(&path, step)?;
+        keep_rows_up_to(&path, step)?;
         let file = std::fs::OpenOptions::new()
             .append(true)
             .open(&path)
@@ -192,7 +189,7 @@ impl TrainLog {
         file: File,
         header: bool,
         session_start: Option<u64>,
-    ) -> Result<Self, TrainError> {
+    ) -> Result<Self, FileError> {
         // Rows carry no header of their own: it is written here once, or is in the file.
         let csv = csv::WriterBuilder::new()
             .has_headers(false)
@@ -220,12 +217,10 @@ impl TrainLog {
         if header {
             // At once, so a reader sees the columns before the first row.
             let path = log.path.clone();
-            log.csv
-                .write_record(TRAIN_COLUMNS)
-                .map_err(|e| TrainError::Io {
-                    path: path.clone(),
-                    source: e.into(),
-                })?;
+            log.csv.write_record(TRAIN_COLUMNS).map_err(|e| FileError {
+                path: path.clone(),
+                source: e.into(),
+            })?;
             log.csv.flush().map_err(io_err(&path))?;
         }
         Ok(log)
@@ -243,7 +238,7 @@ impl TrainLog {
         stats: &UpdateStats,
         agent: &dyn Agent,
         at: LoopState,
-    ) -> Result<(), TrainError> {
+    ) -> Result<(), FileError> {
         self.window.add(stats);
         let updates = agent.updates();
         if !updates.is_multiple_of(self.every) {
@@ -273,9 +268,9 @@ impl TrainLog {
         self.write_row(&row)
     }
 
-    fn write_row(&mut self, row: &TrainRow) -> Result<(), TrainError> {
+    fn write_row(&mut self, row: &TrainRow) -> Result<(), FileError> {
         let path = self.path.clone();
-        let csv_err = |e: csv::Error| TrainError::Io {
+        let csv_err = |e: csv::Error| FileError {
             path: path.clone(),
             source: e.into(),
         };
@@ -290,7 +285,7 @@ impl TrainLog {
     }
 
     /// An evaluation's scalars (`eval/...`) into the event file.
-    pub fn evaluation(&mut self, eval: &Evaluation) -> Result<(), TrainError> {
+    pub fn evaluation(&mut self, eval: &Evaluation) -> Result<(), FileError> {
         match &mut self.events {
             Some(events) => events
                 .scalars(eval.step, &evaluation_scalars(eval))

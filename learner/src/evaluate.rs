@@ -24,10 +24,10 @@ use serde::{Deserialize, Serialize};
 use crate::agents::preference_dim;
 use crate::config::{TrainConfig, objective_name};
 use crate::distributed::{DistributedError, DistributedOptions, EvaluateOn};
+use crate::metrics::Evaluation;
 use crate::pareto::{ParetoEvaluation, optimum_front};
 use crate::train::{
-    EvalRow, Evaluation, Gaps, OptimumSummary, PolicyIo, TrainError, pareto_problem, score,
-    score_pareto,
+    EvalRow, Gaps, OptimumSummary, PolicyIo, TrainError, pareto_problem, score, score_pareto,
 };
 
 /// The actor id under which `learner evaluate` steps an env-server: a machine of its own,

@@ -10,10 +10,10 @@ use lcrl_learner::hypervolume::{normalised_hypervolume, pareto_front};
 use lcrl_learner::plots::{PlotError, RenderOptions};
 use lcrl_learner::report::data::read_points_csv;
 use lcrl_learner::report::local_accuracy::LocalAccuracyOptions;
+use lcrl_learner::report::summary::SweepSummary;
 use lcrl_learner::report::{ReportError, ReportOptions, write_report};
 use lcrl_learner::sweep::{
-    SlurmOptions, SweepError, SweepEvent, SweepPlan, SweepSummary, TrialStatus, run_sweep,
-    write_slurm_script,
+    SlurmOptions, SweepError, SweepEvent, SweepPlan, TrialStatus, run_sweep, write_slurm_script,
 };
 use lcrl_physics::Problem;
 

@@ -21,9 +21,9 @@ use lcrl_learner::config::{
     AgentKind, ConfigError, DEFAULT_AGENT, DEFAULT_PROBLEM, LibraryFit, TrainConfig,
 };
 use lcrl_learner::distributed::DistributedError;
+use lcrl_learner::metrics::Evaluation;
 use lcrl_learner::train::{
-    Evaluation, LogProgress, Progress, SerialOptions, Summary, TrainError,
-    train_serial_interruptible,
+    LogProgress, Progress, SerialOptions, Summary, TrainError, train_serial_interruptible,
 };
 use lcrl_physics::Objective;
 use lcrl_physics::registry::Choice;

@@ -27,8 +27,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::agents::{self, Agent, AgentShape, preference_dim};
-use crate::config::{TrainConfig, objective_name};
+use crate::config::{AgentKind, TrainConfig, objective_name};
 use crate::equation::ExactModel;
+use crate::metrics::Evaluation;
+use crate::metrics::{FileError, keep_rows_up_to};
 use crate::pareto::{OptimumFront, ParetoEvaluation, evaluate_front, optimum_front};
 use crate::replay::{Batch, ReplayBuffer, ReplayError, TransitionShape};
 
@@ -71,6 +73,15 @@ pub enum TrainError {
     Interrupted { step: u64, checkpointed: bool },
 }
 
+impl From<FileError> for TrainError {
+    fn from(e: FileError) -> Self {
+        TrainError::Io {
+            path: e.path,
+            source: e.source,
+        }
+    }
+}
+
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     move |source| TrainError::Io {
         path: path.to_path_buf(),
@@ -92,99 +103,6 @@ pub mod seeds {
 
     /// SplitMix64 of `seed` and a stream number.
     pub use lcrl_proto::seed::stream;
-}
-
-/// One evaluation of the deterministic policy.
-///
-/// In `summary.json` a value that is not finite is written as `null` (JSON has no NaN) and
-/// read back as NaN, and a field a summary lacks (one from an older build) reads as NaN too
-/// (a missing `step` as 0).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct Evaluation {
-    pub step: u64,
-    /// Mean objective reward (CEBAF: of the evaluation configurations; Pendulum: mean return).
-    #[serde(default = "nan", deserialize_with = "null_as_nan")]
-    pub reward: f64,
-    /// Means over the evaluation configurations (CEBAF only; NaN otherwise).
-    #[serde(default = "nan", deserialize_with = "null_as_nan")]
-    pub heat: f64,
-    #[serde(default = "nan", deserialize_with = "null_as_nan")]
-    pub trip: f64,
-    #[serde(default = "nan", deserialize_with = "null_as_nan")]
-    pub energy: f64,
-    /// Fraction of configurations (CEBAF) or steps (Pendulum) inside the constraint band.
-    #[serde(default = "nan", deserialize_with = "null_as_nan")]
-    pub in_band: f64,
-    /// Mean relative error of the surrogate's prediction of the constrained observable on
-    /// the evaluation configurations (NaN for TD3).
-    #[serde(default = "nan", deserialize_with = "null_as_nan")]
-    pub surrogate_error: f64,
-    #[serde(default = "nan", deserialize_with = "null_as_nan")]
-    pub updates_per_s: f64,
-    /// `pareto` runs: normalised hypervolume of the in-band front over the evaluation
-    /// preferences (the means above are over those preferences' configurations, and
-    /// `reward` is the mean of `α · r`).
-    #[serde(default)]
-    pub nh: Option<f64>,
-}
-
-fn nan() -> f64 {
-    f64::NAN
-}
-
-/// `null` as NaN in `summary.json`; a binary format (the checkpoint's bincode) holds the
-/// plain `f64`, NaN included.
-fn null_as_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    if d.is_human_readable() {
-        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
-    } else {
-        f64::deserialize(d)
-    }
-}
-
-/// The value when it is finite: what a table prints, "–" otherwise.
-pub fn finite(x: f64) -> Option<f64> {
-    x.is_finite().then_some(x)
-}
-
-impl Evaluation {
-    /// The columns of `metrics.csv`.
-    pub const CSV_COLUMNS: [&'static str; 9] = [
-        "step",
-        "reward",
-        "heat",
-        "trip",
-        "energy",
-        "in_band",
-        "surrogate_error",
-        "updates_per_s",
-        "nh",
-    ];
-
-    /// This evaluation's row of `metrics.csv`: fixed decimals, an empty cell for a value
-    /// that is not finite.
-    pub fn csv_cells(&self) -> [String; 9] {
-        let f = |x: f64| finite(x).map_or(String::new(), |x| format!("{x:.6}"));
-        // The surrogate error spans many decades (1e-7 for an exact sparse model): keep its
-        // significant digits.
-        let e = |x: f64| finite(x).map_or(String::new(), |x| format!("{x:.4e}"));
-        [
-            self.step.to_string(),
-            f(self.reward),
-            f(self.heat),
-            f(self.trip),
-            f(self.energy),
-            f(self.in_band),
-            e(self.surrogate_error),
-            f(self.updates_per_s),
-            f(self.nh.unwrap_or(f64::NAN)),
-        ]
-    }
-
-    pub fn converged(&self) -> bool {
-        self.in_band >= 1.0
-    }
 }
 
 /// `summary.json` of a run. Read back leniently (`learner summarize`, `learner report`):
@@ -343,7 +261,7 @@ pub fn memory_need(cfg: &TrainConfig, spec: &EnvSpec) -> MemoryNeed {
     // Parameters, target copy, gradient, Adam's m and v.
     let mut networks = 5.0 * (actor + 2.0 * critic);
     let mut workspaces = actor_ws + 2.0 * critic_ws;
-    if cfg.agent == crate::config::AgentKind::LcTd3 {
+    if cfg.agent == AgentKind::LcTd3 {
         let (surrogate, surrogate_ws) = layers(sd + ad, &cfg.constraint.surrogate_hidden, od);
         networks += 4.0 * surrogate;
         workspaces += surrogate_ws;
@@ -643,21 +561,6 @@ pub struct RunDir {
     pub diagnostics: crate::diagnostics::TrainLog,
 }
 
-/// Cuts a CSV log back to its header and its rows of steps up to `step` (the first column),
-/// rewritten whole before it is reopened for appending, so the handle is the new file's.
-pub(crate) fn keep_rows_up_to(path: &Path, step: u64) -> Result<(), TrainError> {
-    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
-    let mut kept = String::new();
-    for (i, line) in text.lines().enumerate() {
-        let row_step = line.split(',').next().and_then(|x| x.parse::<u64>().ok());
-        if i == 0 || row_step.is_some_and(|s| s <= step) {
-            kept.push_str(line);
-            kept.push('\n');
-        }
-    }
-    crate::atomic_file::write(path, kept.as_bytes()).map_err(io_err(path))
-}
-
 impl RunDir {
     /// Refuses a directory that already holds a run (a new run would overwrite it).
     pub fn check_new(path: &Path) -> Result<(), TrainError> {
@@ -715,7 +618,7 @@ impl RunDir {
             .write_record(eval.csv_cells())
             .and_then(|()| self.metrics.flush().map_err(csv::Error::from))
             .map_err(csv_err(&p))?;
-        self.diagnostics.evaluation(eval)
+        Ok(self.diagnostics.evaluation(eval)?)
     }
 
     pub fn write(&self, name: &str, contents: &[u8]) -> Result<(), TrainError> {

@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use lcrl_learner::config::AgentKind;
-use lcrl_learner::sweep::{SweepPlan, SweepSummary, TrialStatus, run_sweep};
+use lcrl_learner::report::summary::SweepSummary;
+use lcrl_learner::sweep::{SweepPlan, TrialStatus, run_sweep};
 
 fn learner(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_learner"))

@@ -6,8 +6,9 @@ use std::path::Path;
 
 use lcrl_learner::checkpoint::{self, CheckpointError};
 use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
+use lcrl_learner::metrics::Evaluation;
 use lcrl_learner::train::{
-    Evaluation, Progress, SerialOptions, Summary, TrainError, train_serial, train_serial_with,
+    Progress, SerialOptions, Summary, TrainError, train_serial, train_serial_with,
 };
 
 /// Small and fast: 8d (or Pendulum), batch 64, hidden [64, 64].

@@ -15,7 +15,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-pub use lcrl_learner::distributed::TransportStats;
+pub use lcrl_learner::transport::TransportStats;
 use lcrl_proto::RunId;
 
 /// The workspace root (where `deploy/` and `target/` are).

@@ -16,7 +16,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use lcrl_learner::config::{AgentKind, TrainConfig};
-use lcrl_learner::train::{Evaluation, Progress, SerialOptions, train_serial_with};
+use lcrl_learner::metrics::Evaluation;
+use lcrl_learner::train::{Progress, SerialOptions, train_serial_with};
 use lcrl_tests::{SMALL_CONFIG, bin, tensorboard_python};
 
 const STEPS: u64 = 1500;

@@ -5,14 +5,14 @@
 
 use lcrl_physics::BandConstraint;
 
+use super::AgentState;
+use super::surrogate::{NeuralSurrogate, observable_column};
 use super::td3::{ConstraintTerm, Td3Core, derive_seed};
 use super::{
     Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint, named_tensors,
 };
-use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, Td3Config};
 use crate::replay::{Batch, ReplayBuffer};
-use crate::surrogate::{NeuralSurrogate, observable_column};
 
 pub struct LcTd3 {
     core: Td3Core,

@@ -9,6 +9,8 @@
 
 pub mod lc_td3;
 pub mod sparse_lc_td3;
+pub mod state;
+pub mod surrogate;
 pub mod td3;
 
 #[cfg(test)]
@@ -16,16 +18,16 @@ mod tests;
 
 pub use lc_td3::LcTd3;
 pub use sparse_lc_td3::SparseLcTd3;
+pub use state::{AdamState, AgentState, TensorState};
 pub use td3::{ConstraintTerm, CriticStats, Td3, Td3Core, preference_dim};
 
 use lcrl_nn::Mlp;
 use lcrl_physics::BandConstraint;
 
-use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, TrainConfig};
 use crate::equation::{EquationReport, ExactModel};
 use crate::replay::{Batch, ReplayBuffer};
-use crate::surrogate::Surrogate;
+use surrogate::Surrogate;
 
 /// Sizes and the constraint an agent is built for (from the env spec).
 #[derive(Debug, Clone)]

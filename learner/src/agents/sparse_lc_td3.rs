@@ -8,16 +8,16 @@
 
 use lcrl_physics::BandConstraint;
 
+use super::AgentState;
+use super::surrogate::{LibrarySurrogate, observable_column};
 use super::td3::{ConstraintTerm, Td3Core};
 use super::{Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint};
-use crate::checkpoint::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, LibraryFit, Td3Config};
 use crate::equation::{
     DEFAULT_TAU, EquationReport, ExactModel, compare_with_model, format_equation_for,
 };
 use crate::replay::{Batch, ReplayBuffer};
 use crate::stlsq::StlsqConfig;
-use crate::surrogate::{LibrarySurrogate, observable_column};
 
 pub struct SparseLcTd3 {
     core: Td3Core,

@@ -5,13 +5,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
+use super::surrogate::{LibrarySurrogate, NeuralSurrogate, Surrogate};
 use super::*;
 use crate::config::{LibraryFit, TrainConfig};
 use crate::equation::ExactModel;
 use crate::library::{LibraryConfig, Variables};
 use crate::replay::{Transition, TransitionShape};
 use crate::stlsq::{StlsqConfig, stlsq};
-use crate::surrogate::{LibrarySurrogate, NeuralSurrogate, Surrogate};
 
 /// The synthetic one-step problem: the state is ignored, the reward `−Σ a²` wants `a = 0`,
 /// the constrained observable `o = 0.3 + a0 + 0.5 a1` (observable 1 of three) must lie in

@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use crate::sweep::{SweepSummary, TABLE_HEADER, optimum_line, row_cells};
+use super::summary::{SweepSummary, TABLE_HEADER, optimum_line, row_cells};
 
 pub fn escape(s: &str) -> String {
     let mut out = String::with_capacity(s.len());

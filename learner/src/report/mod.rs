@@ -12,6 +12,7 @@ pub mod data;
 pub mod figures;
 pub mod html;
 pub mod local_accuracy;
+pub mod summary;
 
 use std::path::{Path, PathBuf};
 
@@ -20,9 +21,9 @@ use figures::AgentRuns;
 use html::Block;
 use local_accuracy::{LocalAccuracy, LocalAccuracyOptions};
 
+use crate::metrics::finite;
 use crate::plots::{Figure, PlotError, RenderOptions};
-use crate::sweep::{SweepError, SweepSummary, TrialRecord, agent_label, gather};
-use crate::train::finite;
+use summary::{SweepSummary, TrialRecord, agent_label, gather};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -55,17 +56,6 @@ pub enum ReportError {
          (<problem>/<objective>/<agent>/trial-<k>/ directories)"
     )]
     NotARunOrSweep(PathBuf),
-    #[error(transparent)]
-    Sweep(Box<SweepError>),
-}
-
-impl From<SweepError> for ReportError {
-    fn from(e: SweepError) -> Self {
-        match e {
-            SweepError::Report(r) => r,
-            other => ReportError::Sweep(Box::new(other)),
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq)]

@@ -11,8 +11,7 @@
 
 use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace};
 
-use crate::agents::AgentError;
-use crate::checkpoint::AgentState;
+use super::{AgentError, AgentState};
 use crate::library::{LibraryConfig, PolynomialLibrary, WeightFit};
 use crate::replay::ReplayBuffer;
 use crate::stlsq::{NormalEquations, StlsqConfig};
