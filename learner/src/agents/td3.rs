@@ -877,6 +877,15 @@ pub fn penalised_rewards(
     Ok(())
 }
 
+/// TD3's penalty `κ C(o)` as a band constraint: `C` with κ times its slope. What TD3 adds
+/// to its reward, and so what its critic learns.
+pub fn penalty(constraint: &BandConstraint, penalty_weight: f64) -> BandConstraint {
+    BandConstraint {
+        weight: constraint.weight * penalty_weight,
+        ..*constraint
+    }
+}
+
 /// TD3 with the energy penalty in the reward, `r + κ C(o)`: the paper's baseline (κ = 1).
 pub struct Td3 {
     core: Td3Core,
@@ -900,11 +909,7 @@ impl Td3 {
                 "constraint.penalty_weight must be a positive number, got {penalty_weight}"
             )));
         }
-        // κ C(o) is C(o) with κ times its slope.
-        let constraint = BandConstraint {
-            weight: shape.constraint.weight * penalty_weight,
-            ..shape.constraint
-        };
+        let constraint = penalty(&shape.constraint, penalty_weight);
         Ok(Self {
             core: Td3Core::new(cfg, shape, seed)?,
             constraint,

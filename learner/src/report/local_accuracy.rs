@@ -8,7 +8,7 @@
 //! unit sphere, are scored by the simulator and by the agent:
 //!
 //! - critic: `|Q1(s, a) − R(s, a)| / max(|R(s, a)|, 1)`, with `R` what the critic was trained
-//!   to predict for this one-step episode: the objective reward, plus `C(E)` (with the
+//!   to predict for this one-step episode: the objective reward, plus `κ C(E)` (with the
 //!   training band) for TD3, which carries the constraint in its reward. Rewards are
 //!   normalised by the hypervolume box (docs/physics.md), so near the optimum `|R|` goes to 0;
 //!   the floor of 1 (the box's span) keeps the ratio finite there **(ours)**;
@@ -306,8 +306,11 @@ pub fn local_accuracy(
             })
         }
     };
-    // What the critic learned to predict: TD3's reward carries C with the training band.
-    let training_band = agent_shape(&spec, cfg).constraint;
+    // What the critic learned to predict: TD3's reward carries κ C with the training band.
+    let td3_penalty = crate::agents::td3::penalty(
+        &agent_shape(&spec, cfg).constraint,
+        cfg.constraint.penalty_weight,
+    );
     let true_band = spec.constraint;
     let k = true_band.observable;
 
@@ -344,7 +347,7 @@ pub fn local_accuracy(
                 let o = step.observables[k];
                 let mut target = step.reward[0];
                 if cfg.agent == AgentKind::Td3 {
-                    target += training_band.value(o);
+                    target += td3_penalty.value(o);
                 }
                 input.clear();
                 input.extend_from_slice(&s);
@@ -480,6 +483,30 @@ mod tests {
             local_accuracy(&cfg_pendulum, &ckpt, &quick()),
             Err(ReportError::NotApplicable(_))
         ));
+    }
+
+    #[test]
+    fn td3s_critic_is_scored_against_its_penalty_weight() {
+        // Q1 ≡ 0 again: the error is |r + κ C| / max(|r + κ C|, 1), so a study that left κ
+        // out would give the same numbers for every κ.
+        let mut cfg = TrainConfig::defaults("8d", AgentKind::Td3);
+        let ckpt = checkpoint_with(&cfg, &|name, values| {
+            if name.starts_with("critic1.") {
+                values.iter_mut().for_each(|v| *v = 0.0);
+            }
+        });
+        let means = |cfg: &TrainConfig| -> Vec<f64> {
+            let study = local_accuracy(cfg, &ckpt, &quick()).unwrap();
+            study.points.iter().map(|p| p.critic_mean).collect()
+        };
+        cfg.constraint.penalty_weight = 1.0;
+        let paper = means(&cfg);
+        cfg.constraint.penalty_weight = 1e-3;
+        let weak = means(&cfg);
+        assert!(
+            paper.iter().zip(&weak).any(|(p, w)| (p - w).abs() > 0.05),
+            "κ = 1: {paper:?}, κ = 0.001: {weak:?}"
+        );
     }
 
     #[test]
