@@ -18,11 +18,11 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use lcrl_nn::{PolicyFile, PolicyFileError};
-use lcrl_physics::Env;
+use lcrl_physics::{Env, EnvError};
 use lcrl_proto::{ClientError, RunId, SpecInfo, Status, Termination};
 use tracing::{info, warn};
 
-use crate::remote::{Rejoin, RemoteEnv, RemoteError, server_lost};
+use crate::remote::{Rejoin, RemoteEnv, RemoteError, into_client_error, server_lost};
 use lcrl_physics::to_env_units;
 
 /// One attempt to find a restarted env-server's spec.
@@ -483,9 +483,9 @@ fn drive(
             summary.interrupted = true;
             break;
         }
-        let mut obs = env.reset(None);
-        if obs.is_empty() {
-            match failure(o, env, termination)? {
+        let mut obs = match env.reset(None) {
+            Ok(obs) => obs,
+            Err(e) => match failure(o, env, e, termination)? {
                 Failure::Refused(cause) => {
                     episode += 1;
                     let reason = cause.to_string();
@@ -510,7 +510,12 @@ fn drive(
                     summary.interrupted = true;
                     break;
                 }
-            }
+            },
+        };
+        if obs.is_empty() {
+            return Err(FrozenError::Refused(
+                "the env-server's observation does not fit its spec".into(),
+            ));
         }
         episode += 1;
         let mut step = 0u64;
@@ -531,7 +536,7 @@ fn drive(
             step += 1;
             let outcome = match env.step(&request) {
                 Ok(s) => Ok(s),
-                Err(_) => Err(failure(o, env, termination)?),
+                Err(e) => Err(failure(o, env, e, termination)?),
             };
             match outcome {
                 Ok(s) => {
@@ -655,16 +660,21 @@ fn pause_after(faults: &mut u32, termination: Termination) {
     }
 }
 
-/// What the failure of the last request means: a refusal, or a lost server waited for.
+/// What the failure `error` of the last request means: a refusal, or a lost server waited
+/// for. An error that is not the connection's (a local check) ends the run.
 fn failure(
     o: &FrozenOptions,
     env: &mut RemoteEnv,
+    error: EnvError,
     termination: Termination,
 ) -> Result<Failure, FrozenError> {
-    let Some(cause) = env.take_failure() else {
-        return Err(FrozenError::Refused(
-            "the env-server's observation does not fit its spec".into(),
-        ));
+    let cause = match into_client_error(error) {
+        Ok(cause) => cause,
+        Err(e) => {
+            return Err(FrozenError::Refused(format!(
+                "the env-server connection: {e}"
+            )));
+        }
     };
     if !server_lost(&cause) {
         return match cause {

@@ -253,7 +253,8 @@ impl Actor {
             if self.preferences > 0 {
                 self.draw_alpha();
             }
-            env.reset_into(None, &mut self.reset_obs);
+            // A failed reset leaves the actor out of an episode: the next step resets again.
+            env.reset_into(None, &mut self.reset_obs)?;
             copy_to_f32(&mut self.obs, &self.reset_obs);
         }
         // Until this step has handed its transition over: a failed step ends the episode,
@@ -274,7 +275,7 @@ impl Actor {
             )
             .and_then(|()| self.add_noise(&mut action));
             // The buffer goes back even on failure: the actor must survive a failed step
-            // (an env-server lost mid-reset leaves no observation) and step again.
+            // and step again.
             self.action = action;
             acted?;
         }
@@ -481,7 +482,7 @@ mod tests {
         assert!(resumed.restore_state(bad).is_err());
     }
 
-    /// A Pendulum whose resets fail (no observation, as from a lost env-server) while
+    /// A Pendulum whose resets fail (as a lost env-server's do: a remote error) while
     /// `failing` is set.
     struct FlakyReset {
         inner: PendulumEnv,
@@ -492,9 +493,9 @@ mod tests {
         fn spec(&self) -> &lcrl_physics::EnvSpec {
             self.inner.spec()
         }
-        fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+        fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
             if self.failing {
-                return Vec::new();
+                return Err(EnvError::remote(std::io::Error::other("env-server gone")));
             }
             self.inner.reset(seed)
         }

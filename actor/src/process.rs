@@ -27,8 +27,8 @@ use tracing::{debug, error, info, warn};
 
 use crate::mailbox::{Mailbox, Stop, Wake};
 use crate::remote::{
-    PolicyUpdate, PublishAdder, Rejoin, RemoteEnv, RemoteError, check_hash, latest_policy,
-    server_lost,
+    PolicyUpdate, PublishAdder, Rejoin, RemoteEnv, RemoteError, check_hash, into_client_error,
+    latest_policy, server_lost,
 };
 use crate::{Actor, ActorError};
 
@@ -554,12 +554,18 @@ fn step_loop(
         let stepped = actor.step(&mut env, &mut adder);
         progress.end(&progress.round_trip);
         if let Err(e) = stepped {
-            // A failed round trip surfaces as whatever the step tripped over next (a
-            // missing observation, say): the connection's own error says what happened.
-            let cause = env.take_failure();
-            match (e, cause) {
-                (ActorError::Adder(e), _) => return Err(e),
-                (_, Some(cause)) if server_lost(&cause) => {
+            // A failed round trip (of the reset or the step) carries the connection's own
+            // error; anything else ends the actor.
+            let cause = match e {
+                ActorError::Adder(e) => return Err(e),
+                ActorError::Env(e) => match into_client_error(e) {
+                    Ok(cause) => cause,
+                    Err(e) => return Err(RemoteError::Mismatch(format!("environment: {e}"))),
+                },
+                ActorError::Policy(e) => return Err(RemoteError::Mismatch(e.to_string())),
+            };
+            match cause {
+                cause if server_lost(&cause) => {
                     match wait_for_env_server(
                         o,
                         &mut env,
@@ -577,15 +583,10 @@ fn step_loop(
                 // The machine cannot be driven now (a stuck cavity, a lost IOC behind the
                 // env-server): wait for it as for a lost env-server, rather than spend the
                 // refusal budget meant for bad requests.
-                (
-                    _,
-                    Some(
-                        cause @ ClientError::Refused {
-                            status: Status::MachineFault,
-                            ..
-                        },
-                    ),
-                ) => {
+                cause @ ClientError::Refused {
+                    status: Status::MachineFault,
+                    ..
+                } => {
                     let (count, since) = faults.get_or_insert((0, Instant::now()));
                     *count += 1;
                     if let Some(wait) = o.env_wait
@@ -614,9 +615,7 @@ fn step_loop(
                         Wake::TimedOut => continue,
                     }
                 }
-                (_, Some(cause @ ClientError::Refused { status, .. }))
-                    if refusal_passes(status) =>
-                {
+                cause @ ClientError::Refused { status, .. } if refusal_passes(status) => {
                     refusals += 1;
                     if refusals >= o.max_refusals {
                         return Err(RemoteError::Refusals {
@@ -633,11 +632,7 @@ fn step_loop(
                     );
                     continue;
                 }
-                (_, Some(cause)) => return Err(cause.into()),
-                (ActorError::Env(e), None) => {
-                    return Err(RemoteError::Mismatch(format!("environment: {e}")));
-                }
-                (ActorError::Policy(e), None) => return Err(RemoteError::Mismatch(e.to_string())),
+                cause => return Err(cause.into()),
             }
         }
         refusals = 0;

@@ -122,6 +122,28 @@ pub fn server_lost(error: &ClientError) -> bool {
     )
 }
 
+/// The env-server client's error behind `error`, when `error` is a [`RemoteEnv`]'s failed
+/// round trip ([`EnvError::Remote`] holding a [`ClientError`]): what the caller matches on
+/// (a lost server, a refusal and its status, a reply that broke the protocol).
+pub fn client_error(error: &EnvError) -> Option<&ClientError> {
+    match error {
+        EnvError::Remote(source) => source.downcast_ref(),
+        _ => None,
+    }
+}
+
+/// [`client_error`], owned: `Ok` with the client's error, or `error` itself when it is not
+/// one (a local check, or a remote failure of another kind: [`RemoteError::WrongThread`]).
+pub fn into_client_error(error: EnvError) -> Result<ClientError, EnvError> {
+    match error {
+        EnvError::Remote(source) => source
+            .downcast::<ClientError>()
+            .map(|e| *e)
+            .map_err(EnvError::Remote),
+        other => Err(other),
+    }
+}
+
 /// How a [`RemoteEnv::rejoin`] ended.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Rejoin {
@@ -140,6 +162,10 @@ pub enum Rejoin {
 /// server's machine with `first_seed`, so its draws are those of a local environment built
 /// with that seed (the serial mode's). After the server was lost, [`RemoteEnv::reconnect`]
 /// joins its successor, and the next reset reseeds with a seed of the restart's own.
+///
+/// A failed round trip is [`EnvError::Remote`] with the connection's [`ClientError`] in it
+/// ([`client_error`] gets it back). After a failed reset no episode runs: a step before the
+/// next successful reset is [`EnvError::NotReset`], and nothing is sent.
 pub struct RemoteEnv {
     spec: EnvSpec,
     /// The spec as the server published it, to compare a restarted server's with.
@@ -153,8 +179,8 @@ pub struct RemoteEnv {
     /// Reconnections so far.
     reconnects: u64,
     first_seed: Option<u64>,
-    /// The last failure of the connection; [`Env::reset`] cannot return one.
-    failure: Option<ClientError>,
+    /// The last reset (or reset_to) failed: there is no episode to step.
+    reset_failed: bool,
 }
 
 fn spec_from_info(info: &SpecInfo) -> EnvSpec {
@@ -200,18 +226,13 @@ impl RemoteEnv {
             base_seed: first_seed,
             reconnects: 0,
             first_seed: Some(first_seed),
-            failure: None,
+            reset_failed: false,
         })
     }
 
     /// The spec the server published (with its instance number).
     pub fn info(&self) -> &SpecInfo {
         &self.info
-    }
-
-    /// The error behind the last failed reset or step, if any.
-    pub fn take_failure(&mut self) -> Option<ClientError> {
-        self.failure.take()
     }
 
     /// One attempt, of up to `timeout`, to join the env-server again after it was lost:
@@ -222,7 +243,6 @@ impl RemoteEnv {
     /// so restarts are reproducible and do not replay the first start states.
     pub fn reconnect(&mut self, timeout: Duration) -> Result<Option<&SpecInfo>, RemoteError> {
         Self::disconnect();
-        self.failure = None;
         let mut client = match EnvClient::connect(&self.run, &self.problem, self.actor_id, timeout)
         {
             Ok(client) => client,
@@ -288,18 +308,15 @@ impl RemoteEnv {
         }
     }
 
+    /// Run `f` on this thread's connection: its failure as [`EnvError::Remote`], with the
+    /// [`ClientError`] in it; no connection here is [`RemoteError::WrongThread`], also remote.
     fn with_client<T>(
-        &mut self,
         f: impl FnOnce(&mut EnvClient) -> Result<T, ClientError>,
-    ) -> Option<T> {
-        let result = CLIENT.with(|c| c.borrow_mut().as_mut().map(f));
-        match result {
-            Some(Ok(v)) => Some(v),
-            Some(Err(e)) => {
-                self.failure = Some(e);
-                None
-            }
-            None => None,
+    ) -> Result<T, EnvError> {
+        match CLIENT.with(|c| c.borrow_mut().as_mut().map(f)) {
+            Some(Ok(v)) => Ok(v),
+            Some(Err(e)) => Err(EnvError::remote(e)),
+            None => Err(EnvError::remote(RemoteError::WrongThread)),
         }
     }
 
@@ -314,25 +331,26 @@ impl Env for RemoteEnv {
         &self.spec
     }
 
-    fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
         let mut obs = Vec::new();
-        self.reset_into(seed, &mut obs);
-        obs
+        self.reset_into(seed, &mut obs)?;
+        Ok(obs)
     }
 
-    fn reset_into(&mut self, seed: Option<u64>, obs: &mut Vec<f64>) {
+    fn reset_into(&mut self, seed: Option<u64>, obs: &mut Vec<f64>) -> Result<(), EnvError> {
         let seed = seed.or(self.first_seed);
         self.first_seed = None;
         obs.clear();
-        // A failed reset returns no observation; the following step then fails and the
-        // caller reads the cause with `take_failure`.
-        self.with_client(|c| c.reset_reply(seed).map(|r| obs.extend_from_slice(&r.obs)));
+        let result =
+            Self::with_client(|c| c.reset_reply(seed).map(|r| obs.extend_from_slice(&r.obs)));
+        self.reset_failed = result.is_err();
+        result
     }
 
     fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
-        self.with_client(|c| c.reset_to(state))
-            .map(|r| r.obs)
-            .ok_or(EnvError::NotReset)
+        let result = Self::with_client(|c| c.reset_to(state)).map(|r| r.obs);
+        self.reset_failed = result.is_err();
+        result
     }
 
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
@@ -344,11 +362,12 @@ impl Env for RemoteEnv {
     /// The reply is decoded in the client's own buffers and copied into `out`'s: no
     /// allocation once both have grown to the server's lengths.
     fn step_into(&mut self, action: &[f64], out: &mut Step) -> Result<(), EnvError> {
-        // After a failed reset there is no episode to step: keep that failure for the caller.
-        if self.failure.is_some() {
+        // After a failed reset there is no episode to step (the server may still run the
+        // previous one): refused here, nothing sent.
+        if self.reset_failed {
             return Err(EnvError::NotReset);
         }
-        self.with_client(|c| {
+        Self::with_client(|c| {
             c.step_reply(action).map(|reply| {
                 let refill = |dst: &mut Vec<f64>, src: &[f64]| {
                     dst.clear();
@@ -362,7 +381,6 @@ impl Env for RemoteEnv {
                 out.truncated = reply.truncated;
             })
         })
-        .ok_or(EnvError::NotReset)
     }
 }
 

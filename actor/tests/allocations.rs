@@ -87,17 +87,18 @@ impl Env for InPlace {
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }
-    fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
         let mut obs = Vec::new();
-        self.reset_into(seed, &mut obs);
-        obs
+        self.reset_into(seed, &mut obs)?;
+        Ok(obs)
     }
-    fn reset_into(&mut self, _seed: Option<u64>, obs: &mut Vec<f64>) {
+    fn reset_into(&mut self, _seed: Option<u64>, obs: &mut Vec<f64>) -> Result<(), EnvError> {
         self.episodes += 1;
         self.steps = 0;
         self.state = [0.5, -0.25, f64::from(self.episodes % 5)];
         obs.clear();
         obs.extend_from_slice(&self.state);
+        Ok(())
     }
     fn reset_to(&mut self, _state: &[f64]) -> Result<Vec<f64>, EnvError> {
         Err(EnvError::NotReset)

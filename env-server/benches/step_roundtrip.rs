@@ -81,7 +81,7 @@ fn bench(problem: &str, steps: usize) -> Result<Vec<(String, f64, f64)>, String>
     let mut rows = Vec::new();
 
     let mut env = simulator.make_env(0).map_err(|e| e.to_string())?;
-    env.reset(Some(1));
+    env.reset(Some(1)).map_err(|e| e.to_string())?;
     let direct = time_each(&actions, |a| {
         std::hint::black_box(env.step(a).ok());
     });

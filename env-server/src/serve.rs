@@ -472,9 +472,15 @@ impl EnvService {
                                 .to_string(),
                         );
                     }
-                    machine
+                    // A simulator's reset cannot fail; any other machine's failure is its
+                    // fault, and no episode starts.
+                    match machine
                         .env
                         .reset((request.has_seed != 0).then_some(request.seed))
+                    {
+                        Ok(obs) => obs,
+                        Err(e) => return refuse(Status::MachineFault, e.to_string()),
+                    }
                 } else {
                     if values.len() != simulator.state_dim() {
                         return refuse(
@@ -1052,7 +1058,7 @@ mod tests {
             .unwrap()
             .make_env(0)
             .unwrap();
-        assert_eq!(obs, env.reset(Some(11)).as_slice());
+        assert_eq!(obs, env.reset(Some(11)).unwrap().as_slice());
         let action = [0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 0.7, -0.8];
         let r = a.step(&mut s, &action);
         assert_eq!(
@@ -1427,7 +1433,7 @@ mod tests {
         fn spec(&self) -> &lcrl_physics::EnvSpec {
             self.inner.spec()
         }
-        fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+        fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
             self.inner.reset(seed)
         }
         fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {

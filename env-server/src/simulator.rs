@@ -146,7 +146,7 @@ mod tests {
             let s = Simulator::new(name, None, None).unwrap();
             assert_eq!(s.spec().problem, name);
             let mut env = s.make_env(3).unwrap();
-            let obs = env.reset(None);
+            let obs = env.reset(None).unwrap();
             assert_eq!(obs.len(), s.spec().obs_dim);
             // The restorable state of an observation puts the machine back at that observation.
             let back = env.reset_to(&s.state_of(&obs)).unwrap();

@@ -139,14 +139,14 @@ impl Session<'_> {
                 let seed = seed
                     .as_u64()
                     .ok_or_else(|| format!("seed must be a non-negative integer, got {seed}"))?;
-                self.env.reset(Some(seed))
+                self.env.reset(Some(seed)).map_err(|e| self.describe(e))?
             }
             (None, Some(state)) => {
                 let state = numbers("state", state)?;
                 self.check_len("state", &state, self.state_dim())?;
                 self.env.reset_to(&state).map_err(|e| self.describe(e))?
             }
-            (None, None) => self.env.reset(None),
+            (None, None) => self.env.reset(None).map_err(|e| self.describe(e))?,
         };
         self.obs = Some(obs.clone());
         Ok(json!({ "obs": obs }).to_string())

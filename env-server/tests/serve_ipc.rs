@@ -66,7 +66,7 @@ fn every_problem_round_trips_bit_for_bit_with_the_simulator() {
             let reply = client.reset(Some(100 + episode)).unwrap();
             assert_eq!(
                 reply.obs,
-                env.reset(Some(100 + episode)),
+                env.reset(Some(100 + episode)).unwrap(),
                 "{problem}: reset obs"
             );
             for _ in 0..expected.episode_len.min(5) {
@@ -282,7 +282,7 @@ fn kill_9_then_restart_under_the_same_run_id_serves_the_same_client_again() {
     client.set_timeout(TIMEOUT);
     let reply =
         eventually(TIMEOUT, || client.reset(Some(1)).ok()).expect("reset on the restarted server");
-    assert_eq!(reply.obs, direct_env("8d").reset(Some(1)));
+    assert_eq!(reply.obs, direct_env("8d").reset(Some(1)).unwrap());
     client.step(&[0.0; 8]).unwrap();
     // A client that arrives after the restart connects as usual.
     let mut late = second.connect(2);

@@ -265,7 +265,7 @@ impl Bench {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
         for _ in 0..TRANSITIONS {
-            let obs = f32s(&env.reset(None));
+            let obs = f32s(&env.reset(None).expect("reset"));
             let action: Vec<f64> = (0..spec.action_dim)
                 .map(|_| rng.random_range(-1.0..=1.0))
                 .collect();

@@ -41,7 +41,7 @@ fn main() -> anyhow::Result<()> {
     let (mut action, mut torque) = ([0.0f32], Vec::new());
     for i in 0..cfg.eval.episodes {
         // The evaluation's start states.
-        let mut obs = env.reset(Some(cfg.eval.seed + i as u64));
+        let mut obs = env.reset(Some(cfg.eval.seed + i as u64))?;
         loop {
             let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
             actor.act(&o, &mut action)?;

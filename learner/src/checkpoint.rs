@@ -35,7 +35,7 @@ use std::path::{Path, PathBuf};
 
 use lcrl_actor::{Actor, ActorState};
 use lcrl_nn::Adam;
-use lcrl_physics::Env;
+use lcrl_physics::{Env, EnvError};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -603,10 +603,11 @@ pub fn state_config(
 /// Brings a freshly built environment (seeded as the checkpointed run's) to the generator
 /// state of one that has started `episodes` episodes: the simulators draw from their
 /// generator only on `reset(None)`.
-pub fn replay_env_resets(env: &mut dyn Env, episodes: u64) {
+pub fn replay_env_resets(env: &mut dyn Env, episodes: u64) -> Result<(), EnvError> {
     for _ in 0..episodes {
-        env.reset(None);
+        env.reset(None)?;
     }
+    Ok(())
 }
 
 /// What serial mode restores into the objects it built from the configuration.
@@ -732,7 +733,12 @@ pub fn restore_serial(
         .actor
         .load_policy(parts.agent.policy().params())
         .map_err(|e| CheckpointError::Restore(format!("{}: policy: {e}", path.display())))?;
-    replay_env_resets(parts.env, state.episodes);
+    replay_env_resets(parts.env, state.episodes).map_err(|e| {
+        CheckpointError::Restore(format!(
+            "{}: replaying the environment's resets: {e}",
+            path.display()
+        ))
+    })?;
     Ok(Resumed {
         step: state.step,
         episodes: state.episodes,

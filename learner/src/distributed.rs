@@ -46,7 +46,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
-use lcrl_actor::remote::{Rejoin, RemoteEnv, RemoteError, server_lost};
+use lcrl_actor::remote::{Rejoin, RemoteEnv, RemoteError, into_client_error, server_lost};
 use lcrl_physics::{Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
@@ -64,6 +64,7 @@ use crate::budget::{Candidate, StepBudget};
 use crate::checkpoint::{self, CheckpointError, DistributedCounters, DistributedView};
 use crate::config::TrainConfig;
 use crate::intake::Intake;
+use crate::pareto::ParetoError;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::train::{
     Evaluation, LogProgress, PolicyIo, Progress, RunEnd, Setup, Summary, TrainError, agent_shape,
@@ -104,8 +105,8 @@ pub enum DistributedError {
     #[error("learner supervision: {0}")]
     Supervision(String),
     /// `--evaluate-on env-server`: the env-server could not serve the evaluation due at
-    /// `step`; `cause` is the evaluation connection's last failure (a refusal by the
-    /// server's machine protection, or the lost server's), `outcome` what the learner did.
+    /// `step`; `cause` is the error of the evaluation's failed reset or step (a refusal by
+    /// the server's machine protection, or the lost server's), `outcome` what the learner did.
     #[error(
         "evaluation at step {step} on env-server {problem} of run {run} failed: {cause}; {outcome}"
     )]
@@ -1616,6 +1617,18 @@ fn choose_evaluate_on(
     }
 }
 
+/// The env-server client's error behind an evaluation's `error` (a reset or step of a
+/// [`RemoteEnv`] that failed, in the evaluation or in the Pareto front's), or `error` itself.
+pub(crate) fn client_cause(error: TrainError) -> Result<ClientError, TrainError> {
+    match error {
+        TrainError::Env(e) => into_client_error(e).map_err(TrainError::Env),
+        TrainError::Pareto(ParetoError::Env(e)) => {
+            into_client_error(e).map_err(|e| TrainError::Pareto(ParetoError::Env(e)))
+        }
+        other => Err(other),
+    }
+}
+
 /// The evaluation's env-server machine (`--evaluate-on env-server`), shared by the scorer,
 /// which resets and steps it as its [`Env`], and the training loop, which recovers it after
 /// a failure. Both are on the training thread, which holds the connection ([`RemoteEnv`]
@@ -1653,7 +1666,7 @@ impl ServedEvaluation {
     /// After the evaluation at `step` failed with `error`: `Ok(())` to score it again from
     /// its first configuration, or the error to end the run with.
     ///
-    /// - No failure of the connection behind it: `error` is the learner's own.
+    /// - Not a failure of the connection ([`client_cause`]): `error` is the learner's own.
     /// - A lost env-server (killed, restarting, not answering): wait for it to come back,
     ///   as actors do, for up to the learner's timeout, then run the whole evaluation again:
     ///   a half-scored evaluation is no evaluation, and against a simulator the restarted
@@ -1676,10 +1689,8 @@ impl ServedEvaluation {
         cfg: &TrainConfig,
         termination: Termination,
     ) -> Result<(), DistributedError> {
+        let cause = client_cause(error)?;
         let mut env = self.lock();
-        let Some(cause) = env.take_failure() else {
-            return Err(error.into());
-        };
         let failed = |cause: ClientError, outcome: String| DistributedError::Evaluation {
             step,
             problem: cfg.problem.clone(),
@@ -1761,7 +1772,7 @@ impl Env for ServedEvaluation {
         &self.spec
     }
 
-    fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
         self.lock().reset(seed)
     }
 

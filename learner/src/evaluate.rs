@@ -440,11 +440,11 @@ fn score_served_inner(
     let mut remote =
         RemoteEnv::connect(run, &cfg.problem, EVALUATE_ACTOR_ID, timeout, cfg.eval.seed)
             .map_err(|e| failed(e.to_string()))?;
-    // A failed reset or step leaves its cause with the connection, not in the error.
+    // A failed reset or step carries the connection's own error: the server's failure.
     score_on(&mut remote, policy, cfg, m.spec.constraint, pareto).map_err(|e| {
-        match remote.take_failure() {
-            Some(cause) => failed(cause.to_string()),
-            None => EvaluateError::Train(e),
+        match crate::distributed::client_cause(e) {
+            Ok(cause) => failed(cause.to_string()),
+            Err(e) => EvaluateError::Train(e),
         }
     })
 }

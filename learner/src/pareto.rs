@@ -156,7 +156,7 @@ pub fn evaluate_front(
         (Vec::with_capacity(sd + 2), vec![0.0f32; ad], Vec::new());
     for (k, &u) in grid.iter().enumerate() {
         let alpha = [u as f32, (1.0 - u) as f32];
-        let obs = env.reset(Some(seed.wrapping_add(k as u64)));
+        let obs = env.reset(Some(seed.wrapping_add(k as u64)))?;
         conditioned.clear();
         conditioned.extend(obs.iter().map(|&x| x as f32));
         eval.states.extend_from_slice(&conditioned);

@@ -472,7 +472,7 @@ pub fn score(
         let (mut reward, mut heat, mut trip, mut energy, mut inside) = (0.0, 0.0, 0.0, 0.0, 0usize);
         for i in 0..n {
             let seed = cfg.eval.seed + i as u64;
-            let obs: Vec<f32> = env.reset(Some(seed)).iter().map(|&x| x as f32).collect();
+            let obs: Vec<f32> = env.reset(Some(seed))?.iter().map(|&x| x as f32).collect();
             policy.act(&obs, &mut action)?;
             lcrl_physics::to_env_units(
                 &action,
@@ -514,7 +514,7 @@ pub fn score(
         let (mut total, mut inside, mut steps) = (0.0, 0usize, 0usize);
         for i in 0..cfg.eval.episodes {
             let seed = cfg.eval.seed + i as u64;
-            let mut obs: Vec<f32> = env.reset(Some(seed)).iter().map(|&x| x as f32).collect();
+            let mut obs: Vec<f32> = env.reset(Some(seed))?.iter().map(|&x| x as f32).collect();
             let mut row = EvalRow {
                 seed,
                 state: obs.clone(),

@@ -57,7 +57,7 @@ fn random_action_episodes(episodes: usize, seed: u64) -> Transitions {
     };
     let mut torque = Vec::new();
     for _ in 0..episodes {
-        let mut obs = env.reset(None);
+        let mut obs = env.reset(None).expect("reset");
         loop {
             let a = rng.random_range(-1.0f32..1.0);
             lcrl_physics::to_env_units(&[a], &spec.action_low, &spec.action_high, &mut torque);

@@ -158,13 +158,13 @@ impl Env for CebafEnv {
         &self.spec
     }
 
-    fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
         if let Some(seed) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
         }
         let obs = self.circle_sample();
         self.state = Some(obs.clone());
-        obs
+        Ok(obs)
     }
 
     fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
@@ -296,8 +296,8 @@ mod tests {
             (Objective::Vector, vec![-hn, -tn]),
         ] {
             let mut env = two_env(objective);
-            assert_eq!(env.step(&a), Err(EnvError::NotReset));
-            env.reset(Some(1));
+            assert!(matches!(env.step(&a), Err(EnvError::NotReset)));
+            env.reset(Some(1)).unwrap();
             let s = env.step(&a).unwrap();
             assert_eq!(s.reward.len(), want.len());
             for (r, w) in s.reward.iter().zip(&want) {
@@ -315,7 +315,7 @@ mod tests {
 
         // Inside the band the constraint is zero; clipped actions give clipped next_obs.
         let mut env = two_env(Objective::Heat);
-        env.reset(None);
+        env.reset(None).unwrap();
         let s = env.step(&[2.0, 0.25]).unwrap();
         // G = (8, 13.75): E = 4 + 9.625 = 13.625, below 14: C = −5·0.375.
         assert!(close(s.constraint, -1.875, 1e-12));
@@ -329,7 +329,7 @@ mod tests {
     #[test]
     fn bad_actions_and_states_are_refused() {
         let mut env = two_env(Objective::Multi);
-        env.reset(Some(0));
+        env.reset(Some(0)).unwrap();
         assert!(matches!(
             env.step(&[0.0]),
             Err(EnvError::WrongLength {
@@ -377,23 +377,23 @@ mod tests {
     fn circle_resets_are_uniform_in_the_unit_ball_and_reproducible() {
         let p = Problem::by_name("8d").unwrap();
         let mut env = CebafEnv::new(p, p.shipped_table().unwrap(), Objective::Heat, 0).unwrap();
-        let first = env.reset(Some(3));
-        let second = env.reset(None);
+        let first = env.reset(Some(3)).unwrap();
+        let second = env.reset(None).unwrap();
         assert_ne!(first, second);
-        assert_eq!(env.reset(Some(3)), first);
-        assert_eq!(env.reset(None), second);
-        assert_ne!(env.reset(Some(4)), first);
+        assert_eq!(env.reset(Some(3)).unwrap(), first);
+        assert_eq!(env.reset(None).unwrap(), second);
+        assert_ne!(env.reset(Some(4)).unwrap(), first);
         // Two environments built with the same seed draw the same sequence.
         let mut other = CebafEnv::new(p, p.shipped_table().unwrap(), Objective::Trip, 9).unwrap();
         let mut again = CebafEnv::new(p, p.shipped_table().unwrap(), Objective::Trip, 9).unwrap();
-        assert_eq!(other.reset(None), again.reset(None));
+        assert_eq!(other.reset(None).unwrap(), again.reset(None).unwrap());
 
         // Uniform in the 8-ball: P(r ≤ x) = x⁸, so r⁸ is U[0, 1] (mean 1/2, sd 1/√12).
         let samples = 4000;
         let mut mean = 0.0;
         let mut per_axis = [0.0; 8];
         for _ in 0..samples {
-            let x = env.reset(None);
+            let x = env.reset(None).unwrap();
             assert_eq!(x.len(), 8);
             let r = x.iter().map(|v| v * v).sum::<f64>().sqrt();
             assert!(r < 1.0);

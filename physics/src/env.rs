@@ -4,7 +4,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::constraint::BandConstraint;
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+/// Why an environment refused a reset or a step.
+///
+/// Not `PartialEq`: [`EnvError::Remote`] carries another crate's error as a trait object.
+/// Compare errors by variant (`matches!(e, EnvError::NotReset)`).
+#[derive(Debug, thiserror::Error)]
 pub enum EnvError {
     #[error("{what}: expected {expected} values, got {got}")]
     WrongLength {
@@ -18,6 +22,8 @@ pub enum EnvError {
         index: usize,
         value: f64,
     },
+    /// A step with no episode running: never reset, the episode is over, or the last
+    /// reset failed.
     #[error("step before reset")]
     NotReset,
     #[error("objective {objective} is not defined for problem {problem}")]
@@ -36,6 +42,25 @@ pub enum EnvError {
         expected: usize,
         got: usize,
     },
+    /// The environment lives in another process (an env-server) and the round trip failed;
+    /// the error is that connection's own, as its client reported it.
+    ///
+    /// Boxed so that this crate depends on no transport: `physics` knows nothing of lcrl's
+    /// protocol, and a kind enum mirrored here would lose what the client knows (the
+    /// refusal's status, the server's message, the wait that timed out). An actor's
+    /// `RemoteEnv` puts a `lcrl_proto::ClientError` here (a timeout, a server gone, a
+    /// refusal with its status and message, a reply that broke the protocol);
+    /// `lcrl_actor::remote::client_error` downcasts it back, so callers match on
+    /// what went wrong. Display and `source` are the boxed error's own.
+    #[error(transparent)]
+    Remote(Box<dyn std::error::Error + Send + Sync + 'static>),
+}
+
+impl EnvError {
+    /// [`EnvError::Remote`] for `error`.
+    pub fn remote(error: impl std::error::Error + Send + Sync + 'static) -> Self {
+        Self::Remote(Box::new(error))
+    }
 }
 
 /// What the agent optimises. `Vector` returns one reward per objective (heat, trip).
@@ -120,8 +145,10 @@ pub trait Env: Send {
     fn spec(&self) -> &EnvSpec;
 
     /// Start an episode. `Some(seed)` reseeds the environment's generator first, as
-    /// Gymnasium's `reset(seed=...)` does. Returns the first observation.
-    fn reset(&mut self, seed: Option<u64>) -> Vec<f64>;
+    /// Gymnasium's `reset(seed=...)` does. Returns the first observation. A simulator's
+    /// reset cannot fail; a remote environment's can ([`EnvError::Remote`]), and then no
+    /// episode runs: a step before the next successful reset is [`EnvError::NotReset`].
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError>;
 
     /// Start an episode from a given state (CEBAF: normalised gradients; Pendulum: `[θ, θ̇]`).
     fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError>;
@@ -131,9 +158,11 @@ pub trait Env: Send {
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError>;
 
     /// [`Env::reset`] into `obs`. An environment that can fill a caller's buffer overrides
-    /// it, so an actor's reset allocates nothing once `obs` has grown.
-    fn reset_into(&mut self, seed: Option<u64>, obs: &mut Vec<f64>) {
-        *obs = self.reset(seed);
+    /// it, so an actor's reset allocates nothing once `obs` has grown. On an error `obs`
+    /// may hold anything.
+    fn reset_into(&mut self, seed: Option<u64>, obs: &mut Vec<f64>) -> Result<(), EnvError> {
+        *obs = self.reset(seed)?;
+        Ok(())
     }
 
     /// [`Env::step`] into `out`, the same way: on an error `out` may hold anything.

@@ -146,7 +146,7 @@ impl Env for PendulumEnv {
         &self.spec
     }
 
-    fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
         if let Some(seed) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(seed);
         }
@@ -155,7 +155,7 @@ impl Env for PendulumEnv {
         let state = [theta, theta_dot];
         self.state = Some(state);
         self.steps = 0;
-        Self::observe(state)
+        Ok(Self::observe(state))
     }
 
     fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
@@ -302,14 +302,14 @@ mod tests {
     #[test]
     fn episodes_are_truncated_at_exactly_200_steps() {
         let mut env = PendulumEnv::new(Objective::Reward, DEFAULT_T_MAX, 1).unwrap();
-        env.reset(Some(5));
+        env.reset(Some(5)).unwrap();
         for i in 1..=200 {
             let step = env.step(&[0.1]).unwrap();
             assert!(!step.terminated);
             assert_eq!(step.truncated, i == 200, "step {i}");
         }
-        assert_eq!(env.step(&[0.1]), Err(EnvError::NotReset));
-        env.reset(None);
+        assert!(matches!(env.step(&[0.1]), Err(EnvError::NotReset)));
+        env.reset(None).unwrap();
         assert!(!env.step(&[0.1]).unwrap().truncated);
     }
 
@@ -317,12 +317,12 @@ mod tests {
     fn resets_are_reproducible_by_seed_and_within_range() {
         let mut a = PendulumEnv::new(Objective::Reward, DEFAULT_T_MAX, 0).unwrap();
         let mut b = PendulumEnv::new(Objective::Reward, DEFAULT_T_MAX, 99).unwrap();
-        assert_eq!(a.reset(Some(3)), b.reset(Some(3)));
-        assert_eq!(a.reset(None), b.reset(None));
-        assert_ne!(a.reset(Some(3)), a.reset(Some(4)));
+        assert_eq!(a.reset(Some(3)).unwrap(), b.reset(Some(3)).unwrap());
+        assert_eq!(a.reset(None).unwrap(), b.reset(None).unwrap());
+        assert_ne!(a.reset(Some(3)).unwrap(), a.reset(Some(4)).unwrap());
         let (mut min_th, mut max_th) = (f64::MAX, f64::MIN);
         for _ in 0..2000 {
-            let obs = a.reset(None);
+            let obs = a.reset(None).unwrap();
             let [th, thdot] = a.state().unwrap();
             assert!((-PI..PI).contains(&th) && (-1.0..1.0).contains(&thdot));
             assert_eq!(obs, vec![th.cos(), th.sin(), thdot]);
@@ -347,8 +347,8 @@ mod tests {
             ));
         }
         let mut env = PendulumEnv::new(Objective::Reward, DEFAULT_T_MAX, 0).unwrap();
-        assert_eq!(env.step(&[0.0]), Err(EnvError::NotReset));
-        env.reset(Some(0));
+        assert!(matches!(env.step(&[0.0]), Err(EnvError::NotReset)));
+        env.reset(Some(0)).unwrap();
         assert!(matches!(
             env.step(&[f64::NAN]),
             Err(EnvError::NonFinite { .. })

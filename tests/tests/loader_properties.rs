@@ -113,7 +113,7 @@ fn check_table(text: &str) {
     );
     let problem = Problem::by_name("8d").expect("8d exists");
     if let Ok(mut env) = CebafEnv::new(problem, linac, Objective::Heat, 1) {
-        env.reset(Some(1));
+        env.reset(Some(1)).expect("a simulator's reset cannot fail");
         let action: Vec<f64> = (env.spec().action_low.iter())
             .zip(&env.spec().action_high)
             .map(|(lo, hi)| 0.5 * (lo + hi))

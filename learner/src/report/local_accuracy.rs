@@ -311,14 +311,15 @@ pub fn local_accuracy(
     let true_band = spec.constraint;
     let k = true_band.observable;
 
+    let study = |e: &dyn std::fmt::Display| ReportError::Study(e.to_string());
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let starts: Vec<Vec<f64>> = (0..opts.states)
         .map(|i| env.reset(Some(cfg.eval.seed + i as u64)))
-        .collect();
+        .collect::<Result<_, _>>()
+        .map_err(|e| study(&e))?;
     let mut points = Vec::with_capacity(opts.deltas.len());
     let (mut a_star, mut a, mut u) = (vec![0.0f32; ad], vec![0.0f32; ad], vec![0.0f64; ad]);
     let (mut env_action, mut input, mut q) = (Vec::new(), Vec::new(), [0.0f32]);
-    let study = |e: &dyn std::fmt::Display| ReportError::Study(e.to_string());
     for &delta in &opts.deltas {
         let (mut critic_err, mut surrogate_err, mut inside) = (Vec::new(), Vec::new(), 0usize);
         for start in &starts {

@@ -31,8 +31,9 @@ fn value_error(e: impl std::fmt::Display) -> PyErr {
 
 fn env_error(e: EnvError) -> PyErr {
     match e {
-        // Gymnasium's order: reset before step. A usage error, not a bad value.
-        EnvError::NotReset => PyRuntimeError::new_err(e.to_string()),
+        // Gymnasium's order: reset before step. A usage error, not a bad value; so is a
+        // remote environment's failure (never a simulator's: they run in this process).
+        EnvError::NotReset | EnvError::Remote(_) => PyRuntimeError::new_err(e.to_string()),
         _ => value_error(e),
     }
 }
@@ -128,7 +129,7 @@ impl Simulators {
             out.in_band.push(self.band.contains(energy));
             out.next_obs.extend_from_slice(&step.next_obs);
             if let Some(reset) = out.reset_obs.as_mut() {
-                reset.extend(env.reset(None));
+                reset.extend(env.reset(None)?);
             }
         }
         Ok(out)
@@ -251,7 +252,7 @@ impl Simulators {
         }
         let mut obs = Vec::with_capacity(self.envs.len() * self.dim);
         for (env, seed) in self.envs.iter_mut().zip(seeds) {
-            obs.extend(env.reset(seed));
+            obs.extend(env.reset(seed).map_err(env_error)?);
         }
         matrix(py, obs, self.dim)
     }
@@ -407,7 +408,7 @@ fn time_rust_steps(
     py.detach(|| {
         let start = Instant::now();
         for action in actions.chunks_exact(problem.cavities) {
-            env.reset(None);
+            env.reset(None).map_err(env_error)?;
             let step = env.step(action).map_err(env_error)?;
             std::hint::black_box(step);
         }
