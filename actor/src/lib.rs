@@ -6,7 +6,8 @@
 //!
 //! Within lcrl it depends on `lcrl-physics` (the `Env` trait), `lcrl-nn` (the policy) and
 //! `lcrl-proto` (the wire), never on the learner, whose serial mode runs this crate's
-//! [`Actor`] in its own process.
+//! [`Actor`] in its own process. Its tests also serve a simulator with `lcrl-env-server`
+//! (a dev-dependency only).
 
 pub mod frozen;
 pub mod mailbox;

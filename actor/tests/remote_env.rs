@@ -1,0 +1,152 @@
+//! A [`RemoteEnv`] against a real env-server, served by a thread of this test process over
+//! iceoryx2: a reset or step the server refuses, and one the server is gone for, fail with
+//! the connection's own error ([`EnvError::Remote`] holding the [`ClientError`]), never with
+//! [`EnvError::NotReset`] or an empty observation. Every test has its own run id (its own
+//! iceoryx2 prefix and root); its server is stopped and the run's files removed when it ends.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use lcrl_actor::remote::{RemoteEnv, client_error, into_client_error, server_lost};
+use lcrl_env_server::serve::{ServeArgs, ServeError, serve};
+use lcrl_physics::{Env, EnvError};
+use lcrl_proto::{ClientError, RunId, Status};
+
+/// Generous: the machine is shared, and the server may start while others build.
+const TIMEOUT: Duration = Duration::from_secs(20);
+
+/// A run id no other test (in this or a parallel test process) uses; its files are removed
+/// on drop. Declare it before the run's server and clients, so they are dropped first.
+struct Run(RunId);
+
+impl Run {
+    fn new(tag: &str) -> Self {
+        static NEXT: AtomicU32 = AtomicU32::new(0);
+        let n = NEXT.fetch_add(1, Ordering::Relaxed);
+        let tag: String = tag.chars().take(5).collect();
+        Self(RunId::new(&format!("{tag}{}-{n}", std::process::id())).expect("valid run id"))
+    }
+}
+
+impl Drop for Run {
+    fn drop(&mut self) {
+        RemoteEnv::disconnect();
+        let _ = self.0.release();
+        for f in self.0.leftover_files() {
+            let _ = std::fs::remove_file(f);
+        }
+        let _ = std::fs::remove_dir_all(self.0.root_dir());
+    }
+}
+
+/// `env-server serve` on a thread of this process, until [`Server::stop`] or its drop.
+struct Server {
+    shutdown: Arc<AtomicBool>,
+    thread: Option<JoinHandle<Result<(), ServeError>>>,
+}
+
+impl Server {
+    fn start(run: &RunId, problem: &str, max_step_change: Option<f64>) -> Self {
+        let args = ServeArgs {
+            problem: problem.into(),
+            table: None,
+            objective: None,
+            run_id: run.to_string(),
+            max_step_change,
+            max_change_per_s: None,
+            energy_interlock: None,
+            watchdog_ms: None,
+            seed: 0,
+            action_tolerance: lcrl_env_server::protection::DEFAULT_TOLERANCE,
+            max_actors: 4,
+        };
+        let shutdown = Arc::new(AtomicBool::new(false));
+        let flag = Arc::clone(&shutdown);
+        let thread = std::thread::spawn(move || serve(&args, Some(&flag)));
+        Self {
+            shutdown,
+            thread: Some(thread),
+        }
+    }
+
+    /// Stop serving and wait for the server's ports to be gone.
+    fn stop(&mut self) {
+        self.shutdown.store(true, Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            thread
+                .join()
+                .expect("the server thread panicked")
+                .expect("the server stopped cleanly");
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.shutdown.store(true, Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
+#[test]
+fn a_refused_or_lost_reset_is_the_servers_typed_error_not_not_reset() {
+    let run = Run::new("rerr");
+    // Under a change limit a random reset of a machine with a setting cannot be checked:
+    // the server refuses every reset after the first (ChangeLimited), and any step far
+    // from the current setting.
+    let mut server = Server::start(&run.0, "8d", Some(1e-6));
+    let mut env = RemoteEnv::connect(&run.0, "8d", 1, TIMEOUT, 7).expect("connecting");
+    let obs = env.reset(None).expect("the first reset");
+    assert_eq!(obs.len(), env.spec().obs_dim);
+
+    // A refused step: the server's status and message, not NotReset.
+    let far = env.spec().action_high.clone();
+    let e = env.step(&far).expect_err("a step beyond the change limit");
+    match client_error(&e) {
+        Some(ClientError::Refused {
+            status: Status::ChangeLimited,
+            what: "step",
+            message,
+            ..
+        }) => assert!(!message.is_empty()),
+        other => panic!("expected a ChangeLimited refusal of the step, got {other:?} ({e})"),
+    }
+
+    // A refused reset: an error, not an empty observation.
+    let e = env
+        .reset(Some(3))
+        .expect_err("a reset under a change limit");
+    assert!(!matches!(e, EnvError::NotReset), "{e}");
+    match into_client_error(e) {
+        Ok(ClientError::Refused {
+            status: Status::ChangeLimited,
+            what: "reset",
+            ..
+        }) => {}
+        other => panic!("expected a ChangeLimited refusal of the reset, got {other:?}"),
+    }
+    // No episode runs after a failed reset: a step is refused here, not sent.
+    assert!(matches!(
+        env.step(&env.spec().action_low.clone()),
+        Err(EnvError::NotReset)
+    ));
+
+    // The server gone: the reset says so (timed out or disconnected), typed.
+    server.stop();
+    let e = env.reset(None).expect_err("a reset with no server");
+    let Some(cause) = client_error(&e) else {
+        panic!("expected the client's error, got {e:?}");
+    };
+    assert!(server_lost(cause), "{cause:?}");
+    assert!(
+        matches!(
+            cause,
+            ClientError::Disconnected { what: "reset", .. } | ClientError::Timeout { .. }
+        ),
+        "{cause:?}"
+    );
+}
