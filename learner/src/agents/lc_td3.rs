@@ -3,11 +3,10 @@
 //! to the surrogate's prediction in the actor's objective:
 //! `max_π mean [Q1(s, π(s)) + β C(O_ξ(s, π(s)))]`.
 
-use lcrl_physics::BandConstraint;
-
 use super::AgentState;
-use super::surrogate::{NeuralSurrogate, observable_column};
-use super::td3::{ConstraintTerm, Td3Core, derive_seed};
+use super::lc::LcUpdate;
+use super::surrogate::NeuralSurrogate;
+use super::td3::{Td3Core, derive_seed};
 use super::{
     Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint, named_tensors,
 };
@@ -17,12 +16,7 @@ use crate::replay::{Batch, ReplayBuffer};
 pub struct LcTd3 {
     core: Td3Core,
     surrogate: NeuralSurrogate,
-    constraint: BandConstraint,
-    beta: f32,
-    observable_dim: usize,
-    /// The batch's constrained observable, `o`.
-    observed: Vec<f32>,
-    y: Vec<f32>,
+    lc: LcUpdate,
 }
 
 impl LcTd3 {
@@ -44,11 +38,7 @@ impl LcTd3 {
                 derive_seed(seed, 5),
                 td3.pinned_state(shape.state_dim),
             )?,
-            constraint: shape.constraint,
-            beta: constraint.beta,
-            observable_dim: shape.observable_dim,
-            observed: Vec::with_capacity(td3.batch_size),
-            y: Vec::with_capacity(td3.batch_size * shape.reward_dim),
+            lc: LcUpdate::new(constraint, shape, td3.batch_size),
         })
     }
 
@@ -71,38 +61,14 @@ impl Agent for LcTd3 {
     }
 
     fn update(&mut self, batch: &Batch, _replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
-        self.core.decay_learning_rates();
-        // y ← r + γ (1 − d) min_i Q'_i(s', a'), r without penalty
-        self.core
-            .critic_targets(batch, &batch.reward, &mut self.y)?;
-        // ξ ← argmin mean (O_ξ(s, a) − o)², below
-        observable_column(
-            &batch.observables,
-            self.observable_dim,
-            self.constraint.observable,
-            &mut self.observed,
-        )?;
-        // Q_i ← argmin mean (Q_i(s, a) − y)², beside the surrogate's step (neither reads the
-        // other's networks: with td3.threads = 2 they share the two threads).
-        let (surrogate, observed) = (&mut self.surrogate, &self.observed);
-        let (critics, surrogate_loss) = self.core.update_critics_beside(batch, &self.y, || {
-            surrogate.fit(&batch.obs, &batch.action, observed, batch.size)
-        })?;
-        let surrogate_loss = surrogate_loss?;
-        // every policy_delay updates: π ← argmax mean [Q1(s, π(s)) + β C(O_ξ(s, π(s)))];
-        // soft target update
-        let mut actor_loss = None;
-        if self.core.policy_update_due() {
-            let term = ConstraintTerm {
-                beta: self.beta,
-                constraint: &self.constraint,
-                surrogate: &mut self.surrogate,
-            };
-            actor_loss = Some(self.core.update_actor(batch, Some(term))?);
-            self.core.update_targets()?;
-        }
-        self.core.count_update();
-        Ok(UpdateStats::new(critics, actor_loss, Some(surrogate_loss)))
+        // The update of `agents::lc`, with the surrogate's fit
+        // ξ ← ξ − λ_ξ ∇ mean (O_ξ(s, a) − o)²: one Adam step on the batch.
+        self.lc.update(
+            &mut self.core,
+            &mut self.surrogate,
+            batch,
+            |surrogate, o| surrogate.fit(&batch.obs, &batch.action, o, batch.size),
+        )
     }
 
     fn learning_rates(&self) -> LearningRates {

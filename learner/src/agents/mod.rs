@@ -7,6 +7,7 @@
 //! (heat and trip): the policy `π(s | α)` and vector critics `Q(s, a, α)` read the episode's
 //! preference weights α, and the actor maximises `α · Q1` plus the same constraint term.
 
+pub mod lc;
 pub mod lc_td3;
 pub mod sparse_lc_td3;
 pub mod state;

@@ -6,11 +6,10 @@
 //! updates by thresholded least squares on the whole replay buffer, with no gradient steps
 //! in between.
 
-use lcrl_physics::BandConstraint;
-
 use super::AgentState;
-use super::surrogate::{LibrarySurrogate, observable_column};
-use super::td3::{ConstraintTerm, Td3Core};
+use super::lc::LcUpdate;
+use super::surrogate::LibrarySurrogate;
+use super::td3::Td3Core;
 use super::{Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint};
 use crate::config::{AgentKind, ConstraintConfig, LibraryFit, Td3Config};
 use crate::equation::{
@@ -25,11 +24,9 @@ pub struct SparseLcTd3 {
     fit: LibraryFit,
     stlsq: StlsqConfig,
     stlsq_every: u64,
-    constraint: BandConstraint,
-    beta: f32,
-    observable_dim: usize,
-    observed: Vec<f32>,
-    y: Vec<f32>,
+    /// The observable's column among the transitions' observables (STLSQ's targets).
+    observable: usize,
+    lc: LcUpdate,
 }
 
 impl SparseLcTd3 {
@@ -59,11 +56,8 @@ impl SparseLcTd3 {
                 ..StlsqConfig::default()
             },
             stlsq_every: constraint.stlsq_every,
-            constraint: shape.constraint,
-            beta: constraint.beta,
-            observable_dim: shape.observable_dim,
-            observed: Vec::with_capacity(td3.batch_size),
-            y: Vec::with_capacity(td3.batch_size * shape.reward_dim),
+            observable: shape.constraint.observable,
+            lc: LcUpdate::new(constraint, shape, td3.batch_size),
         })
     }
 
@@ -111,42 +105,15 @@ impl Agent for SparseLcTd3 {
     }
 
     fn update(&mut self, batch: &Batch, replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
-        self.core.decay_learning_rates();
-        // y ← r + γ (1 − d) min_i Q'_i(s', a'), r without penalty
-        self.core
-            .critic_targets(batch, &batch.reward, &mut self.y)?;
-        // w ← argmin mean (L(s, a) w − o)², below
-        observable_column(
-            &batch.observables,
-            self.observable_dim,
-            self.constraint.observable,
-            &mut self.observed,
-        )?;
-        // Q_i ← argmin mean (Q_i(s, a) − y)², beside the weights' fit (with td3.threads = 2
-        // they share the two threads).
+        // The update of `agents::lc`, with the weights' fit w ← argmin mean (L(s, a) w − o)².
         let refit = self.core.updates().is_multiple_of(self.stlsq_every);
-        let (surrogate, observed) = (&mut self.surrogate, &self.observed);
-        let (fit, stlsq, observable) = (self.fit, &self.stlsq, self.constraint.observable);
-        let (critics, surrogate_loss) = self.core.update_critics_beside(batch, &self.y, || {
-            fit_weights(
-                surrogate, fit, stlsq, refit, observable, batch, observed, replay,
-            )
-        })?;
-        let surrogate_loss = surrogate_loss?;
-        // every policy_delay updates: π ← argmax mean [Q1(s, π(s)) + β C(L(s, π(s)) w)];
-        // soft target update
-        let mut actor_loss = None;
-        if self.core.policy_update_due() {
-            let term = ConstraintTerm {
-                beta: self.beta,
-                constraint: &self.constraint,
-                surrogate: &mut self.surrogate,
-            };
-            actor_loss = Some(self.core.update_actor(batch, Some(term))?);
-            self.core.update_targets()?;
-        }
-        self.core.count_update();
-        Ok(UpdateStats::new(critics, actor_loss, Some(surrogate_loss)))
+        let (fit, stlsq, observable) = (self.fit, &self.stlsq, self.observable);
+        self.lc.update(
+            &mut self.core,
+            &mut self.surrogate,
+            batch,
+            |surrogate, o| fit_weights(surrogate, fit, stlsq, refit, observable, batch, o, replay),
+        )
     }
 
     fn learning_rates(&self) -> LearningRates {
