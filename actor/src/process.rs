@@ -95,7 +95,7 @@ enum EnvState {
 }
 
 /// What the step thread shares with the supervision, for the status line and the reaper.
-struct Progress {
+struct StepStatus {
     origin: Instant,
     steps: AtomicU64,
     sent: AtomicU64,
@@ -115,7 +115,7 @@ struct Progress {
     pending: AtomicU64,
 }
 
-impl Progress {
+impl StepStatus {
     fn new(version: u64) -> Self {
         Self {
             origin: Instant::now(),
@@ -265,7 +265,7 @@ async fn supervise(options: &ActorOptions, termination: Termination) -> Result<u
     }
 
     let mailbox = Mailbox::new();
-    let progress = Arc::new(Progress::new(first.header.version));
+    let progress = Arc::new(StepStatus::new(first.header.version));
     let (done_tx, mut done) = tokio::sync::oneshot::channel();
     let step_thread = {
         let (options, mailbox, progress) = (options.clone(), mailbox.clone(), progress.clone());
@@ -342,7 +342,7 @@ async fn supervise(options: &ActorOptions, termination: Termination) -> Result<u
     }
 }
 
-fn log_status(options: &ActorOptions, progress: &Progress, last: &mut (Instant, u64)) {
+fn log_status(options: &ActorOptions, progress: &StepStatus, last: &mut (Instant, u64)) {
     let steps = progress.steps.load(Ordering::Relaxed);
     let now = Instant::now();
     let rate = (steps - last.1.min(steps)) as f64 / now.duration_since(last.0).as_secs_f64();
@@ -403,7 +403,7 @@ fn swap_in(
     layout: &Layout,
     current: &mut PolicyHeader,
     update: &PolicyUpdate,
-    progress: &Progress,
+    progress: &StepStatus,
 ) -> Result<bool, RemoteError> {
     if update.is_final() {
         return Ok(false);
@@ -433,7 +433,7 @@ fn step_loop(
     o: &ActorOptions,
     first: &PolicyUpdate,
     mailbox: &Mailbox,
-    progress: &Progress,
+    progress: &StepStatus,
     termination: Termination,
 ) -> Result<u64, RemoteError> {
     let run = &o.run;
@@ -734,7 +734,7 @@ fn wait_for_env_server(
     (actor, layout, current): (&mut Actor, &Layout, &mut PolicyHeader),
     sent: u64,
     mailbox: &Mailbox,
-    progress: &Progress,
+    progress: &StepStatus,
     termination: Termination,
 ) -> Result<Resume, RemoteError> {
     let lost = |cause, outcome: String| RemoteError::EnvServerLost {

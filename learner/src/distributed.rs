@@ -480,7 +480,7 @@ struct CheckpointFiles {
 /// the training thread never waits for the disk, and at most two encoded checkpoints
 /// (one being written, one waiting) exist besides the live state.
 #[derive(Default)]
-struct Mailbox {
+struct CheckpointQueue {
     slot: Mutex<Slot>,
     /// Wakes the writer task.
     posted: tokio::sync::Notify,
@@ -497,15 +497,15 @@ struct Slot {
     failed: Option<String>,
 }
 
-impl Mailbox {
+impl CheckpointQueue {
     fn lock(&self) -> MutexGuard<'_, Slot> {
         // A panic elsewhere cannot leave the slot inconsistent: it holds plain values.
         self.slot.lock().unwrap_or_else(PoisonError::into_inner)
     }
 }
 
-/// The training thread's end of the mailbox; dropping it lets the writer finish.
-struct CheckpointSink(Arc<Mailbox>);
+/// The training thread's end of the queue; dropping it lets the writer finish.
+struct CheckpointSink(Arc<CheckpointQueue>);
 
 /// Longest wait for the writer at the end of a run.
 const FLUSH_TIMEOUT: Duration = Duration::from_secs(120);
@@ -556,18 +556,18 @@ impl Drop for CheckpointSink {
     }
 }
 
-/// The writer task: writes each checkpoint taken from the mailbox (weights first, then
+/// The writer task: writes each checkpoint taken from the queue (weights first, then
 /// `state.bin`, each atomically) on tokio's blocking pool, until the training thread is
 /// done and nothing is left. Ends with the first failure.
 async fn write_checkpoints(
-    mailbox: Arc<Mailbox>,
+    queue: Arc<CheckpointQueue>,
     dir: PathBuf,
     status: Arc<LearnerStatus>,
 ) -> Result<u64, String> {
     let mut written = 0u64;
     loop {
         let files = {
-            let mut slot = mailbox.lock();
+            let mut slot = queue.lock();
             match slot.pending.take() {
                 Some(files) => {
                     slot.writing = true;
@@ -579,7 +579,7 @@ async fn write_checkpoints(
         };
         let Some(files) = files else {
             // A post between the check and this wait left a permit: no wake-up is lost.
-            mailbox.posted.notified().await;
+            queue.posted.notified().await;
             continue;
         };
         let (step, updates) = (files.step, files.updates);
@@ -599,14 +599,14 @@ async fn write_checkpoints(
             Ok(Err(e)) => Some(e.to_string()),
             Err(e) => Some(format!("the writer thread failed: {e}")),
         };
-        let mut slot = mailbox.lock();
+        let mut slot = queue.lock();
         slot.writing = false;
         if let Some(e) = &failure {
             slot.failed = Some(e.clone());
             slot.pending = None;
         }
         drop(slot);
-        mailbox.idle.notify_all();
+        queue.idle.notify_all();
         if let Some(e) = failure {
             tracing::error!("checkpoint at step {step} not written: {e}");
             return Err(e);
@@ -667,11 +667,11 @@ pub fn train_distributed(
         .enable_all()
         .build()
         .map_err(|e| DistributedError::Supervision(format!("starting the tokio runtime: {e}")))?;
-    let mailbox = Arc::new(Mailbox::default());
+    let queue = Arc::new(CheckpointQueue::default());
     let status = Arc::new(LearnerStatus::default());
     let (done_tx, done_rx) = tokio::sync::oneshot::channel();
     let link = TrainingLink {
-        checkpoints: CheckpointSink(mailbox.clone()),
+        checkpoints: CheckpointSink(queue.clone()),
         status: status.clone(),
     };
     let (thread_cfg, thread_out, thread_options) =
@@ -698,7 +698,7 @@ pub fn train_distributed(
         termination,
         status_every: options.status_every,
     };
-    let result = rt.block_on(supervision.run(done_rx, mailbox, out.to_path_buf()));
+    let result = rt.block_on(supervision.run(done_rx, queue, out.to_path_buf()));
     // The thread has sent its result (or died): joining does not block for long.
     if training.join().is_err() && result.is_ok() {
         return Err(DistributedError::Supervision(
@@ -720,10 +720,10 @@ impl Supervision {
     async fn run(
         self,
         done: tokio::sync::oneshot::Receiver<Result<(Summary, TransportStats), DistributedError>>,
-        mailbox: Arc<Mailbox>,
+        queue: Arc<CheckpointQueue>,
         dir: PathBuf,
     ) -> Result<(Summary, TransportStats), DistributedError> {
-        let writer = tokio::spawn(write_checkpoints(mailbox, dir, self.status.clone()));
+        let writer = tokio::spawn(write_checkpoints(queue, dir, self.status.clone()));
         let signal = lcrl_proto::wake::terminated(self.termination);
         tokio::pin!(signal, done);
         let mut status_line =
