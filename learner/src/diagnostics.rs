@@ -152,16 +152,12 @@ pub struct TrainLog {
     last_return: Option<f64>,
 }
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> FileError + '_ {
-    FileError::at(path)
-}
-
 impl TrainLog {
     /// A new run's `train.csv` (header only) and, with `log.tensorboard`, its first event
     /// file.
     pub fn create(dir: &Path, cfg: &LogConfig) -> Result<Self, FileError> {
         let path = dir.join(TRAIN_CSV);
-        let file = File::create(&path).map_err(io_err(&path))?;
+        let file = File::create(&path).map_err(FileError::at(&path))?;
         Self::open(dir, cfg, path, file, true, None)
     }
 
@@ -178,7 +174,7 @@ impl TrainLog {
         let file = std::fs::OpenOptions::new()
             .append(true)
             .open(&path)
-            .map_err(io_err(&path))?;
+            .map_err(FileError::at(&path))?;
         Self::open(dir, cfg, path, file, false, Some(step + 1))
     }
 
@@ -197,9 +193,9 @@ impl TrainLog {
         let events = match cfg.tensorboard {
             true => {
                 let tb = dir.join(TENSORBOARD_DIR);
-                let mut w = EventWriter::create(&tb).map_err(io_err(&tb))?;
+                let mut w = EventWriter::create(&tb).map_err(FileError::at(&tb))?;
                 if let Some(step) = session_start {
-                    w.session_start(step).map_err(io_err(&w.path))?;
+                    w.session_start(step).map_err(FileError::at(&w.path))?;
                 }
                 Some(w)
             }
@@ -217,11 +213,10 @@ impl TrainLog {
         if header {
             // At once, so a reader sees the columns before the first row.
             let path = log.path.clone();
-            log.csv.write_record(TRAIN_COLUMNS).map_err(|e| FileError {
-                path: path.clone(),
-                source: e.into(),
-            })?;
-            log.csv.flush().map_err(io_err(&path))?;
+            log.csv
+                .write_record(TRAIN_COLUMNS)
+                .map_err(FileError::csv(&path))?;
+            log.csv.flush().map_err(FileError::at(&path))?;
         }
         Ok(log)
     }
@@ -269,17 +264,14 @@ impl TrainLog {
     }
 
     fn write_row(&mut self, row: &TrainRow) -> Result<(), FileError> {
-        let path = self.path.clone();
-        let csv_err = |e: csv::Error| FileError {
-            path: path.clone(),
-            source: e.into(),
-        };
-        self.csv.serialize(row).map_err(csv_err)?;
-        self.csv.flush().map_err(io_err(&self.path))?;
+        self.csv
+            .serialize(row)
+            .map_err(FileError::csv(&self.path))?;
+        self.csv.flush().map_err(FileError::at(&self.path))?;
         if let Some(events) = &mut self.events {
             events
                 .scalars(row.step, &row.scalars())
-                .map_err(io_err(&events.path))?;
+                .map_err(FileError::at(&events.path))?;
         }
         Ok(())
     }
@@ -289,7 +281,7 @@ impl TrainLog {
         match &mut self.events {
             Some(events) => events
                 .scalars(eval.step, &evaluation_scalars(eval))
-                .map_err(io_err(&events.path)),
+                .map_err(FileError::at(&events.path)),
             None => Ok(()),
         }
     }

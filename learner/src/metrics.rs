@@ -22,6 +22,11 @@ impl FileError {
             source,
         }
     }
+
+    /// The error of a CSV write to `path` (its I/O error).
+    pub fn csv(path: &Path) -> impl FnOnce(csv::Error) -> FileError + '_ {
+        move |e| FileError::at(path)(e.into())
+    }
 }
 
 /// One evaluation of the deterministic policy.

@@ -29,8 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{self, Agent, AgentShape, preference_dim};
 use crate::config::{AgentKind, TrainConfig, objective_name};
 use crate::equation::ExactModel;
-use crate::metrics::Evaluation;
-use crate::metrics::{FileError, keep_rows_up_to};
+use crate::metrics::{Evaluation, FileError, keep_rows_up_to};
 use crate::pareto::{OptimumFront, ParetoEvaluation, evaluate_front, optimum_front};
 use crate::replay::{Batch, ReplayBuffer, ReplayError, TransitionShape};
 
@@ -80,17 +79,6 @@ impl From<FileError> for TrainError {
             source: e.source,
         }
     }
-}
-
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
-    move |source| TrainError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
-fn csv_err(path: &Path) -> impl FnOnce(csv::Error) -> TrainError + '_ {
-    move |e| io_err(path)(std::io::Error::from(e))
 }
 
 /// Independent random streams derived from the run's seed, one per role, so that adding a
@@ -574,16 +562,16 @@ impl RunDir {
     /// Create (or reuse an empty) directory; refuse one that already holds a run.
     pub fn create(path: &Path, cfg: &TrainConfig) -> Result<Self, TrainError> {
         Self::check_new(path)?;
-        std::fs::create_dir_all(path).map_err(io_err(path))?;
+        std::fs::create_dir_all(path).map_err(FileError::at(path))?;
         let metrics_path = path.join("metrics.csv");
         let config_path = path.join("config.toml");
-        std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
-        let file = std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;
+        std::fs::write(&config_path, cfg.to_toml()).map_err(FileError::at(&config_path))?;
+        let file = std::fs::File::create(&metrics_path).map_err(FileError::at(&metrics_path))?;
         let mut metrics = csv::Writer::from_writer(file);
         metrics
             .write_record(Evaluation::CSV_COLUMNS)
             .and_then(|()| metrics.flush().map_err(csv::Error::from))
-            .map_err(csv_err(&metrics_path))?;
+            .map_err(FileError::csv(&metrics_path))?;
         Ok(Self {
             path: path.to_path_buf(),
             metrics,
@@ -598,11 +586,11 @@ impl RunDir {
         let metrics_path = path.join("metrics.csv");
         keep_rows_up_to(&metrics_path, step)?;
         let config_path = path.join("config.toml");
-        std::fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
+        std::fs::write(&config_path, cfg.to_toml()).map_err(FileError::at(&config_path))?;
         let file = std::fs::OpenOptions::new()
             .append(true)
             .open(&metrics_path)
-            .map_err(io_err(&metrics_path))?;
+            .map_err(FileError::at(&metrics_path))?;
         let metrics = csv::Writer::from_writer(file);
         Ok(Self {
             path: path.to_path_buf(),
@@ -617,13 +605,13 @@ impl RunDir {
         self.metrics
             .write_record(eval.csv_cells())
             .and_then(|()| self.metrics.flush().map_err(csv::Error::from))
-            .map_err(csv_err(&p))?;
+            .map_err(FileError::csv(&p))?;
         Ok(self.diagnostics.evaluation(eval)?)
     }
 
     pub fn write(&self, name: &str, contents: &[u8]) -> Result<(), TrainError> {
         let p = self.path.join(name);
-        crate::atomic_file::write(&p, contents).map_err(io_err(&p))
+        Ok(crate::atomic_file::write(&p, contents).map_err(FileError::at(&p))?)
     }
 }
 

@@ -41,6 +41,12 @@ impl LcUpdate {
         }
     }
 
+    /// The constraint on the observable (narrowed by the training margin); its
+    /// `observable` is the column of the transitions' observables the surrogate fits.
+    pub fn constraint(&self) -> &BandConstraint {
+        &self.constraint
+    }
+
     /// One update of `core` and `surrogate` on `batch`. `fit(surrogate, o)` fits the
     /// surrogate to the batch's observed `o` and returns its MSE on the batch; it reads
     /// neither critic, so it runs beside their steps (on the second thread with

@@ -24,8 +24,6 @@ pub struct SparseLcTd3 {
     fit: LibraryFit,
     stlsq: StlsqConfig,
     stlsq_every: u64,
-    /// The observable's column among the transitions' observables (STLSQ's targets).
-    observable: usize,
     lc: LcUpdate,
 }
 
@@ -56,7 +54,6 @@ impl SparseLcTd3 {
                 ..StlsqConfig::default()
             },
             stlsq_every: constraint.stlsq_every,
-            observable: shape.constraint.observable,
             lc: LcUpdate::new(constraint, shape, td3.batch_size),
         })
     }
@@ -107,7 +104,8 @@ impl Agent for SparseLcTd3 {
     fn update(&mut self, batch: &Batch, replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
         // The update of `agents::lc`, with the weights' fit w ← argmin mean (L(s, a) w − o)².
         let refit = self.core.updates().is_multiple_of(self.stlsq_every);
-        let (fit, stlsq, observable) = (self.fit, &self.stlsq, self.observable);
+        let (fit, stlsq) = (self.fit, &self.stlsq);
+        let observable = self.lc.constraint().observable;
         self.lc.update(
             &mut self.core,
             &mut self.surrogate,
