@@ -23,12 +23,12 @@ use rand_distr::{Distribution, Normal};
 /// One transition, borrowed: the same view an actor publishes and the learner receives
 /// ([`lcrl_proto::runtime::TransitionView`]), so serial and distributed mode hand the
 /// replay buffer the same thing.
-pub use lcrl_proto::runtime::TransitionView as Transition;
+pub use lcrl_proto::runtime::TransitionView;
 
 /// Where an actor's transitions go.
 pub trait Adder {
     type Error: std::error::Error + Send + Sync + 'static;
-    fn add(&mut self, transition: &Transition<'_>) -> Result<(), Self::Error>;
+    fn add(&mut self, transition: &TransitionView<'_>) -> Result<(), Self::Error>;
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -294,7 +294,7 @@ impl Actor {
         copy_to_f32(&mut self.reward, &step.reward);
         copy_to_f32(&mut self.observables, &step.observables);
         adder
-            .add(&Transition {
+            .add(&TransitionView {
                 obs: &self.obs,
                 action: &self.action,
                 reward: &self.reward,
@@ -356,7 +356,7 @@ mod tests {
 
     impl Adder for Collect {
         type Error = std::convert::Infallible;
-        fn add(&mut self, t: &Transition<'_>) -> Result<(), Self::Error> {
+        fn add(&mut self, t: &TransitionView<'_>) -> Result<(), Self::Error> {
             self.0.push((
                 t.obs.to_vec(),
                 t.action.to_vec(),
@@ -543,7 +543,7 @@ mod tests {
 
     impl Adder for CollectAlpha {
         type Error = std::convert::Infallible;
-        fn add(&mut self, t: &Transition<'_>) -> Result<(), Self::Error> {
+        fn add(&mut self, t: &TransitionView<'_>) -> Result<(), Self::Error> {
             self.0
                 .push((t.obs.to_vec(), t.action.to_vec(), t.alpha.to_vec()));
             Ok(())

@@ -16,7 +16,7 @@ use lcrl_proto::runtime::{
 };
 use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo};
 
-use crate::{Adder, Exploration, Transition};
+use crate::{Adder, Exploration, TransitionView};
 
 thread_local! {
     // iceoryx2 ports are not `Send`, but `Env` must be: the client lives in the thread that
@@ -514,7 +514,7 @@ fn write_transition(
     msg: &mut TransitionMsg,
     (actor_id, incarnation, token): (u64, u64, u64),
     sequence: u64,
-    t: &Transition<'_>,
+    t: &TransitionView<'_>,
 ) -> Result<(), RuntimeError> {
     msg.incarnation = incarnation;
     msg.token = token;
@@ -523,7 +523,7 @@ fn write_transition(
 
 impl Adder for PublishAdder {
     type Error = RemoteError;
-    fn add(&mut self, t: &Transition<'_>) -> Result<(), RemoteError> {
+    fn add(&mut self, t: &TransitionView<'_>) -> Result<(), RemoteError> {
         let ids = (self.actor_id, self.incarnation, self.token);
         let sequence = self.sent + 1;
         let sample = loan_transition(&self.publisher, |msg| {

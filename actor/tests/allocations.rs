@@ -8,7 +8,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use lcrl_actor::remote::PublishAdder;
-use lcrl_actor::{Actor, Adder, Exploration, Transition};
+use lcrl_actor::{Actor, Adder, Exploration, TransitionView};
 use lcrl_nn::{Activation, Layout as NetLayout, Mlp};
 use lcrl_physics::{Env, EnvError, EnvSpec, Objective, PendulumEnv, Step};
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections as _;
@@ -140,7 +140,7 @@ struct Sum {
 
 impl Adder for Sum {
     type Error = std::convert::Infallible;
-    fn add(&mut self, t: &Transition<'_>) -> Result<(), Self::Error> {
+    fn add(&mut self, t: &TransitionView<'_>) -> Result<(), Self::Error> {
         self.transitions += 1;
         self.terminal += u64::from(t.done == 1.0);
         let fields = [
@@ -293,7 +293,7 @@ fn publishing_a_transition_adds_no_allocation_to_iceoryx2s_own() {
     let _ = raw.update_connections();
     let mut adder = PublishAdder::new(publisher, notifier, 4, 0x1ca7, 0x70c3);
     let (obs, next_obs) = ([0.1f32; 8], [0.2f32; 8]);
-    let t = Transition {
+    let t = TransitionView {
         obs: &obs,
         action: &[0.3; 8],
         reward: &[-1.0],
@@ -375,8 +375,8 @@ fn a_pending_transition_is_sent_once_a_learner_connects() {
         fn new(x: f32) -> Self {
             Self([x, x + 1.0], [x / 10.0], [-x], [x + 2.0, x + 3.0], [x; 3])
         }
-        fn view(&self) -> Transition<'_> {
-            Transition {
+        fn view(&self) -> TransitionView<'_> {
+            TransitionView {
                 obs: &self.0,
                 action: &self.1,
                 reward: &self.2,

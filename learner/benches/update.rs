@@ -40,9 +40,10 @@
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use lcrl_learner::agents::{self, Agent};
-use lcrl_learner::config::{AgentKind, TrainConfig};
-use lcrl_learner::replay::{Batch, ReplayBuffer, TransitionShape};
+use lcrl_agents::Agent;
+use lcrl_agents::config::AgentKind;
+use lcrl_agents::replay::{Batch, ReplayBuffer, TransitionShape};
+use lcrl_learner::config::TrainConfig;
 use lcrl_learner::train::agent_shape;
 use lcrl_nn::{Activation, Layout, Mlp};
 use lcrl_physics::registry::{EnvOptions, build_env};
@@ -251,7 +252,7 @@ impl Bench {
         .expect("shipped problem");
         let spec = env.spec().clone();
         let shape = agent_shape(&spec, &cfg);
-        let agent = agents::build(&cfg, &shape).expect("agent");
+        let agent = cfg.build_agent(&shape).expect("agent");
         let mut replay = ReplayBuffer::new(
             TransitionShape {
                 obs: spec.obs_dim,

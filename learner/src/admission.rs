@@ -16,7 +16,7 @@ use lcrl_proto::runtime::{MAX_ACTORS, RUNTIME_VERSION, TransitionMsg, Transition
 use lcrl_proto::seed::mix64;
 use serde::{Deserialize, Serialize};
 
-use crate::replay::ReplayBuffer;
+use lcrl_agents::replay::ReplayBuffer;
 
 /// Why a transition was refused; the names are the keys of `refused_by_reason` in
 /// `transport.json`.
@@ -329,7 +329,7 @@ mod tests {
 
     #[test]
     fn version_and_layout_are_checked_before_anything_is_read() {
-        use crate::replay::TransitionShape;
+        use lcrl_agents::replay::TransitionShape;
         let shape = TransitionShape {
             obs: 2,
             action: 2,

@@ -38,12 +38,12 @@ use lcrl_physics::{Env, EnvError};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{Agent, AgentError, AgentState};
 use crate::atomic_file;
 use crate::config::TrainConfig;
 use crate::metrics::Evaluation;
-use crate::replay::ReplayBuffer;
 use crate::transport::TransportStats;
+use lcrl_agents::replay::ReplayBuffer;
+use lcrl_agents::{Agent, AgentError, AgentState};
 
 /// Name of the state file in a run directory.
 pub const STATE_FILE: &str = "state.bin";
@@ -780,7 +780,7 @@ pub fn distributed_state_bytes(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::replay::{Transition, TransitionShape};
+    use lcrl_agents::replay::{TransitionShape, TransitionView};
     use rand::{RngCore, SeedableRng};
 
     const SHAPE: TransitionShape = TransitionShape {
@@ -794,7 +794,7 @@ mod tests {
     /// Transition `k`: every field holds `k` (so rows can be told apart).
     fn push(replay: &mut ReplayBuffer, k: f32) {
         replay
-            .push(&Transition {
+            .push(&TransitionView {
                 obs: &[k, k],
                 action: &[k],
                 reward: &[k],
@@ -806,14 +806,30 @@ mod tests {
             .expect("push");
     }
 
+    /// An agent's state with one of each kind of entry.
+    fn agent_state() -> AgentState {
+        let mut agent = AgentState::new("td3");
+        agent.put_tensor("actor", &[1.0, -2.5, f32::MIN_POSITIVE]);
+        let mut adam = lcrl_nn::Adam::new(3, 1e-3);
+        let mut p = [0.1f32, 0.2, 0.3];
+        adam.step(&mut p, &[0.5, -0.5, 1.0]).expect("step");
+        agent.put_adam("actor", &adam);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        rand::RngCore::next_u64(&mut rng);
+        agent.put_rng("target_noise", &rng);
+        agent.put_counter("updates", 17);
+        agent.put_f64s("normal", &[1.0, f64::NAN]);
+        agent
+    }
+
     fn sample_state() -> TrainingState {
         let mut replay = ReplayBuffer::new(SHAPE, 8);
         for k in 0..5 {
             push(&mut replay, k as f32);
         }
-        let agent = crate::agents::state::tests::sample();
+        let agent = agent_state();
         TrainingState {
-            config_toml: TrainConfig::defaults("8d", crate::config::AgentKind::Td3).to_toml(),
+            config_toml: TrainConfig::defaults("8d", lcrl_agents::config::AgentKind::Td3).to_toml(),
             step: 5,
             updates: 17,
             episodes: 5,
@@ -878,7 +894,7 @@ mod tests {
     #[test]
     fn config_differences_name_every_changed_key_but_steps() {
         let state = sample_state();
-        let mut cfg = TrainConfig::defaults("8d", crate::config::AgentKind::Td3);
+        let mut cfg = TrainConfig::defaults("8d", lcrl_agents::config::AgentKind::Td3);
         cfg.steps += 100;
         // Threads per update change the time, not the bits: a resume may choose them.
         cfg.td3.threads = 3 - cfg.td3.threads;

@@ -20,9 +20,9 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use serde::Serialize;
 
-use crate::agents::{Agent, UpdateStats};
 use crate::config::LogConfig;
 use crate::metrics::{Evaluation, FileError, keep_rows_up_to};
+use lcrl_agents::{Agent, UpdateStats};
 
 /// The training log's file name in a run directory.
 pub const TRAIN_CSV: &str = "train.csv";

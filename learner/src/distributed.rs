@@ -58,19 +58,19 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::admission::{self, Refusal, Registry};
-use crate::agents::{self, Agent};
 use crate::budget::{Candidate, StepBudget};
 use crate::checkpoint::{self, CheckpointError, DistributedCounters, DistributedView};
 use crate::config::TrainConfig;
 use crate::intake::Intake;
 use crate::metrics::Evaluation;
 use crate::pareto::ParetoError;
-use crate::replay::{Batch, ReplayBuffer};
 use crate::train::{
     LogProgress, PolicyIo, Progress, RunEnd, Setup, Summary, TrainError, agent_shape,
     checkpoint_bytes, finish_run, seeds, setup,
 };
 use crate::transport::{Arrival, TransportStats};
+use lcrl_agents::Agent;
+use lcrl_agents::replay::{Batch, ReplayBuffer};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DistributedError {
@@ -179,14 +179,14 @@ const BUDGET_REFRESH: Duration = Duration::from_millis(100);
 /// unused grant goes to the others.
 const IDLE: Duration = Duration::from_secs(2);
 
-impl From<crate::replay::ReplayError> for DistributedError {
-    fn from(e: crate::replay::ReplayError) -> Self {
+impl From<lcrl_agents::replay::ReplayError> for DistributedError {
+    fn from(e: lcrl_agents::replay::ReplayError) -> Self {
         Self::Train(e.into())
     }
 }
 
-impl From<agents::AgentError> for DistributedError {
-    fn from(e: agents::AgentError) -> Self {
+impl From<lcrl_agents::AgentError> for DistributedError {
+    fn from(e: lcrl_agents::AgentError) -> Self {
         Self::Train(e.into())
     }
 }
@@ -954,7 +954,7 @@ fn train_loop(
     handshake(options, cfg, &spec)?;
     let shape = agent_shape(&spec, cfg);
     let pareto = crate::train::pareto_problem(cfg, &cebaf)?;
-    let mut agent = agents::build(cfg, &shape)?;
+    let mut agent = cfg.build_agent(&shape)?;
     let mut replay = crate::train::replay_buffer(&spec, &shape, cfg);
     let mut sample_rng = ChaCha8Rng::seed_from_u64(seeds::stream(cfg.seed, seeds::REPLAY));
     let (mut rows, mut batch) = (Vec::new(), Batch::default());

@@ -21,7 +21,6 @@ use lcrl_physics::{BandConstraint, Env, EnvSpec, Linac, Problem};
 use lcrl_proto::RunId;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::preference_dim;
 use crate::config::{TrainConfig, objective_name};
 use crate::distributed::{DistributedError, DistributedOptions, EvaluateOn};
 use crate::metrics::Evaluation;
@@ -29,6 +28,7 @@ use crate::pareto::{ParetoEvaluation, optimum_front};
 use crate::train::{
     EvalRow, Gaps, OptimumSummary, PolicyIo, TrainError, pareto_problem, score, score_pareto,
 };
+use lcrl_agents::preference_dim;
 
 /// The actor id under which `learner evaluate` steps an env-server: a machine of its own,
 /// apart from the actors' (numbered from 0) and from a training learner's evaluations

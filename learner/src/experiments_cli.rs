@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use lcrl_learner::config::AgentKind;
+use lcrl_agents::config::AgentKind;
 use lcrl_learner::hypervolume::{normalised_hypervolume, pareto_front};
 use lcrl_learner::plots::{PlotError, RenderOptions};
 use lcrl_learner::report::data::read_points_csv;

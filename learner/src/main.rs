@@ -16,10 +16,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
+use lcrl_agents::config::{AgentKind, LibraryFit};
 use lcrl_learner::checkpoint::CheckpointError;
-use lcrl_learner::config::{
-    AgentKind, ConfigError, DEFAULT_AGENT, DEFAULT_PROBLEM, LibraryFit, TrainConfig,
-};
+use lcrl_learner::config::{ConfigError, DEFAULT_AGENT, DEFAULT_PROBLEM, TrainConfig};
 use lcrl_learner::distributed::DistributedError;
 use lcrl_learner::metrics::Evaluation;
 use lcrl_learner::train::{

@@ -19,8 +19,8 @@
 
 use lcrl_physics::pendulum::{DT, GRAVITY, INERTIA, LENGTH, MASS};
 
-use crate::equation::ExactModel;
-use crate::library::{CONSTANT_NAME, action_variable_name, state_variable_name};
+use lcrl_agents::equation::ExactModel;
+use lcrl_agents::library::{CONSTANT_NAME, action_variable_name, state_variable_name};
 
 /// Observation index of `sin θ`.
 const SIN: usize = 1;
@@ -83,7 +83,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
-    use crate::library::{LibraryConfig, PolynomialLibrary};
+    use lcrl_agents::library::{LibraryConfig, PolynomialLibrary};
 
     #[test]
     fn coefficients_are_the_hand_derived_ones() {

@@ -21,8 +21,8 @@ use std::time::{Duration, Instant};
 
 use lcrl_physics::registry::Choice;
 
-use crate::config::AgentKind;
 use crate::report::data::read_summary;
+use lcrl_agents::config::AgentKind;
 
 /// Objectives a sweep accepts (the CLI's names; `pareto` is the multi-objective agents').
 pub const OBJECTIVES: &[&str] = &["heat", "trip", "multi", "pareto", "reward"];

@@ -16,7 +16,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use lcrl_actor::{Actor, Adder, Exploration, Transition};
+use lcrl_actor::{Actor, Adder, Exploration, TransitionView};
 use lcrl_nn::Mlp;
 use lcrl_physics::optimum::{ReferenceOptimum, reference_optimum};
 use lcrl_physics::pendulum;
@@ -26,12 +26,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::{self, Agent, AgentShape, preference_dim};
-use crate::config::{AgentKind, TrainConfig, objective_name};
-use crate::equation::ExactModel;
+use crate::config::{TrainConfig, objective_name};
 use crate::metrics::{Evaluation, FileError, keep_rows_up_to};
 use crate::pareto::{OptimumFront, ParetoEvaluation, evaluate_front, optimum_front};
-use crate::replay::{Batch, ReplayBuffer, ReplayError, TransitionShape};
+use lcrl_agents::config::AgentKind;
+use lcrl_agents::equation::ExactModel;
+use lcrl_agents::replay::{Batch, ReplayBuffer, ReplayError, TransitionShape};
+use lcrl_agents::{Agent, AgentShape, preference_dim};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -42,7 +43,7 @@ pub enum TrainError {
     #[error(transparent)]
     Env(#[from] lcrl_physics::EnvError),
     #[error(transparent)]
-    Agent(#[from] agents::AgentError),
+    Agent(#[from] lcrl_agents::AgentError),
     #[error(transparent)]
     Nn(#[from] lcrl_nn::NnError),
     #[error(transparent)]
@@ -147,10 +148,12 @@ pub struct OptimumSummary {
 }
 
 /// The serial mode's adder: straight into the replay buffer.
-impl Adder for ReplayBuffer {
+struct IntoReplay<'a>(&'a mut ReplayBuffer);
+
+impl Adder for IntoReplay<'_> {
     type Error = ReplayError;
-    fn add(&mut self, t: &Transition<'_>) -> Result<(), ReplayError> {
-        self.push(t)
+    fn add(&mut self, t: &TransitionView<'_>) -> Result<(), ReplayError> {
+        self.0.push(t)
     }
 }
 
@@ -932,7 +935,7 @@ fn serial(
     } = setup(cfg)?;
     let shape = agent_shape(&spec, cfg);
     let pareto = pareto_problem(cfg, &cebaf)?;
-    let mut agent = agents::build(cfg, &shape)?;
+    let mut agent = cfg.build_agent(&shape)?;
 
     let exploration = exploration(cfg);
     // Conditional agents: α drawn per episode from the actor's own stream.
@@ -983,11 +986,13 @@ fn serial(
         if !actor.in_episode() {
             episodes += 1;
         }
-        let outcome = actor.step(env.as_mut(), &mut replay).map_err(|e| match e {
-            lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
-            lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
-            lcrl_actor::ActorError::Adder(e) => TrainError::Replay(e),
-        })?;
+        let outcome = actor
+            .step(env.as_mut(), &mut IntoReplay(&mut replay))
+            .map_err(|e| match e {
+                lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
+                lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
+                lcrl_actor::ActorError::Adder(e) => TrainError::Replay(e),
+            })?;
         // The rewards as the replay buffer holds them (f32), as distributed mode sums them.
         episode_return += outcome
             .reward
@@ -1122,7 +1127,7 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
     let equation = agent.equation(exact.as_ref());
     match (
         &equation,
-        agent.learned_equation("KE'", crate::equation::DEFAULT_TAU),
+        agent.learned_equation("KE'", lcrl_agents::equation::DEFAULT_TAU),
     ) {
         (Some(report), _) => run.write("equation.txt", report.to_string().as_bytes())?,
         // No exact model to compare with: the learned equation alone.
@@ -1204,7 +1209,7 @@ fn summarise(
     agent: &dyn Agent,
     eval: &Evaluation,
     optimum: Option<&ReferenceOptimum>,
-    equation: Option<&crate::equation::EquationReport>,
+    equation: Option<&lcrl_agents::equation::EquationReport>,
     started: Instant,
 ) -> Summary {
     let gaps = Gaps::new(cfg, eval, optimum);
@@ -1245,7 +1250,7 @@ fn multi_cost(cfg: &TrainConfig, c: &lcrl_physics::optimum::Configuration) -> f6
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::AgentKind;
+    use lcrl_agents::config::AgentKind;
 
     #[test]
     fn memory_need_counts_networks_workspaces_and_the_replay_buffer() {

@@ -6,7 +6,8 @@
 //! only TD3 is tested there. The 32d TD3 and north-linac tests also fail with the defaults
 //! before `td3.state_input = false` (the thresholds' comments give both figures).
 
-use lcrl_learner::config::{AgentKind, TrainConfig};
+use lcrl_agents::config::AgentKind;
+use lcrl_learner::config::TrainConfig;
 use lcrl_learner::train::{LogProgress, Summary, train_serial};
 
 /// Trains `agent` on `problem` (heat) with the defaults, for `steps` steps, seed 1.

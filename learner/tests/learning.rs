@@ -2,7 +2,8 @@
 //! converges within 15,000 steps near the reference optimum; Sparse-LC-TD3 recovers the
 //! exact energy equation; TD3 solves Pendulum in 20,000 steps.
 
-use lcrl_learner::config::{AgentKind, TrainConfig};
+use lcrl_agents::config::AgentKind;
+use lcrl_learner::config::TrainConfig;
 use lcrl_learner::train::{LogProgress, Summary, train_serial};
 
 fn run(cfg: &TrainConfig) -> (Summary, tempfile::TempDir) {

@@ -2,7 +2,8 @@
 //! conditional multi-objective agent whose in-band front has a positive normalised
 //! hypervolume, and writes the fronts and NH into its run directory.
 
-use lcrl_learner::config::{AgentKind, TrainConfig, parse_objective};
+use lcrl_agents::config::AgentKind;
+use lcrl_learner::config::{TrainConfig, parse_objective};
 use lcrl_learner::hypervolume::{normalised_hypervolume, pareto_front};
 use lcrl_learner::report::{ReportOptions, write_report};
 use lcrl_learner::train::{LogProgress, train_serial};

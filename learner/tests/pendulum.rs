@@ -4,12 +4,13 @@
 //! The same checks refuse the action-only library and the library that keeps `s0²`, so their
 //! tolerances can fail.
 
-use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
-use lcrl_learner::equation::{EquationReport, ExactModel, compare_with_model};
-use lcrl_learner::library::{LibraryConfig, PolynomialLibrary};
+use lcrl_agents::config::{AgentKind, LibraryFit};
+use lcrl_agents::equation::{EquationReport, ExactModel, compare_with_model};
+use lcrl_agents::library::{LibraryConfig, PolynomialLibrary};
+use lcrl_agents::stlsq::{StlsqConfig, stlsq};
+use lcrl_learner::config::TrainConfig;
 use lcrl_learner::pendulum::exact_kinetic_energy;
 use lcrl_learner::report::checkpoint::Checkpoint;
-use lcrl_learner::stlsq::{StlsqConfig, stlsq};
 use lcrl_learner::train::{LogProgress, train_serial};
 use lcrl_physics::pendulum::MAX_SPEED;
 use lcrl_physics::{Env, Objective, PendulumEnv};

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use lcrl_learner::config::AgentKind;
+use lcrl_agents::config::AgentKind;
 use lcrl_learner::report::summary::SweepSummary;
 use lcrl_learner::sweep::{SweepPlan, TrialStatus, run_sweep};
 

@@ -7,7 +7,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use lcrl_learner::config::{AgentKind, TrainConfig};
+use lcrl_agents::config::AgentKind;
+use lcrl_learner::config::TrainConfig;
 use lcrl_learner::plots::RenderOptions;
 use lcrl_learner::report::data::RunData;
 use lcrl_learner::report::figures::{AgentRuns, training_curves};

@@ -4,8 +4,9 @@
 
 use std::path::Path;
 
+use lcrl_agents::config::{AgentKind, LibraryFit};
 use lcrl_learner::checkpoint::{self, CheckpointError};
-use lcrl_learner::config::{AgentKind, LibraryFit, TrainConfig};
+use lcrl_learner::config::TrainConfig;
 use lcrl_learner::metrics::Evaluation;
 use lcrl_learner::train::{
     Progress, SerialOptions, Summary, TrainError, train_serial, train_serial_with,

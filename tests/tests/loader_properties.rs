@@ -4,7 +4,8 @@
 //! edits (tokens such as `nan`, `inf`, huge numbers, separators), which reach past the
 //! first check.
 
-use lcrl_learner::config::{AgentKind, TrainConfig};
+use lcrl_agents::config::AgentKind;
+use lcrl_learner::config::TrainConfig;
 use lcrl_physics::{CebafEnv, Env, Objective, Problem, parse_table, write_table};
 use proptest::prelude::*;
 

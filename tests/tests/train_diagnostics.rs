@@ -15,7 +15,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use lcrl_learner::config::{AgentKind, TrainConfig};
+use lcrl_agents::config::AgentKind;
+use lcrl_learner::config::TrainConfig;
 use lcrl_learner::metrics::Evaluation;
 use lcrl_learner::train::{Progress, SerialOptions, train_serial_with};
 use lcrl_tests::{SMALL_CONFIG, bin, tensorboard_python};

@@ -12,9 +12,10 @@ pub type Checkpoint = lcrl_nn::TensorFile;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agents::{self, AgentShape};
-    use crate::config::{AgentKind, TrainConfig};
+    use crate::config::TrainConfig;
     use crate::train::{PolicyIo, checkpoint_bytes};
+    use lcrl_agents::AgentShape;
+    use lcrl_agents::config::AgentKind;
     use lcrl_nn::{Activation, PolicyFile};
     use lcrl_physics::BandConstraint;
     use std::path::Path;
@@ -39,7 +40,7 @@ mod tests {
         let mut cfg = TrainConfig::defaults("8d", AgentKind::LcTd3);
         cfg.td3.hidden = vec![7, 5];
         cfg.constraint.surrogate_hidden = vec![4];
-        let mut agent = agents::build(&cfg, &shape()).unwrap();
+        let mut agent = cfg.build_agent(&shape()).unwrap();
         let io = PolicyIo {
             inputs: vec!["s0".into(), "s1".into(), "s2".into()],
             outputs: vec!["c0".into(), "c1".into()],

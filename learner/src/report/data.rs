@@ -10,11 +10,12 @@ use lcrl_physics::registry::load_linac;
 
 use super::ReportError;
 use super::checkpoint::Checkpoint;
-use crate::config::{AgentKind, TrainConfig};
-use crate::equation::{DEFAULT_TAU, compare_with_exact};
+use crate::config::TrainConfig;
 use crate::hypervolume::normalised_hypervolume;
-use crate::library::PolynomialLibrary;
 use crate::train::Summary;
+use lcrl_agents::config::AgentKind;
+use lcrl_agents::equation::{DEFAULT_TAU, compare_with_exact};
+use lcrl_agents::library::PolynomialLibrary;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
     move |error| ReportError::Io {

@@ -29,9 +29,10 @@ use rand_distr::{Distribution, StandardNormal};
 
 use super::ReportError;
 use super::checkpoint::Checkpoint;
-use crate::config::{AgentKind, TrainConfig};
-use crate::library::PolynomialLibrary;
+use crate::config::TrainConfig;
 use crate::train::agent_shape;
+use lcrl_agents::config::AgentKind;
+use lcrl_agents::library::PolynomialLibrary;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct LocalAccuracyOptions {
@@ -307,7 +308,7 @@ pub fn local_accuracy(
         }
     };
     // What the critic learned to predict: TD3's reward carries κ C with the training band.
-    let td3_penalty = crate::agents::td3::penalty(
+    let td3_penalty = lcrl_agents::td3::penalty(
         &agent_shape(&spec, cfg).constraint,
         cfg.constraint.penalty_weight,
     );
@@ -383,8 +384,7 @@ pub fn local_accuracy(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agents;
-    use crate::library::{CONSTANT_NAME, action_variable_name};
+    use lcrl_agents::library::{CONSTANT_NAME, action_variable_name};
     use lcrl_physics::Problem;
     use std::path::Path;
 
@@ -396,7 +396,7 @@ mod tests {
             ..EnvOptions::default()
         })
         .unwrap();
-        let agent = agents::build(cfg, &agent_shape(env.spec(), cfg)).unwrap();
+        let agent = cfg.build_agent(&agent_shape(env.spec(), cfg)).unwrap();
         let mut tensors = agent.tensors();
         for (name, _, values) in &mut tensors {
             replace(name, values);

@@ -33,11 +33,11 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use std::ops::Range;
 
-use super::AgentState;
-use super::surrogate::{Surrogate, stage_pairs};
-use super::{Agent, AgentError, AgentShape, UpdateStats, join, named_tensors};
+use crate::AgentState;
 use crate::config::{AgentKind, Td3Config};
 use crate::replay::{Batch, ReplayBuffer};
+use crate::surrogate::{Surrogate, stage_pairs};
+use crate::{Agent, AgentError, AgentShape, UpdateStats, join, named_tensors};
 
 /// Preference weights per transition for `reward_dim` reward components: none for one
 /// component, one weight per component otherwise.

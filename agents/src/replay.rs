@@ -7,7 +7,7 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-pub use lcrl_actor::Transition;
+pub use lcrl_proto::runtime::TransitionView;
 
 /// Field sizes of one transition.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -138,7 +138,7 @@ impl ReplayBuffer {
     }
 
     /// Store a transition, overwriting the oldest when full.
-    pub fn push(&mut self, t: &Transition<'_>) -> Result<(), ReplayError> {
+    pub fn push(&mut self, t: &TransitionView<'_>) -> Result<(), ReplayError> {
         self.check_shape(t)?;
         let slot = self.head;
         put(&mut self.obs, slot, t.obs);
@@ -155,7 +155,7 @@ impl ReplayBuffer {
     }
 
     /// Refuse a transition whose fields do not have this buffer's dimensions.
-    pub fn check_shape(&self, t: &Transition<'_>) -> Result<(), ReplayError> {
+    pub fn check_shape(&self, t: &TransitionView<'_>) -> Result<(), ReplayError> {
         let s = self.shape;
         check("obs", t.obs, s.obs)?;
         check("action", t.action, s.action)?;
@@ -255,7 +255,7 @@ mod tests {
     fn push_marked(buf: &mut ReplayBuffer, k: f32) {
         let obs = [k, k + 0.5];
         let next = [k + 1.0, k + 1.5];
-        let t = Transition {
+        let t = TransitionView {
             obs: &obs,
             action: &[-k],
             reward: &[10.0 * k],
@@ -327,7 +327,7 @@ mod tests {
     #[test]
     fn wrong_shapes_and_empty_buffer_are_refused() {
         let mut buf = ReplayBuffer::new(SHAPE, 4);
-        let t = Transition {
+        let t = TransitionView {
             obs: &[0.0; 3],
             action: &[0.0],
             reward: &[0.0],

@@ -8,8 +8,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 #[cfg(doc)]
-use super::Agent;
-use super::AgentError;
+use crate::Agent;
+use crate::AgentError;
 
 /// One flat f32 tensor (a network's parameters, a weight vector).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -163,13 +163,13 @@ impl AgentState {
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use rand::{RngCore, SeedableRng};
 
     use super::*;
 
-    /// A state with one of each kind of entry (the checkpoint's tests write it too).
-    pub(crate) fn sample() -> AgentState {
+    /// A state with one of each kind of entry.
+    fn sample() -> AgentState {
         let mut agent = AgentState::new("td3");
         agent.put_tensor("actor", &[1.0, -2.5, f32::MIN_POSITIVE]);
         let mut adam = Adam::new(3, 1e-3);

@@ -6,11 +6,25 @@
 //! Each has a conditional multi-objective form, chosen by the shape's `reward_dim > 1`
 //! (heat and trip): the policy `π(s | α)` and vector critics `Q(s, a, α)` read the episode's
 //! preference weights α, and the actor maximises `α · Q1` plus the same constraint term.
+//!
+//! The crate also holds what the agents are made of: the replay buffer ([`replay`]), the
+//! polynomial library ([`library`]), STLSQ ([`stlsq`]), the learned equation ([`equation`])
+//! and the agents' hyper-parameters ([`config`]). It does no I/O and starts no process; an
+//! agent's whole state ([`AgentState`]) is data the learner writes.
+//!
+//! Within lcrl it depends on `lcrl-nn` (the networks), `lcrl-physics` (the band
+//! constraint) and `lcrl-proto` for two data pieces only: the transition a replay buffer
+//! takes (`TransitionView`, what actors publish) and the workspace's seed mixer.
 
+pub mod config;
+pub mod equation;
 pub mod lc;
 pub mod lc_td3;
+pub mod library;
+pub mod replay;
 pub mod sparse_lc_td3;
 pub mod state;
+pub mod stlsq;
 pub mod surrogate;
 pub mod td3;
 
@@ -25,7 +39,7 @@ pub use td3::{ConstraintTerm, CriticStats, Td3, Td3Core, preference_dim};
 use lcrl_nn::Mlp;
 use lcrl_physics::BandConstraint;
 
-use crate::config::{AgentKind, TrainConfig};
+use crate::config::{AgentKind, ConstraintConfig, Td3Config};
 use crate::equation::{EquationReport, ExactModel};
 use crate::replay::{Batch, ReplayBuffer};
 use surrogate::Surrogate;
@@ -162,7 +176,7 @@ pub trait Agent: Send {
     }
     /// Everything an update reads and changes (networks and targets, each Adam's `(t, m, v)`
     /// and rate, generators, counters, the surrogate's fit state), for `state.bin`
-    /// checkpoints ([`crate::checkpoint`]).
+    /// checkpoints (the learner's).
     fn save_state(&self) -> AgentState;
     /// Restores [`Agent::save_state`]'s output into an agent built from the same
     /// configuration, which then continues exactly as the saved one would have; a state of
@@ -170,27 +184,23 @@ pub trait Agent: Send {
     fn load_state(&mut self, state: &AgentState) -> Result<(), AgentError>;
 }
 
-/// Build the agent a configuration asks for.
+/// Build the agent `kind` with its hyper-parameters.
 ///
-/// The networks are seeded from `cfg.seed` (one derived stream per network and one for the
+/// The networks are seeded from `seed` (one derived stream per network and one for the
 /// target-policy noise), so the same configuration gives the same agent. A shape with more
 /// than one reward component gives the conditional multi-objective form of the agent
 /// ([`td3`]): α in the actor's and critics' inputs, `α · Q1` in the actor's objective.
-pub fn build(cfg: &TrainConfig, shape: &AgentShape) -> Result<Box<dyn Agent>, AgentError> {
-    Ok(match cfg.agent {
-        AgentKind::Td3 => Box::new(Td3::new(
-            &cfg.td3,
-            shape,
-            cfg.constraint.penalty_weight,
-            cfg.seed,
-        )?),
-        AgentKind::LcTd3 => Box::new(LcTd3::new(&cfg.td3, &cfg.constraint, shape, cfg.seed)?),
-        AgentKind::SparseLcTd3 => Box::new(SparseLcTd3::new(
-            &cfg.td3,
-            &cfg.constraint,
-            shape,
-            cfg.seed,
-        )?),
+pub fn build(
+    kind: AgentKind,
+    td3: &Td3Config,
+    constraint: &ConstraintConfig,
+    shape: &AgentShape,
+    seed: u64,
+) -> Result<Box<dyn Agent>, AgentError> {
+    Ok(match kind {
+        AgentKind::Td3 => Box::new(Td3::new(td3, shape, constraint.penalty_weight, seed)?),
+        AgentKind::LcTd3 => Box::new(LcTd3::new(td3, constraint, shape, seed)?),
+        AgentKind::SparseLcTd3 => Box::new(SparseLcTd3::new(td3, constraint, shape, seed)?),
     })
 }
 

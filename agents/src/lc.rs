@@ -14,11 +14,11 @@
 
 use lcrl_physics::BandConstraint;
 
-use super::surrogate::{Surrogate, observable_column};
-use super::td3::{ConstraintTerm, Td3Core};
-use super::{AgentError, AgentShape, UpdateStats};
 use crate::config::ConstraintConfig;
 use crate::replay::Batch;
+use crate::surrogate::{Surrogate, observable_column};
+use crate::td3::{ConstraintTerm, Td3Core};
+use crate::{AgentError, AgentShape, UpdateStats};
 
 /// The constraint term's settings and the buffers of an LC update.
 pub struct LcUpdate {

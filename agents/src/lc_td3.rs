@@ -3,15 +3,15 @@
 //! to the surrogate's prediction in the actor's objective:
 //! `max_π mean [Q1(s, π(s)) + β C(O_ξ(s, π(s)))]`.
 
-use super::AgentState;
-use super::lc::LcUpdate;
-use super::surrogate::NeuralSurrogate;
-use super::td3::{Td3Core, derive_seed};
-use super::{
+use crate::AgentState;
+use crate::config::{AgentKind, ConstraintConfig, Td3Config};
+use crate::lc::LcUpdate;
+use crate::replay::{Batch, ReplayBuffer};
+use crate::surrogate::NeuralSurrogate;
+use crate::td3::{Td3Core, derive_seed};
+use crate::{
     Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint, named_tensors,
 };
-use crate::config::{AgentKind, ConstraintConfig, Td3Config};
-use crate::replay::{Batch, ReplayBuffer};
 
 pub struct LcTd3 {
     core: Td3Core,
@@ -86,7 +86,7 @@ impl Agent for LcTd3 {
         actions: &[f32],
         rows: usize,
     ) -> Option<Vec<f32>> {
-        super::predict_in_chunks(
+        crate::predict_in_chunks(
             &mut self.surrogate,
             states,
             actions,

@@ -6,17 +6,17 @@
 //! updates by thresholded least squares on the whole replay buffer, with no gradient steps
 //! in between.
 
-use super::AgentState;
-use super::lc::LcUpdate;
-use super::surrogate::LibrarySurrogate;
-use super::td3::Td3Core;
-use super::{Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint};
+use crate::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, LibraryFit, Td3Config};
 use crate::equation::{
     DEFAULT_TAU, EquationReport, ExactModel, compare_with_model, format_equation_for,
 };
+use crate::lc::LcUpdate;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::stlsq::StlsqConfig;
+use crate::surrogate::LibrarySurrogate;
+use crate::td3::Td3Core;
+use crate::{Agent, AgentError, AgentShape, LearningRates, UpdateStats, check_constraint};
 
 pub struct SparseLcTd3 {
     core: Td3Core,
@@ -134,7 +134,7 @@ impl Agent for SparseLcTd3 {
         actions: &[f32],
         rows: usize,
     ) -> Option<Vec<f32>> {
-        super::predict_in_chunks(
+        crate::predict_in_chunks(
             &mut self.surrogate,
             states,
             actions,

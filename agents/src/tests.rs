@@ -5,13 +5,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::surrogate::{LibrarySurrogate, NeuralSurrogate, Surrogate};
-use super::*;
-use crate::config::{LibraryFit, TrainConfig};
+use crate::config::{ConstraintConfig, LibraryFit, Td3Config};
 use crate::equation::ExactModel;
 use crate::library::{LibraryConfig, Variables};
-use crate::replay::{Transition, TransitionShape};
+use crate::replay::{TransitionShape, TransitionView};
 use crate::stlsq::{StlsqConfig, stlsq};
+use crate::surrogate::{LibrarySurrogate, NeuralSurrogate, Surrogate};
+use crate::*;
 
 /// The synthetic one-step problem: the state is ignored, the reward `−Σ a²` wants `a = 0`,
 /// the constrained observable `o = 0.3 + a0 + 0.5 a1` (observable 1 of three) must lie in
@@ -56,9 +56,34 @@ fn transition_shape() -> TransitionShape {
     }
 }
 
+/// What an agent is built from: the agent, its hyper-parameters and its seed.
+#[derive(Debug, Clone)]
+struct Config {
+    agent: AgentKind,
+    seed: u64,
+    td3: Td3Config,
+    constraint: ConstraintConfig,
+}
+
+impl Config {
+    /// The paper's hyper-parameters (the learner's for 8d), seed 0.
+    fn defaults(agent: AgentKind) -> Self {
+        Self {
+            agent,
+            seed: 0,
+            td3: Td3Config::default(),
+            constraint: ConstraintConfig::default(),
+        }
+    }
+}
+
+fn build(cfg: &Config, shape: &AgentShape) -> Result<Box<dyn Agent>, AgentError> {
+    crate::build(cfg.agent, &cfg.td3, &cfg.constraint, shape, cfg.seed)
+}
+
 /// Small networks so that a few thousand updates take about a second.
-fn config(agent: AgentKind, seed: u64) -> TrainConfig {
-    let mut cfg = TrainConfig::defaults("8d", agent);
+fn config(agent: AgentKind, seed: u64) -> Config {
+    let mut cfg = Config::defaults(agent);
     cfg.seed = seed;
     cfg.td3.hidden = vec![64, 64];
     cfg.td3.batch_size = 64;
@@ -75,7 +100,7 @@ fn push_step(replay: &mut ReplayBuffer, state: &[f32], action: &[f32], done: f32
     let o = observable(action);
     let next: Vec<f32> = state.iter().map(|s| -s).collect();
     replay
-        .push(&Transition {
+        .push(&TransitionView {
             obs: state,
             action,
             reward: &[r],
@@ -644,7 +669,7 @@ fn predictions_come_in_chunks_of_any_length() {
 }
 
 /// One update at the paper's sizes (batch 256, hidden 256-256) on 8D: run with
-/// `cargo test --release -p lcrl-learner update_timing -- --ignored --nocapture`.
+/// `cargo test --release -p lcrl-agents update_timing -- --ignored --nocapture`.
 #[test]
 #[ignore]
 fn update_timing() {
@@ -674,7 +699,7 @@ fn update_timing() {
         let v: Vec<f32> = (0..3 * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
         let o = v[dim..2 * dim].iter().sum::<f32>();
         replay
-            .push(&Transition {
+            .push(&TransitionView {
                 obs: &v[..dim],
                 action: &v[dim..2 * dim],
                 reward: &[-o * o],
@@ -686,7 +711,7 @@ fn update_timing() {
             .unwrap();
     }
     for kind in [AgentKind::Td3, AgentKind::LcTd3, AgentKind::SparseLcTd3] {
-        let cfg = TrainConfig::defaults("8d", kind);
+        let cfg = Config::defaults(kind);
         let mut agent = build(&cfg, &shape).unwrap();
         let (mut rows, mut batch) = (Vec::new(), Batch::default());
         let n = 200;
@@ -785,7 +810,7 @@ fn train_conditional(agent: &mut dyn Agent, steps: usize, seed: u64) {
         }
         let next: Vec<f32> = s.iter().map(|x| -x).collect();
         replay
-            .push(&Transition {
+            .push(&TransitionView {
                 obs: &s,
                 action: &a,
                 reward: &conditional_rewards(&a),
@@ -1137,11 +1162,6 @@ fn a_thread_count_other_than_one_or_two_is_refused_naming_it() {
     for threads in [0, 3] {
         let mut cfg = config(AgentKind::Td3, 1);
         cfg.td3.threads = threads;
-        let e = cfg.validate().expect_err("outside 1..=2").to_string();
-        assert!(
-            e.contains("td3.threads") && e.contains(&threads.to_string()),
-            "{e}"
-        );
         let e = build(&cfg, &shape()).err().expect("refused").to_string();
         assert!(e.contains(&format!("got {threads}")), "{e}");
     }

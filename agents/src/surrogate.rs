@@ -11,10 +11,10 @@
 
 use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace};
 
-use super::{AgentError, AgentState};
 use crate::library::{LibraryConfig, PolynomialLibrary, WeightFit};
 use crate::replay::ReplayBuffer;
 use crate::stlsq::{NormalEquations, StlsqConfig};
+use crate::{AgentError, AgentState};
 
 /// What the actor's constraint term `β · C(Ô(s, π(s)))` needs of a surrogate. `Send`: the
 /// term may be evaluated on a second thread beside the critic's pass (`td3.threads = 2`).
