@@ -43,11 +43,11 @@ use std::time::{Duration, Instant};
 use lcrl_agents::Agent;
 use lcrl_agents::config::AgentKind;
 use lcrl_agents::replay::{Batch, ReplayBuffer, TransitionShape};
-use lcrl_learner::config::TrainConfig;
-use lcrl_learner::train::agent_shape;
 use lcrl_nn::{Activation, Layout, Mlp};
 use lcrl_physics::registry::{EnvOptions, build_env};
 use lcrl_proto::runtime::TransitionView;
+use lcrl_training::config::TrainConfig;
+use lcrl_training::train::agent_shape;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

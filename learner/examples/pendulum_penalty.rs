@@ -10,10 +10,10 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
-use lcrl_learner::config::TrainConfig;
-use lcrl_learner::report::checkpoint::Checkpoint;
+use lcrl_experiments::report::checkpoint::Checkpoint;
 use lcrl_nn::Activation;
 use lcrl_physics::{Env, Objective, PendulumEnv};
+use lcrl_training::config::TrainConfig;
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use lcrl_learner::distributed::{DistributedError, DistributedOptions, train_distributed};
 use lcrl_proto::{RunId, Termination};
+use lcrl_training::distributed::{DistributedError, DistributedOptions, train_distributed};
 
 use super::{BadInput, TrainArgs, check_new_out, outcome, refused_resume, resolve, resume_config};
 

@@ -6,16 +6,16 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use lcrl_agents::config::AgentKind;
-use lcrl_learner::hypervolume::{normalised_hypervolume, pareto_front};
-use lcrl_learner::plots::{PlotError, RenderOptions};
-use lcrl_learner::report::data::read_points_csv;
-use lcrl_learner::report::local_accuracy::LocalAccuracyOptions;
-use lcrl_learner::report::summary::SweepSummary;
-use lcrl_learner::report::{ReportError, ReportOptions, write_report};
-use lcrl_learner::sweep::{
+use lcrl_experiments::plots::{PlotError, RenderOptions};
+use lcrl_experiments::report::data::read_points_csv;
+use lcrl_experiments::report::local_accuracy::LocalAccuracyOptions;
+use lcrl_experiments::report::summary::SweepSummary;
+use lcrl_experiments::report::{ReportError, ReportOptions, write_report};
+use lcrl_experiments::sweep::{
     SlurmOptions, SweepError, SweepEvent, SweepPlan, TrialStatus, run_sweep, write_slurm_script,
 };
 use lcrl_physics::Problem;
+use lcrl_training::hypervolume::{normalised_hypervolume, pareto_front};
 
 use crate::BadInput;
 
@@ -361,7 +361,7 @@ pub struct EvaluateArgs {
     seed: Option<u64>,
     /// Where to score the policy.
     #[arg(long, value_enum, value_name = "WHERE", default_value = "model")]
-    on: lcrl_learner::distributed::EvaluateOn,
+    on: lcrl_training::distributed::EvaluateOn,
     /// With --on env-server: the env-server's run id.
     #[arg(long, value_name = "R")]
     run_id: Option<String>,
@@ -377,8 +377,8 @@ pub struct EvaluateArgs {
 }
 
 pub fn evaluate(args: &EvaluateArgs) -> anyhow::Result<()> {
-    use lcrl_learner::distributed::EvaluateOn;
-    use lcrl_learner::evaluate::{EvaluateOptions, Target, evaluate_run};
+    use lcrl_training::distributed::EvaluateOn;
+    use lcrl_training::evaluate::{EvaluateOptions, Target, evaluate_run};
     let target = match (args.on, &args.run_id) {
         (EvaluateOn::Model, None) => Target::Model,
         (EvaluateOn::Model, Some(_)) => {
@@ -428,7 +428,7 @@ pub fn evaluate(args: &EvaluateArgs) -> anyhow::Result<()> {
 const TABLE_ROWS: usize = 8;
 
 /// The summary and the first rows, as a plain-text table.
-fn evaluation_table(done: &lcrl_learner::evaluate::Evaluated) -> String {
+fn evaluation_table(done: &lcrl_training::evaluate::Evaluated) -> String {
     use std::fmt::Write as _;
     let s = &done.summary;
     let mut t = String::new();

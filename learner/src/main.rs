@@ -1,5 +1,8 @@
 //! `learner`: trains TD3, LC-TD3 or Sparse-LC-TD3 agents.
 //!
+//! The binary's side only (flags, exit statuses, progress output): training is
+//! `lcrl-training`'s, sweeps and reports are `lcrl-experiments`'s.
+//!
 //! Exit status (every subcommand; `learner train --help` says the same):
 //! - 0: success;
 //! - 1: a failure during training (an env-server or iceoryx2 failure, a checkpoint that
@@ -17,15 +20,15 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use lcrl_agents::config::{AgentKind, LibraryFit};
-use lcrl_learner::checkpoint::CheckpointError;
-use lcrl_learner::config::{ConfigError, DEFAULT_AGENT, DEFAULT_PROBLEM, TrainConfig};
-use lcrl_learner::distributed::DistributedError;
-use lcrl_learner::metrics::Evaluation;
-use lcrl_learner::train::{
-    LogProgress, Progress, SerialOptions, Summary, TrainError, train_serial_interruptible,
-};
 use lcrl_physics::Objective;
 use lcrl_physics::registry::Choice;
+use lcrl_training::checkpoint::CheckpointError;
+use lcrl_training::config::{ConfigError, DEFAULT_AGENT, DEFAULT_PROBLEM, TrainConfig};
+use lcrl_training::distributed::DistributedError;
+use lcrl_training::metrics::Evaluation;
+use lcrl_training::train::{
+    LogProgress, Progress, SerialOptions, Summary, TrainError, train_serial_interruptible,
+};
 
 mod distributed_cli;
 mod experiments_cli;
@@ -87,7 +90,7 @@ struct TrainArgs {
     /// episodes on CEBAF (32 by default; eval.preferences with --objective pareto), and
     /// eval.episodes episodes of up to 200 steps on pendulum. Refused with --serial.
     #[arg(long, value_enum, value_name = "WHERE")]
-    evaluate_on: Option<lcrl_learner::distributed::EvaluateOn>,
+    evaluate_on: Option<lcrl_training::distributed::EvaluateOn>,
     /// Distributed mode: end with an error (exit status 1, naming the actors that are gone)
     /// after this many seconds without a live actor [default: wait without limit; the
     /// status line says since when it waits].
@@ -116,7 +119,7 @@ struct TrainArgs {
     agent: Option<AgentKind>,
     /// Objective: heat, trip or multi on CEBAF (default heat), or pareto for a conditional
     /// multi-objective policy scored by hypervolume; reward on pendulum.
-    #[arg(long, value_parser = lcrl_learner::config::parse_objective)]
+    #[arg(long, value_parser = lcrl_training::config::parse_objective)]
     objective: Option<Objective>,
     /// Environment steps (default 15000 on CEBAF, 20000 on pendulum).
     #[arg(long)]
@@ -297,12 +300,12 @@ fn apply_overrides(args: &TrainArgs, cfg: &mut TrainConfig) -> anyhow::Result<()
 /// extends it (said on stdout).
 pub(crate) fn resume_config(args: &TrainArgs, dir: &Path) -> anyhow::Result<Option<TrainConfig>> {
     let bad = |e: &dyn std::fmt::Display| BadInput(e.to_string());
-    let state = lcrl_learner::checkpoint::read_state(dir).map_err(|e| bad(&e))?;
+    let state = lcrl_training::checkpoint::read_state(dir).map_err(|e| bad(&e))?;
     let mut cfg =
-        lcrl_learner::checkpoint::state_config(&state, dir, args.steps).map_err(|e| bad(&e))?;
+        lcrl_training::checkpoint::state_config(&state, dir, args.steps).map_err(|e| bad(&e))?;
     apply_overrides(args, &mut cfg)?;
-    let state_path = dir.join(lcrl_learner::checkpoint::STATE_FILE);
-    lcrl_learner::checkpoint::check_config(&state, &cfg, &state_path).map_err(|e| bad(&e))?;
+    let state_path = dir.join(lcrl_training::checkpoint::STATE_FILE);
+    lcrl_training::checkpoint::check_config(&state, &cfg, &state_path).map_err(|e| bad(&e))?;
     cfg.validate().map_err(|e| bad(&e))?;
     cfg.check_table().map_err(|e| bad(&e))?;
     // Finished: the checkpoint is at the end, or the run wrote its summary for this length
@@ -332,7 +335,7 @@ pub(crate) fn resume_config(args: &TrainArgs, dir: &Path) -> anyhow::Result<Opti
         .into());
     }
     drop(state);
-    lcrl_learner::train::preflight(&cfg).map_err(|e| bad(&e))?;
+    lcrl_training::train::preflight(&cfg).map_err(|e| bad(&e))?;
     Ok(Some(cfg))
 }
 
@@ -371,13 +374,13 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     cfg.table_hash = cfg
         .current_table_hash()
         .map_err(|e| BadInput(e.to_string()))?;
-    lcrl_learner::train::preflight(&cfg).map_err(|e| BadInput(e.to_string()))?;
+    lcrl_training::train::preflight(&cfg).map_err(|e| BadInput(e.to_string()))?;
     Ok(cfg)
 }
 
 /// Refuses, as bad input, an `--out` that already holds a run.
 pub(crate) fn check_new_out(out: &Path) -> anyhow::Result<()> {
-    lcrl_learner::train::RunDir::check_new(out).map_err(|e| BadInput(e.to_string()).into())
+    lcrl_training::train::RunDir::check_new(out).map_err(|e| BadInput(e.to_string()).into())
 }
 
 /// A progress bar on a terminal.
@@ -411,7 +414,7 @@ fn default_out(args: &TrainArgs, cfg: &TrainConfig) -> PathBuf {
             "{}-{}-{}-s{}-{t}",
             cfg.problem,
             cfg.agent.name(),
-            lcrl_learner::config::objective_name(cfg.objective),
+            lcrl_training::config::objective_name(cfg.objective),
             cfg.seed
         ))
     })
@@ -421,7 +424,7 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     if !args.serial {
         return distributed_cli::train(args);
     }
-    if args.evaluate_on == Some(lcrl_learner::distributed::EvaluateOn::EnvServer) {
+    if args.evaluate_on == Some(lcrl_training::distributed::EvaluateOn::EnvServer) {
         return Err(BadInput(
             "--evaluate-on env-server needs a distributed run (--run-id ID): a serial run has \
              no env-server to evaluate on"

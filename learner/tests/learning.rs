@@ -3,8 +3,8 @@
 //! exact energy equation; TD3 solves Pendulum in 20,000 steps.
 
 use lcrl_agents::config::AgentKind;
-use lcrl_learner::config::TrainConfig;
-use lcrl_learner::train::{LogProgress, Summary, train_serial};
+use lcrl_training::config::TrainConfig;
+use lcrl_training::train::{LogProgress, Summary, train_serial};
 
 fn run(cfg: &TrainConfig) -> (Summary, tempfile::TempDir) {
     let dir = tempfile::tempdir().expect("temp dir");

@@ -3,11 +3,11 @@
 //! hypervolume, and writes the fronts and NH into its run directory.
 
 use lcrl_agents::config::AgentKind;
-use lcrl_learner::config::{TrainConfig, parse_objective};
-use lcrl_learner::hypervolume::{normalised_hypervolume, pareto_front};
-use lcrl_learner::report::{ReportOptions, write_report};
-use lcrl_learner::train::{LogProgress, train_serial};
+use lcrl_experiments::report::{ReportOptions, write_report};
 use lcrl_physics::Problem;
+use lcrl_training::config::{TrainConfig, parse_objective};
+use lcrl_training::hypervolume::{normalised_hypervolume, pareto_front};
+use lcrl_training::train::{LogProgress, train_serial};
 
 /// Rows of a CSV file as maps from column name to value.
 fn read_csv(path: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {

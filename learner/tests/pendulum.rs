@@ -1,5 +1,5 @@
 //! Pendulum's library recovers the exact kinetic-energy equation
-//! (`lcrl_learner::pendulum::exact_kinetic_energy`): by least squares on random-action
+//! (`lcrl_training::pendulum::exact_kinetic_energy`): by least squares on random-action
 //! transitions, and in short Sparse-LC-TD3 runs (STLSQ and the paper's gradient descent).
 //! The same checks refuse the action-only library and the library that keeps `s0²`, so their
 //! tolerances can fail.
@@ -8,12 +8,12 @@ use lcrl_agents::config::{AgentKind, LibraryFit};
 use lcrl_agents::equation::{EquationReport, ExactModel, compare_with_model};
 use lcrl_agents::library::{LibraryConfig, PolynomialLibrary};
 use lcrl_agents::stlsq::{StlsqConfig, stlsq};
-use lcrl_learner::config::TrainConfig;
-use lcrl_learner::pendulum::exact_kinetic_energy;
-use lcrl_learner::report::checkpoint::Checkpoint;
-use lcrl_learner::train::{LogProgress, train_serial};
+use lcrl_experiments::report::checkpoint::Checkpoint;
 use lcrl_physics::pendulum::MAX_SPEED;
 use lcrl_physics::{Env, Objective, PendulumEnv};
+use lcrl_training::config::TrainConfig;
+use lcrl_training::pendulum::exact_kinetic_energy;
+use lcrl_training::train::{LogProgress, train_serial};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use lcrl_agents::config::AgentKind;
-use lcrl_learner::report::summary::SweepSummary;
-use lcrl_learner::sweep::{SweepPlan, TrialStatus, run_sweep};
+use lcrl_experiments::report::summary::SweepSummary;
+use lcrl_experiments::sweep::{SweepPlan, TrialStatus, run_sweep};
 
 fn learner(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_learner"))
@@ -466,7 +466,7 @@ fn a_failing_trial_is_reported_and_the_others_finish() {
         .filter(|e| {
             matches!(
                 e,
-                lcrl_learner::sweep::SweepEvent::Done {
+                lcrl_experiments::sweep::SweepEvent::Done {
                     status: TrialStatus::Failed { .. },
                     ..
                 }

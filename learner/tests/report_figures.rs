@@ -8,12 +8,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use lcrl_agents::config::AgentKind;
-use lcrl_learner::config::TrainConfig;
-use lcrl_learner::plots::RenderOptions;
-use lcrl_learner::report::data::RunData;
-use lcrl_learner::report::figures::{AgentRuns, training_curves};
-use lcrl_learner::report::{ReportOptions, write_report};
+use lcrl_experiments::plots::RenderOptions;
+use lcrl_experiments::report::data::RunData;
+use lcrl_experiments::report::figures::{AgentRuns, training_curves};
+use lcrl_experiments::report::{ReportOptions, write_report};
 use lcrl_physics::Problem;
+use lcrl_training::config::TrainConfig;
 
 const OPTIMUM: &str = r#""optimum":{"min_heat":20.9,"trip_at_min_heat":0.0364,"min_trip":0.0165,
     "heat_at_min_trip":22.28,"multi_heat":21.06,"multi_trip":0.0221}"#;

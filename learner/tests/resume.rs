@@ -5,10 +5,10 @@
 use std::path::Path;
 
 use lcrl_agents::config::{AgentKind, LibraryFit};
-use lcrl_learner::checkpoint::{self, CheckpointError};
-use lcrl_learner::config::TrainConfig;
-use lcrl_learner::metrics::Evaluation;
-use lcrl_learner::train::{
+use lcrl_training::checkpoint::{self, CheckpointError};
+use lcrl_training::config::TrainConfig;
+use lcrl_training::metrics::Evaluation;
+use lcrl_training::train::{
     Progress, SerialOptions, Summary, TrainError, train_serial, train_serial_with,
 };
 

@@ -15,8 +15,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-pub use lcrl_learner::transport::TransportStats;
 use lcrl_proto::RunId;
+pub use lcrl_training::transport::TransportStats;
 
 /// The workspace root (where `deploy/` and `target/` are).
 pub fn workspace_root() -> PathBuf {

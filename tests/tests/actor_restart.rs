@@ -247,7 +247,7 @@ fn an_interrupted_serial_learner_checkpoints_and_exits_130() {
         .unwrap_or_else(|| panic!("no interruption message in {text}"));
     assert!(text.contains("checkpoint written"), "{text}");
     // The checkpoint is where it stopped (the periodic ones are 10⁶ updates apart).
-    let state = lcrl_learner::checkpoint::read_state(&out).expect("the checkpoint");
+    let state = lcrl_training::checkpoint::read_state(&out).expect("the checkpoint");
     assert_eq!(state.step, stopped);
     assert!((500..50_000).contains(&stopped), "stopped at {stopped}");
 }

@@ -9,12 +9,12 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use lcrl_learner::checkpoint;
 use lcrl_proto::RunId;
 use lcrl_tests::{
     Processes, actor, assert_nothing_left, bin, env_server, log_of, run_id, small_config,
     stop_env_server, transport, wait_for_first_evaluation, wait_until,
 };
+use lcrl_training::checkpoint;
 
 const STEPS: u64 = 8000;
 /// The small configuration's warm-up and evaluation period (see `SMALL_CONFIG`).

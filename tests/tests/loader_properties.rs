@@ -5,8 +5,8 @@
 //! first check.
 
 use lcrl_agents::config::AgentKind;
-use lcrl_learner::config::TrainConfig;
 use lcrl_physics::{CebafEnv, Env, Objective, Problem, parse_table, write_table};
+use lcrl_training::config::TrainConfig;
 use proptest::prelude::*;
 
 /// Cases per property: a few seconds for the whole file in CI.

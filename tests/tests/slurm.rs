@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use lcrl_learner::report::summary::SweepSummary;
+use lcrl_experiments::report::summary::SweepSummary;
 use lcrl_tests::{alive, bin, log_of, small_config};
 
 const TEST: &str = "a_sweep_runs_as_a_slurm_array_job_on_a_one_node_cluster";

@@ -16,10 +16,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use lcrl_agents::config::AgentKind;
-use lcrl_learner::config::TrainConfig;
-use lcrl_learner::metrics::Evaluation;
-use lcrl_learner::train::{Progress, SerialOptions, train_serial_with};
 use lcrl_tests::{SMALL_CONFIG, bin, tensorboard_python};
+use lcrl_training::config::TrainConfig;
+use lcrl_training::metrics::Evaluation;
+use lcrl_training::train::{Progress, SerialOptions, train_serial_with};
 
 const STEPS: u64 = 1500;
 /// SMALL_CONFIG's warm-up: updates start at this step, one per step.

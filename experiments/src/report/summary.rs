@@ -13,8 +13,8 @@ use lcrl_physics::PROBLEMS;
 
 use super::ReportError;
 use super::data::{Metrics, front_nh, read_points_csv, read_summary};
-use crate::metrics::finite;
-use crate::train::{OptimumSummary, Summary};
+use lcrl_training::metrics::finite;
+use lcrl_training::train::{OptimumSummary, Summary};
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
     move |error| ReportError::Io {

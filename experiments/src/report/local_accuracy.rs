@@ -29,10 +29,10 @@ use rand_distr::{Distribution, StandardNormal};
 
 use super::ReportError;
 use super::checkpoint::Checkpoint;
-use crate::config::TrainConfig;
-use crate::train::agent_shape;
 use lcrl_agents::config::AgentKind;
 use lcrl_agents::library::PolynomialLibrary;
+use lcrl_training::config::TrainConfig;
+use lcrl_training::train::agent_shape;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct LocalAccuracyOptions {

@@ -1,4 +1,4 @@
-//! Reading what a run directory holds (`learner/src/train.rs` writes it): `config.toml`,
+//! Reading what a run directory holds (`training/src/train.rs` writes it): `config.toml`,
 //! `metrics.csv`, `summary.json`, `equation.txt`, `checkpoint.safetensors`, and, for Pareto
 //! runs, `front.csv` and `optimum_front.csv`. Every file but the run's own is optional, so a
 //! report can be made of a run that is still going or was cut short.
@@ -10,12 +10,12 @@ use lcrl_physics::registry::load_linac;
 
 use super::ReportError;
 use super::checkpoint::Checkpoint;
-use crate::config::TrainConfig;
-use crate::hypervolume::normalised_hypervolume;
-use crate::train::Summary;
 use lcrl_agents::config::AgentKind;
 use lcrl_agents::equation::{DEFAULT_TAU, compare_with_exact};
 use lcrl_agents::library::PolynomialLibrary;
+use lcrl_training::config::TrainConfig;
+use lcrl_training::hypervolume::normalised_hypervolume;
+use lcrl_training::train::Summary;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
     move |error| ReportError::Io {

@@ -10,10 +10,10 @@ use lcrl_physics::Problem;
 use super::data::{Coefficient, RunData};
 use super::local_accuracy::LocalAccuracy;
 use super::summary::{Stat, agent_label};
-use crate::hypervolume::pareto_front;
 use crate::plots::{
     Band, Figure, Panel, Point, REFERENCE_COLOR, RefBox, RefLine, Scale, Series, Style,
 };
+use lcrl_training::hypervolume::pareto_front;
 
 /// An agent's colour, the same in every figure.
 pub fn agent_color(agent: &str) -> usize {

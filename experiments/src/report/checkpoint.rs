@@ -12,12 +12,12 @@ pub type Checkpoint = lcrl_nn::TensorFile;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::TrainConfig;
-    use crate::train::{PolicyIo, checkpoint_bytes};
     use lcrl_agents::AgentShape;
     use lcrl_agents::config::AgentKind;
     use lcrl_nn::{Activation, PolicyFile};
     use lcrl_physics::BandConstraint;
+    use lcrl_training::config::TrainConfig;
+    use lcrl_training::train::{PolicyIo, checkpoint_bytes};
     use std::path::Path;
 
     fn shape() -> AgentShape {

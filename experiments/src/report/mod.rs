@@ -21,8 +21,8 @@ use figures::AgentRuns;
 use html::Block;
 use local_accuracy::{LocalAccuracy, LocalAccuracyOptions};
 
-use crate::metrics::finite;
 use crate::plots::{Figure, PlotError, RenderOptions};
+use lcrl_training::metrics::finite;
 use summary::{SweepSummary, TrialRecord, agent_label, gather};
 
 #[derive(Debug, thiserror::Error)]
@@ -142,7 +142,7 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
             .or(run
                 .config
                 .as_ref()
-                .map(|c| crate::config::objective_name(c.objective).to_string()))
+                .map(|c| lcrl_training::config::objective_name(c.objective).to_string()))
             .unwrap_or_else(|| "unknown".into());
         let record = TrialRecord::load(&problem, &objective, &agent, 0, source)?;
         let title = format!(

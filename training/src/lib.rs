@@ -1,10 +1,11 @@
-//! The learner: the serial and distributed training loops over the agents of
-//! `lcrl-agents`, with their checkpoints, evaluation (Pareto fronts and their hypervolume
-//! included), and the experiment tools (sweep, summarize, report).
+//! Training: the serial and distributed training loops over the agents of `lcrl-agents`,
+//! the run's configuration, its checkpoints and metrics, the transitions' intake and
+//! transport statistics, and the evaluations a run makes (Pareto fronts and their
+//! hypervolume included: a `pareto` run scores its front at every evaluation).
 //!
 //! Within lcrl it depends on `lcrl-agents`, `lcrl-physics`, `lcrl-nn`, `lcrl-proto` and
 //! `lcrl-actor` (the in-process actor of serial mode, the remote env of evaluations on an
-//! env-server); only the binaries and the tests depend on it.
+//! env-server). `lcrl-experiments` and the `learner` binary build on it.
 
 pub mod admission;
 pub mod atomic_file;
@@ -19,8 +20,5 @@ pub mod intake;
 pub mod metrics;
 pub mod pareto;
 pub mod pendulum;
-pub mod plots;
-pub mod report;
-pub mod sweep;
 pub mod train;
 pub mod transport;
