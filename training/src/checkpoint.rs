@@ -28,8 +28,11 @@
 //! then the payload; a wrong magic, version, length or hash is refused before decoding, and
 //! a resume with a configuration that differs in any key but `steps` is refused, naming the
 //! keys. It is written to a temporary file, synced and renamed, so a crash leaves either the
-//! previous checkpoint or the new one. Distributed mode encodes the bytes on its training
-//! thread ([`distributed_state_bytes`]) and writes them from another ([`write_files`]).
+//! previous checkpoint or the new one. Both modes read one view of their state
+//! ([`CheckpointView`]: the [`Learner`], plus the actor of serial mode or the transport of
+//! distributed mode), encode it with [`state_bytes`] on the training thread and write the
+//! weights, then `state.bin`, with [`write_files`] (distributed mode from another thread);
+//! both resume through [`restore`].
 
 use std::path::{Path, PathBuf};
 
@@ -40,13 +43,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::atomic_file;
 use crate::config::TrainConfig;
+use crate::learner::Learner;
 use crate::metrics::Evaluation;
 use crate::transport::TransportStats;
 use lcrl_agents::replay::ReplayBuffer;
-use lcrl_agents::{Agent, AgentError, AgentState};
+use lcrl_agents::{AgentError, AgentState};
 
 /// Name of the state file in a run directory.
 pub const STATE_FILE: &str = "state.bin";
+
+/// The checkpoint's weights, for other tools (`learner evaluate`, `actor --policy`).
+pub const WEIGHTS_FILE: &str = "checkpoint.safetensors";
 /// Version of the [`TrainingState`] layout; bumped on any change to it (2: [`RuntimeState`];
 /// 3: actors' incarnations and restarts in [`TransportStats`]; 4: its refusals by reason and
 /// the registry of actors).
@@ -153,7 +160,7 @@ impl From<ActorSnapshot> for ActorState {
 
 /// Distributed mode's part of a checkpoint: what the learner process carries besides the
 /// training state proper.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct RuntimeState {
     /// Version of the policy at the checkpoint (the learner's updates): the version under
     /// which a resumed learner publishes the checkpoint's weights first.
@@ -458,23 +465,33 @@ pub fn replay_env_resets(env: &mut dyn Env, episodes: u64) -> Result<(), EnvErro
     Ok(())
 }
 
-/// What serial mode restores into the objects it built from the configuration.
-pub struct SerialParts<'a> {
-    pub agent: &'a mut dyn Agent,
+/// Serial mode's parts of a resume: its in-process actor and its training environment.
+pub struct ActorParts<'a> {
     pub actor: &'a mut Actor,
-    pub replay: &'a mut ReplayBuffer,
-    pub sample_rng: &'a mut ChaCha8Rng,
     pub env: &'a mut dyn Env,
 }
 
-/// The counters a resumed serial run continues from.
+/// What a resumed run continues from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Resumed {
+    /// Environment steps (transitions inserted) at the checkpoint.
     pub step: u64,
+    /// Episodes the training environment started (serial mode; 0 for distributed).
     pub episodes: u64,
     pub wall_s: f64,
     pub last_eval: Option<Evaluation>,
+    /// Distributed mode's runtime state: policy version and transport counters.
+    pub runtime: Option<RuntimeState>,
+    /// The run scored its evaluations on its env-server (`--evaluate-on env-server`), as
+    /// recorded under [`EVALUATE_ON_ENV_SERVER`]; false for a checkpoint from before the
+    /// option, and for serial runs.
+    pub evaluate_on_env_server: bool,
 }
+
+/// The `counters` entry of a distributed checkpoint recording where the run scores its
+/// evaluations (1: its env-server, 0: the learner's model), so a resume can refuse another
+/// choice. A counter, not a `config.toml` key: it changes no result against the simulator.
+pub const EVALUATE_ON_ENV_SERVER: &str = "evaluate_on_env_server";
 
 /// Refuses a state that cannot continue `cfg`: another configuration, or no steps left.
 fn check_resumable(
@@ -495,22 +512,85 @@ fn check_resumable(
     Ok(())
 }
 
-/// Moves the learner's part of a state (agent, replay buffer, sampling generator) into the
-/// objects built from the configuration. The replay buffer keeps the capacity it was built
-/// with when that is larger (a run extended with more steps).
-fn restore_learner(
-    state_agent: &AgentState,
-    state_updates: u64,
-    state_replay: ReplayBuffer,
-    state_sample_rng: ChaCha8Rng,
-    path: &Path,
-    parts: DistributedParts<'_>,
-) -> Result<(), CheckpointError> {
-    let DistributedParts {
-        agent,
-        replay,
-        sample_rng,
-    } = parts;
+/// Refuses a state of the other mode, or one whose counters disagree with each other:
+/// serial mode needs its actor's state from between episodes; distributed mode needs its
+/// runtime state, with step, updates, policy version and transitions inserted alike, or
+/// the resumed run would count from a different point than its buffer and weights.
+fn check_mode(state: &TrainingState, serial: bool, path: &Path) -> Result<(), CheckpointError> {
+    let refuse = |why: String| {
+        Err(CheckpointError::Restore(format!(
+            "{}: {why}",
+            path.display()
+        )))
+    };
+    if serial {
+        return match &state.actor {
+            None => refuse(
+                "a distributed run's checkpoint (no actor state); resume it in distributed \
+                 mode (learner train --run-id ID --resume DIR)"
+                    .into(),
+            ),
+            Some(actor) if actor.obs.is_some() => refuse(
+                "checkpointed inside an episode; serial mode checkpoints between episodes".into(),
+            ),
+            Some(_) => Ok(()),
+        };
+    }
+    let Some(runtime) = &state.runtime else {
+        return refuse(
+            "a serial run's checkpoint (no learner runtime state); resume it in serial mode \
+             (learner train --serial --resume DIR)"
+                .into(),
+        );
+    };
+    let transport = &runtime.transport;
+    if runtime.policy_version != state.updates
+        || transport.inserted != state.step
+        || state.replay.inserted() != state.step
+    {
+        return refuse(format!(
+            "inconsistent counters: step {}, updates {}, policy version {}, transitions \
+             inserted {} (transport) and {} (replay buffer)",
+            state.step,
+            state.updates,
+            runtime.policy_version,
+            transport.inserted,
+            state.replay.inserted()
+        ));
+    }
+    Ok(())
+}
+
+/// Restores `dir/state.bin` into a learner (and, in serial mode, its actor and
+/// environment) built from `cfg`, after checking that the state can continue this run in
+/// this mode: one rule for both modes. The replay buffer keeps the capacity the learner's
+/// was built with when that is larger (a run extended with more steps). Serial mode's
+/// environment replays the checkpoint's episode resets, which restores its generator.
+pub fn restore(
+    dir: &Path,
+    cfg: &TrainConfig,
+    learner: &mut Learner,
+    serial: Option<ActorParts<'_>>,
+) -> Result<Resumed, CheckpointError> {
+    let path = dir.join(STATE_FILE);
+    let state = read_state(dir)?;
+    check_resumable(&state, cfg, &path)?;
+    check_mode(&state, serial.is_some(), &path)?;
+    let TrainingState {
+        step,
+        updates,
+        episodes,
+        wall_s,
+        last_eval,
+        agent: state_agent,
+        replay: state_replay,
+        sample_rng: state_sample_rng,
+        actor: state_actor,
+        counters,
+        runtime,
+        ..
+    } = state;
+    let (agent, replay, sample_rng) = learner.parts_mut();
     if state_replay.shape() != replay.shape() {
         return Err(CheckpointError::Restore(format!(
             "{}: replay transitions of shape {:?}, this run stores {:?}",
@@ -519,12 +599,12 @@ fn restore_learner(
             replay.shape()
         )));
     }
-    agent.load_state(state_agent)?;
-    if agent.updates() != state_updates {
+    agent.load_state(&state_agent)?;
+    if agent.updates() != updates {
         return Err(CheckpointError::Restore(format!(
             "{}: {} updates in the header, {} in the agent state",
             path.display(),
-            state_updates,
+            updates,
             agent.updates()
         )));
     }
@@ -534,244 +614,99 @@ fn restore_learner(
         replay.grow(capacity);
     }
     *sample_rng = state_sample_rng;
-    Ok(())
-}
-
-/// Restores `dir/state.bin` into serial mode's objects, after checking the configuration.
-/// The replay buffer keeps the capacity `parts.replay` was built with when that is larger
-/// (a run extended with more steps).
-pub fn restore_serial(
-    dir: &Path,
-    cfg: &TrainConfig,
-    parts: SerialParts<'_>,
-) -> Result<Resumed, CheckpointError> {
-    let path = dir.join(STATE_FILE);
-    let state = read_state(dir)?;
-    check_resumable(&state, cfg, &path)?;
-    let actor = state.actor.ok_or_else(|| {
-        CheckpointError::Restore(format!(
-            "{}: a distributed run's checkpoint (no actor state); resume it in distributed mode \
-             (learner train --run-id ID --resume DIR)",
-            path.display()
-        ))
-    })?;
-    if actor.obs.is_some() {
-        return Err(CheckpointError::Restore(format!(
-            "{}: checkpointed inside an episode; serial mode checkpoints between episodes",
-            path.display()
-        )));
+    if let (Some(parts), Some(actor)) = (serial, state_actor) {
+        parts
+            .actor
+            .restore_state(actor.into())
+            .map_err(|e| CheckpointError::Restore(format!("{}: actor: {e}", path.display())))?;
+        parts
+            .actor
+            .load_policy(learner.agent().policy().params())
+            .map_err(|e| CheckpointError::Restore(format!("{}: policy: {e}", path.display())))?;
+        replay_env_resets(parts.env, episodes).map_err(|e| {
+            CheckpointError::Restore(format!(
+                "{}: replaying the environment's resets: {e}",
+                path.display()
+            ))
+        })?;
     }
-    restore_learner(
-        &state.agent,
-        state.updates,
-        state.replay,
-        state.sample_rng,
-        &path,
-        DistributedParts {
-            agent: &mut *parts.agent,
-            replay: &mut *parts.replay,
-            sample_rng: &mut *parts.sample_rng,
-        },
-    )?;
-    parts
-        .actor
-        .restore_state(actor.into())
-        .map_err(|e| CheckpointError::Restore(format!("{}: actor: {e}", path.display())))?;
-    parts
-        .actor
-        .load_policy(parts.agent.policy().params())
-        .map_err(|e| CheckpointError::Restore(format!("{}: policy: {e}", path.display())))?;
-    replay_env_resets(parts.env, state.episodes).map_err(|e| {
-        CheckpointError::Restore(format!(
-            "{}: replaying the environment's resets: {e}",
-            path.display()
-        ))
-    })?;
-    Ok(Resumed {
-        step: state.step,
-        episodes: state.episodes,
-        wall_s: state.wall_s,
-        last_eval: state.last_eval,
-    })
-}
-
-/// Serial mode's counters at a checkpoint.
-#[derive(Debug, Clone, Copy)]
-pub struct SerialCounters {
-    pub step: u64,
-    pub episodes: u64,
-    pub wall_s: f64,
-}
-
-/// What serial mode's checkpoint reads.
-pub struct SerialView<'a> {
-    pub agent: &'a dyn Agent,
-    pub actor: &'a Actor,
-    pub replay: &'a ReplayBuffer,
-    pub sample_rng: &'a ChaCha8Rng,
-}
-
-/// Writes serial mode's `dir/state.bin` (the replay buffer is written in place, not copied).
-pub fn write_serial(
-    dir: &Path,
-    cfg: &TrainConfig,
-    counters: SerialCounters,
-    last_eval: Option<&Evaluation>,
-    view: SerialView<'_>,
-) -> Result<(), CheckpointError> {
-    let last_eval = last_eval.cloned();
-    let agent_state = view.agent.save_state();
-    let actor = Some(ActorSnapshot::from(view.actor.state()));
-    let state = TrainingStateRef {
-        config_toml: &cfg.to_toml(),
-        step: counters.step,
-        updates: view.agent.updates(),
-        episodes: counters.episodes,
-        wall_s: counters.wall_s,
-        last_eval: &last_eval,
-        agent: &agent_state,
-        replay: view.replay,
-        sample_rng: view.sample_rng,
-        actor: &actor,
-        counters: &[],
-        runtime: &None,
-    };
-    write_atomic(dir, STATE_FILE, &encode_ref(&state)?)
-}
-
-/// What distributed mode restores into the objects it built from the configuration (the
-/// learner's part of serial mode's too).
-pub struct DistributedParts<'a> {
-    pub agent: &'a mut dyn Agent,
-    pub replay: &'a mut ReplayBuffer,
-    pub sample_rng: &'a mut ChaCha8Rng,
-}
-
-/// What a resumed distributed learner continues from.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ResumedDistributed {
-    /// Transitions inserted (environment steps) at the checkpoint.
-    pub step: u64,
-    pub wall_s: f64,
-    pub last_eval: Option<Evaluation>,
-    /// The checkpoint's policy version (its learner's updates).
-    pub policy_version: u64,
-    pub transport: TransportStats,
-    /// The run scored its evaluations on its env-server (`--evaluate-on env-server`), as
-    /// recorded under [`EVALUATE_ON_ENV_SERVER`]; false for a checkpoint from before the
-    /// option.
-    pub evaluate_on_env_server: bool,
-}
-
-/// The `counters` entry of a distributed checkpoint recording where the run scores its
-/// evaluations (1: its env-server, 0: the learner's model), so a resume can refuse another
-/// choice. A counter, not a `config.toml` key: it changes no result against the simulator.
-pub const EVALUATE_ON_ENV_SERVER: &str = "evaluate_on_env_server";
-
-/// Restores `dir/state.bin` into distributed mode's objects, after checking the
-/// configuration; refuses a serial run's checkpoint (its actor state would be dropped).
-pub fn restore_distributed(
-    dir: &Path,
-    cfg: &TrainConfig,
-    parts: DistributedParts<'_>,
-) -> Result<ResumedDistributed, CheckpointError> {
-    let path = dir.join(STATE_FILE);
-    let state = read_state(dir)?;
-    check_resumable(&state, cfg, &path)?;
-    let Some(runtime) = state.runtime else {
-        return Err(CheckpointError::Restore(format!(
-            "{}: a serial run's checkpoint (no learner runtime state); resume it in serial mode \
-             (learner train --serial --resume DIR)",
-            path.display()
-        )));
-    };
-    // The counters must agree with each other, or the resumed run would count steps,
-    // updates or sequence numbers from a different point than its buffer and weights.
-    let transport = &runtime.transport;
-    if runtime.policy_version != state.updates
-        || transport.inserted != state.step
-        || state.replay.inserted() != state.step
-    {
-        return Err(CheckpointError::Restore(format!(
-            "{}: inconsistent counters: step {}, updates {}, policy version {}, transitions \
-             inserted {} (transport) and {} (replay buffer)",
-            path.display(),
-            state.step,
-            state.updates,
-            runtime.policy_version,
-            transport.inserted,
-            state.replay.inserted()
-        )));
-    }
-    restore_learner(
-        &state.agent,
-        state.updates,
-        state.replay,
-        state.sample_rng,
-        &path,
-        parts,
-    )?;
-    let evaluate_on_env_server = state
-        .counters
+    let evaluate_on_env_server = counters
         .iter()
         .any(|(name, value)| name == EVALUATE_ON_ENV_SERVER && *value != 0);
-    Ok(ResumedDistributed {
-        step: state.step,
-        wall_s: state.wall_s,
-        last_eval: state.last_eval,
-        policy_version: runtime.policy_version,
-        transport: runtime.transport,
+    Ok(Resumed {
+        step,
+        episodes,
+        wall_s,
+        last_eval,
+        runtime,
         evaluate_on_env_server,
     })
 }
 
-/// Distributed mode's counters at a checkpoint.
+/// A run's counters at a checkpoint.
 #[derive(Debug, Clone, Copy)]
-pub struct DistributedCounters {
-    /// Transitions inserted.
+pub struct Counters {
+    /// Environment steps (transitions inserted).
     pub step: u64,
+    /// Episodes the training environment started (serial mode; 0 for distributed).
+    pub episodes: u64,
     pub wall_s: f64,
+}
+
+/// What a checkpoint reads: the learner, and the parts only one mode has.
+pub struct CheckpointView<'a> {
+    pub learner: &'a Learner,
+    /// Serial mode: the in-process actor (its generator and exploration schedule).
+    pub actor: Option<&'a Actor>,
+    /// Distributed mode: the transport's counters and where evaluations are scored.
+    pub distributed: Option<DistributedPart<'a>>,
+}
+
+/// Distributed mode's part of a checkpoint.
+#[derive(Clone, Copy)]
+pub struct DistributedPart<'a> {
+    pub transport: &'a TransportStats,
     /// Evaluations are scored on the env-server ([`EVALUATE_ON_ENV_SERVER`]).
     pub evaluate_on_env_server: bool,
 }
 
-/// What distributed mode's checkpoint reads.
-pub struct DistributedView<'a> {
-    pub agent: &'a dyn Agent,
-    pub replay: &'a ReplayBuffer,
-    pub sample_rng: &'a ChaCha8Rng,
-    pub transport: &'a TransportStats,
-}
-
-/// The bytes of distributed mode's `state.bin` (the replay buffer is encoded in place, not
-/// copied first), for a writer on another thread ([`write_files`]).
-pub fn distributed_state_bytes(
+/// The bytes of `state.bin` (the replay buffer is encoded in place, not copied first),
+/// written here ([`write_files`]) or by a writer on another thread.
+pub fn state_bytes(
     cfg: &TrainConfig,
-    counters: DistributedCounters,
+    counters: Counters,
     last_eval: Option<&Evaluation>,
-    view: DistributedView<'_>,
+    view: CheckpointView<'_>,
 ) -> Result<Vec<u8>, CheckpointError> {
     let last_eval = last_eval.cloned();
-    let agent_state = view.agent.save_state();
-    let runtime = Some(RuntimeState {
-        policy_version: view.agent.updates(),
-        transport: view.transport.clone(),
+    let agent = view.learner.agent();
+    let agent_state = agent.save_state();
+    let actor = view.actor.map(|a| ActorSnapshot::from(a.state()));
+    let runtime = view.distributed.map(|d| RuntimeState {
+        policy_version: agent.updates(),
+        transport: d.transport.clone(),
     });
+    let counter_entries: Vec<(String, u64)> = view
+        .distributed
+        .map(|d| {
+            vec![(
+                EVALUATE_ON_ENV_SERVER.to_string(),
+                u64::from(d.evaluate_on_env_server),
+            )]
+        })
+        .unwrap_or_default();
     let state = TrainingStateRef {
         config_toml: &cfg.to_toml(),
         step: counters.step,
-        updates: view.agent.updates(),
-        episodes: 0,
+        updates: agent.updates(),
+        episodes: counters.episodes,
         wall_s: counters.wall_s,
         last_eval: &last_eval,
         agent: &agent_state,
-        replay: view.replay,
-        sample_rng: view.sample_rng,
-        actor: &None,
-        counters: &[(
-            EVALUATE_ON_ENV_SERVER.to_string(),
-            u64::from(counters.evaluate_on_env_server),
-        )],
+        replay: view.learner.replay(),
+        sample_rng: view.learner.sample_rng(),
+        actor: &actor,
+        counters: &counter_entries,
         runtime: &runtime,
     };
     encode_ref(&state)

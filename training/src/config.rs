@@ -53,6 +53,18 @@ mod objective_key {
     }
 }
 
+/// Independent random streams derived from the run's seed, one per role, so that adding a
+/// draw in one role never shifts another's (and the distributed runtime can reproduce them).
+pub mod seeds {
+    pub const ENV: u64 = 1;
+    pub const ACTOR: u64 = 2;
+    pub const AGENT: u64 = 3;
+    pub const REPLAY: u64 = 4;
+
+    /// SplitMix64 of `seed` and a stream number.
+    pub use lcrl_proto::seed::stream;
+}
+
 /// Evaluation schedule.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -54,23 +54,21 @@ use lcrl_proto::iceoryx2::prelude::PortFactory as _;
 use lcrl_proto::register::{self, ServerRefused};
 use lcrl_proto::runtime::{self, PolicyHeader, RuntimeError, RuntimeServiceNames};
 use lcrl_proto::{ClientError, EnvClient, ModelSpec, RunId, Status, Termination};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
 use crate::admission::{self, Refusal, Registry};
 use crate::budget::{Candidate, StepBudget};
-use crate::checkpoint::{self, CheckpointError, DistributedCounters, DistributedView};
+use crate::checkpoint::{self, CheckpointError, CheckpointView, Counters, DistributedPart};
 use crate::config::TrainConfig;
+use crate::config::seeds;
 use crate::intake::Intake;
+use crate::learner::Learner;
 use crate::metrics::Evaluation;
 use crate::pareto::ParetoError;
 use crate::train::{
     LogProgress, PolicyIo, Progress, RunEnd, Setup, Summary, TrainError, agent_shape,
-    checkpoint_bytes, finish_run, seeds, setup,
+    checkpoint_bytes, finish_run, setup,
 };
 use crate::transport::{Arrival, TransportStats};
-use lcrl_agents::Agent;
-use lcrl_agents::replay::{Batch, ReplayBuffer};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DistributedError {
@@ -588,7 +586,7 @@ async fn write_checkpoints(
             checkpoint::write_files(
                 &target,
                 &[
-                    ("checkpoint.safetensors", &files.weights),
+                    (checkpoint::WEIGHTS_FILE, &files.weights),
                     (checkpoint::STATE_FILE, &files.state),
                 ],
             )
@@ -779,13 +777,13 @@ fn checkpoint_files(
     cfg: &TrainConfig,
     io: &PolicyIo,
     table_hash: u64,
-    counters: DistributedCounters,
+    counters: Counters,
     last_eval: Option<&Evaluation>,
-    view: DistributedView<'_>,
+    view: CheckpointView<'_>,
 ) -> Result<CheckpointFiles, DistributedError> {
-    let weights = checkpoint_bytes(view.agent, cfg, io, table_hash, counters.step)?;
-    let updates = view.agent.updates();
-    let state = checkpoint::distributed_state_bytes(cfg, counters, last_eval, view)?;
+    let weights = checkpoint_bytes(view.learner.agent(), cfg, io, table_hash, counters.step)?;
+    let updates = view.learner.updates();
+    let state = checkpoint::state_bytes(cfg, counters, last_eval, view)?;
     Ok(CheckpointFiles {
         step: counters.step,
         updates,
@@ -796,11 +794,9 @@ fn checkpoint_files(
 
 /// The learner's state between transitions, for a checkpoint.
 struct Snapshot<'a> {
-    agent: &'a dyn Agent,
+    learner: &'a Learner,
     policy_io: &'a PolicyIo,
     table_hash: u64,
-    replay: &'a ReplayBuffer,
-    sample_rng: &'a ChaCha8Rng,
     stats: &'a TransportStats,
     last_eval: &'a Evaluation,
     wall_s: f64,
@@ -813,17 +809,19 @@ impl TrainingLink {
             cfg,
             s.policy_io,
             s.table_hash,
-            DistributedCounters {
+            Counters {
                 step: s.stats.inserted,
+                episodes: 0,
                 wall_s: s.wall_s,
-                evaluate_on_env_server: s.evaluate_on == EvaluateOn::EnvServer,
             },
             (s.last_eval.step > 0).then_some(s.last_eval),
-            DistributedView {
-                agent: s.agent,
-                replay: s.replay,
-                sample_rng: s.sample_rng,
-                transport: s.stats,
+            CheckpointView {
+                learner: s.learner,
+                actor: None,
+                distributed: Some(DistributedPart {
+                    transport: s.stats,
+                    evaluate_on_env_server: s.evaluate_on == EvaluateOn::EnvServer,
+                }),
             },
         )?;
         self.checkpoints.post(files)
@@ -954,21 +952,10 @@ fn train_loop(
     handshake(options, cfg, &spec)?;
     let shape = agent_shape(&spec, cfg);
     let pareto = crate::train::pareto_problem(cfg, &cebaf)?;
-    let mut agent = cfg.build_agent(&shape)?;
-    let mut replay = crate::train::replay_buffer(&spec, &shape, cfg);
-    let mut sample_rng = ChaCha8Rng::seed_from_u64(seeds::stream(cfg.seed, seeds::REPLAY));
-    let (mut rows, mut batch) = (Vec::new(), Batch::default());
+    let mut learner = Learner::new(cfg, &spec, &shape)?;
 
     let resumed = match options.resume {
-        true => Some(checkpoint::restore_distributed(
-            out,
-            cfg,
-            checkpoint::DistributedParts {
-                agent: agent.as_mut(),
-                replay: &mut replay,
-                sample_rng: &mut sample_rng,
-            },
-        )?),
+        true => Some(checkpoint::restore(out, cfg, &mut learner, None)?),
         false => None,
     };
     // Before the run directory is reopened: a refused resume leaves it as it was.
@@ -1003,15 +990,17 @@ fn train_loop(
     let mut stats = TransportStats::default();
     let mut last_eval = Evaluation::default();
     if let Some(r) = resumed {
+        // `checkpoint::restore` refuses a distributed resume without its runtime state.
+        let runtime = r.runtime.unwrap_or_default();
         tracing::info!(
             "resumed from {} at step {}: {} updates, policy version {}, {} actors known",
             out.display(),
             r.step,
-            agent.updates(),
-            r.policy_version,
-            r.transport.last_sequence.len()
+            learner.updates(),
+            runtime.policy_version,
+            runtime.transport.last_sequence.len()
         );
-        stats = r.transport;
+        stats = runtime.transport;
         stats.resumed_from.push(r.step);
         last_eval = r.last_eval.unwrap_or_default();
     }
@@ -1028,8 +1017,11 @@ fn train_loop(
     let mut intake = Intake::new();
     let transitions_ready = runtime::listener(&node, &names.transitions_ready)?;
     let policy_service = runtime::policy_service(&node, &names)?;
-    let policy_pub =
-        create_policy_publisher(&node, &policy_service, agent.policy().params().len())?;
+    let policy_pub = create_policy_publisher(
+        &node,
+        &policy_service,
+        learner.agent().policy().params().len(),
+    )?;
     let policy_ready = runtime::notifier(&node, &names.policy_ready)?;
 
     let mut header = PolicyHeader {
@@ -1042,7 +1034,7 @@ fn train_loop(
         preferences: shape.reward_dim as u32,
         ..Default::default()
     };
-    header.set_layout(agent.policy().layout())?;
+    header.set_layout(learner.agent().policy().layout())?;
     // `transitions` of a publication: the sequence numbers it accounts for, summed over
     // actors (inserted, and refused or lost ones: a lockstep actor waiting for weights
     // that account for its transition must not wait for one that will never be inserted).
@@ -1091,8 +1083,8 @@ fn train_loop(
     publish(
         &mut header,
         &mut stats,
-        agent.policy().params(),
-        agent.updates(),
+        learner.agent().policy().params(),
+        learner.updates(),
         first_accounted,
     )?;
     // The weights' hash lets a reader of the log tell which weights went out first (a
@@ -1101,9 +1093,9 @@ fn train_loop(
         "run {}: first policy published: version {}, step {}, weights FNV-1a {:#018x} \
          (lockstep: {}); waiting for actors",
         options.run,
-        agent.updates(),
+        learner.updates(),
         inserted,
-        weights_hash(agent.policy().params()),
+        weights_hash(learner.agent().policy().params()),
         options.lockstep
     );
 
@@ -1111,7 +1103,7 @@ fn train_loop(
     let every = options.checkpoint_every;
     let mut next_checkpoint = match every {
         0 => u64::MAX,
-        _ => (agent.updates() / every + 1) * every,
+        _ => (learner.updates() / every + 1) * every,
     };
     let started = Instant::now();
     // Connected here, on the training thread: the connection is thread-local.
@@ -1135,11 +1127,9 @@ fn train_loop(
     macro_rules! snapshot {
         () => {
             Snapshot {
-                agent: agent.as_ref(),
+                learner: &learner,
                 policy_io: &policy_io,
                 table_hash: spec.table_hash,
-                replay: &replay,
-                sample_rng: &sample_rng,
                 stats: &stats,
                 last_eval: &scorer.last_eval,
                 wall_s: wall_before + started.elapsed().as_secs_f64(),
@@ -1156,7 +1146,7 @@ fn train_loop(
     let mut last_publish = Instant::now();
     let status = &link.status;
     status.inserted.store(inserted, Ordering::Relaxed);
-    status.updates.store(agent.updates(), Ordering::Relaxed);
+    status.updates.store(learner.updates(), Ordering::Relaxed);
     while inserted < cfg.steps {
         if termination.requested() {
             // Between transitions the state is whole: keep it for a resume.
@@ -1238,8 +1228,8 @@ fn train_loop(
                     publish(
                         &mut header,
                         &mut stats,
-                        agent.policy().params(),
-                        agent.updates(),
+                        learner.agent().policy().params(),
+                        learner.updates(),
                         accounted,
                     )?;
                 }
@@ -1261,7 +1251,7 @@ fn train_loop(
             continue;
         };
         // Version and layout first: nothing else is read of a message of another layout.
-        let view = match admission::check_form(&msg, &replay) {
+        let view = match admission::check_form(&msg, learner.replay()) {
             Ok(view) => view,
             Err(reason) => {
                 stats.refuse(msg.actor_id, reason);
@@ -1290,7 +1280,7 @@ fn train_loop(
             stats.refuse(msg.actor_id, reason);
             continue;
         }
-        replay.push(&view)?;
+        learner.insert(&view)?;
         *stats.received_per_actor.entry(msg.actor_id).or_insert(0) += 1;
         inserted += 1;
         stats.inserted = inserted;
@@ -1301,22 +1291,19 @@ fn train_loop(
         }
 
         let step = inserted;
-        if step >= cfg.td3.warmup {
-            let at = crate::diagnostics::LoopState {
-                step,
-                explore_sigma: exploration.sigma_at(msg.sequence),
-                replay_size: replay.len(),
-            };
-            for _ in 0..cfg.td3.updates_per_step {
-                replay.sample_into(cfg.td3.batch_size, &mut sample_rng, &mut rows, &mut batch)?;
-                let update = agent.update(&batch, &replay)?;
-                scorer.count_update();
-                run.diagnostics.update(&update, agent.as_ref(), at)?;
-                since_publish += 1;
-            }
-        }
+        let at = crate::diagnostics::LoopState {
+            step,
+            explore_sigma: exploration.sigma_at(msg.sequence),
+            replay_size: learner.replay().len(),
+        };
+        learner.step(step, |update, agent| -> Result<(), DistributedError> {
+            scorer.count_update();
+            run.diagnostics.update(update, agent, at)?;
+            since_publish += 1;
+            Ok(())
+        })?;
         status.inserted.store(inserted, Ordering::Relaxed);
-        status.updates.store(agent.updates(), Ordering::Relaxed);
+        status.updates.store(learner.updates(), Ordering::Relaxed);
         // The last step's weights go out with the final flag below.
         if inserted < cfg.steps && (options.lockstep || since_publish >= publish_every) {
             set_budget(
@@ -1332,14 +1319,14 @@ fn train_loop(
             publish(
                 &mut header,
                 &mut stats,
-                agent.policy().params(),
-                agent.updates(),
+                learner.agent().policy().params(),
+                learner.updates(),
                 accounted,
             )?;
             since_publish = 0;
         }
         let mut restarts = 0;
-        while let Err(e) = scorer.maybe_score(step, cfg, agent.as_mut(), &mut run, progress) {
+        while let Err(e) = scorer.maybe_score(step, cfg, learner.agent_mut(), &mut run, progress) {
             match &served {
                 Some(served) => {
                     served.recover(e, step, &mut restarts, options, cfg, termination)?;
@@ -1349,9 +1336,9 @@ fn train_loop(
         }
         // After the step's evaluation, as in serial mode: a resume keeps metrics rows up to
         // the checkpoint's step and the checkpoint's latest evaluation is that row.
-        if every > 0 && (agent.updates() >= next_checkpoint || step == cfg.steps) {
+        if every > 0 && (learner.updates() >= next_checkpoint || step == cfg.steps) {
             link.checkpoint(cfg, snapshot!())?;
-            next_checkpoint = (agent.updates() / every + 1) * every;
+            next_checkpoint = (learner.updates() / every + 1) * every;
         }
     }
     progress.finish();
@@ -1364,8 +1351,8 @@ fn train_loop(
     publish(
         &mut header,
         &mut stats,
-        agent.policy().params(),
-        agent.updates(),
+        learner.agent().policy().params(),
+        learner.updates(),
         accounted,
     )?;
     stats.after_end += intake.len() as u64;
@@ -1397,7 +1384,7 @@ fn train_loop(
     let summary = finish_run(RunEnd {
         cfg,
         run: &run,
-        agent: agent.as_ref(),
+        agent: learner.agent(),
         policy_io: &policy_io,
         table_hash: spec.table_hash,
         cebaf: cebaf.as_ref(),

@@ -17,6 +17,7 @@ pub mod distributed;
 pub mod evaluate;
 pub mod hypervolume;
 pub mod intake;
+pub mod learner;
 pub mod metrics;
 pub mod pareto;
 pub mod pendulum;

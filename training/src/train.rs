@@ -16,22 +16,22 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use lcrl_actor::{Actor, Adder, Exploration, TransitionView};
+use lcrl_actor::{Actor, Exploration};
 use lcrl_nn::Mlp;
 use lcrl_physics::optimum::{ReferenceOptimum, reference_optimum};
 use lcrl_physics::pendulum;
 use lcrl_physics::registry::{Choice, EnvOptions, build_env, load_linac};
 use lcrl_physics::{BandConstraint, Env, EnvSpec, Linac, Objective, Problem};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{TrainConfig, objective_name};
+use crate::checkpoint;
+use crate::config::{TrainConfig, objective_name, seeds};
+use crate::learner::Learner;
 use crate::metrics::{Evaluation, FileError, keep_rows_up_to};
 use crate::pareto::{OptimumFront, ParetoEvaluation, evaluate_front, optimum_front};
 use lcrl_agents::config::AgentKind;
 use lcrl_agents::equation::ExactModel;
-use lcrl_agents::replay::{Batch, ReplayBuffer, ReplayError, TransitionShape};
+use lcrl_agents::replay::ReplayError;
 use lcrl_agents::{Agent, AgentShape, preference_dim};
 
 #[derive(Debug, thiserror::Error)]
@@ -80,18 +80,6 @@ impl From<FileError> for TrainError {
             source: e.source,
         }
     }
-}
-
-/// Independent random streams derived from the run's seed, one per role, so that adding a
-/// draw in one role never shifts another's (and the distributed runtime can reproduce them).
-pub mod seeds {
-    pub const ENV: u64 = 1;
-    pub const ACTOR: u64 = 2;
-    pub const AGENT: u64 = 3;
-    pub const REPLAY: u64 = 4;
-
-    /// SplitMix64 of `seed` and a stream number.
-    pub use lcrl_proto::seed::stream;
 }
 
 /// `summary.json` of a run. Read back leniently (`learner summarize`, `learner report`):
@@ -145,16 +133,6 @@ pub struct OptimumSummary {
     pub heat_at_min_trip: f64,
     pub multi_heat: f64,
     pub multi_trip: f64,
-}
-
-/// The serial mode's adder: straight into the replay buffer.
-struct IntoReplay<'a>(&'a mut ReplayBuffer);
-
-impl Adder for IntoReplay<'_> {
-    type Error = ReplayError;
-    fn add(&mut self, t: &TransitionView<'_>) -> Result<(), ReplayError> {
-        self.0.push(t)
-    }
 }
 
 /// What a run is trained on: the environment and, for CEBAF, its model for scoring.
@@ -810,20 +788,6 @@ pub(crate) fn exploration(cfg: &TrainConfig) -> Exploration {
     }
 }
 
-/// The replay buffer for an environment and agent shape.
-pub(crate) fn replay_buffer(spec: &EnvSpec, shape: &AgentShape, cfg: &TrainConfig) -> ReplayBuffer {
-    ReplayBuffer::new(
-        TransitionShape {
-            obs: spec.obs_dim,
-            action: spec.action_dim,
-            reward: spec.objective_names.len(),
-            observables: spec.observable_names.len(),
-            alpha: preference_dim(shape.reward_dim),
-        },
-        cfg.td3.replay_capacity.min(cfg.steps as usize).max(1),
-    )
-}
-
 /// Scores the deterministic policy every `eval.every` steps, for the serial and the
 /// distributed learner alike: evaluates it (its front too, for pareto runs), logs the row
 /// with the updates/s since the last one, and reports progress.
@@ -935,31 +899,26 @@ fn serial(
     } = setup(cfg)?;
     let shape = agent_shape(&spec, cfg);
     let pareto = pareto_problem(cfg, &cebaf)?;
-    let mut agent = cfg.build_agent(&shape)?;
+    let mut learner = Learner::new(cfg, &spec, &shape)?;
 
     let exploration = exploration(cfg);
     // Conditional agents: α drawn per episode from the actor's own stream.
     let mut actor = Actor::new(
-        agent.policy().clone(),
+        learner.agent().policy().clone(),
         exploration,
         seeds::stream(cfg.seed, seeds::ACTOR),
     )
     .with_preferences(shape.reward_dim);
-    let mut replay = replay_buffer(&spec, &shape, cfg);
-    let mut sample_rng = ChaCha8Rng::seed_from_u64(seeds::stream(cfg.seed, seeds::REPLAY));
-    let (mut rows, mut batch) = (Vec::new(), Batch::default());
 
     let resumed = match options.resume {
-        true => Some(crate::checkpoint::restore_serial(
+        true => Some(checkpoint::restore(
             out,
             cfg,
-            crate::checkpoint::SerialParts {
-                agent: agent.as_mut(),
+            &mut learner,
+            Some(checkpoint::ActorParts {
                 actor: &mut actor,
-                replay: &mut replay,
-                sample_rng: &mut sample_rng,
                 env: env.as_mut(),
-            },
+            }),
         )?),
         false => None,
     };
@@ -974,7 +933,7 @@ fn serial(
     let every = options.checkpoint_every;
     let mut next_checkpoint = match every {
         0 => u64::MAX,
-        _ => (agent.updates() / every + 1) * every,
+        _ => (learner.updates() / every + 1) * every,
     };
 
     let started = Instant::now();
@@ -987,7 +946,7 @@ fn serial(
             episodes += 1;
         }
         let outcome = actor
-            .step(env.as_mut(), &mut IntoReplay(&mut replay))
+            .step(env.as_mut(), &mut learner)
             .map_err(|e| match e {
                 lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
                 lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
@@ -1003,44 +962,49 @@ fn serial(
             run.diagnostics.episode_return(episode_return);
             episode_return = 0.0;
         }
-        if step >= cfg.td3.warmup {
-            let at = crate::diagnostics::LoopState {
-                step,
-                explore_sigma: exploration.sigma_at(actor.steps()),
-                replay_size: replay.len(),
-            };
-            for _ in 0..cfg.td3.updates_per_step {
-                replay.sample_into(cfg.td3.batch_size, &mut sample_rng, &mut rows, &mut batch)?;
-                let stats = agent.update(&batch, &replay)?;
-                scorer.count_update();
-                run.diagnostics.update(&stats, agent.as_ref(), at)?;
-            }
-            actor.load_policy(agent.policy().params())?;
+        let at = crate::diagnostics::LoopState {
+            step,
+            explore_sigma: exploration.sigma_at(actor.steps()),
+            replay_size: learner.replay().len(),
+        };
+        let learned = learner.step(step, |stats, agent| -> Result<(), TrainError> {
+            scorer.count_update();
+            run.diagnostics.update(stats, agent, at)?;
+            Ok(())
+        })?;
+        if learned {
+            actor.load_policy(learner.agent().policy().params())?;
         }
-        scorer.maybe_score(step, cfg, agent.as_mut(), &mut run, progress)?;
+        scorer.maybe_score(step, cfg, learner.agent_mut(), &mut run, progress)?;
         // A stop waits for the episode's end, where the state can be checkpointed.
         let stopping = termination.is_some_and(|t| t.requested()) && !actor.in_episode();
         // Between episodes only: the env's generator is restored by replaying its resets.
         if every > 0
             && !actor.in_episode()
-            && (agent.updates() >= next_checkpoint || step == cfg.steps || stopping)
+            && (learner.updates() >= next_checkpoint || step == cfg.steps || stopping)
         {
-            let counters = crate::checkpoint::SerialCounters {
+            let counters = checkpoint::Counters {
                 step,
                 episodes,
                 wall_s: wall_before + started.elapsed().as_secs_f64(),
             };
-            let view = crate::checkpoint::SerialView {
-                agent: agent.as_ref(),
-                actor: &actor,
-                replay: &replay,
-                sample_rng: &sample_rng,
+            let view = checkpoint::CheckpointView {
+                learner: &learner,
+                actor: Some(&actor),
+                distributed: None,
             };
             let evaluated = (scorer.last_eval.step > 0).then_some(&scorer.last_eval);
-            crate::checkpoint::write_serial(out, cfg, counters, evaluated, view)?;
-            let weights = checkpoint_bytes(agent.as_ref(), cfg, &policy_io, spec.table_hash, step)?;
-            run.write("checkpoint.safetensors", &weights)?;
-            next_checkpoint = (agent.updates() / every + 1) * every;
+            let weights =
+                checkpoint_bytes(learner.agent(), cfg, &policy_io, spec.table_hash, step)?;
+            let state = checkpoint::state_bytes(cfg, counters, evaluated, view)?;
+            checkpoint::write_files(
+                out,
+                &[
+                    (checkpoint::WEIGHTS_FILE, weights.as_slice()),
+                    (checkpoint::STATE_FILE, state.as_slice()),
+                ],
+            )?;
+            next_checkpoint = (learner.updates() / every + 1) * every;
         }
         if stopping && step < cfg.steps {
             return Err(TrainError::Interrupted {
@@ -1053,7 +1017,7 @@ fn serial(
     finish_run(RunEnd {
         cfg,
         run: &run,
-        agent: agent.as_ref(),
+        agent: learner.agent(),
         policy_io: &policy_io,
         table_hash: spec.table_hash,
         cebaf: cebaf.as_ref(),
