@@ -30,7 +30,7 @@ use crate::remote::{
     PolicyUpdate, PublishAdder, Rejoin, RemoteEnv, RemoteError, check_hash, into_client_error,
     latest_policy, server_lost,
 };
-use crate::{Actor, ActorError};
+use crate::{Actor, ActorError, Exploration};
 
 /// Longest wait on `policy-ready` before looking at the subscriber anyway: the current
 /// policy reaches a late joiner from the history, without a notification.
@@ -439,14 +439,37 @@ fn step_loop(
     let run = &o.run;
     let policy = first.policy()?;
     let layout = policy.layout().clone();
-    let alpha_dim = if first.header.preferences > 1 {
-        first.header.preferences as usize
+    // This thread's own node for the registration and the transition ports.
+    let names = RuntimeServiceNames::new(run);
+    let node = runtime::run_node(run)?;
+    // Registered before anything else: the learner refuses a sender without a token, and
+    // its answer holds the run's seeds and exploration schedule.
+    let registration = match register::register(
+        &node,
+        &names,
+        run.as_str(),
+        o.actor_id,
+        o.incarnation,
+        o.timeout,
+        || !termination.requested() && mailbox.stopped().is_none() && !mailbox.has_final(),
+    ) {
+        Ok(registration) => registration,
+        // Stopped, or training ended before the learner answered (it serves registrations
+        // only while it trains).
+        Err(_) if termination.requested() || mailbox.stopped().is_some() || mailbox.has_final() => {
+            return Ok(0);
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let settings = registration.settings;
+    let alpha_dim = if settings.preferences > 1 {
+        settings.preferences as usize
     } else {
         0
     };
     let (actor_base, env_base) = match o.seed {
         Some(s) => (s, s),
-        None => (first.header.actor_seed, first.header.env_seed),
+        None => (settings.actor_seed, settings.env_seed),
     };
     let mut env = RemoteEnv::connect(
         run,
@@ -472,36 +495,18 @@ fn step_loop(
             )));
         }
     }
-    let mut actor = Actor::new(
-        policy,
-        first.exploration(),
-        per_actor_seed(actor_base, o.actor_id),
-    )
-    .with_preferences(first.header.preferences as usize);
-    // This thread's own node for the transition ports.
-    let names = RuntimeServiceNames::new(run);
-    let node = runtime::run_node(run)?;
+    let exploration = Exploration {
+        warmup: settings.warmup,
+        sigma: settings.sigma,
+        decay: settings.decay,
+        decay_every: settings.decay_every,
+    };
+    let mut actor = Actor::new(policy, exploration, per_actor_seed(actor_base, o.actor_id))
+        .with_preferences(settings.preferences as usize);
     let transitions = runtime::transition_service(&node, &names)?;
     let publisher = runtime::transition_publisher(&transitions)?;
     let notifier = runtime::notifier(&node, &names.transitions_ready)?;
-    // Registered before the first transition: the learner refuses a sender without a token.
-    let token = match register::register(
-        &node,
-        &names,
-        run.as_str(),
-        o.actor_id,
-        o.incarnation,
-        o.timeout,
-        || !termination.requested() && mailbox.stopped().is_none() && !mailbox.has_final(),
-    ) {
-        Ok(token) => token,
-        // Stopped, or training ended before the learner answered (it serves registrations
-        // only while it trains).
-        Err(_) if termination.requested() || mailbox.stopped().is_some() || mailbox.has_final() => {
-            return Ok(0);
-        }
-        Err(e) => return Err(e.into()),
-    };
+    let token = registration.token;
     let mut adder = PublishAdder::new(publisher, notifier, o.actor_id, o.incarnation, token);
     let mut current = first.header;
     info!(

@@ -16,7 +16,7 @@ use lcrl_proto::runtime::{
 };
 use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo};
 
-use crate::{Adder, Exploration, TransitionView};
+use crate::{Adder, TransitionView};
 
 thread_local! {
     // iceoryx2 ports are not `Send`, but `Env` must be: the client lives in the thread that
@@ -562,15 +562,6 @@ impl PolicyUpdate {
         check_hash(&layout, &self.header)?;
         Mlp::from_params(layout, &self.params)
             .map_err(|e| RemoteError::Mismatch(format!("policy weights: {e}")))
-    }
-
-    pub fn exploration(&self) -> Exploration {
-        Exploration {
-            warmup: self.header.warmup,
-            sigma: self.header.sigma,
-            decay: self.header.decay,
-            decay_every: self.header.decay_every,
-        }
     }
 }
 

@@ -4,7 +4,9 @@
 //! the learner is its one server) to register its actor id and incarnation. The learner
 //! answers with a run-scoped token, which every transition of that incarnation carries
 //! ([`crate::runtime::TransitionMsg::token`]); a transition without the right token is
-//! refused. The learner refuses a second live actor claiming an id that is in use.
+//! refused. The learner refuses a second live actor claiming an id that is in use. With the
+//! token comes the run's settings ([`RunSettings`]: base seeds, exploration schedule,
+//! preference weights), which policy headers then no longer carry.
 //!
 //! The token tells the learner's actors apart from anything else that writes to the run's
 //! transition service (a stale or foreign program, a second actor started with the same id).
@@ -23,7 +25,7 @@ use iceoryx2::service::port_factory::server::ServerCreateError;
 
 use crate::layout::{MESSAGE_LEN, read_text, write_text};
 use crate::run::service_name;
-use crate::runtime::{MAX_ACTORS, RUNTIME_VERSION, RuntimeError, RuntimeServiceNames};
+use crate::runtime::{MAX_ACTORS, RUNTIME_VERSION, RunSettings, RuntimeError, RuntimeServiceNames};
 
 type Ipc = ipc::Service;
 
@@ -44,7 +46,7 @@ pub struct RegisterRequest {
 
 /// The learner's answer to a [`RegisterRequest`].
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("lcrl::RegisterResponse")]
 pub struct RegisterResponse {
     pub protocol_version: u32,
@@ -54,8 +56,18 @@ pub struct RegisterResponse {
     pub incarnation: u64,
     /// For [`RegisterStatus::Ok`]: the token the actor's transitions carry.
     pub token: u64,
+    /// For [`RegisterStatus::Ok`]: the run's settings.
+    pub settings: RunSettings,
     /// Why a registration was refused (NUL-padded UTF-8), empty for `Ok`.
     pub message: [u8; MESSAGE_LEN],
+}
+
+/// What an accepted registration gives the actor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Registration {
+    /// The token its transitions carry.
+    pub token: u64,
+    pub settings: RunSettings,
 }
 
 /// The outcome of a registration.
@@ -85,10 +97,12 @@ impl RegisterStatus {
 }
 
 impl RegisterResponse {
-    /// The answer to `request`: `Ok` with `token`, or a refusal with `message`.
+    /// The answer to `request`: `Ok` with `token` and the run's `settings`, or a refusal
+    /// with `message`.
     pub fn answer(
         request: &RegisterRequest,
         outcome: Result<u64, (RegisterStatus, String)>,
+        settings: RunSettings,
     ) -> Self {
         let mut response = Self {
             protocol_version: RUNTIME_VERSION,
@@ -96,10 +110,14 @@ impl RegisterResponse {
             actor_id: request.actor_id,
             incarnation: request.incarnation,
             token: 0,
+            settings: RunSettings::default(),
             message: [0; MESSAGE_LEN],
         };
         match outcome {
-            Ok(token) => response.token = token,
+            Ok(token) => {
+                response.token = token;
+                response.settings = settings;
+            }
             Err((status, message)) => {
                 response.status = status as u32;
                 write_text(&mut response.message, &message);
@@ -111,14 +129,14 @@ impl RegisterResponse {
 
 impl RegisterResponse {
     /// What the learner answered to actor `actor_id`'s registration as `incarnation`: its
-    /// token, or the refusal. The answer comes from another process, so everything in it is
-    /// checked: version, addressee and status code.
+    /// token and the run's settings, or the refusal. The answer comes from another process,
+    /// so everything in it is checked: version, addressee, status code and settings.
     pub fn outcome(
         &self,
         run: &str,
         actor_id: u64,
         incarnation: u64,
-    ) -> Result<u64, RegisterError> {
+    ) -> Result<Registration, RegisterError> {
         let protocol = |reason: String| RegisterError::Protocol {
             run: run.to_string(),
             reason,
@@ -139,7 +157,15 @@ impl RegisterResponse {
         let status = RegisterStatus::from_code(self.status)
             .ok_or_else(|| protocol(format!("unknown registration status {}", self.status)))?;
         match status {
-            RegisterStatus::Ok => Ok(self.token),
+            RegisterStatus::Ok => {
+                self.settings
+                    .check()
+                    .map_err(|e| protocol(format!("answered {e}")))?;
+                Ok(Registration {
+                    token: self.token,
+                    settings: self.settings,
+                })
+            }
             refused => Err(RegisterError::Refused {
                 run: run.to_string(),
                 actor_id,
@@ -219,10 +245,12 @@ pub fn registration_server(
     })
 }
 
-/// Answer every registration waiting at `server` with `decide`. A request of another
+/// Answer every registration waiting at `server` with `decide`, and the accepted ones with
+/// the run's `settings` too. A request of another
 /// runtime version is refused here, without asking `decide`.
 pub fn serve_registrations(
     server: &Server<Ipc, RegisterRequest, (), RegisterResponse, ()>,
+    settings: RunSettings,
     mut decide: impl FnMut(&RegisterRequest) -> Result<u64, (RegisterStatus, String)>,
 ) -> Result<usize, RuntimeError> {
     let mut served = 0;
@@ -243,7 +271,7 @@ pub fn serve_registrations(
             decide(&request)
         };
         // A client gone since it asked needs no answer.
-        let _ = active.send_copy(RegisterResponse::answer(&request, outcome));
+        let _ = active.send_copy(RegisterResponse::answer(&request, outcome, settings));
         served += 1;
     }
     Ok(served)
@@ -254,8 +282,8 @@ pub fn serve_registrations(
 const ATTEMPT: Duration = Duration::from_millis(500);
 
 /// Register `actor_id`'s `incarnation` (this process) with the learner of `run`, waiting up
-/// to `timeout`; the token its transitions carry. `keep_waiting` is asked between attempts
-/// (false: give up, as [`RegisterError::NoLearner`]).
+/// to `timeout`; the token its transitions carry and the run's settings. `keep_waiting` is
+/// asked between attempts (false: give up, as [`RegisterError::NoLearner`]).
 pub fn register(
     node: &Node<Ipc>,
     names: &RuntimeServiceNames,
@@ -264,7 +292,7 @@ pub fn register(
     incarnation: u64,
     timeout: Duration,
     mut keep_waiting: impl FnMut() -> bool,
-) -> Result<u64, RegisterError> {
+) -> Result<Registration, RegisterError> {
     let service = registration_service(node, names)?;
     let client = service
         .client_builder()
@@ -312,12 +340,25 @@ mod tests {
         assert_eq!(std::mem::size_of::<RegisterRequest>(), 4 * 2 + 8 * 3);
         assert_eq!(
             std::mem::size_of::<RegisterResponse>(),
-            4 * 2 + 8 * 3 + MESSAGE_LEN
+            4 * 2 + 8 * 3 + std::mem::size_of::<RunSettings>() + MESSAGE_LEN
         );
     }
 
+    fn settings() -> RunSettings {
+        RunSettings {
+            actor_seed: 11,
+            env_seed: 12,
+            warmup: 500,
+            decay_every: 1000,
+            sigma: 0.1,
+            decay: 0.95,
+            preferences: 2,
+            _pad: 0,
+        }
+    }
+
     #[test]
-    fn an_answer_of_another_version_or_addressee_or_status_is_a_protocol_error() {
+    fn an_answer_of_another_version_or_addressee_or_status_or_bad_settings_is_a_protocol_error() {
         let request = RegisterRequest {
             protocol_version: RUNTIME_VERSION,
             _pad: 0,
@@ -325,8 +366,20 @@ mod tests {
             incarnation: 20,
             pid: 1,
         };
-        let ok = RegisterResponse::answer(&request, Ok(99));
-        assert_eq!(ok.outcome("r", 2, 20).expect("an Ok answer"), 99);
+        let ok = RegisterResponse::answer(&request, Ok(99), settings());
+        assert_eq!(
+            ok.outcome("r", 2, 20).expect("an Ok answer"),
+            Registration {
+                token: 99,
+                settings: settings()
+            }
+        );
+        let mut nan_sigma = ok;
+        nan_sigma.settings.sigma = f32::NAN;
+        let mut negative_decay = ok;
+        negative_decay.settings.decay = -0.5;
+        let mut preferences = ok;
+        preferences.settings.preferences = 99;
         let mut old = ok;
         old.protocol_version = RUNTIME_VERSION - 1;
         let mut other = ok;
@@ -337,6 +390,9 @@ mod tests {
             (old, "version"),
             (other, "incarnation"),
             (unknown, "status"),
+            (nan_sigma, "sigma"),
+            (negative_decay, "decay"),
+            (preferences, "preference weights"),
         ] {
             match answer.outcome("r", 2, 20) {
                 Err(RegisterError::Protocol { reason, .. }) => {
@@ -348,6 +404,7 @@ mod tests {
         let refused = RegisterResponse::answer(
             &request,
             Err((RegisterStatus::IdInUse, "held by pid 7".to_string())),
+            settings(),
         );
         match refused.outcome("r", 2, 20) {
             Err(RegisterError::Refused {
@@ -401,7 +458,7 @@ mod tests {
             let deadline = Instant::now() + Duration::from_secs(10);
             let mut answered = 0;
             while answered < 2 && Instant::now() < deadline {
-                answered += serve_registrations(&server, |r| match r.actor_id {
+                answered += serve_registrations(&server, settings(), |r| match r.actor_id {
                     7 => Ok(r.incarnation + 1),
                     _ => Err((RegisterStatus::IdInUse, "id 8 is taken".into())),
                 })
@@ -409,7 +466,13 @@ mod tests {
                 std::thread::sleep(Duration::from_millis(1));
             }
             let (a, b) = actor.join().expect("client thread");
-            assert_eq!(a, Ok(71));
+            assert_eq!(
+                a,
+                Ok(Registration {
+                    token: 71,
+                    settings: settings()
+                })
+            );
             let b = b.expect_err("refused");
             assert!(
                 b.contains("actor id 8") && b.contains("id 8 is taken"),

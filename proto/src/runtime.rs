@@ -45,8 +45,9 @@ type Ipc = ipc::Service;
 /// one of their layouts or meanings changes (2: transitions carry the registration token,
 /// and actors register; 3: the policy header carries the steps the run still wants, so
 /// actors stop at its step budget; 4: that budget is granted per actor, as a sequence number
-/// to stop at). Version 1 was the env-server protocol's number, used for both.
-pub const RUNTIME_VERSION: u32 = 4;
+/// to stop at; 5: the run's settings come once, with the registration, not in every policy
+/// header). Version 1 was the env-server protocol's number, used for both.
+pub const RUNTIME_VERSION: u32 = 5;
 
 /// Most layers of a policy network the header can describe.
 pub const MAX_LAYERS: usize = 8;
@@ -217,6 +218,51 @@ impl TransitionMsg {
     }
 }
 
+/// What every actor of a run is told once, with its registration
+/// ([`crate::register::RegisterResponse`]), rather than with every policy: the run's base
+/// seeds and its exploration schedule, which do not change while it trains.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("lcrl::RunSettings")]
+pub struct RunSettings {
+    /// Base seeds of actors' exploration streams and of their environments' streams.
+    pub actor_seed: u64,
+    pub env_seed: u64,
+    /// Exploration: uniform actions for `warmup` steps, then Gaussian σ decayed ×`decay`
+    /// every `decay_every` steps.
+    pub warmup: u64,
+    pub decay_every: u64,
+    pub sigma: f32,
+    pub decay: f32,
+    /// Preference weights α to draw per episode (0 or 1: none).
+    pub preferences: u32,
+    pub _pad: u32,
+}
+
+impl RunSettings {
+    /// Refuses settings no learner sends (they come from another process): σ or the decay
+    /// not finite or negative, more preference weights than a reward has objectives.
+    pub fn check(&self) -> Result<(), RuntimeError> {
+        let malformed = |reason: String| RuntimeError::Malformed {
+            what: "run settings",
+            reason,
+        };
+        if !(self.sigma.is_finite() && self.sigma >= 0.0) {
+            return Err(malformed(format!("exploration sigma {}", self.sigma)));
+        }
+        if !(self.decay.is_finite() && self.decay >= 0.0) {
+            return Err(malformed(format!("exploration decay {}", self.decay)));
+        }
+        if self.preferences as usize > MAX_OBJECTIVES {
+            return Err(malformed(format!(
+                "{} preference weights, at most {MAX_OBJECTIVES}",
+                self.preferences
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// One actor's share of the run's step budget: the incarnation `incarnation` of actor
 /// `actor_id` may send transitions up to sequence number `until` (its first is 1).
 #[repr(C)]
@@ -262,25 +308,14 @@ pub struct PolicyHeader {
     /// of another layout.
     pub layout_hash: u64,
     pub param_count: u64,
-    /// Base seeds of actors' exploration streams and of their environments' streams.
-    pub actor_seed: u64,
-    pub env_seed: u64,
-    /// Exploration: uniform actions for `warmup` steps, then Gaussian σ decayed ×`decay`
-    /// every `decay_every` steps.
-    pub warmup: u64,
-    pub decay_every: u64,
     /// The step budget's grants, one per live actor the learner can place, in
     /// `grants[..grant_count]`: together with the transitions the learner holds they never
     /// exceed the run's steps, so the actors stop at its budget instead of stepping on into
     /// the learner's buffers (steps a real machine would pay for and no one uses).
     pub grants: [StepGrant; MAX_ACTORS],
-    pub sigma: f32,
-    pub decay: f32,
     pub protocol_version: u32,
     /// 1 when training is over: actors exit.
     pub final_flag: u32,
-    /// Preference weights α to draw per episode (0: none).
-    pub preferences: u32,
     /// Layers of the network; `sizes[..=layers]` and `activations[..layers]` are valid.
     pub layers: u32,
     pub sizes: [u32; MAX_LAYERS + 1],
@@ -292,6 +327,7 @@ pub struct PolicyHeader {
     /// the learner to hear from an actor it cannot place (one that registered with a
     /// learner it replaced), too few to overrun the budget.
     pub unlisted_steps: u32,
+    pub _pad: u32,
 }
 
 impl Default for PolicyHeader {
@@ -301,22 +337,16 @@ impl Default for PolicyHeader {
             transitions: 0,
             layout_hash: 0,
             param_count: 0,
-            actor_seed: 0,
-            env_seed: 0,
-            warmup: 0,
-            decay_every: 0,
             grants: [StepGrant::default(); MAX_ACTORS],
-            sigma: 0.0,
-            decay: 0.0,
             protocol_version: 0,
             final_flag: 0,
-            preferences: 0,
             layers: 0,
             sizes: [0; MAX_LAYERS + 1],
             activations: [0; MAX_LAYERS],
             budget: 0,
             grant_count: 0,
             unlisted_steps: 0,
+            _pad: 0,
         }
     }
 }
@@ -871,8 +901,9 @@ mod tests {
         let h = std::mem::size_of::<PolicyHeader>();
         assert_eq!(
             h,
-            8 * 8 + 3 * 8 * MAX_ACTORS + 4 * 6 + 4 * (2 * MAX_LAYERS + 1) + 4 * 3
+            8 * 4 + 3 * 8 * MAX_ACTORS + 4 * 3 + 4 * (2 * MAX_LAYERS + 1) + 4 * 4
         );
+        assert_eq!(std::mem::size_of::<RunSettings>(), 8 * 4 + 4 * 4);
     }
 
     #[test]

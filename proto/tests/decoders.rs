@@ -9,7 +9,7 @@ use std::mem::size_of;
 use std::time::Duration;
 
 use lcrl_proto::register::{RegisterError, RegisterRequest, RegisterResponse, RegisterStatus};
-use lcrl_proto::runtime::{RUNTIME_VERSION, TransitionMsg, TransitionView};
+use lcrl_proto::runtime::{RUNTIME_VERSION, RunSettings, TransitionMsg, TransitionView};
 use lcrl_proto::{
     Band, EnvRequest, EnvResponse, EnvSpecMsg, EnvStatusMsg, Envelope, MAX_DIM, MAX_OBJECTIVES,
     MAX_OBSERVABLES, PROTOCOL_VERSION, ProtectionInfo, Reply, RequestKind, SpecInfo, Status,
@@ -241,16 +241,28 @@ fn valid_registration_answer() -> RegisterResponse {
         incarnation: 0x5eed,
         pid: 4242,
     };
-    RegisterResponse::answer(&request, Ok(0x7015_ce11))
+    let settings = RunSettings {
+        actor_seed: 1,
+        env_seed: 2,
+        warmup: 500,
+        decay_every: 1000,
+        sigma: 0.1,
+        decay: 0.95,
+        preferences: 2,
+        _pad: 0,
+    };
+    RegisterResponse::answer(&request, Ok(0x7015_ce11), settings)
 }
 
 /// The actor reads the answer addressed to itself; a token only from an `Ok` of its version.
 fn check_registration_answer(msg: &RegisterResponse) -> bool {
     match msg.outcome("fuzz", msg.actor_id, msg.incarnation) {
-        Ok(token) => {
+        Ok(registration) => {
             assert_eq!(msg.status, RegisterStatus::Ok as u32);
             assert_eq!(msg.protocol_version, RUNTIME_VERSION);
-            assert_eq!(token, msg.token);
+            assert_eq!(registration.token, msg.token);
+            let s = registration.settings;
+            assert!(s.sigma.is_finite() && s.sigma >= 0.0 && s.decay.is_finite());
             true
         }
         Err(RegisterError::Refused { status, .. }) => {

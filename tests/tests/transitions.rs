@@ -163,7 +163,8 @@ fn foreign_and_broken_transitions_are_refused_by_reason_and_so_are_a_second_acto
         Duration::from_secs(30),
         || true,
     )
-    .expect("the injector registers");
+    .expect("the injector registers")
+    .token;
     let mut sequence = 0;
     let mut registered = |inject: &Injector| {
         sequence += 1;

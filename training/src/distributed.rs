@@ -52,7 +52,7 @@ use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::PortFactory as _;
 use lcrl_proto::register::{self, ServerRefused};
-use lcrl_proto::runtime::{self, PolicyHeader, RuntimeError, RuntimeServiceNames};
+use lcrl_proto::runtime::{self, PolicyHeader, RunSettings, RuntimeError, RuntimeServiceNames};
 use lcrl_proto::{ClientError, EnvClient, ModelSpec, RunId, Status, Termination};
 
 use crate::admission::{self, Refusal, Registry};
@@ -1024,7 +1024,8 @@ fn train_loop(
     )?;
     let policy_ready = runtime::notifier(&node, &names.policy_ready)?;
 
-    let mut header = PolicyHeader {
+    // Told to each actor once, with its registration.
+    let settings = RunSettings {
         actor_seed: seeds::stream(cfg.seed, seeds::ACTOR),
         env_seed: seeds::stream(cfg.seed, seeds::ENV),
         warmup: cfg.td3.warmup,
@@ -1032,8 +1033,9 @@ fn train_loop(
         sigma: cfg.td3.exploration_noise,
         decay: cfg.td3.exploration_decay,
         preferences: shape.reward_dim as u32,
-        ..Default::default()
+        _pad: 0,
     };
+    let mut header = PolicyHeader::default();
     header.set_layout(learner.agent().policy().layout())?;
     // `transitions` of a publication: the sequence numbers it accounts for, summed over
     // actors (inserted, and refused or lost ones: a lockstep actor waiting for weights
@@ -1170,7 +1172,7 @@ fn train_loop(
         let Some(msg) = intake.pop() else {
             let run_name = options.run.as_str();
             let mut joined = Vec::new();
-            register::serve_registrations(&registration_server, |request| {
+            register::serve_registrations(&registration_server, settings, |request| {
                 let outcome = stats.registry.register(run_name, request);
                 match &outcome {
                     Ok(_) => {
