@@ -122,6 +122,25 @@ impl Evaluation {
     }
 }
 
+/// A whole CSV table as text, through `csv::Writer` (a field with a comma, a quote or a
+/// line break is quoted): the header's fields, then one record per row.
+pub fn csv_text<R, F>(header: &[&str], rows: impl IntoIterator<Item = R>) -> String
+where
+    R: IntoIterator<Item = F>,
+    F: AsRef<[u8]>,
+{
+    let mut w = csv::WriterBuilder::new()
+        .flexible(true)
+        .from_writer(Vec::new());
+    // Into memory: no I/O error can occur, and flexible records cannot mismatch.
+    w.write_record(header).expect("a CSV record into memory");
+    for row in rows {
+        w.write_record(row).expect("a CSV record into memory");
+    }
+    let bytes = w.into_inner().expect("a CSV table in memory");
+    String::from_utf8(bytes).expect("CSV of UTF-8 fields")
+}
+
 /// Cuts a CSV log back to its header and its rows of steps up to `step` (the first column),
 /// rewritten whole before it is reopened for appending, so the handle is the new file's.
 pub fn keep_rows_up_to(path: &Path, step: u64) -> Result<(), FileError> {
@@ -135,4 +154,19 @@ pub fn keep_rows_up_to(path: &Path, step: u64) -> Result<(), FileError> {
         }
     }
     crate::atomic_file::write(path, kept.as_bytes()).map_err(FileError::at(path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_text_quotes_what_a_plain_join_would_split() {
+        let text = csv_text(&["name", "value"], [["plain", "1.5"], ["a,b", "say \"x\""]]);
+        assert_eq!(text, "name,value\nplain,1.5\n\"a,b\",\"say \"\"x\"\"\"\n");
+        let mut r = csv::Reader::from_reader(text.as_bytes());
+        let rows: Vec<csv::StringRecord> = r.records().map(|r| r.expect("record")).collect();
+        assert_eq!(&rows[1][0], "a,b");
+        assert_eq!(&rows[1][1], "say \"x\"");
+    }
 }

@@ -214,11 +214,12 @@ pub struct OptimumFront {
 impl OptimumFront {
     /// `optimum_front.csv`: `heat,trip,energy` per front configuration, sorted by heat.
     pub fn csv(&self) -> String {
-        let mut out = String::from("heat,trip,energy\n");
-        for c in &self.configurations {
-            let _ = writeln!(out, "{},{},{}", c.heat, c.trip, c.energy);
-        }
-        out
+        crate::metrics::csv_text(
+            &["heat", "trip", "energy"],
+            self.configurations
+                .iter()
+                .map(|c| [c.heat, c.trip, c.energy].map(|x| x.to_string())),
+        )
     }
 }
 

@@ -101,6 +101,13 @@ impl LocalAccuracy {
     pub const CSV_HEADER: &'static str = "delta,critic_rel_error,critic_rel_error_std,surrogate_rel_error,surrogate_rel_error_std,in_band,samples";
 
     pub fn to_csv(&self) -> String {
+        let header: Vec<&str> = Self::CSV_HEADER.split(',').collect();
+        lcrl_training::metrics::csv_text(&header, self.records())
+    }
+
+    /// The study's rows, one per δ, in the columns of [`Self::CSV_HEADER`] (a value the
+    /// agent does not have, as TD3's surrogate error, is an empty field).
+    pub fn records(&self) -> impl Iterator<Item = [String; 7]> + '_ {
         let f = |x: f64| {
             if x.is_finite() {
                 format!("{x:.6e}")
@@ -108,20 +115,17 @@ impl LocalAccuracy {
                 String::new()
             }
         };
-        let mut out = format!("{}\n", Self::CSV_HEADER);
-        for p in &self.points {
-            out.push_str(&format!(
-                "{},{},{},{},{},{},{}\n",
+        self.points.iter().map(move |p| {
+            [
                 f(p.delta),
                 f(p.critic_mean),
                 f(p.critic_std),
                 f(p.surrogate_mean),
                 f(p.surrogate_std),
                 f(p.in_band),
-                p.samples
-            ));
-        }
-        out
+                p.samples.to_string(),
+            ]
+        })
     }
 
     /// The studies in a report's `local-accuracy-*.csv` (columns `agent,trial,` then

@@ -250,9 +250,7 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
 
         if let Some(la) = &opts.local_accuracy {
             let mut studies: Vec<(String, Vec<LocalAccuracy>)> = Vec::new();
-            let mut csv = String::from("agent,trial,");
-            csv.push_str(LocalAccuracy::CSV_HEADER);
-            csv.push('\n');
+            let mut rows: Vec<Vec<String>> = Vec::new();
             let mut skipped: Option<String> = None;
             for e in &in_cell {
                 let (Some(cfg), Some(ckpt)) = (&e.run.config, &e.run.checkpoint) else {
@@ -261,8 +259,10 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
                 };
                 match local_accuracy::local_accuracy(cfg, ckpt, la) {
                     Ok(study) => {
-                        for line in study.to_csv().lines().skip(1) {
-                            csv.push_str(&format!("{},{},{line}\n", e.agent, e.index));
+                        for record in study.records() {
+                            let mut row = vec![e.agent.clone(), e.index.to_string()];
+                            row.extend(record);
+                            rows.push(row);
                         }
                         match studies.iter_mut().find(|(a, _)| a == &e.agent) {
                             Some((_, v)) => v.push(study),
@@ -328,6 +328,11 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
                 )?;
                 let path = csv_path;
                 if !redrawn {
+                    let header: Vec<&str> = ["agent", "trial"]
+                        .into_iter()
+                        .chain(LocalAccuracy::CSV_HEADER.split(','))
+                        .collect();
+                    let csv = lcrl_training::metrics::csv_text(&header, rows);
                     std::fs::write(&path, csv).map_err(io(&path))?;
                 }
                 blocks.push(Block::Link {

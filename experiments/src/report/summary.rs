@@ -371,18 +371,16 @@ impl SweepSummary {
                 String::new()
             }
         };
-        let mut s = format!("{}\n", Self::CSV_HEADER);
-        for r in &self.rows {
+        let header: Vec<&str> = Self::CSV_HEADER.split(',').collect();
+        let rows = self.rows.iter().map(|r| {
             let p = self.problems.iter().find(|p| p.name == r.problem);
             let opt = p.and_then(|p| p.optimum.as_ref());
-            let _ = writeln!(
-                s,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-                r.problem,
-                r.objective,
-                r.agent,
-                r.finished,
-                r.unfinished,
+            [
+                r.problem.clone(),
+                r.objective.clone(),
+                r.agent.clone(),
+                r.finished.to_string(),
+                r.unfinished.to_string(),
                 f(r.heat.mean),
                 f(r.heat.std),
                 f(r.trip.mean),
@@ -397,9 +395,9 @@ impl SweepSummary {
                 f(opt.map_or(f64::NAN, |o| o.min_heat)),
                 f(opt.map_or(f64::NAN, |o| o.min_trip)),
                 f(p.and_then(|p| p.optimum_nh).unwrap_or(f64::NAN)),
-            );
-        }
-        s
+            ]
+        });
+        lcrl_training::metrics::csv_text(&header, rows)
     }
 
     /// Writes `summary.md` and `summary.csv` into `dir`; returns their paths.
