@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::{TrainConfig, seeds};
 
+/// The agent and what it learns from: see the module's doc.
 pub struct Learner {
     agent: Box<dyn Agent>,
     replay: ReplayBuffer,
