@@ -196,7 +196,7 @@ fn run_config(dir: &Path, options: &EvaluateOptions) -> Result<TrainConfig, Eval
         .map_err(|e| bad(format!("cannot read {}: {e}", path.display())))?;
     let mut cfg = TrainConfig::from_toml_file_text(&text, &path.display().to_string(), None, None)
         .map_err(bad)?;
-    let checkpoint = dir.join("checkpoint.safetensors");
+    let checkpoint = dir.join(crate::checkpoint::WEIGHTS_FILE);
     if !checkpoint.is_file() {
         return Err(bad(format!(
             "{}: no checkpoint.safetensors (the run has not written its policy yet: it ends \
@@ -543,7 +543,12 @@ pub fn evaluate_run(
     let cfg = run_config(dir, options)?;
     let table_flag = options.table.is_some();
     let mut m = model(&cfg, table_flag)?;
-    let policy = read_policy(&dir.join("checkpoint.safetensors"), &cfg, &m, table_flag)?;
+    let policy = read_policy(
+        &dir.join(crate::checkpoint::WEIGHTS_FILE),
+        &cfg,
+        &m,
+        table_flag,
+    )?;
     let pareto = pareto_problem(&cfg, &m.cebaf).map_err(bad)?;
     // The true band: evaluations never use the training margin.
     let band = m.spec.constraint;

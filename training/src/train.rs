@@ -1112,7 +1112,7 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
         summary.optimum_nh = Some(optimum_front.nh);
     }
     let weights = checkpoint_bytes(agent, cfg, policy_io, table_hash, cfg.steps)?;
-    run.write("checkpoint.safetensors", &weights)?;
+    run.write(crate::checkpoint::WEIGHTS_FILE, &weights)?;
     let json =
         serde_json::to_vec_pretty(&summary).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
     run.write("summary.json", &json)?;

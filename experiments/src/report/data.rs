@@ -317,7 +317,7 @@ impl RunData {
         let optimum_front = optional("optimum_front.csv")
             .map(|p| read_points_csv(&p))
             .transpose()?;
-        let checkpoint = optional("checkpoint.safetensors")
+        let checkpoint = optional(lcrl_training::checkpoint::WEIGHTS_FILE)
             .map(|p| Checkpoint::read(&p))
             .transpose()?;
         let coefficients = match &config {
