@@ -78,7 +78,8 @@ pub struct Td3Config {
     /// then only adds noise to the critics' fit and to the policy's output.
     pub state_input: bool,
     /// Threads one update runs on: 1, or 2 to run the twin critics' steps (and the LC
-    /// agents' surrogate fit and constraint gradient) beside each other. The results are
+    /// agents' surrogate fit and constraint gradient) beside each other and split the other
+    /// large products, Adam steps and Polyak averages between the two. The results are
     /// bit-identical either way; only the time differs (docs/benchmarks.md).
     pub threads: usize,
 }
@@ -86,9 +87,9 @@ pub struct Td3Config {
 /// `td3.threads` when neither a config file nor `--threads` sets it. One thread: the
 /// learner shares its machine with the actors and env-server of a distributed run, with a
 /// sweep's other trials, or with other runs, and the second thread only pays where a whole
-/// core is idle: 1.2–1.36× per update on two idle cores, 1.05–1.12× end to end, and mostly
-/// slower with the second core busy (docs/benchmarks.md, "Two threads per update"). `learner sweep --jobs N`
-/// with N > 1 gives every trial one thread whatever this is.
+/// core is idle: 1.4–1.7× per update and 1.6–1.7× end to end on two idle cores, 0.6–0.9×
+/// with the second core busy (docs/benchmarks.md, "Two threads per update"). `learner
+/// sweep --jobs N` with N > 1 gives every trial one thread whatever this is.
 pub const DEFAULT_THREADS: usize = 1;
 
 impl Td3Config {

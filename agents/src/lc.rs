@@ -58,6 +58,16 @@ impl LcUpdate {
         batch: &Batch,
         fit: impl FnOnce(&mut S, &[f32]) -> Result<f32, AgentError> + Send,
     ) -> Result<UpdateStats, AgentError> {
+        Td3Core::on_threads(core.pool(), || self.steps(core, surrogate, batch, fit))
+    }
+
+    fn steps<S: Surrogate>(
+        &mut self,
+        core: &mut Td3Core,
+        surrogate: &mut S,
+        batch: &Batch,
+        fit: impl FnOnce(&mut S, &[f32]) -> Result<f32, AgentError> + Send,
+    ) -> Result<UpdateStats, AgentError> {
         core.decay_learning_rates();
         // y ← r + γ (1 − d) min_i Q'_i(s', a'), r without penalty
         core.critic_targets(batch, &batch.reward, &mut self.y)?;

@@ -204,43 +204,24 @@ pub fn build(
     })
 }
 
-/// Runs `a` and `b`: on this thread and a scoped second one when `threads > 1`, else `a`
-/// then `b` here. Returns both results and whether a second thread ran `b`. A thread that
-/// cannot be started runs `b` here instead: the results are the same either way, only the
-/// time differs.
-///
-/// A scoped thread per section rather than a pool: starting and joining one costs tens of
-/// microseconds (the update benchmark prints it), against 1 to 10 ms of work per section.
-pub(crate) fn join<A, B: Send>(
-    threads: usize,
-    a: impl FnOnce() -> A,
+/// Runs `a` and `b`: at once with rayon's `join` when `parallel` and this thread is a worker
+/// of an update pool of two ([`Td3Core::on_threads`]), else `a` then `b` here. Returns both
+/// results and whether they went through the pool's `join` (where the pool's other thread
+/// takes `b` if it is free, which the scheduler decides). Each closure keeps its own
+/// buffers, so the results are the same bits either way; only the time differs.
+pub(crate) fn join<A: Send, B: Send>(
+    parallel: bool,
+    a: impl FnOnce() -> A + Send,
     b: impl FnOnce() -> B + Send,
 ) -> (A, B, bool) {
-    if threads < 2 {
-        let ra = a();
-        return (ra, b(), false);
-    }
-    // `b` moves into the thread only if one starts; it waits here for the fallback.
-    let slot = std::sync::Mutex::new(Some(b));
-    let take = || slot.lock().ok().and_then(|mut f| f.take());
-    let (ra, on_thread) = std::thread::scope(|scope| {
-        let spawned = std::thread::Builder::new()
-            .name("learner-update".into())
-            .spawn_scoped(scope, || take().map(|f| f()));
-        let ra = a();
-        let on_thread = match spawned {
-            Ok(handle) => handle
-                .join()
-                .unwrap_or_else(|panic| std::panic::resume_unwind(panic)),
-            Err(_) => None,
-        };
-        (ra, on_thread)
-    });
-    match on_thread {
-        Some(rb) => (ra, rb, true),
-        None => {
-            let f = take().expect("the closure runs on the second thread or here");
-            (ra, f(), false)
+    match rayon::current_thread_index() {
+        Some(_) if parallel && rayon::current_num_threads() > 1 => {
+            let (ra, rb) = rayon::join(a, b);
+            (ra, rb, true)
+        }
+        _ => {
+            let ra = a();
+            (ra, b(), false)
         }
     }
 }

@@ -14,10 +14,12 @@
 //!
 //! Actions are in the normalised units `[−1, 1]` of the actor's tanh output.
 //!
-//! With `td3.threads = 2` the steps of Q1 and Q2 (with the LC agents' surrogate fit beside
-//! Q2's), the two target critics, and the critic's and constraint's parts of the actor
-//! gradient run on two threads (`agents::join`); each part keeps its own buffers, so the
-//! results are the same bits as with one thread.
+//! With `td3.threads = 2` an update runs on a pool of two threads ([`Td3Core::on_threads`]):
+//! the steps of Q1 and Q2 (with the LC agents' surrogate fit beside Q2's), the two target
+//! critics, and the critic's and constraint's parts of the actor gradient are the halves of
+//! `agents::join`, and `lcrl_nn` splits the other large products, Adam steps and Polyak
+//! averages by rows or halves; each part keeps its own buffers, so the results are the same
+//! bits as with one thread.
 //!
 //! **Conditional multi-objective agents** (`reward_dim = k > 1`): every transition carries the
 //! preference weights α of its episode (one per objective, on the simplex). α is appended to
@@ -32,6 +34,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use std::ops::Range;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::AgentState;
 use crate::config::{AgentKind, Td3Config};
@@ -169,6 +173,15 @@ pub struct CriticStats {
     pub q_mean: f32,
 }
 
+/// Sets its flag when dropped.
+struct SetOnDrop<'a>(&'a AtomicBool);
+
+impl Drop for SetOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
+    }
+}
+
 /// TD3's networks, optimisers and buffers, preallocated for one batch size.
 pub struct Td3Core {
     state_dim: usize,
@@ -192,11 +205,14 @@ pub struct Td3Core {
     actor_ws: Workspace,
     critic1_ws: Workspace,
     critic2_ws: Workspace,
-    /// `td3.threads`: 2 runs the independent halves of an update (the two critics' steps,
-    /// the critic's and the surrogate's parts of the actor gradient) on two threads. Each
-    /// half's arithmetic and buffers are its own, so the bits do not depend on it.
+    /// `td3.threads`: 2 runs an update on a pool of two threads ([`Td3Core::on_threads`]):
+    /// the independent halves of an update (the two critics' steps, the critic's and the
+    /// surrogate's parts of the actor gradient) at once, and the large matrix products of the
+    /// rest split by rows. Each half's arithmetic and buffers are its own, so the bits do not
+    /// depend on it.
     threads: usize,
-    /// Parallel sections that ran on a second thread (tests check the two-thread path ran).
+    pool: Option<Arc<rayon::ThreadPool>>,
+    /// Sections whose halves went through the pool's `join` (tests check that path ran).
     parallel_sections: u64,
 
     /// Base of the target-policy noise: update k draws from stream k of this generator,
@@ -242,6 +258,21 @@ impl Td3Core {
                 cfg.threads
             )));
         }
+        let pool = if cfg.threads > 1 {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(cfg.threads)
+                .thread_name(|i| format!("learner-update-{i}"))
+                .build()
+                .map_err(|e| {
+                    AgentError::Config(format!(
+                        "td3.threads = {}: could not start the update's threads: {e}",
+                        cfg.threads
+                    ))
+                })?;
+            Some(Arc::new(pool))
+        } else {
+            None
+        };
         let b = cfg.batch_size;
         let kd = preference_dim(rd);
         let mut actor = Mlp::new(
@@ -274,6 +305,7 @@ impl Td3Core {
             critic1_ws: critic1.workspace(b),
             critic2_ws: critic2.workspace(b),
             threads: cfg.threads,
+            pool,
             parallel_sections: 0,
             pinned_state,
             // θ' ← θ, φ' ← φ.
@@ -319,7 +351,48 @@ impl Td3Core {
         self.threads
     }
 
-    /// Parallel sections of updates so far that ran their second half on a second thread.
+    /// Runs `f` (an agent's whole update) on the update pool when `td3.threads = 2`, else
+    /// here. On the pool, `agents::join` runs its halves at once and the networks' large
+    /// products split by rows (`lcrl_nn`); one thread takes exactly the code path of before.
+    pub fn on_threads<R: Send>(
+        pool: Option<Arc<rayon::ThreadPool>>,
+        f: impl FnOnce() -> R + Send,
+    ) -> R {
+        let Some(pool) = pool else {
+            return f();
+        };
+        pool.install(|| {
+            // The other thread stays on call for the whole update: it takes every half the
+            // update offers (`rayon::yield_now` steals) instead of falling asleep between
+            // products and waking tens of microseconds late for the next. It is the first job
+            // this thread pushes, so it is the first the other takes (rayon's thieves take
+            // the oldest); this thread only pops jobs it pushed after it.
+            let done = AtomicBool::new(false);
+            let (r, ()) = rayon::join(
+                || {
+                    // Set on the way out, a panic included: join waits for the other half.
+                    let _done = SetOnDrop(&done);
+                    f()
+                },
+                || {
+                    while !done.load(Ordering::Acquire) {
+                        if let Some(rayon::Yield::Idle) = rayon::yield_now() {
+                            std::hint::spin_loop();
+                        }
+                    }
+                },
+            );
+            r
+        })
+    }
+
+    /// The update pool, for [`Td3Core::on_threads`] (shared: the agent's update borrows the
+    /// core mutably while it runs).
+    pub fn pool(&self) -> Option<Arc<rayon::ThreadPool>> {
+        self.pool.clone()
+    }
+
+    /// Sections of updates so far whose halves went through the update pool's `join`.
     pub fn parallel_sections(&self) -> u64 {
         self.parallel_sections
     }
@@ -459,7 +532,7 @@ impl Td3Core {
         let (target1, target2) = (&self.critic1_target, &self.critic2_target);
         let (ws1, ws2) = (&mut self.critic1_ws, &mut self.critic2_ws);
         let (q1, q2, two) = join(
-            self.threads,
+            true,
             || target1.forward_in_place(ws1),
             || target2.forward_in_place(ws2),
         );
@@ -527,12 +600,11 @@ impl Td3Core {
             critic2_ws,
             d_q,
             d_q2,
-            threads,
             parallel_sections,
             ..
         } = self;
         let (first, (second, side), two) = join(
-            *threads,
+            true,
             || {
                 critic_step(
                     critic1,
@@ -592,11 +664,7 @@ impl Td3Core {
         // Q1's part and the constraint's part read the same actions and nothing of each
         // other's: with two threads they run at once, and the constraint's gradient is added
         // afterwards, as one thread adds it.
-        let threads = if constraint.is_some() {
-            self.threads
-        } else {
-            1
-        };
+        let parallel = constraint.is_some();
         let Self {
             critic1,
             critic1_ws,
@@ -649,7 +717,7 @@ impl Td3Core {
             let vjp = surrogate.action_vjp(states, actions, rows, d_o)?;
             Ok(Some((beta * penalty / rows as f64, vjp)))
         };
-        let (critic, constraint, two) = join(threads, critic_part, constraint_part);
+        let (critic, constraint, two) = join(parallel, critic_part, constraint_part);
         *parallel_sections += u64::from(two);
         let mut objective = critic?;
         if let Some((term, vjp)) = constraint? {
@@ -918,22 +986,9 @@ impl Td3 {
             y: Vec::with_capacity(cfg.batch_size * shape.reward_dim),
         })
     }
-}
 
-impl Agent for Td3 {
-    fn kind(&self) -> AgentKind {
-        AgentKind::Td3
-    }
-
-    fn core(&self) -> &Td3Core {
-        &self.core
-    }
-
-    fn core_mut(&mut self) -> &mut Td3Core {
-        &mut self.core
-    }
-
-    fn update(&mut self, batch: &Batch, _replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
+    /// One update of the paper's TD3 (its Algorithm 1, with κ C(o) in the reward).
+    fn update_steps(&mut self, batch: &Batch) -> Result<UpdateStats, AgentError> {
         self.core.decay_learning_rates();
         // r ← r + κ C(o)
         penalised_rewards(
@@ -955,6 +1010,24 @@ impl Agent for Td3 {
         }
         self.core.count_update();
         Ok(UpdateStats::new(critics, actor_loss, None))
+    }
+}
+
+impl Agent for Td3 {
+    fn kind(&self) -> AgentKind {
+        AgentKind::Td3
+    }
+
+    fn core(&self) -> &Td3Core {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut Td3Core {
+        &mut self.core
+    }
+
+    fn update(&mut self, batch: &Batch, _replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
+        Td3Core::on_threads(self.core.pool(), || self.update_steps(batch))
     }
 
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {

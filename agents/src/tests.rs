@@ -1079,8 +1079,9 @@ fn assert_same_bits(a: &dyn Agent, b: &dyn Agent, label: &str) {
     }
 }
 
-/// `td3.threads = 2` runs the critics' steps, the surrogate's fit and the two parts of the
-/// actor gradient on two threads; every agent must end, from the same seed and batches, with
+/// `td3.threads = 2` runs the update on a pool of two threads: the critics' steps, the
+/// surrogate's fit and the two parts of the actor gradient at once, the large products split
+/// by rows; every agent must end, from the same seed and batches, with
 /// the same bits as with one thread: networks and targets, Adam's moments, generators and
 /// counters. Batches mix terminal and continuing rows (the target networks run, and their
 /// two forward passes go on two threads), and the default policy delay of 2 alternates
@@ -1098,6 +1099,8 @@ fn two_threads_per_update_give_the_same_bits_as_one() {
         let mut cfg = config(kind, 17);
         cfg.constraint.library_fit = fit;
         cfg.constraint.stlsq_every = 3;
+        // Hidden layers wide enough that their products are split over the two threads.
+        cfg.td3.hidden = vec![256, 256];
         let with = |threads: usize| {
             let mut cfg = cfg.clone();
             cfg.td3.threads = threads;
@@ -1117,6 +1120,7 @@ fn two_threads_per_update_give_the_same_bits_as_one() {
                 .collect();
             push_step(&mut replay, &s, &a, 1.0);
         }
+        let split_before = lcrl_nn::split_products();
         for i in 0..12 {
             let batch = random_batch(&mut rng, 64, i % 3 == 0);
             let stats = (
@@ -1136,7 +1140,7 @@ fn two_threads_per_update_give_the_same_bits_as_one() {
 
         // The comparison has something to find: the updates moved the networks, the twin
         // critics differ (swapping their work would show), and the second agent's parallel
-        // sections did run on a second thread.
+        // sections went through the pool's join.
         let moved = |t: &[(String, Vec<usize>, Vec<f32>)], name: &str| {
             let i = t.iter().position(|(n, _, _)| n == name).unwrap();
             (t[i].2.clone(), initial[i].2.clone())
@@ -1153,6 +1157,10 @@ fn two_threads_per_update_give_the_same_bits_as_one() {
         // Two sections per update at least: the critics, and the actor's gradient (LC
         // agents) or the target critics (continuing rows).
         assert!(two.core().parallel_sections() >= 12, "{label}");
+        assert!(
+            lcrl_nn::split_products() > split_before,
+            "{label}: no product was split"
+        );
         assert_eq!(two.core().threads(), 2);
     }
 }

@@ -31,11 +31,13 @@
 //! lcrl-nn computes without sgemm, at the 256³ rate). Times are the fastest of 20 chunks,
 //! for the updates and the sgemm rates alike, all taken round-robin (see `Timer`).
 //!
-//! The same update is timed again with `td3.threads = 2` (the critics' steps, the LC
-//! agents' surrogate fit and the two parts of the actor gradient on two threads; same
-//! results) beside the one-thread time, with the speedup. The two-thread column needs two
-//! idle cores to mean anything: run it pinned, e.g. `taskset -c 0,1 cargo bench ...`. The
-//! last lines time starting and joining one scoped thread, what each parallel section pays.
+//! The same update is timed again with `td3.threads = 2` (on a pool of two threads: the
+//! critics' steps, the LC agents' surrogate fit and the two parts of the actor gradient at
+//! once, every other product of at least 2^20 multiply-adds split by rows; same results)
+//! beside the one-thread time, with the speedup. The two-thread column needs two idle cores
+//! to mean anything: run it pinned, e.g. `taskset -c 0,1 cargo bench ...`. The last lines
+//! time entering a pool of two and one `join` on it, what an update and each of its
+//! parallel sections pay, and count the products the two-thread updates split.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -365,12 +367,15 @@ fn main() {
         })
         .collect();
 
-    // What a parallel section pays on top of its work: start one scoped thread, join it.
+    // What an update and a parallel section pay on top of their work: enter a pool of two
+    // (`Td3Core::on_threads`) and join two empty halves on it.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .expect("a pool of two threads");
     let mut spawn = Timer::new(
-        || {
-            std::thread::scope(|s| {
-                s.spawn(|| black_box(1u32));
-            })
+        move || {
+            pool.install(|| rayon::join(|| black_box(1u32), || black_box(2u32)));
         },
         Duration::from_millis(5),
     );
@@ -435,8 +440,9 @@ fn main() {
 
     println!();
     println!(
-        "one scoped thread started and joined: {:.1} us",
-        spawn.best * 1e6
+        "a pool of two entered and one join on it: {:.1} us; products split over two threads: {}",
+        spawn.best * 1e6,
+        lcrl_nn::split_products()
     );
 
     println!();

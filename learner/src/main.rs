@@ -152,8 +152,10 @@ struct TrainArgs {
     #[arg(long)]
     no_tensorboard: bool,
     /// Threads per update (config key td3.threads): 1, or 2 to step the twin critics (and
-    /// the LC agents' surrogate) on two cores at once; the results are the same bits either
-    /// way [default: 1; a resumed run keeps its checkpoint's unless given].
+    /// the LC agents' surrogate) on two cores at once and split the other large products
+    /// between them (1.4-1.7x faster with both cores idle, slower with the second busy); the
+    /// results are the same bits either way [default: 1; a resumed run keeps its
+    /// checkpoint's unless given].
     #[arg(long, value_name = "N", value_parser = parse_threads)]
     threads: Option<usize>,
 }

@@ -2,6 +2,7 @@
 //! serve a network's `params()` and any other weight vector (a sparse library's `w`).
 
 use crate::NnError;
+use crate::gemm::on_pool_of_two_or_more;
 
 /// Adam's hyperparameters; the defaults are PyTorch's except `lr`, which is TD3's 3e-4.
 /// Held in f64 like PyTorch's Python floats: coefficients such as `1 − β2` are formed in
@@ -124,15 +125,23 @@ impl Adam {
             (1.0 - beta2) as f32,
             eps as f32,
         );
-        for (((p, &g), m), v) in params
-            .iter_mut()
-            .zip(grads)
-            .zip(&mut self.m)
-            .zip(&mut self.v)
-        {
-            *m += c1 * (g - *m);
-            *v = *v * b2 + c2 * g * g;
-            *p -= step_size * (*m / (v.sqrt() / bc2_sqrt + eps));
+        let step = |params: &mut [f32], grads: &[f32], m: &mut [f32], v: &mut [f32]| {
+            for (((p, &g), m), v) in params.iter_mut().zip(grads).zip(m).zip(v) {
+                *m += c1 * (g - *m);
+                *v = *v * b2 + c2 * g * g;
+                *p -= step_size * (*m / (v.sqrt() / bc2_sqrt + eps));
+            }
+        };
+        if params.len() >= SPLIT_MIN_LEN && on_pool_of_two_or_more() {
+            // Elementwise: each half on a thread of its own gives the same bits.
+            let mid = params.len() / 2;
+            let (p0, p1) = params.split_at_mut(mid);
+            let (g0, g1) = grads.split_at(mid);
+            let (m0, m1) = self.m.split_at_mut(mid);
+            let (v0, v1) = self.v.split_at_mut(mid);
+            rayon::join(|| step(p0, g0, m0, v0), || step(p1, g1, m1, v1));
+        } else {
+            step(params, grads, &mut self.m, &mut self.v);
         }
         Ok(())
     }
@@ -141,11 +150,26 @@ impl Adam {
 /// Polyak (soft) update of a target network: `target ← (1 − τ) target + τ source`.
 pub fn polyak(target: &mut [f32], source: &[f32], tau: f32) -> Result<(), NnError> {
     check_len("Polyak source", target.len(), source.len())?;
-    for (t, &s) in target.iter_mut().zip(source) {
-        *t += tau * (s - *t);
+    let average = |target: &mut [f32], source: &[f32]| {
+        for (t, &s) in target.iter_mut().zip(source) {
+            *t += tau * (s - *t);
+        }
+    };
+    if target.len() >= SPLIT_MIN_LEN && on_pool_of_two_or_more() {
+        let mid = target.len() / 2;
+        let (t0, t1) = target.split_at_mut(mid);
+        let (s0, s1) = source.split_at(mid);
+        rayon::join(|| average(t0, s0), || average(t1, s1));
+    } else {
+        average(target, source);
     }
     Ok(())
 }
+
+/// Parameter vectors at least this long are stepped and averaged in two halves at once when
+/// the caller runs on a pool of two (a network of the update's 256-256 layers has 70,000 or
+/// more; each half is tens of microseconds of work).
+const SPLIT_MIN_LEN: usize = 1 << 14;
 
 fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), NnError> {
     if expected != got {
@@ -161,6 +185,41 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), NnEr
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn adam_and_polyak_split_over_two_threads_have_the_bits_of_one() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("a pool of two threads");
+        // Longer than the split threshold, odd so that the halves differ in length.
+        let n = 3 * SPLIT_MIN_LEN + 1;
+        let wave = |f: f32| -> Vec<f32> { (0..n).map(|i| (i as f32 * f).sin()).collect() };
+        let (grads, source) = (wave(0.31), wave(0.17));
+        let run = |on_pool: bool| {
+            let mut adam = Adam::new(n, 1e-3);
+            let (mut params, mut target) = (wave(0.05), wave(0.07));
+            let mut steps = || {
+                for _ in 0..3 {
+                    adam.step(&mut params, &grads).expect("lengths");
+                    polyak(&mut target, &source, 0.005).expect("lengths");
+                }
+            };
+            if on_pool {
+                pool.install(&mut steps);
+            } else {
+                steps();
+            }
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            (bits(&params), bits(&target), bits(&adam.m), bits(&adam.v))
+        };
+        let (one, two) = (run(false), run(true));
+        assert!(one == two, "the split step or average changed a bit");
+        assert_ne!(
+            one.0,
+            wave(0.05).iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
+    }
 
     #[test]
     fn two_steps_match_hand_arithmetic() {

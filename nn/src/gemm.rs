@@ -4,6 +4,8 @@
 //! both operands into its own blocks anyway, so a strided view costs nothing extra.
 
 /// A read-only strided matrix over a slice: element (r, c) is `data[r * rs + c * cs]`.
+use std::sync::atomic::{AtomicU64, Ordering};
+
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct View<'a> {
     data: &'a [f32],
@@ -34,6 +36,15 @@ impl<'a> View<'a> {
     /// A dense row-major `rows × cols` matrix.
     pub(crate) fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
         Self::new(data, rows, cols, cols, 1)
+    }
+
+    /// Rows `..r` and `r..` as two views (`0 < r < rows`).
+    fn split_rows(self, r: usize) -> (Self, Self) {
+        let (rows, cols, rs, cs) = (self.rows, self.cols, self.rs, self.cs);
+        (
+            View::new(self.data, r, cols, rs, cs),
+            View::new(&self.data[r * rs..], rows - r, cols, rs, cs),
+        )
     }
 
     /// The transpose, by swapping strides.
@@ -110,6 +121,50 @@ pub(crate) fn gemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32
         }
         return;
     }
+    if m >= 2 * SPLIT_ROWS_MULTIPLE && m * k * n >= SPLIT_MIN_MACS && on_pool_of_two_or_more() {
+        // The rows of `c` in two blocks, one per thread. Every element of `c` is the same
+        // sum over k in the same order whichever block it is in (sgemm's blocking over k
+        // depends on k alone), so the split changes the time, never the bits.
+        let top = (m / 2).next_multiple_of(SPLIT_ROWS_MULTIPLE);
+        let (c_top, c_bottom) = c.split_at_mut(top * n);
+        let (a_top, a_bottom) = a.split_rows(top);
+        SPLIT_PRODUCTS.fetch_add(1, Ordering::Relaxed);
+        rayon::join(
+            || sgemm(alpha, a_top, b, beta, c_top),
+            || sgemm(alpha, a_bottom, b, beta, c_bottom),
+        );
+        return;
+    }
+    sgemm(alpha, a, b, beta, c);
+}
+
+/// Products of at least this many multiply-adds are split over two threads (about 25 µs of
+/// work at this crate's sgemm rate, against a few µs for a rayon `join`); the update's
+/// 256-wide layers have 4 to 26 million.
+const SPLIT_MIN_MACS: usize = 1 << 20;
+
+/// Products split over two threads by this process so far ([`split_products`]).
+static SPLIT_PRODUCTS: AtomicU64 = AtomicU64::new(0);
+
+/// How many matrix products this process has split over two threads: tests and benchmarks
+/// read it to show that the two-thread path ran.
+pub fn split_products() -> u64 {
+    SPLIT_PRODUCTS.load(Ordering::Relaxed)
+}
+
+/// Row blocks are cut at a multiple of sgemm's widest micro-kernel tile.
+const SPLIT_ROWS_MULTIPLE: usize = 16;
+
+/// Whether this thread is a worker of a rayon pool with a second thread to share with. Asked
+/// in this order so that a thread outside every pool never starts rayon's global pool.
+pub(crate) fn on_pool_of_two_or_more() -> bool {
+    rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1
+}
+
+/// `matrixmultiply::sgemm` over checked views, `c` dense row-major `a.rows × b.cols`.
+fn sgemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32]) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    debug_assert_eq!(c.len(), m * n);
     // SAFETY: `View::new` checked that every (row, col) index of `a` and `b` lies inside its
     // slice and that the strides fit in isize; `c` holds exactly m·n elements addressed
     // row-major with strides (n, 1), which do not alias. The slices stay borrowed for the
@@ -217,6 +272,81 @@ mod tests {
             gemm(1.0, va, vb, 1.0, &mut got);
             for (g, w) in got.iter().zip(&want) {
                 assert!((g - 2.0 * w).abs() < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn products_split_over_two_threads_have_the_bits_of_one() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("a pool of two threads");
+        let values = |n: usize, f: f32| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i as f32 * f).sin() * 3.0).fract())
+                .collect()
+        };
+        // The update's shapes: x Wᵀ (batch 256, north-linac critic input 394), deltaᵀ x
+        // (a transposed, k = batch), delta W and its column block (b strided), rows that
+        // are no multiple of the tile (197).
+        let (x, w, delta) = (
+            values(256 * 394, 0.37),
+            values(256 * 394, 0.11),
+            values(256 * 256, 0.23),
+        );
+        let cases = [
+            (
+                View::row_major(&x, 256, 394),
+                View::row_major(&w, 256, 394).t(),
+                1.0,
+                0.0,
+            ),
+            (
+                View::row_major(&delta, 256, 256).t(),
+                View::row_major(&x, 256, 394),
+                1.0,
+                1.0,
+            ),
+            (
+                View::row_major(&delta, 256, 256),
+                View::row_major(&w, 256, 394),
+                0.5,
+                0.0,
+            ),
+            (
+                View::row_major(&delta, 256, 256),
+                View::new(&w[197..], 256, 197, 394, 1),
+                1.0,
+                0.0,
+            ),
+            (
+                View::row_major(&x, 197, 256),
+                View::row_major(&w, 256, 256).t(),
+                1.0,
+                1.0,
+            ),
+        ];
+        for (i, (a, b, alpha, beta)) in cases.into_iter().enumerate() {
+            let start = values(a.rows * b.cols, 0.07);
+            let mut one = start.clone();
+            gemm(alpha, a, b, beta, &mut one);
+            let mut two = start.clone();
+            let before = split_products();
+            pool.install(|| gemm(alpha, a, b, beta, &mut two));
+            assert!(split_products() > before, "case {i} was not split");
+            let differ = one
+                .iter()
+                .zip(&two)
+                .filter(|(p, q)| p.to_bits() != q.to_bits())
+                .count();
+            assert_eq!(differ, 0, "case {i}: {differ} elements differ");
+            let want = naive(&a, &b);
+            for ((g, w), s) in one.iter().zip(&want).zip(&start) {
+                assert!(
+                    (g - (alpha * w + beta * s)).abs() < 1e-3,
+                    "case {i}: {g} vs {w}"
+                );
             }
         }
     }

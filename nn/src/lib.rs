@@ -5,8 +5,10 @@
 //! It depends on no other lcrl crate.
 //!
 //! - f32 throughout; batches are row-major `batch × features`.
-//! - Matrix products go through `matrixmultiply::sgemm` on one thread; transposes are
-//!   strides, never copies.
+//! - Matrix products go through `matrixmultiply::sgemm`; transposes are strides, never
+//!   copies. Called on a rayon pool of two (the learner's `td3.threads = 2`), the large
+//!   products, Adam steps and Polyak averages are split between its threads with the same
+//!   bits as on one; called anywhere else they run on the calling thread alone.
 //! - Each network's parameters are one flat `Vec<f32>`: per layer the weight
 //!   `[outputs, inputs]` row-major (PyTorch's `nn.Linear.weight`, no transpose), then the
 //!   bias. [`Layout::tensors`] names the pieces (`layers.0.weight`, …) for checkpoints.
@@ -70,6 +72,7 @@ mod mlp;
 pub mod policy_file;
 
 pub use adam::{Adam, AdamConfig, polyak};
+pub use gemm::split_products;
 pub use layout::{Activation, DEFAULT_HIDDEN, LayerShape, Layout, TensorInfo, fnv1a64};
 pub use mlp::{Init, Mlp, Workspace};
 pub use policy_file::{PolicyCard, PolicyFile, PolicyFileError, TensorFile};
