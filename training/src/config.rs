@@ -128,18 +128,19 @@ struct LargeLinacTuning {
     /// `td3.state_input` **(ours)**: false where measured to help.
     state_input: bool,
     actor_lr: f32,
+    critic_lr: f32,
+    policy_delay: u64,
 }
 
 impl LargeLinacTuning {
     fn for_problem(problem: &str, agent: AgentKind) -> Option<Self> {
-        // From 32 cavities on TD3 explores less: its critic also fits the penalty's kink, and
-        // wider noise puts more of its samples past the band edge (on 16d, σ = 0.05 left
-        // TD3 at 30/32 in band after 12,000 steps, where 0.1 had all 32). On the north linac
-        // σ = 0.05 moves the energy by about 2 MeV, the band's half-width, and TD3 settled
-        // above the band; with 0.01 it holds it.
+        // On 32 cavities TD3 explores less: its critic also fits the penalty's kink, and
+        // wider noise puts more of its samples past the band edge (32d: 5.3 % above the
+        // optimum with 0.05, 10.1 % and 31/32 in band with 0.1). North-linac TD3 explores at
+        // 0.1 with the slow actor below (with the state and a faster actor it needed 0.01 to
+        // hold the band, and its heat did not move).
         let exploration_noise = match (problem, agent) {
             ("32d", AgentKind::Td3) => 0.05,
-            ("north-linac", AgentKind::Td3) => 0.01,
             _ => 0.1,
         };
         // Without the state input (the reward of these one-step problems does not depend on
@@ -148,14 +149,22 @@ impl LargeLinacTuning {
         // 32d TD3 0.73 % above the optimum against 3.6 % (seeds 1-3 before); north linac
         // Sparse-LC-TD3 3.2 % against 4.1 %, and 1.4 % with the actor's learning rate
         // 1e-3 instead of 3e-4 (the vector moves about lr per Adam step).
-        // North-linac TD3 keeps the state: without it, it climbed to the band from below
-        // and then settled 2-10 MeV above it in each of four probes (σ 0.01 and 0.1, margin
-        // 1, replay 10,000), 19 % above the optimum at best, none in band at the end.
-        let (state_input, actor_lr) = match (problem, agent) {
-            ("32d", AgentKind::Td3) => (false, 3e-4),
-            ("north-linac", AgentKind::Td3) => (true, 3e-4),
-            ("north-linac", _) => (false, 1e-3),
-            _ => (true, 3e-4),
+        // North-linac TD3 without the state: at the LC agents' actor rate it overshoots the
+        // band and settles above it, at slower rates it oscillates around it (a period of
+        // 12,000-25,000 steps), because its critic learns the penalty's kink only from
+        // samples past it. A critic ten times faster than the actor, the actor stepping every
+        // fourth update, and a training band narrowed by 1.5 MeV on each side (the critic
+        // places the kink about a MeV low): in band from 41,000 steps on, 2591 W, 8.0 % above
+        // the optimum (seed 1; with the state, σ 0.01, margin 0.25: 23 %, in band in 1 trial
+        // of 3).
+        let toolkit = Td3Config::default();
+        let (actor_lr, critic_lr, delay) =
+            (toolkit.actor_lr, toolkit.critic_lr, toolkit.policy_delay);
+        let (state_input, actor_lr, critic_lr, policy_delay) = match (problem, agent) {
+            ("32d", AgentKind::Td3) => (false, actor_lr, critic_lr, delay),
+            ("north-linac", AgentKind::Td3) => (false, 1.5e-4, 1e-3, 4),
+            ("north-linac", _) => (false, 1e-3, critic_lr, delay),
+            _ => (true, actor_lr, critic_lr, delay),
         };
         let tuning = |beta, penalty_weight, margin| Self {
             exploration_noise,
@@ -165,12 +174,15 @@ impl LargeLinacTuning {
             margin,
             state_input,
             actor_lr,
+            critic_lr,
+            policy_delay,
         };
         // β on the north linac: 0.1 (5β/λ = 33) against 0.4 (133), 50,000 steps, seed 1:
         // LC-TD3 5.3 % against 18.0 % above the optimum, Sparse-LC-TD3 4.1 % against 5.2 %.
         match problem {
             "16d" => Some(tuning(5.0, 0.25, 0.075)),
             "32d" => Some(tuning(5.0, 0.15, 0.1)),
+            "north-linac" if agent == AgentKind::Td3 => Some(tuning(0.1, 0.25, 1.5)),
             "north-linac" => Some(tuning(0.1, 0.25, 0.25)),
             _ => None,
         }
@@ -186,6 +198,8 @@ impl LargeLinacTuning {
         cfg.constraint.margin = self.margin;
         cfg.td3.state_input = self.state_input;
         cfg.td3.actor_lr = self.actor_lr;
+        cfg.td3.critic_lr = self.critic_lr;
+        cfg.td3.policy_delay = self.policy_delay;
     }
 }
 
