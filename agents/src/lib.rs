@@ -214,15 +214,12 @@ pub(crate) fn join<A: Send, B: Send>(
     a: impl FnOnce() -> A + Send,
     b: impl FnOnce() -> B + Send,
 ) -> (A, B, bool) {
-    match rayon::current_thread_index() {
-        Some(_) if parallel && rayon::current_num_threads() > 1 => {
-            let (ra, rb) = rayon::join(a, b);
-            (ra, rb, true)
-        }
-        _ => {
-            let ra = a();
-            (ra, b(), false)
-        }
+    if parallel && lcrl_nn::on_pool_of_two_or_more() {
+        let (ra, rb) = rayon::join(a, b);
+        (ra, rb, true)
+    } else {
+        let ra = a();
+        (ra, b(), false)
     }
 }
 

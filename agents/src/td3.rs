@@ -205,12 +205,11 @@ pub struct Td3Core {
     actor_ws: Workspace,
     critic1_ws: Workspace,
     critic2_ws: Workspace,
-    /// `td3.threads`: 2 runs an update on a pool of two threads ([`Td3Core::on_threads`]):
+    /// `td3.threads = 2`: the pool of two threads an update runs on ([`Td3Core::on_threads`]):
     /// the independent halves of an update (the two critics' steps, the critic's and the
     /// surrogate's parts of the actor gradient) at once, and the large matrix products of the
     /// rest split by rows. Each half's arithmetic and buffers are its own, so the bits do not
-    /// depend on it.
-    threads: usize,
+    /// depend on it. `None` with one thread.
     pool: Option<Arc<rayon::ThreadPool>>,
     /// Sections whose halves went through the pool's `join` (tests check that path ran).
     parallel_sections: u64,
@@ -304,7 +303,6 @@ impl Td3Core {
             actor_ws: actor.workspace(b),
             critic1_ws: critic1.workspace(b),
             critic2_ws: critic2.workspace(b),
-            threads: cfg.threads,
             pool,
             parallel_sections: 0,
             pinned_state,
@@ -348,7 +346,9 @@ impl Td3Core {
 
     /// Threads an update runs on (`td3.threads`: 1 or 2).
     pub fn threads(&self) -> usize {
-        self.threads
+        self.pool
+            .as_ref()
+            .map_or(1, |pool| pool.current_num_threads())
     }
 
     /// Runs `f` (an agent's whole update) on the update pool when `td3.threads = 2`, else

@@ -3,9 +3,9 @@
 //! Transposes are expressed through strides, never materialised: `matrixmultiply` packs
 //! both operands into its own blocks anyway, so a strided view costs nothing extra.
 
-/// A read-only strided matrix over a slice: element (r, c) is `data[r * rs + c * cs]`.
 use std::sync::atomic::{AtomicU64, Ordering};
 
+/// A read-only strided matrix over a slice: element (r, c) is `data[r * rs + c * cs]`.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct View<'a> {
     data: &'a [f32],
@@ -155,9 +155,11 @@ pub fn split_products() -> u64 {
 /// Row blocks are cut at a multiple of sgemm's widest micro-kernel tile.
 const SPLIT_ROWS_MULTIPLE: usize = 16;
 
-/// Whether this thread is a worker of a rayon pool with a second thread to share with. Asked
-/// in this order so that a thread outside every pool never starts rayon's global pool.
-pub(crate) fn on_pool_of_two_or_more() -> bool {
+/// Whether this thread is a worker of a rayon pool with a second thread to share with: where
+/// this crate's products, Adam steps and Polyak averages, and the agents' parallel sections,
+/// split their work. Asked in this order so that a thread outside every pool never starts
+/// rayon's global pool.
+pub fn on_pool_of_two_or_more() -> bool {
     rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1
 }
 

@@ -72,7 +72,7 @@ mod mlp;
 pub mod policy_file;
 
 pub use adam::{Adam, AdamConfig, polyak};
-pub use gemm::split_products;
+pub use gemm::{on_pool_of_two_or_more, split_products};
 pub use layout::{Activation, DEFAULT_HIDDEN, LayerShape, Layout, TensorInfo, fnv1a64};
 pub use mlp::{Init, Mlp, Workspace};
 pub use policy_file::{PolicyCard, PolicyFile, PolicyFileError, TensorFile};
