@@ -43,12 +43,15 @@ pub enum ActorError<E: std::error::Error + 'static> {
 
 /// Exploration schedule: uniform random actions for the first `warmup` steps, then
 /// Gaussian noise σ on the policy's action, decayed ×`decay` every `decay_every` actions.
+/// With `decades` > 0 (ours) each action's σ is that one times 10^(−decades·u), u uniform
+/// in [0, 1): noise at every distance from the policy's action, not only at σ√n.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Exploration {
     pub warmup: u64,
     pub sigma: f32,
     pub decay: f32,
     pub decay_every: u64,
+    pub decades: f32,
 }
 
 impl Exploration {
@@ -229,9 +232,15 @@ impl Actor {
         act(&self.policy, obs, &self.alpha, &mut Vec::new(), out)
     }
 
-    /// Gaussian exploration noise of the current σ, clamped to `[−1, 1]`.
+    /// Gaussian exploration noise of the current σ (of this action's scale, with decades),
+    /// clamped to `[−1, 1]`.
     fn add_noise(&mut self, action: &mut [f32]) -> Result<(), lcrl_nn::NnError> {
-        let sigma = self.exploration.sigma_at(self.steps);
+        let mut sigma = self.exploration.sigma_at(self.steps);
+        // Without decades no scale is drawn, so the generator's stream is the paper's.
+        if self.exploration.decades > 0.0 {
+            let u: f32 = self.rng.random_range(0.0..1.0);
+            sigma *= 10f32.powf(-self.exploration.decades * u);
+        }
         if sigma > 0.0 {
             let noise = Normal::new(0.0, sigma).map_err(|_| {
                 lcrl_nn::NnError::Layout(format!("exploration sigma {sigma} is not valid"))
@@ -380,6 +389,7 @@ mod tests {
             sigma: 0.5,
             decay: 1.0,
             decay_every: 1000,
+            decades: 0.0,
         };
         let mut actor = pendulum_actor(exploration);
         let mut adder = Collect::default();
@@ -412,6 +422,7 @@ mod tests {
             sigma: 0.01,
             decay: 0.95,
             decay_every: 1000,
+            decades: 0.0,
         };
         assert_eq!(e.sigma_at(999), 0.01);
         assert!((e.sigma_at(2500) - 0.01 * 0.95 * 0.95).abs() < 1e-9);
@@ -426,6 +437,47 @@ mod tests {
     }
 
     #[test]
+    fn exploration_over_decades_puts_noise_at_every_scale() {
+        // The noise's RMS over a 256-wide action estimates that action's σ (±5 %, so ±0.02 in log10, 0.1 at the tails of 2000 draws).
+        let scales = |decades: f32| {
+            let e = Exploration {
+                warmup: 0,
+                sigma: 0.1,
+                decay: 1.0,
+                decay_every: 1000,
+                decades,
+            };
+            let layout = Layout::mlp(3, &[8], 256, Activation::Tanh).expect("valid layout");
+            let mut actor = Actor::new(Mlp::new(layout, 3), e, 5);
+            (0..2000)
+                .map(|_| {
+                    let mut action = vec![0.0f32; 256];
+                    actor.add_noise(&mut action).expect("noise");
+                    let ms = action.iter().map(|a| a * a).sum::<f32>() / 256.0;
+                    (ms.sqrt() / 0.1).log10()
+                })
+                .collect::<Vec<f32>>()
+        };
+        let one = scales(0.0);
+        assert!(
+            one.iter().all(|l| l.abs() < 0.1),
+            "σ constant without decades"
+        );
+        let two = scales(2.0);
+        let (lo, hi) = two
+            .iter()
+            .fold((0f32, -9f32), |(lo, hi), &l| (lo.min(l), hi.max(l)));
+        assert!(lo < -1.9 && lo > -2.1, "smallest scale 10^{lo}");
+        assert!(hi > -0.1 && hi < 0.1, "largest scale 10^{hi}");
+        // Log-uniform: half of the actions' σ lie below σ/10.
+        let below = two.iter().filter(|&&l| l < -1.0).count() as f32 / 2000.0;
+        assert!(
+            (below - 0.5).abs() < 0.05,
+            "{below} of the scales below σ/10"
+        );
+    }
+
+    #[test]
     fn same_seed_gives_the_same_transitions() {
         let run = || {
             let mut env = PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum");
@@ -434,6 +486,7 @@ mod tests {
                 sigma: 0.2,
                 decay: 1.0,
                 decay_every: 1000,
+                decades: 0.0,
             };
             let mut actor = pendulum_actor(e);
             let mut adder = Collect::default();
@@ -452,6 +505,7 @@ mod tests {
             sigma: 0.3,
             decay: 0.9,
             decay_every: 25,
+            decades: 0.0,
         };
         let mut env = PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum");
         let mut actor = pendulum_actor(e);
@@ -515,6 +569,7 @@ mod tests {
             sigma: 0.1,
             decay: 1.0,
             decay_every: 1000,
+            decades: 0.0,
         };
         let mut env = FlakyReset {
             inner: PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum"),
@@ -557,6 +612,7 @@ mod tests {
             sigma: 0.0,
             decay: 1.0,
             decay_every: 1000,
+            decades: 0.0,
         };
         // π(s | α) reads the 3 observations and 2 weights.
         let layout = Layout::mlp(5, &[8], 1, Activation::Tanh).expect("valid layout");
@@ -604,6 +660,7 @@ mod tests {
                 sigma: 0.2,
                 decay: 1.0,
                 decay_every: 1000,
+                decades: 0.0,
             };
             let mut actor = pendulum_actor(e);
             if conditional {

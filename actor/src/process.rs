@@ -500,6 +500,7 @@ fn step_loop(
         sigma: settings.sigma,
         decay: settings.decay,
         decay_every: settings.decay_every,
+        decades: settings.decades,
     };
     let mut actor = Actor::new(policy, exploration, per_actor_seed(actor_base, o.actor_id))
         .with_preferences(settings.preferences as usize);

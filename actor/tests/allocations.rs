@@ -171,6 +171,7 @@ fn an_actor_step_allocates_nothing_once_warm() {
             sigma: 0.3,
             decay: 0.9,
             decay_every: 50,
+            decades: 0.0,
         };
         let mut actor =
             Actor::new(Mlp::new(layout, 3), exploration, 11).with_preferences(preferences);

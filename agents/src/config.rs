@@ -64,6 +64,12 @@ pub struct Td3Config {
     pub exploration_noise: f32,
     pub exploration_decay: f32,
     pub exploration_decay_every: u64,
+    /// Ours: each action's σ is drawn log-uniformly over this many decades below the
+    /// (decayed) `exploration_noise`, σ·10^(−d·u) with u uniform in [0, 1); 0, the paper's,
+    /// keeps it constant. In high dimension Gaussian noise of one σ lies on a shell of radius
+    /// σ√n around the policy's action, so the critics are fitted everywhere but at the action
+    /// whose gradient the actor reads; scales over decades put samples at every distance.
+    pub exploration_decades: f32,
     /// Gradient updates per inserted transition (the rate limiter's ratio).
     pub updates_per_step: u32,
     /// Ours: ρ in the actor's loss term `ρ · mean Σ z²` over its tanh pre-activations z.
@@ -119,6 +125,7 @@ impl Default for Td3Config {
             exploration_noise: 0.01,
             exploration_decay: 0.95,
             exploration_decay_every: 1000,
+            exploration_decades: 0.0,
             updates_per_step: 1,
             preactivation_penalty: 0.0,
             replay_capacity: 1_000_000,

@@ -66,6 +66,16 @@ fn every_out_of_range_number_exits_2_naming_its_key() {
             "td3.exploration_noise",
         ),
         ("8d", "[td3]\ntarget_noise = inf\n", "td3.target_noise"),
+        (
+            "8d",
+            "[td3]\nexploration_decades = 9.0\n",
+            "td3.exploration_decades",
+        ),
+        (
+            "8d",
+            "[td3]\nexploration_decades = -1.0\n",
+            "td3.exploration_decades",
+        ),
         ("8d", "[td3]\nlr_decay = 1.5\n", "td3.lr_decay"),
         (
             "8d",

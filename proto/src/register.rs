@@ -353,7 +353,7 @@ mod tests {
             sigma: 0.1,
             decay: 0.95,
             preferences: 2,
-            _pad: 0,
+            decades: 0.0,
         }
     }
 
@@ -380,6 +380,10 @@ mod tests {
         negative_decay.settings.decay = -0.5;
         let mut preferences = ok;
         preferences.settings.preferences = 99;
+        let mut decades = ok;
+        decades.settings.decades = 1e9;
+        let mut nan_decades = ok;
+        nan_decades.settings.decades = f32::NAN;
         let mut old = ok;
         old.protocol_version = RUNTIME_VERSION - 1;
         let mut other = ok;
@@ -393,6 +397,8 @@ mod tests {
             (nan_sigma, "sigma"),
             (negative_decay, "decay"),
             (preferences, "preference weights"),
+            (decades, "decades"),
+            (nan_decades, "decades"),
         ] {
             match answer.outcome("r", 2, 20) {
                 Err(RegisterError::Protocol { reason, .. }) => {

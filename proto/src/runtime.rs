@@ -46,8 +46,8 @@ type Ipc = ipc::Service;
 /// and actors register; 3: the policy header carries the steps the run still wants, so
 /// actors stop at its step budget; 4: that budget is granted per actor, as a sequence number
 /// to stop at; 5: the run's settings come once, with the registration, not in every policy
-/// header). Version 1 was the env-server protocol's number, used for both.
-pub const RUNTIME_VERSION: u32 = 5;
+/// header; 6: the settings carry the exploration's decades, in what was padding). Version 1 was the env-server protocol's number, used for both.
+pub const RUNTIME_VERSION: u32 = 6;
 
 /// Most layers of a policy network the header can describe.
 pub const MAX_LAYERS: usize = 8;
@@ -218,6 +218,10 @@ impl TransitionMsg {
     }
 }
 
+/// Most decades an action's exploration σ may be drawn over: below 10⁻⁸ of σ the noise is
+/// under an f32 action's resolution anyway.
+pub const MAX_EXPLORATION_DECADES: f32 = 8.0;
+
 /// What every actor of a run is told once, with its registration
 /// ([`crate::register::RegisterResponse`]), rather than with every policy: the run's base
 /// seeds and its exploration schedule, which do not change while it trains.
@@ -229,19 +233,21 @@ pub struct RunSettings {
     pub actor_seed: u64,
     pub env_seed: u64,
     /// Exploration: uniform actions for `warmup` steps, then Gaussian σ decayed ×`decay`
-    /// every `decay_every` steps.
+    /// every `decay_every` steps, each action's σ drawn over `decades` decades below it
+    /// (0: none).
     pub warmup: u64,
     pub decay_every: u64,
     pub sigma: f32,
     pub decay: f32,
     /// Preference weights α to draw per episode (0 or 1: none).
     pub preferences: u32,
-    pub _pad: u32,
+    pub decades: f32,
 }
 
 impl RunSettings {
-    /// Refuses settings no learner sends (they come from another process): σ or the decay
-    /// not finite or negative, more preference weights than a reward has objectives.
+    /// Refuses settings no learner sends (they come from another process): σ, the decay or
+    /// the decades not finite or negative (or over [`MAX_EXPLORATION_DECADES`]), more
+    /// preference weights than a reward has objectives.
     pub fn check(&self) -> Result<(), RuntimeError> {
         let malformed = |reason: String| RuntimeError::Malformed {
             what: "run settings",
@@ -252,6 +258,9 @@ impl RunSettings {
         }
         if !(self.decay.is_finite() && self.decay >= 0.0) {
             return Err(malformed(format!("exploration decay {}", self.decay)));
+        }
+        if !(self.decades.is_finite() && (0.0..=MAX_EXPLORATION_DECADES).contains(&self.decades)) {
+            return Err(malformed(format!("exploration decades {}", self.decades)));
         }
         if self.preferences as usize > MAX_OBJECTIVES {
             return Err(malformed(format!(

@@ -249,7 +249,7 @@ fn valid_registration_answer() -> RegisterResponse {
         sigma: 0.1,
         decay: 0.95,
         preferences: 2,
-        _pad: 0,
+        decades: 0.0,
     };
     RegisterResponse::answer(&request, Ok(0x7015_ce11), settings)
 }
@@ -263,6 +263,7 @@ fn check_registration_answer(msg: &RegisterResponse) -> bool {
             assert_eq!(registration.token, msg.token);
             let s = registration.settings;
             assert!(s.sigma.is_finite() && s.sigma >= 0.0 && s.decay.is_finite());
+            assert!(s.decades.is_finite() && s.decades >= 0.0);
             true
         }
         Err(RegisterError::Refused { status, .. }) => {

@@ -11,6 +11,7 @@ use lcrl_physics::Objective;
 use lcrl_agents::config::{AgentKind, ConstraintConfig, Td3Config};
 use lcrl_agents::library::LibraryConfig;
 use lcrl_agents::{Agent, AgentError, AgentShape};
+use lcrl_proto::runtime::MAX_EXPLORATION_DECADES;
 
 /// The name of an objective in configs, run names and summaries. The environment's two-reward
 /// `vector` objective is what the conditional multi-objective (`pareto`) agents train on, and
@@ -547,6 +548,12 @@ impl TrainConfig {
             if !(value.is_finite() && value >= 0.0) {
                 return bad(format!("{key} must be a number ≥ 0, got {value}"));
             }
+        }
+        let decades = t.exploration_decades;
+        if !(decades.is_finite() && (0.0..=MAX_EXPLORATION_DECADES).contains(&decades)) {
+            return bad(format!(
+                "td3.exploration_decades must lie in [0, {MAX_EXPLORATION_DECADES}], got {decades}"
+            ));
         }
         // Decays multiply a rate: above 1 it grows without bound, at 0 learning stops.
         for (key, value) in [

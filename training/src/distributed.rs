@@ -1033,7 +1033,7 @@ fn train_loop(
         sigma: cfg.td3.exploration_noise,
         decay: cfg.td3.exploration_decay,
         preferences: shape.reward_dim as u32,
-        _pad: 0,
+        decades: cfg.td3.exploration_decades,
     };
     let mut header = PolicyHeader::default();
     header.set_layout(learner.agent().policy().layout())?;

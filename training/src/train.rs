@@ -785,6 +785,7 @@ pub(crate) fn exploration(cfg: &TrainConfig) -> Exploration {
         sigma: cfg.td3.exploration_noise,
         decay: cfg.td3.exploration_decay,
         decay_every: cfg.td3.exploration_decay_every,
+        decades: cfg.td3.exploration_decades,
     }
 }
 
