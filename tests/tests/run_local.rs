@@ -48,7 +48,20 @@ impl Script {
             .and_then(Path::parent)
             .expect("binaries lie in <target>/release")
             .to_path_buf();
-        let child = Command::new(workspace_root().join("deploy/run_local.sh"))
+        let mut command = Command::new(workspace_root().join("deploy/run_local.sh"));
+        // A test binary started in the background by a non-interactive shell inherits
+        // SIGINT ignored, and a script cannot trap an ignored signal again: the Ctrl-C
+        // tests would then test nothing. The script gets the default, as from a terminal.
+        // SAFETY: `signal` is async-signal-safe, as code between fork and exec must be.
+        unsafe {
+            command.pre_exec(|| {
+                if libc::signal(libc::SIGINT, libc::SIG_DFL) == libc::SIG_ERR {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+        let child = command
             .args(args)
             .current_dir(cwd)
             .env("CARGO", "true")
