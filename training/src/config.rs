@@ -131,6 +131,7 @@ struct LargeLinacTuning {
     actor_lr: f32,
     critic_lr: f32,
     policy_delay: u64,
+    updates_per_step: u32,
 }
 
 impl LargeLinacTuning {
@@ -157,16 +158,25 @@ impl LargeLinacTuning {
         // fourth update, and a training band narrowed by 1.5 MeV on each side (the critic
         // places the kink about a MeV low): in band from 41,000 steps on, 2591 W, 8.0 % above
         // the optimum (seed 1; with the state, σ 0.01, margin 0.25: 23 %, in band in 1 trial
-        // of 3).
+        // of 3). With one update per step one seed of three still swung around the band, and
+        // the trip and multi runs ended out of it (0 of 32); two updates per step hold it in
+        // every seed (from 29,000-37,000 steps on) and on trip and multi, for 0.7 points more
+        // heat (8.7 % against 8.0 %) and twice the updates. (Pareto stays above the band
+        // either way.)
         let toolkit = Td3Config::default();
-        let (actor_lr, critic_lr, delay) =
-            (toolkit.actor_lr, toolkit.critic_lr, toolkit.policy_delay);
-        let (state_input, actor_lr, critic_lr, policy_delay) = match (problem, agent) {
-            ("32d", AgentKind::Td3) => (false, actor_lr, critic_lr, delay),
-            ("north-linac", AgentKind::Td3) => (false, 1.5e-4, 1e-3, 4),
-            ("north-linac", _) => (false, 1e-3, critic_lr, delay),
-            _ => (true, actor_lr, critic_lr, delay),
-        };
+        let (actor_lr, critic_lr, delay, updates) = (
+            toolkit.actor_lr,
+            toolkit.critic_lr,
+            toolkit.policy_delay,
+            toolkit.updates_per_step,
+        );
+        let (state_input, actor_lr, critic_lr, policy_delay, updates_per_step) =
+            match (problem, agent) {
+                ("32d", AgentKind::Td3) => (false, actor_lr, critic_lr, delay, updates),
+                ("north-linac", AgentKind::Td3) => (false, 1.5e-4, 1e-3, 4, 2),
+                ("north-linac", _) => (false, 1e-3, critic_lr, delay, updates),
+                _ => (true, actor_lr, critic_lr, delay, updates),
+            };
         let tuning = |beta, penalty_weight, margin| Self {
             exploration_noise,
             preactivation_penalty: 1e-5,
@@ -177,6 +187,7 @@ impl LargeLinacTuning {
             actor_lr,
             critic_lr,
             policy_delay,
+            updates_per_step,
         };
         // β on the north linac: 0.1 (5β/λ = 33) against 0.4 (133), 50,000 steps, seed 1:
         // LC-TD3 5.3 % against 18.0 % above the optimum, Sparse-LC-TD3 4.1 % against 5.2 %.
@@ -201,6 +212,7 @@ impl LargeLinacTuning {
         cfg.td3.actor_lr = self.actor_lr;
         cfg.td3.critic_lr = self.critic_lr;
         cfg.td3.policy_delay = self.policy_delay;
+        cfg.td3.updates_per_step = self.updates_per_step;
     }
 }
 
