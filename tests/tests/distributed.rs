@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 
 use lcrl_proto::RunId;
 use lcrl_tests::{
-    Processes, actor, assert_nothing_left, env_server, evaluations, learner, log_of, run_id,
-    small_config, stop_env_server, transport,
+    Processes, SMALL_CONFIG, actor, assert_nothing_left, env_server, evaluations, learner, log_of,
+    run_id, small_config, stop_env_server, transport,
 };
 
 /// Stop the env-server cleanly and check that the run left no file behind.
@@ -30,7 +30,12 @@ fn tensors(path: &Path) -> BTreeMap<String, Vec<u8>> {
 #[test]
 fn lockstep_with_one_actor_reproduces_the_serial_weights_bit_for_bit() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let config = small_config(dir.path());
+    // With exploration over decades: the actor learns them from the run settings, and one
+    // that explored at the plain σ would give other transitions and other weights.
+    let config = dir.path().join("config.toml");
+    let decades = SMALL_CONFIG.replacen("[td3]\n", "[td3]\nexploration_decades = 2.0\n", 1);
+    assert_ne!(decades, SMALL_CONFIG);
+    std::fs::write(&config, decades).expect("writing the config");
     let (steps, seed) = (600, 11);
     let run = run_id("ls");
     let mut procs = Processes::new(&run);
