@@ -438,7 +438,8 @@ mod tests {
 
     #[test]
     fn exploration_over_decades_puts_noise_at_every_scale() {
-        // The noise's RMS over a 256-wide action estimates that action's σ (±5 %, so ±0.02 in log10, 0.1 at the tails of 2000 draws).
+        // The noise's RMS over a 256-wide action estimates that action's σ (±5 %: ±0.02 in
+        // log10, up to 0.1 at the tails of 2000 draws).
         let scales = |decades: f32| {
             let e = Exploration {
                 warmup: 0,

@@ -46,7 +46,8 @@ type Ipc = ipc::Service;
 /// and actors register; 3: the policy header carries the steps the run still wants, so
 /// actors stop at its step budget; 4: that budget is granted per actor, as a sequence number
 /// to stop at; 5: the run's settings come once, with the registration, not in every policy
-/// header; 6: the settings carry the exploration's decades, in what was padding). Version 1 was the env-server protocol's number, used for both.
+/// header; 6: the settings carry the exploration's decades, in what was padding). Version 1
+/// was the env-server protocol's number, used for both.
 pub const RUNTIME_VERSION: u32 = 6;
 
 /// Most layers of a policy network the header can describe.
@@ -222,6 +223,12 @@ impl TransitionMsg {
 /// under an f32 action's resolution anyway.
 pub const MAX_EXPLORATION_DECADES: f32 = 8.0;
 
+/// Whether `decades` is an exploration spread a learner may configure and an actor accepts:
+/// in `[0, MAX_EXPLORATION_DECADES]` (NaN is not).
+pub fn exploration_decades_valid(decades: f32) -> bool {
+    (0.0..=MAX_EXPLORATION_DECADES).contains(&decades)
+}
+
 /// What every actor of a run is told once, with its registration
 /// ([`crate::register::RegisterResponse`]), rather than with every policy: the run's base
 /// seeds and its exploration schedule, which do not change while it trains.
@@ -259,7 +266,7 @@ impl RunSettings {
         if !(self.decay.is_finite() && self.decay >= 0.0) {
             return Err(malformed(format!("exploration decay {}", self.decay)));
         }
-        if !(self.decades.is_finite() && (0.0..=MAX_EXPLORATION_DECADES).contains(&self.decades)) {
+        if !exploration_decades_valid(self.decades) {
             return Err(malformed(format!("exploration decades {}", self.decades)));
         }
         if self.preferences as usize > MAX_OBJECTIVES {

@@ -11,7 +11,7 @@ use lcrl_physics::Objective;
 use lcrl_agents::config::{AgentKind, ConstraintConfig, Td3Config};
 use lcrl_agents::library::LibraryConfig;
 use lcrl_agents::{Agent, AgentError, AgentShape};
-use lcrl_proto::runtime::MAX_EXPLORATION_DECADES;
+use lcrl_proto::runtime::{MAX_EXPLORATION_DECADES, exploration_decades_valid};
 
 /// The name of an objective in configs, run names and summaries. The environment's two-reward
 /// `vector` objective is what the conditional multi-objective (`pareto`) agents train on, and
@@ -575,7 +575,7 @@ impl TrainConfig {
             }
         }
         let decades = t.exploration_decades;
-        if !(decades.is_finite() && (0.0..=MAX_EXPLORATION_DECADES).contains(&decades)) {
+        if !exploration_decades_valid(decades) {
             return bad(format!(
                 "td3.exploration_decades must lie in [0, {MAX_EXPLORATION_DECADES}], got {decades}"
             ));

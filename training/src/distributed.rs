@@ -1024,16 +1024,18 @@ fn train_loop(
     )?;
     let policy_ready = runtime::notifier(&node, &names.policy_ready)?;
 
-    // Told to each actor once, with its registration.
+    // The actors' exploration schedule: told to each actor once, with its registration, and
+    // read here for the σ their latest transitions were explored with.
+    let exploration = crate::train::exploration(cfg);
     let settings = RunSettings {
         actor_seed: seeds::stream(cfg.seed, seeds::ACTOR),
         env_seed: seeds::stream(cfg.seed, seeds::ENV),
-        warmup: cfg.td3.warmup,
-        decay_every: cfg.td3.exploration_decay_every,
-        sigma: cfg.td3.exploration_noise,
-        decay: cfg.td3.exploration_decay,
+        warmup: exploration.warmup,
+        decay_every: exploration.decay_every,
+        sigma: exploration.sigma,
+        decay: exploration.decay,
         preferences: shape.reward_dim as u32,
-        decades: cfg.td3.exploration_decades,
+        decades: exploration.decades,
     };
     let mut header = PolicyHeader::default();
     header.set_layout(learner.agent().policy().layout())?;
@@ -1143,7 +1145,6 @@ fn train_loop(
     // Training episodes' returns and the exploration σ, as the actors' own schedules give
     // it after their latest transition (its sequence number is the actor's step count).
     let mut returns = crate::diagnostics::EpisodeReturns::new(spec.episode_len);
-    let exploration = crate::train::exploration(cfg);
     let mut last_refresh = Instant::now();
     let mut last_publish = Instant::now();
     let status = &link.status;
