@@ -484,7 +484,7 @@ impl PolynomialLibrary {
     fn term_value(&self, t: usize, s: &[f32], a: &[f32]) -> f32 {
         self.term(t)
             .iter()
-            .map(|f| f.read(s, a).powi(f.power as i32))
+            .map(|f| power(f.read(s, a), f.power))
             .product()
     }
 
@@ -558,10 +558,10 @@ impl PolynomialLibrary {
                         continue;
                     };
                     // d/da_j (a_j^p · rest) = p a_j^(p−1) · rest.
-                    let mut d = f.power as f32 * a[j].powi(f.power as i32 - 1);
+                    let mut d = f.power as f32 * power(a[j], f.power - 1);
                     for (m, other) in factors.iter().enumerate() {
                         if m != k {
-                            d *= other.read(s, a).powi(other.power as i32);
+                            d *= power(other.read(s, a), other.power);
                         }
                     }
                     g[j] += wt * d;
@@ -569,6 +569,25 @@ impl PolynomialLibrary {
             }
         }
         Ok(())
+    }
+}
+
+/// `x^p` by binary exponentiation: the multiplications of `f32::powi` (compiler-builtins'
+/// `__powisf2`) in the same order, so the same bits, but inlined. `powi` is an out-of-line
+/// call per factor, and the library's loops make hundreds of thousands of them per update
+/// (the north linac: 395 terms per row), which made them a tenth of Sparse-LC-TD3's update.
+#[inline]
+fn power(mut x: f32, mut p: u32) -> f32 {
+    let mut r = 1.0f32;
+    loop {
+        if p & 1 == 1 {
+            r *= x;
+        }
+        p >>= 1;
+        if p == 0 {
+            return r;
+        }
+        x *= x;
     }
 }
 
@@ -1112,6 +1131,32 @@ mod tests {
             );
         }
         assert!(lib.linear_action_weights(1.0, &[1.0; 4]).is_err());
+    }
+
+    #[test]
+    fn inlined_power_has_the_bits_of_powi() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut xs: Vec<f32> = (0..2000)
+            .map(|_| rng.random_range(-3.0f32..3.0) * 10f32.powi(rng.random_range(-6..6)))
+            .collect();
+        xs.extend([
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            f32::MIN_POSITIVE / 3.0,
+            f32::MAX,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ]);
+        for p in 0..=12u32 {
+            for &x in &xs {
+                // black_box: `powi` with a constant exponent may be folded by the compiler.
+                let expected = x.powi(std::hint::black_box(p as i32));
+                assert_eq!(power(x, p).to_bits(), expected.to_bits(), "{x}^{p}");
+            }
+        }
     }
 
     #[test]

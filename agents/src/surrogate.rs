@@ -123,8 +123,6 @@ pub struct NeuralSurrogate {
     prediction: Vec<f32>,
     /// dL/dz scratch.
     d_z: Vec<f32>,
-    /// The first-layer input columns kept at zero (`td3.state_input = false`), or `0..0`.
-    pinned_state: std::ops::Range<usize>,
 }
 
 impl NeuralSurrogate {
@@ -141,10 +139,9 @@ impl NeuralSurrogate {
             Layout::mlp(state_dim + action_dim, hidden, 1, Activation::Identity)?,
             seed,
         );
-        // `td3.state_input = false` (`Td3Config::pinned_state`): they stay zero (see the fit).
-        net.zero_input_weights(pinned_state.clone())?;
+        // `td3.state_input = false` (`Td3Config::pinned_state`): they stay zero for good.
+        net.pin_inputs(pinned_state)?;
         Ok(Self {
-            pinned_state,
             state_dim,
             action_dim,
             adam: Adam::new(net.params().len(), lr),
@@ -208,7 +205,6 @@ impl NeuralSurrogate {
         }
         self.net.zero_grad();
         self.net.backward(&mut self.ws, &self.d_z)?;
-        self.net.zero_input_weights(self.pinned_state.clone())?;
         let (params, grads) = self.net.params_and_grads_mut();
         self.adam.step(params, grads)?;
         Ok((sse / rows as f64) as f32 * scale.std * scale.std)

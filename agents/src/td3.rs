@@ -33,7 +33,6 @@ use lcrl_physics::BandConstraint;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use std::ops::Range;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -125,7 +124,6 @@ fn critic_step(
     batch: &Batch,
     y: &[f32],
     (sd, ad, kd): (usize, usize, usize),
-    pinned: Range<usize>,
 ) -> Result<(f32, f64), AgentError> {
     let b = batch.size;
     let n = y.len() as f32;
@@ -142,7 +140,6 @@ fn critic_step(
     let loss = (sse / f64::from(n)) as f32;
     critic.zero_grad();
     critic.backward(ws, d_q)?;
-    critic.zero_input_weights(pinned)?;
     let (params, grads) = critic.params_and_grads_mut();
     adam.step(params, grads)?;
     Ok((loss, q_sum))
@@ -234,8 +231,6 @@ pub struct Td3Core {
     d_o: Vec<f32>,
     /// Conditional agents: the actor's input rows `[s, α]` (or `[s', α]`).
     actor_input: Vec<f32>,
-    /// The first-layer input columns kept at zero (`td3.state_input = false`), or `0..0`.
-    pinned_state: Range<usize>,
 }
 
 impl Td3Core {
@@ -285,10 +280,11 @@ impl Td3Core {
             ))
         };
         let (mut critic1, mut critic2) = (critic(2)?, critic(3)?);
-        // Ours, `td3.state_input = false`.
+        // Ours, `td3.state_input = false`: the state columns stay zero for good, and the
+        // target networks, cloned below, inherit the pin.
         let pinned_state = cfg.pinned_state(sd);
         for net in [&mut actor, &mut critic1, &mut critic2] {
-            net.zero_input_weights(pinned_state.clone())?;
+            net.pin_inputs(pinned_state.clone())?;
         }
         Ok(Self {
             state_dim: sd,
@@ -305,7 +301,6 @@ impl Td3Core {
             critic2_ws: critic2.workspace(b),
             pool,
             parallel_sections: 0,
-            pinned_state,
             // θ' ← θ, φ' ← φ.
             actor_target: actor.clone(),
             critic1_target: critic1.clone(),
@@ -590,7 +585,6 @@ impl Td3Core {
             )));
         }
         let dims = (self.state_dim, self.action_dim, self.alpha_dim);
-        let pinned = self.pinned_state.clone();
         let Self {
             critic1,
             critic2,
@@ -605,29 +599,9 @@ impl Td3Core {
         } = self;
         let (first, (second, side), two) = join(
             true,
+            || critic_step(critic1, critic1_adam, critic1_ws, d_q, batch, y, dims),
             || {
-                critic_step(
-                    critic1,
-                    critic1_adam,
-                    critic1_ws,
-                    d_q,
-                    batch,
-                    y,
-                    dims,
-                    pinned.clone(),
-                )
-            },
-            || {
-                let step = critic_step(
-                    critic2,
-                    critic2_adam,
-                    critic2_ws,
-                    d_q2,
-                    batch,
-                    y,
-                    dims,
-                    pinned.clone(),
-                );
+                let step = critic_step(critic2, critic2_adam, critic2_ws, d_q2, batch, y, dims);
                 (step, side())
             },
         );
@@ -769,7 +743,6 @@ impl Td3Core {
             &self.d_actions,
             self.cfg.preactivation_penalty / b as f32,
         )?;
-        self.actor.zero_input_weights(self.pinned_state.clone())?;
         let (params, grads) = self.actor.params_and_grads_mut();
         self.actor_adam.step(params, grads)?;
         Ok(-objective)

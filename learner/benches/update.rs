@@ -22,8 +22,12 @@
 //! a layer of `i → o` costs F = 2·B·i·o per product; a training pass is forward F,
 //! weight gradient F, and input gradient F for every layer but the first; the actor
 //! loss's pass through a critic is forward F for every layer, input gradient F for layers
-//! after the first and 2·B·o·n for the first (action columns only). Elementwise work
-//! (bias, activations, Adam, Polyak, copies, the library) is not counted but is in the time.
+//! after the first and 2·B·o·n for the first (action columns only). Where the problem's
+//! defaults pin the state inputs (`td3.state_input = false`: the north linac's TD3), the
+//! first layers' weight gradients count their free columns only, and the actor's first
+//! layer, all of whose inputs are pinned, no product (`Mlp::pin_inputs` skips them).
+//! Elementwise work (bias, activations, Adam, Polyak, copies, the library) is not counted
+//! but is in the time.
 //!
 //! The floor is those FLOPs at this machine's single-thread sgemm rate, measured here:
 //! (a) at the rate of the dominant 256×256×256 product; (b) each product at the rate
@@ -38,6 +42,9 @@
 //! to mean anything: run it pinned, e.g. `taskset -c 0,1 cargo bench ...`. The last lines
 //! time entering a pool of two and one `join` on it, what an update and each of its
 //! parallel sections pay, and count the products the two-thread updates split.
+//!
+//! For a profiler, `LCRL_BENCH_PROFILE=north-linac:td3:1` runs one row's update alone (see
+//! `profile`), e.g. `LCRL_BENCH_PROFILE=... perf record target/release/deps/update-<hash>`.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -84,10 +91,20 @@ impl Product {
     }
 }
 
-/// The products of a forward pass and, optionally, a backward pass.
-fn products(layout: &Layout, weight_grads: bool, input_cols: Option<usize>) -> Vec<Product> {
+/// The products of a forward pass and, optionally, a backward pass, for a network whose
+/// first `pinned` inputs are pinned (`Mlp::pin_inputs`): their weight gradient is not
+/// computed, nor the first layer's product when every input is pinned.
+fn products(
+    layout: &Layout,
+    weight_grads: bool,
+    input_cols: Option<usize>,
+    pinned: usize,
+) -> Vec<Product> {
     let mut out = Vec::new();
-    for s in layout.layers() {
+    for (l, s) in layout.layers().enumerate() {
+        if l == 0 && pinned == s.inputs {
+            continue;
+        }
         out.push(Product {
             m: BATCH,
             k: s.inputs,
@@ -96,11 +113,12 @@ fn products(layout: &Layout, weight_grads: bool, input_cols: Option<usize>) -> V
         });
     }
     for (l, s) in layout.layers().enumerate() {
-        if weight_grads {
+        let free = if l == 0 { s.inputs - pinned } else { s.inputs };
+        if weight_grads && free > 0 {
             out.push(Product {
                 m: s.outputs,
                 k: BATCH,
-                n: s.inputs,
+                n: free,
                 pattern: Pattern::WeightGrad,
             });
         }
@@ -117,21 +135,23 @@ fn products(layout: &Layout, weight_grads: bool, input_cols: Option<usize>) -> V
     out
 }
 
-fn update_products(n: usize, agent: AgentKind) -> Vec<Product> {
+/// `pinned`: the state inputs are pinned (`td3.state_input = false`) in every network.
+fn update_products(n: usize, agent: AgentKind, pinned: bool) -> Vec<Product> {
     let critic = Layout::mlp(2 * n, &HIDDEN, 1, Activation::Identity).expect("layout");
     let actor = Layout::mlp(n, &HIDDEN, n, Activation::Tanh).expect("layout");
+    let pinned = if pinned { n } else { 0 };
     // Only LC-TD3's surrogate is a network; the library's products are elementwise.
     let with_surrogate = agent == AgentKind::LcTd3;
     let trained = if with_surrogate { 3 } else { 2 };
     let through = if with_surrogate { 2 } else { 1 };
     let mut all = Vec::new();
     for _ in 0..trained {
-        all.extend(products(&critic, true, None));
+        all.extend(products(&critic, true, None, pinned));
     }
     for _ in 0..through {
-        all.extend(products(&critic, false, Some(n)));
+        all.extend(products(&critic, false, Some(n), pinned));
     }
-    all.extend(products(&actor, true, None));
+    all.extend(products(&actor, true, None, pinned));
     all
 }
 
@@ -309,7 +329,47 @@ impl Bench {
     }
 }
 
+/// `LCRL_BENCH_PROFILE=PROBLEM:AGENT:THREADS` (e.g. `north-linac:td3:1`): only that update,
+/// back to back for 8 s, then the distribution of its times; for a profiler
+/// (`perf record`), which the round-robin timing below would mix with every other row.
+fn profile(spec: &str) {
+    let parts: Vec<&str> = spec.split(':').collect();
+    let [problem, agent, threads] = parts[..] else {
+        panic!("LCRL_BENCH_PROFILE={spec}: expected PROBLEM:AGENT:THREADS");
+    };
+    let kind = AGENTS
+        .into_iter()
+        .find(|k| k.name() == agent)
+        .unwrap_or_else(|| panic!("LCRL_BENCH_PROFILE: no agent {agent}"));
+    let threads = threads
+        .parse()
+        .unwrap_or_else(|_| panic!("LCRL_BENCH_PROFILE: threads {threads}"));
+    let (mut bench, _) = Bench::new(problem, kind, threads);
+    let start = Instant::now();
+    let mut ms = Vec::new();
+    while start.elapsed() < Duration::from_secs(8) {
+        let t = Instant::now();
+        bench.update();
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    let q = |f: f64| ms[((ms.len() - 1) as f64 * f) as usize];
+    println!(
+        "{problem} {agent}, {threads} thread(s): {} updates, ms min {:.3}, p10 {:.3}, median {:.3}, p90 {:.3}, max {:.3}",
+        ms.len(),
+        q(0.0),
+        q(0.1),
+        q(0.5),
+        q(0.9),
+        q(1.0)
+    );
+}
+
 fn main() {
+    if let Ok(spec) = std::env::var("LCRL_BENCH_PROFILE") {
+        profile(&spec);
+        return;
+    }
     // `cargo bench -p lcrl-learner --bench update -- 32d north-linac` runs only the problems
     // given (cargo adds `--bench`).
     let mut problems: Vec<String> = std::env::args()
@@ -336,7 +396,8 @@ fn main() {
         for kind in AGENTS {
             let (mut bench, n) = Bench::new(problem, kind, 1);
             let (mut bench2, _) = Bench::new(problem, kind, 2);
-            let prods = update_products(n, kind);
+            let pinned = !TrainConfig::defaults(problem, kind).td3.state_input;
+            let prods = update_products(n, kind, pinned);
             for p in &prods {
                 if p.m > 1 && p.k > 1 && p.n > 1 && !shapes.contains(p) {
                     shapes.push(*p);

@@ -73,20 +73,37 @@ fn fits(len: usize, rows: usize, cols: usize, rs: usize, cs: usize) -> bool {
 /// (only the first `a.rows · b.cols` elements of `c` are touched; with `beta == 0` their
 /// old contents are ignored, NaN included).
 pub(crate) fn gemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32]) {
+    let n = b.cols;
+    gemm_rows(alpha, a, b, beta, c, n);
+}
+
+/// As [`gemm`], with row `i` of `c` at `c[i * ldc..][..b.cols]` (`ldc ≥ b.cols`): a block of
+/// columns of a wider row-major matrix. Elements between the rows are left alone.
+pub(crate) fn gemm_rows(
+    alpha: f32,
+    a: View<'_>,
+    b: View<'_>,
+    beta: f32,
+    c: &mut [f32],
+    ldc: usize,
+) {
     assert_eq!(a.cols, b.rows, "inner dimensions differ");
     let (m, k, n) = (a.rows, a.cols, b.cols);
-    let c = &mut c[..m * n];
     if m == 0 || n == 0 {
         return;
     }
+    assert!(ldc >= n, "row stride {ldc} of c below its {n} columns");
+    let c = &mut c[..(m - 1) * ldc + n];
     if k == 0 {
         // matrixmultiply handles k = 0, but spelling it out keeps beta = 0 exact.
-        scale(c, beta);
+        c.chunks_mut(ldc).for_each(|row| scale(&mut row[..n], beta));
         return;
     }
     // Products with a dimension of 1 (a critic's single output) are matrix-vector or outer
-    // products: sgemm would spend more time packing than multiplying.
-    if n == 1 && a.cs == 1 && b.rs == 1 {
+    // products: sgemm would spend more time packing than multiplying. (Written for a dense
+    // `c`; a column block takes sgemm.)
+    let dense = ldc == n;
+    if dense && n == 1 && a.cs == 1 && b.rs == 1 {
         let bv = &b.data[..k];
         for (i, ci) in c.iter_mut().enumerate() {
             let d = dot(&a.data[i * a.rs..i * a.rs + k], bv);
@@ -94,7 +111,7 @@ pub(crate) fn gemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32
         }
         return;
     }
-    if m == 1 && b.cs == 1 {
+    if dense && m == 1 && b.cs == 1 {
         scale(c, beta);
         for kk in 0..k {
             let ak = alpha * a.data[kk * a.cs];
@@ -105,7 +122,7 @@ pub(crate) fn gemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32
         }
         return;
     }
-    if k == 1 && b.cs == 1 {
+    if dense && k == 1 && b.cs == 1 {
         let row = &b.data[..n];
         for (i, ci) in c.chunks_exact_mut(n).enumerate() {
             let ai = alpha * a.data[i * a.rs];
@@ -126,16 +143,17 @@ pub(crate) fn gemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32
         // sum over k in the same order whichever block it is in (sgemm's blocking over k
         // depends on k alone), so the split changes the time, never the bits.
         let top = (m / 2).next_multiple_of(SPLIT_ROWS_MULTIPLE);
-        let (c_top, c_bottom) = c.split_at_mut(top * n);
+        let (c_top, c_bottom) = c.split_at_mut(top * ldc);
+        let c_top = &mut c_top[..(top - 1) * ldc + n];
         let (a_top, a_bottom) = a.split_rows(top);
         SPLIT_PRODUCTS.fetch_add(1, Ordering::Relaxed);
         rayon::join(
-            || sgemm(alpha, a_top, b, beta, c_top),
-            || sgemm(alpha, a_bottom, b, beta, c_bottom),
+            || sgemm(alpha, a_top, b, beta, c_top, ldc),
+            || sgemm(alpha, a_bottom, b, beta, c_bottom, ldc),
         );
         return;
     }
-    sgemm(alpha, a, b, beta, c);
+    sgemm(alpha, a, b, beta, c, ldc);
 }
 
 /// Products of at least this many multiply-adds are split over two threads (about 25 µs of
@@ -163,14 +181,21 @@ pub fn on_pool_of_two_or_more() -> bool {
     rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1
 }
 
-/// `matrixmultiply::sgemm` over checked views, `c` dense row-major `a.rows × b.cols`.
-fn sgemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32]) {
+/// `matrixmultiply::sgemm` over checked views, `c` row-major `a.rows × b.cols` with row
+/// stride `ldc`.
+fn sgemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32], ldc: usize) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
-    debug_assert_eq!(c.len(), m * n);
+    assert!(m > 0 && n > 0 && ldc >= n && isize::try_from(ldc).is_ok());
+    assert_eq!(
+        c.len(),
+        (m - 1) * ldc + n,
+        "c is no {m}x{n} block of stride {ldc}"
+    );
     // SAFETY: `View::new` checked that every (row, col) index of `a` and `b` lies inside its
-    // slice and that the strides fit in isize; `c` holds exactly m·n elements addressed
-    // row-major with strides (n, 1), which do not alias. The slices stay borrowed for the
-    // duration of the call, and `c` is borrowed mutably, so it cannot overlap `a` or `b`.
+    // slice and that the strides fit in isize; `c` holds exactly (m − 1)·ldc + n elements,
+    // addressed row-major with strides (ldc, 1), ldc ≥ n and in isize (asserted above), which
+    // do not alias. The slices stay borrowed for the duration of
+    // the call, and `c` is borrowed mutably, so it cannot overlap `a` or `b`.
     unsafe {
         matrixmultiply::sgemm(
             m,
@@ -185,7 +210,7 @@ fn sgemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32]) {
             b.cs as isize,
             beta,
             c.as_mut_ptr(),
-            n as isize,
+            ldc as isize,
             1,
         );
     }
@@ -274,6 +299,58 @@ mod tests {
             gemm(1.0, va, vb, 1.0, &mut got);
             for (g, w) in got.iter().zip(&want) {
                 assert!((g - 2.0 * w).abs() < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn a_column_block_of_c_gets_the_bits_of_a_dense_c_and_nothing_else_changes() {
+        // deltaᵀ x on columns 3..7 of x (8 wide), into columns 3..7 of an 8-wide C, as the
+        // first layer's weight gradient beside pinned inputs; also split over two threads.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("a pool of two threads");
+        let (rows, batch, width, first, cols) = (64, 4096, 8, 3, 4);
+        let delta: Vec<f32> = (0..batch * rows).map(|i| (i as f32 * 0.37).sin()).collect();
+        let x: Vec<f32> = (0..batch * width)
+            .map(|i| (i as f32 * 0.11).cos())
+            .collect();
+        let a = View::row_major(&delta, batch, rows).t();
+        let b = View::new(&x[first..], batch, cols, width, 1);
+        let start: Vec<f32> = (0..rows * width).map(|i| i as f32).collect();
+        let mut dense: Vec<f32> = start
+            .chunks_exact(width)
+            .flat_map(|r| r[first..first + cols].to_vec())
+            .collect();
+        gemm(1.0, a, b, 1.0, &mut dense);
+        for threads in [false, true] {
+            let mut block = start.clone();
+            let before = split_products();
+            let mut run = || gemm_rows(1.0, a, b, 1.0, &mut block[first..], width);
+            if threads {
+                pool.install(run);
+                assert!(split_products() > before, "the block was not split");
+            } else {
+                run();
+            }
+            for (r, (row, row0)) in block
+                .chunks_exact(width)
+                .zip(start.chunks_exact(width))
+                .enumerate()
+            {
+                for c in 0..width {
+                    let want = if (first..first + cols).contains(&c) {
+                        dense[r * cols + c - first]
+                    } else {
+                        row0[c]
+                    };
+                    assert_eq!(
+                        row[c].to_bits(),
+                        want.to_bits(),
+                        "({r}, {c}), threads {threads}"
+                    );
+                }
             }
         }
     }

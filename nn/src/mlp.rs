@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::gemm::{View, dot, gemm};
+use crate::gemm::{View, dot, gemm, gemm_rows};
 use crate::{Activation, Layout, NnError, TensorInfo};
 
 /// How the weights are drawn (biases start at zero unless stated).
@@ -43,6 +43,8 @@ pub struct Mlp {
     /// Bumped whenever parameters may change, so a backward pass can tell that the
     /// activations in its workspace are stale.
     generation: u64,
+    /// First-layer input columns whose weights stay zero ([`Mlp::pin_inputs`]), or `0..0`.
+    pinned: Range<usize>,
 }
 
 impl Clone for Mlp {
@@ -53,6 +55,7 @@ impl Clone for Mlp {
             grads: self.grads.clone(),
             id: fresh_id(),
             generation: 0,
+            pinned: self.pinned.clone(),
         }
     }
 }
@@ -179,6 +182,7 @@ impl Mlp {
             grads,
             id: fresh_id(),
             generation: 0,
+            pinned: 0..0,
         }
     }
 
@@ -191,6 +195,7 @@ impl Mlp {
             layout,
             id: fresh_id(),
             generation: 0,
+            pinned: 0..0,
         })
     }
 
@@ -238,12 +243,15 @@ impl Mlp {
         self.grads.fill(0.0);
     }
 
-    /// Zeroes the first layer's weights on the input columns `inputs`, in the parameters
-    /// and in the gradients. Called once on a new network and again after every backward
-    /// pass, it keeps the output independent of those inputs for good: an Adam step on a
-    /// zero gradient with zero moments is zero. Invalidates activations held in workspaces,
-    /// unless `inputs` is empty (then it does nothing).
-    pub fn zero_input_weights(&mut self, inputs: Range<usize>) -> Result<(), NnError> {
+    /// Pins the first layer's weights on the input columns `inputs` at zero, for good, so
+    /// that the output does not depend on those inputs: they are zeroed now (parameters and
+    /// gradients), again by every [`Mlp::load_params`], and no backward pass writes their
+    /// gradient, so an optimiser step (Adam on a zero gradient with zero moments) leaves them
+    /// at zero. Their gradient is not computed at all, and where every input is pinned the
+    /// first layer's product is skipped (its output is then its bias): the same bits as
+    /// computing them, in less time. Replaces an earlier pin; `0..0` pins nothing.
+    /// Invalidates activations held in workspaces.
+    pub fn pin_inputs(&mut self, inputs: Range<usize>) -> Result<(), NnError> {
         let first = self.layout.layer(0);
         if inputs.end > first.inputs {
             return Err(NnError::Length {
@@ -252,17 +260,28 @@ impl Mlp {
                 got: inputs.end,
             });
         }
-        if inputs.is_empty() {
-            return Ok(());
-        }
+        self.pinned = if inputs.is_empty() { 0..0 } else { inputs };
         self.generation += 1;
+        self.zero_pinned_weights();
+        Ok(())
+    }
+
+    /// The input columns [`Mlp::pin_inputs`] pinned (`0..0` if none).
+    pub fn pinned_inputs(&self) -> Range<usize> {
+        self.pinned.clone()
+    }
+
+    fn zero_pinned_weights(&mut self) {
+        if self.pinned.is_empty() {
+            return;
+        }
+        let first = self.layout.layer(0);
         let weights = first.outputs * first.inputs;
         for flat in [&mut self.params, &mut self.grads] {
             for row in flat[..weights].chunks_exact_mut(first.inputs) {
-                row[inputs.clone()].fill(0.0);
+                row[self.pinned.clone()].fill(0.0);
             }
         }
-        Ok(())
     }
 
     /// Replaces all parameters; `params` must have exactly [`Layout::param_count`] values.
@@ -270,6 +289,7 @@ impl Mlp {
         check_len("parameters", self.params.len(), params.len())?;
         self.generation += 1;
         self.params.copy_from_slice(params);
+        self.zero_pinned_weights();
         Ok(())
     }
 
@@ -305,14 +325,19 @@ impl Mlp {
             let (before, after) = ws.acts.split_at_mut(l + 1);
             let x = View::row_major(&before[l][..batch * shape.inputs], batch, shape.inputs);
             let y = &mut after[0][..batch * shape.outputs];
-            // y = x Wᵀ: W is [outputs, inputs] row-major, read transposed through strides.
-            gemm(
-                1.0,
-                x,
-                View::row_major(w, shape.outputs, shape.inputs).t(),
-                0.0,
-                y,
-            );
+            if l == 0 && self.pinned.len() == shape.inputs {
+                // Every weight is a pinned +0, so x Wᵀ is +0 for finite x: skip it.
+                y.fill(0.0);
+            } else {
+                // y = x Wᵀ: W is [outputs, inputs] row-major, read transposed through strides.
+                gemm(
+                    1.0,
+                    x,
+                    View::row_major(w, shape.outputs, shape.inputs).t(),
+                    0.0,
+                    y,
+                );
+            }
             add_bias_and_activate(y, b, shape.activation);
         }
         ws.filled = Some((self.id, self.generation, batch));
@@ -336,11 +361,7 @@ impl Mlp {
         d_output: &[f32],
         weight: f32,
     ) -> Result<(), NnError> {
-        backprop(
-            &self.layout,
-            &self.params,
-            Some(&mut self.grads),
-            (self.id, self.generation),
+        self.backprop_into_grads(
             ws,
             OutputGrad {
                 d_output,
@@ -359,15 +380,7 @@ impl Mlp {
         cols: Range<usize>,
     ) -> Result<&'w [f32], NnError> {
         let n = cols.len();
-        backprop(
-            &self.layout,
-            &self.params,
-            Some(&mut self.grads),
-            (self.id, self.generation),
-            ws,
-            OutputGrad::plain(d_output),
-            Some(cols),
-        )?;
+        self.backprop_into_grads(ws, OutputGrad::plain(d_output), Some(cols))?;
         Ok(&ws.d_input[..ws_batch(ws) * n])
     }
 
@@ -382,15 +395,7 @@ impl Mlp {
         cols: Range<usize>,
     ) -> Result<&'w [f32], NnError> {
         let n = cols.len();
-        backprop(
-            &self.layout,
-            &self.params,
-            None,
-            (self.id, self.generation),
-            ws,
-            OutputGrad::plain(d_output),
-            Some(cols),
-        )?;
+        backprop(self, None, ws, OutputGrad::plain(d_output), Some(cols))?;
         Ok(&ws.d_input[..ws_batch(ws) * n])
     }
 
@@ -429,6 +434,20 @@ impl Mlp {
 
     fn layer_params(&self, l: usize) -> (&[f32], &[f32]) {
         layer_params(&self.layout, &self.params, l)
+    }
+
+    /// [`backprop`] adding into this network's own gradients, which are moved out for the
+    /// call (no allocation) so that the pass can read the network beside them.
+    fn backprop_into_grads(
+        &mut self,
+        ws: &mut Workspace,
+        upstream: OutputGrad<'_>,
+        cols: Option<Range<usize>>,
+    ) -> Result<(), NnError> {
+        let mut grads = std::mem::take(&mut self.grads);
+        let result = backprop(self, Some(&mut grads), ws, upstream, cols);
+        self.grads = grads;
+        result
     }
 
     fn check_workspace(&self, ws: &Workspace) -> Result<(), NnError> {
@@ -479,14 +498,14 @@ impl<'a> OutputGrad<'a> {
 }
 
 fn backprop(
-    layout: &Layout,
-    params: &[f32],
+    net: &Mlp,
     mut grads: Option<&mut Vec<f32>>,
-    who: (u64, u64),
     ws: &mut Workspace,
     upstream: OutputGrad<'_>,
     cols: Option<Range<usize>>,
 ) -> Result<(), NnError> {
+    let (layout, params) = (&net.layout, net.params.as_slice());
+    let who = (net.id, net.generation);
     let OutputGrad {
         d_output,
         preactivation_penalty,
@@ -557,9 +576,17 @@ fn backprop(
         if let Some(g) = grads.as_deref_mut() {
             let w0 = layout.layer_offset(l);
             let (gw, gb) = g[w0..w0 + s.param_count()].split_at_mut(s.outputs * s.inputs);
-            // dW += deltaᵀ x  ([outputs, batch] · [batch, inputs])
-            let x = View::row_major(&ws.acts[l][..batch * s.inputs], batch, s.inputs);
-            gemm(1.0, delta.t(), x, 1.0, gw);
+            // dW += deltaᵀ x  ([outputs, batch] · [batch, inputs]); on the first layer only
+            // for the columns not pinned, a block of columns each side of them.
+            let x = &ws.acts[l][..batch * s.inputs];
+            let skip = if l == 0 { net.pinned.clone() } else { 0..0 };
+            for cols in [0..skip.start, skip.end.max(skip.start)..s.inputs] {
+                if cols.is_empty() {
+                    continue;
+                }
+                let x_cols = View::new(&x[cols.start..], batch, cols.len(), s.inputs, 1);
+                gemm_rows(1.0, delta.t(), x_cols, 1.0, &mut gw[cols.start..], s.inputs);
+            }
             // db += column sums of delta
             for row in ws.delta[..batch * s.outputs].chunks_exact(s.outputs) {
                 for (gbj, dj) in gb.iter_mut().zip(row) {
