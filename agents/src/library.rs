@@ -499,12 +499,12 @@ impl PolynomialLibrary {
         self.check_inputs(state, action, batch)?;
         let len = self.len();
         check_len("library features", out.len(), batch * len)?;
-        for b in 0..batch {
+        rows_in_halves(out, len, batch * len, |b, out_row| {
             let (s, a) = self.row(state, action, b);
-            for (t, x) in out[b * len..(b + 1) * len].iter_mut().enumerate() {
+            for (t, x) in out_row.iter_mut().enumerate() {
                 *x = self.term_value(t, s, a);
             }
-        }
+        });
         Ok(())
     }
 
@@ -520,14 +520,14 @@ impl PolynomialLibrary {
         self.check_inputs(state, action, batch)?;
         check_len("library weights", w.len(), self.len())?;
         check_len("predictions", out_pred.len(), batch)?;
-        for (b, p) in out_pred.iter_mut().enumerate() {
+        rows_in_halves(out_pred, 1, batch * w.len(), |b, p| {
             let (s, a) = self.row(state, action, b);
-            *p = w
+            p[0] = w
                 .iter()
                 .enumerate()
                 .map(|(t, &wt)| wt * self.term_value(t, s, a))
                 .sum();
-        }
+        });
         Ok(())
     }
 
@@ -545,9 +545,8 @@ impl PolynomialLibrary {
         check_len("library weights", w.len(), self.len())?;
         check_len("action gradient", out.len(), batch * self.action_dim)?;
         out.fill(0.0);
-        for b in 0..batch {
+        rows_in_halves(out, self.action_dim, batch * w.len(), |b, g| {
             let (s, a) = self.row(state, action, b);
-            let g = &mut out[b * self.action_dim..(b + 1) * self.action_dim];
             for (t, &wt) in w.iter().enumerate() {
                 if wt == 0.0 {
                     continue;
@@ -567,8 +566,40 @@ impl PolynomialLibrary {
                     g[j] += wt * d;
                 }
             }
-        }
+        });
         Ok(())
+    }
+}
+
+/// Row-wise work below this many term evaluations stays on one thread (a few tens of
+/// microseconds, against a few for a rayon `join`): the north linac's 395 terms over a batch
+/// of 256 split, 8D's 17 do not.
+const SPLIT_MIN_TERMS: usize = 1 << 15;
+
+/// `row(b, out_row)` for every row b of `out` (rows `width` wide, in order); on a pool of two
+/// threads (`td3.threads = 2`), when `terms` (the work) is large enough, the first and second
+/// halves of the rows at once. Each row is computed alone, so the split changes no bit.
+fn rows_in_halves(
+    out: &mut [f32],
+    width: usize,
+    terms: usize,
+    row: impl Fn(usize, &mut [f32]) + Sync,
+) {
+    let run = |first: usize, out: &mut [f32]| {
+        for (i, out_row) in out.chunks_exact_mut(width).enumerate() {
+            row(first + i, out_row);
+        }
+    };
+    if width == 0 {
+        return;
+    }
+    let rows = out.len() / width;
+    if rows >= 2 && terms >= SPLIT_MIN_TERMS && lcrl_nn::on_pool_of_two_or_more() {
+        let mid = rows / 2;
+        let (top, bottom) = out.split_at_mut(mid * width);
+        rayon::join(|| run(0, top), || run(mid, bottom));
+    } else {
+        run(0, out);
     }
 }
 
@@ -1157,6 +1188,41 @@ mod tests {
                 assert_eq!(power(x, p).to_bits(), expected.to_bits(), "{x}^{p}");
             }
         }
+    }
+
+    #[test]
+    fn rows_split_over_two_threads_have_the_bits_of_one() {
+        // The north linac's library (197 actions, degree 2: 395 terms) on a batch of 256,
+        // above the split threshold, on one thread and on a pool of two.
+        let (sd, ad, batch) = (3, 197, 256);
+        let lib = PolynomialLibrary::new(LibraryConfig::cebaf(), sd, ad).unwrap();
+        assert!(batch * lib.len() >= SPLIT_MIN_TERMS);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut draw =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        let (state, action, w) = (draw(batch * sd), draw(batch * ad), draw(lib.len()));
+        let run = || {
+            let mut features = vec![0.0; batch * lib.len()];
+            let mut pred = vec![0.0; batch];
+            let mut grad = vec![0.0; batch * ad];
+            lib.evaluate(&state, &action, batch, &mut features).unwrap();
+            lib.predict(&w, &state, &action, batch, &mut pred).unwrap();
+            lib.action_gradient(&w, &state, &action, batch, &mut grad)
+                .unwrap();
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            (bits(&features), bits(&pred), bits(&grad))
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let one = run();
+        let two = pool.install(run);
+        assert!(one.0 == two.0, "features differ");
+        assert!(one.1 == two.1, "predictions differ");
+        assert!(one.2 == two.2, "action gradients differ");
+        // Rows differ from one another, so a half written at the wrong rows would show.
+        assert_ne!(one.1[0], one.1[batch - 1]);
     }
 
     #[test]
