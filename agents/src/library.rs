@@ -585,14 +585,14 @@ fn rows_in_halves(
     terms: usize,
     row: impl Fn(usize, &mut [f32]) + Sync,
 ) {
+    if width == 0 {
+        return;
+    }
     let run = |first: usize, out: &mut [f32]| {
         for (i, out_row) in out.chunks_exact_mut(width).enumerate() {
             row(first + i, out_row);
         }
     };
-    if width == 0 {
-        return;
-    }
     let rows = out.len() / width;
     if rows >= 2 && terms >= SPLIT_MIN_TERMS && lcrl_nn::on_pool_of_two_or_more() {
         let mid = rows / 2;
@@ -606,7 +606,7 @@ fn rows_in_halves(
 /// `x^p` by binary exponentiation: the multiplications of `f32::powi` (compiler-builtins'
 /// `__powisf2`) in the same order, so the same bits, but inlined. `powi` is an out-of-line
 /// call per factor, and the library's loops make hundreds of thousands of them per update
-/// (the north linac: 395 terms per row), which made them a tenth of Sparse-LC-TD3's update.
+/// (the north linac: 395 terms per row); `__powisf2` alone was 3 % of that update.
 #[inline]
 fn power(mut x: f32, mut p: u32) -> f32 {
     let mut r = 1.0f32;
