@@ -23,11 +23,11 @@
 //! weight gradient F, and input gradient F for every layer but the first; the actor
 //! loss's pass through a critic is forward F for every layer, input gradient F for layers
 //! after the first and 2·B·o·n for the first (action columns only). Where the problem's
-//! defaults pin the state inputs (`td3.state_input = false`: the north linac's TD3), the
-//! first layers' weight gradients count their free columns only, and the actor's first
-//! layer, all of whose inputs are pinned, no product (`Mlp::pin_inputs` skips them).
-//! Elementwise work (bias, activations, Adam, Polyak, copies, the library) is not counted
-//! but is in the time.
+//! defaults pin the state inputs (`td3.state_input = false`: every north-linac agent and
+//! 32d TD3), the first layers' weight gradients count their free columns only, and the
+//! actor's first layer, all of whose inputs are pinned, no product (`Mlp::pin_inputs` skips
+//! them). Elementwise work (bias, activations, Adam, Polyak, copies, the library) is not
+//! counted but is in the time.
 //!
 //! The floor is those FLOPs at this machine's single-thread sgemm rate, measured here:
 //! (a) at the rate of the dominant 256×256×256 product; (b) each product at the rate

@@ -194,8 +194,8 @@ fn sgemm(alpha: f32, a: View<'_>, b: View<'_>, beta: f32, c: &mut [f32], ldc: us
     // SAFETY: `View::new` checked that every (row, col) index of `a` and `b` lies inside its
     // slice and that the strides fit in isize; `c` holds exactly (m − 1)·ldc + n elements,
     // addressed row-major with strides (ldc, 1), ldc ≥ n and in isize (asserted above), which
-    // do not alias. The slices stay borrowed for the duration of
-    // the call, and `c` is borrowed mutably, so it cannot overlap `a` or `b`.
+    // do not alias. The slices stay borrowed for the duration of the call, and `c` is
+    // borrowed mutably, so it cannot overlap `a` or `b`.
     unsafe {
         matrixmultiply::sgemm(
             m,

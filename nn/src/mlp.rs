@@ -580,7 +580,7 @@ fn backprop(
             // for the columns not pinned, a block of columns each side of them.
             let x = &ws.acts[l][..batch * s.inputs];
             let skip = if l == 0 { net.pinned.clone() } else { 0..0 };
-            for cols in [0..skip.start, skip.end.max(skip.start)..s.inputs] {
+            for cols in [0..skip.start, skip.end..s.inputs] {
                 if cols.is_empty() {
                     continue;
                 }
