@@ -23,7 +23,7 @@ use lcrl_proto::{
 use tracing::{debug, error, info, warn};
 
 use crate::protection::{
-    DEFAULT_TOLERANCE, Protection, ProtectionError, SafeSettings, check_measurement,
+    DEFAULT_TOLERANCE, Fault, Protection, ProtectionError, SafeSettings, check_measurement,
 };
 use crate::simulator::{Simulator, SimulatorError};
 
@@ -104,6 +104,10 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 1024,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub max_actors: usize,
+    /// When the server stops, write what it did here as JSON: steps and resets applied,
+    /// refusals by reason, interlock trips, the largest change applied in one move.
+    #[arg(long, value_name = "FILE")]
+    pub stats_file: Option<PathBuf>,
 }
 
 pub fn parse_objective(s: &str) -> Result<Objective, String> {
@@ -161,6 +165,8 @@ struct Machine {
     voided: bool,
     /// The client this actor id's machine belongs to (its first), while its node lives.
     owner: Option<Origin>,
+    /// The observation now (what a read answers); `None` before the first reset.
+    obs: Option<Vec<f64>>,
 }
 
 /// Who sent a request: the iceoryx2 client port (set by iceoryx2, so a client cannot claim
@@ -198,7 +204,47 @@ fn put_back(
     let obs = machine.env.reset_to(state)?;
     machine.setting = simulator.setting_after_reset(&obs);
     machine.applied_at = now;
+    machine.obs = Some(obs);
     Ok(())
+}
+
+/// After a fault: put `machine` back at its last safe settings; what happened, for the
+/// refusal's message.
+fn restore_safe(machine: &mut Machine, simulator: &Simulator, actor: u64, now: Instant) -> String {
+    match machine.guard.safe_state().map(<[f64]>::to_vec) {
+        Some(state) => match put_back(machine, simulator, &state, now) {
+            Ok(()) => "the last safe settings are restored".to_string(),
+            Err(e) => {
+                error!(actor, "restoring the last safe settings failed: {e}");
+                format!("restoring the last safe settings failed: {e}")
+            }
+        },
+        None => "no safe settings are known to restore".to_string(),
+    }
+}
+
+/// The largest change of any component between two settings (0 without a previous one).
+fn largest_change(from: Option<&[f64]>, to: &[f64]) -> f64 {
+    from.map_or(0.0, |from| {
+        from.iter()
+            .zip(to)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    })
+}
+
+/// What an env-server did, for `--stats-file`: written once, when it stops.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct ServeRecord {
+    pub steps_applied: u64,
+    pub resets_applied: u64,
+    /// Refusals by status name (`change_limited`, `machine_fault`, …).
+    pub refused: std::collections::BTreeMap<String, u64>,
+    /// Moves (steps or resets) whose measurement tripped the energy interlock.
+    pub interlock_trips: u64,
+    /// The largest change of any action component in one move a client asked for and the
+    /// server applied (restores by the protection itself are not counted), in action units.
+    pub max_step_change_applied: f64,
 }
 
 /// The request logic of an env-server, without IPC.
@@ -210,6 +256,22 @@ pub struct EnvService {
     machines: HashMap<u64, Machine>,
     counters: StatusInfo,
     started: Instant,
+    /// Where a protected simulator's machines stand before any client moves them.
+    operating: Option<Vec<f64>>,
+    tally: Tally,
+}
+
+/// What the moves so far did, beyond the published counters.
+#[derive(Debug, Default)]
+struct Tally {
+    interlock_trips: u64,
+    max_step_change_applied: f64,
+}
+
+impl Tally {
+    fn moved(&mut self, from: Option<&[f64]>, to: &[f64]) {
+        self.max_step_change_applied = self.max_step_change_applied.max(largest_change(from, to));
+    }
 }
 
 /// A per-actor seed: the server's seed and the actor id mixed (splitmix64), so actors draw
@@ -278,6 +340,14 @@ impl EnvService {
             server_instance,
             ..StatusInfo::default()
         };
+        // A protected machine is one in operation: it is somewhere in band already, and no
+        // client's first request may jump it from nowhere.
+        let protected = protection.limits_moves() || config.energy_interlock.is_some();
+        let operating = if protected {
+            simulator.operating_state(config.seed)
+        } else {
+            None
+        };
         Ok(Self {
             simulator,
             protection,
@@ -286,7 +356,24 @@ impl EnvService {
             machines: HashMap::new(),
             counters,
             started: Instant::now(),
+            operating,
+            tally: Tally::default(),
         })
+    }
+
+    /// The record `--stats-file` writes.
+    pub fn record(&self) -> ServeRecord {
+        ServeRecord {
+            steps_applied: self.counters.steps_served,
+            resets_applied: self.counters.resets_served,
+            refused: Status::ALL
+                .iter()
+                .filter(|s| **s != Status::Ok && self.counters.count(**s) > 0)
+                .map(|s| (s.name().to_string(), self.counters.count(*s)))
+                .collect(),
+            interlock_trips: self.tally.interlock_trips,
+            max_step_change_applied: self.tally.max_step_change_applied,
+        }
     }
 
     pub fn spec(&self) -> &SpecInfo {
@@ -326,8 +413,10 @@ impl EnvService {
         if status == Status::Ok {
             match RequestKind::from_code(request.envelope.kind) {
                 Some(RequestKind::Step) => self.counters.steps_served += 1,
-                Some(_) => self.counters.resets_served += 1,
-                None => {}
+                Some(RequestKind::Reset | RequestKind::ResetTo) => {
+                    self.counters.resets_served += 1;
+                }
+                Some(RequestKind::Read) | None => {}
             }
         } else {
             let message = lcrl_proto::layout::read_text(&response.message);
@@ -400,6 +489,7 @@ impl EnvService {
             protection,
             machines,
             spec,
+            tally,
             ..
         } = self;
         let Some(machine) = machines.get_mut(&envelope.actor_id) else {
@@ -454,177 +544,20 @@ impl EnvService {
         machine.last_sequence = envelope.sequence;
         machine.guard.note_activity(now);
 
+        let mut moving = Move {
+            simulator,
+            protection,
+            spec,
+            tally,
+            envelope,
+            now,
+        };
         match kind {
             RequestKind::Reset | RequestKind::ResetTo => {
-                let since = now.saturating_duration_since(machine.applied_at);
-                let obs = if kind == RequestKind::Reset {
-                    // A random start is known only once applied, so under a change or rate
-                    // limit it cannot be checked: refused, as any move that may be too far.
-                    if protection.limits_moves()
-                        && machine.setting.is_some()
-                        && simulator.has_settings()
-                    {
-                        return refuse(
-                            Status::ChangeLimited,
-                            "a reset to a random start cannot be checked against the change and \
-                             rate limits before it is applied; nothing applied (reset_to a state \
-                             within the limits of the current setting)"
-                                .to_string(),
-                        );
-                    }
-                    // A simulator's reset cannot fail; any other machine's failure is its
-                    // fault, and no episode starts.
-                    match machine
-                        .env
-                        .reset((request.has_seed != 0).then_some(request.seed))
-                    {
-                        Ok(obs) => obs,
-                        Err(e) => return refuse(Status::MachineFault, e.to_string()),
-                    }
-                } else {
-                    if values.len() != simulator.state_dim() {
-                        return refuse(
-                            Status::WrongDimension,
-                            format!(
-                                "the state has {} components, this machine's has {}",
-                                values.len(),
-                                simulator.state_dim()
-                            ),
-                        );
-                    }
-                    // A non-finite state is the simulator's InvalidState, below.
-                    if values.iter().all(|v| v.is_finite())
-                        && let Some(to) = simulator.setting_of_state(values)
-                        && let Err(refusal) =
-                            protection.check_move(&to, machine.setting.as_deref(), Some(since))
-                    {
-                        return refuse(refusal.status(), format!("reset_to: {refusal}"));
-                    }
-                    match machine.env.reset_to(values) {
-                        Ok(obs) => obs,
-                        Err(e @ (EnvError::NonFinite { .. } | EnvError::OutOfRange { .. })) => {
-                            return refuse(Status::InvalidState, format!("{e}; nothing applied"));
-                        }
-                        Err(e @ EnvError::WrongLength { .. }) => {
-                            return refuse(Status::WrongDimension, e.to_string());
-                        }
-                        Err(e) => return refuse(Status::MachineFault, e.to_string()),
-                    }
-                };
-                machine.episode = Some(envelope.episode_id);
-                machine.voided = false;
-                machine.setting = simulator.setting_after_reset(&obs);
-                machine.applied_at = now;
-                // The start of an episode is the operator's configuration: safe by definition.
-                machine.guard.record_safe(simulator.state_of(&obs));
-                let mut response = EnvResponse::answer(&envelope, Status::Ok);
-                response.obs[..obs.len()].copy_from_slice(&obs);
-                response.obs_len = obs.len() as u32;
-                response
+                moving.reset(machine, request, kind == RequestKind::Reset, values)
             }
-            RequestKind::Step => {
-                if machine.voided {
-                    return refuse(
-                        Status::WatchdogRestored,
-                        "the watchdog returned this machine to its last safe settings after a silence; \
-                         reset to start a new episode"
-                            .to_string(),
-                    );
-                }
-                let Some(current) = machine.episode else {
-                    return refuse(
-                        Status::NotReset,
-                        "no episode running; reset first".to_string(),
-                    );
-                };
-                if envelope.episode_id != current {
-                    return refuse(
-                        Status::WrongEpisode,
-                        format!(
-                            "step for episode {}, the actor's current episode is {current}",
-                            envelope.episode_id
-                        ),
-                    );
-                }
-                let since = now.saturating_duration_since(machine.applied_at);
-                let applied =
-                    match protection.check_at(values, machine.setting.as_deref(), Some(since)) {
-                        Ok(applied) => applied,
-                        Err(refusal) => return refuse(refusal.status(), refusal.to_string()),
-                    };
-                let step = match machine.env.step(&applied) {
-                    Ok(step) => step,
-                    Err(EnvError::NotReset) => {
-                        return refuse(
-                            Status::NotReset,
-                            "the episode is over; reset first".to_string(),
-                        );
-                    }
-                    Err(e) => return refuse(Status::MachineFault, e.to_string()),
-                };
-                if step.reward.len() > MAX_OBJECTIVES
-                    || step.observables.len() > MAX_OBSERVABLES
-                    || step.next_obs.len() != spec.obs_dim
-                {
-                    return refuse(
-                        Status::MachineFault,
-                        "the simulator returned a step that does not fit".into(),
-                    );
-                }
-                machine.setting = Some(applied);
-                machine.applied_at = now;
-                let band = spec.constraint;
-                let measured = [
-                    ("next_obs", step.next_obs.as_slice()),
-                    ("reward", step.reward.as_slice()),
-                    ("observables", step.observables.as_slice()),
-                    ("constraint", std::slice::from_ref(&step.constraint)),
-                ];
-                if let Err(fault) =
-                    check_measurement(&measured, &band, spec.protection.energy_interlock_margin)
-                {
-                    // The step was applied: put the machine back where it was last safe,
-                    // and end the episode.
-                    let restore = match machine.guard.safe_state().map(<[f64]>::to_vec) {
-                        Some(state) => match put_back(machine, simulator, &state, now) {
-                            Ok(()) => "the last safe settings are restored".to_string(),
-                            Err(e) => {
-                                error!(
-                                    actor = envelope.actor_id,
-                                    "restoring the last safe settings failed: {e}"
-                                );
-                                format!("restoring the last safe settings failed: {e}")
-                            }
-                        },
-                        None => "no safe settings are known to restore".to_string(),
-                    };
-                    machine.episode = None;
-                    return refuse(
-                        Status::MachineFault,
-                        format!("{fault}; {restore}; reset to start a new episode"),
-                    );
-                }
-                if step
-                    .observables
-                    .get(band.observable)
-                    .is_some_and(|&o| o >= band.lower && o <= band.upper)
-                {
-                    machine
-                        .guard
-                        .record_safe(simulator.state_of(&step.next_obs));
-                }
-                let mut response = EnvResponse::answer(&envelope, Status::Ok);
-                response.obs[..step.next_obs.len()].copy_from_slice(&step.next_obs);
-                response.obs_len = step.next_obs.len() as u32;
-                response.reward[..step.reward.len()].copy_from_slice(&step.reward);
-                response.reward_len = step.reward.len() as u32;
-                response.observables[..step.observables.len()].copy_from_slice(&step.observables);
-                response.observables_len = step.observables.len() as u32;
-                response.constraint = step.constraint;
-                response.terminated = u32::from(step.terminated);
-                response.truncated = u32::from(step.truncated);
-                response
-            }
+            RequestKind::Step => moving.step(machine, values),
+            RequestKind::Read => moving.read(machine),
         }
     }
 
@@ -667,19 +600,24 @@ impl EnvService {
             .make_env(actor_seed(self.config.seed, actor))
             .map_err(|e| Box::new(self.refuse(envelope, Status::MachineFault, e)))?;
         info!(actor, "new actor");
-        self.machines.insert(
-            actor,
-            Machine {
-                env,
-                episode: None,
-                last_sequence: 0,
-                setting: None,
-                applied_at: now,
-                guard: SafeSettings::new(now),
-                voided: false,
-                owner: None,
-            },
-        );
+        let mut machine = Machine {
+            env,
+            episode: None,
+            last_sequence: 0,
+            setting: None,
+            applied_at: now,
+            guard: SafeSettings::new(now),
+            voided: false,
+            owner: None,
+            obs: None,
+        };
+        if let Some(state) = &self.operating {
+            // In band by construction (Simulator::operating_state): the first safe setting.
+            put_back(&mut machine, &self.simulator, state, now)
+                .map_err(|e| Box::new(self.refuse(envelope, Status::MachineFault, e)))?;
+            machine.guard.record_safe(state.clone());
+        }
+        self.machines.insert(actor, machine);
         Ok(())
     }
 
@@ -721,6 +659,247 @@ impl EnvService {
     }
 }
 
+/// Whether the band's observable lies in the band.
+fn in_band(band: &Band, observables: &[f64]) -> bool {
+    observables
+        .get(band.observable)
+        .is_some_and(|&o| o >= band.lower && o <= band.upper)
+}
+
+/// One request's handling: what it reads beside its machine, and what it counts.
+struct Move<'a> {
+    simulator: &'a Simulator,
+    protection: &'a Protection,
+    spec: &'a SpecInfo,
+    tally: &'a mut Tally,
+    envelope: Envelope,
+    now: Instant,
+}
+
+impl Move<'_> {
+    fn refuse(&self, status: Status, reason: impl std::fmt::Display) -> EnvResponse {
+        EnvResponse::refusal(
+            &self.envelope,
+            status,
+            &format!("env-server {}: {reason}", self.spec.problem),
+        )
+    }
+
+    /// Check what a move measured; on a fault (the move was applied) put the machine back
+    /// at its last safe settings and end the episode.
+    fn check_measured(
+        &mut self,
+        machine: &mut Machine,
+        what: &str,
+        measured: &[(&'static str, &[f64])],
+    ) -> Result<(), EnvResponse> {
+        let margin = self.spec.protection.energy_interlock_margin;
+        let Err(fault) = check_measurement(measured, &self.spec.constraint, margin) else {
+            return Ok(());
+        };
+        if matches!(fault, Fault::Interlock { .. }) {
+            self.tally.interlock_trips += 1;
+        }
+        let restore = restore_safe(machine, self.simulator, self.envelope.actor_id, self.now);
+        machine.episode = None;
+        Err(self.refuse(
+            Status::MachineFault,
+            format!("{what}{fault}; {restore}; reset to start a new episode"),
+        ))
+    }
+
+    /// A reset (`random`) or reset_to: a move like any other, limited before it is applied
+    /// and measured and interlocked after. Only a measured in-band start is a safe setting.
+    fn reset(
+        &mut self,
+        machine: &mut Machine,
+        request: &EnvRequest,
+        random: bool,
+        values: &[f64],
+    ) -> EnvResponse {
+        let since = self.now.saturating_duration_since(machine.applied_at);
+        let (simulator, protection) = (self.simulator, self.protection);
+        let obs = if random {
+            // A random start is known only once applied, so under a change or rate limit it
+            // cannot be checked: refused, as any move that may be too far.
+            if protection.limits_moves() && machine.setting.is_some() && simulator.has_settings() {
+                return self.refuse(
+                    Status::ChangeLimited,
+                    "a reset to a random start cannot be checked against the change and rate \
+                     limits before it is applied; nothing applied (read the machine and \
+                     reset_to its setting, then step within the limits)",
+                );
+            }
+            // A simulator's reset cannot fail; any other machine's failure is its fault,
+            // and no episode starts.
+            match machine
+                .env
+                .reset((request.has_seed != 0).then_some(request.seed))
+            {
+                Ok(obs) => obs,
+                Err(e) => return self.refuse(Status::MachineFault, e),
+            }
+        } else {
+            if values.len() != simulator.state_dim() {
+                return self.refuse(
+                    Status::WrongDimension,
+                    format_args!(
+                        "the state has {} components, this machine's has {}",
+                        values.len(),
+                        simulator.state_dim()
+                    ),
+                );
+            }
+            // A non-finite state is the simulator's InvalidState, below.
+            if values.iter().all(|v| v.is_finite())
+                && let Some(to) = simulator.setting_of_state(values)
+                && let Err(refusal) =
+                    protection.check_move(&to, machine.setting.as_deref(), Some(since))
+            {
+                return self.refuse(refusal.status(), format_args!("reset_to: {refusal}"));
+            }
+            match machine.env.reset_to(values) {
+                Ok(obs) => obs,
+                Err(e @ (EnvError::NonFinite { .. } | EnvError::OutOfRange { .. })) => {
+                    return self.refuse(Status::InvalidState, format_args!("{e}; nothing applied"));
+                }
+                Err(e @ EnvError::WrongLength { .. }) => {
+                    return self.refuse(Status::WrongDimension, e);
+                }
+                Err(e) => return self.refuse(Status::MachineFault, e),
+            }
+        };
+        let before = machine.setting.take();
+        machine.setting = simulator.setting_after_reset(&obs);
+        machine.applied_at = self.now;
+        if let Some(to) = &machine.setting {
+            self.tally.moved(before.as_deref(), to);
+        }
+        let state = simulator.state_of(&obs);
+        let mut response = EnvResponse::answer(&self.envelope, Status::Ok);
+        response.obs[..obs.len()].copy_from_slice(&obs);
+        response.obs_len = obs.len() as u32;
+        machine.obs = Some(obs);
+        match simulator.measure_state(&state) {
+            Some((observables, constraint)) => {
+                let measured = [
+                    ("observables", observables.as_slice()),
+                    ("constraint", std::slice::from_ref(&constraint)),
+                ];
+                if let Err(refusal) = self.check_measured(machine, "reset: ", &measured) {
+                    return refusal;
+                }
+                if in_band(&self.spec.constraint, &observables) {
+                    machine.guard.record_safe(state);
+                }
+            }
+            // Nothing to measure before a step (Pendulum): the start is what the watchdog
+            // can return to.
+            None => machine.guard.record_safe(state),
+        }
+        machine.episode = Some(self.envelope.episode_id);
+        machine.voided = false;
+        response
+    }
+
+    fn step(&mut self, machine: &mut Machine, values: &[f64]) -> EnvResponse {
+        if machine.voided {
+            return self.refuse(
+                Status::WatchdogRestored,
+                "the watchdog returned this machine to its last safe settings after a silence; \
+                 reset to start a new episode",
+            );
+        }
+        let Some(current) = machine.episode else {
+            return self.refuse(Status::NotReset, "no episode running; reset first");
+        };
+        if self.envelope.episode_id != current {
+            return self.refuse(
+                Status::WrongEpisode,
+                format_args!(
+                    "step for episode {}, the actor's current episode is {current}",
+                    self.envelope.episode_id
+                ),
+            );
+        }
+        let since = self.now.saturating_duration_since(machine.applied_at);
+        let applied =
+            match self
+                .protection
+                .check_at(values, machine.setting.as_deref(), Some(since))
+            {
+                Ok(applied) => applied,
+                Err(refusal) => return self.refuse(refusal.status(), refusal),
+            };
+        let step = match machine.env.step(&applied) {
+            Ok(step) => step,
+            Err(EnvError::NotReset) => {
+                return self.refuse(Status::NotReset, "the episode is over; reset first");
+            }
+            Err(e) => return self.refuse(Status::MachineFault, e),
+        };
+        if step.reward.len() > MAX_OBJECTIVES
+            || step.observables.len() > MAX_OBSERVABLES
+            || step.next_obs.len() != self.spec.obs_dim
+        {
+            return self.refuse(
+                Status::MachineFault,
+                "the simulator returned a step that does not fit",
+            );
+        }
+        self.tally.moved(machine.setting.as_deref(), &applied);
+        machine.setting = Some(applied);
+        machine.applied_at = self.now;
+        machine.obs = Some(step.next_obs.clone());
+        let measured = [
+            ("next_obs", step.next_obs.as_slice()),
+            ("reward", step.reward.as_slice()),
+            ("observables", step.observables.as_slice()),
+            ("constraint", std::slice::from_ref(&step.constraint)),
+        ];
+        if let Err(refusal) = self.check_measured(machine, "", &measured) {
+            return refusal;
+        }
+        if in_band(&self.spec.constraint, &step.observables) {
+            machine
+                .guard
+                .record_safe(self.simulator.state_of(&step.next_obs));
+        }
+        let mut response = EnvResponse::answer(&self.envelope, Status::Ok);
+        response.obs[..step.next_obs.len()].copy_from_slice(&step.next_obs);
+        response.obs_len = step.next_obs.len() as u32;
+        response.reward[..step.reward.len()].copy_from_slice(&step.reward);
+        response.reward_len = step.reward.len() as u32;
+        response.observables[..step.observables.len()].copy_from_slice(&step.observables);
+        response.observables_len = step.observables.len() as u32;
+        response.constraint = step.constraint;
+        response.terminated = u32::from(step.terminated);
+        response.truncated = u32::from(step.truncated);
+        response
+    }
+
+    /// Where the machine is and what it measures there; nothing moves.
+    fn read(&self, machine: &Machine) -> EnvResponse {
+        let Some(obs) = machine.obs.as_deref() else {
+            return self.refuse(
+                Status::NotReset,
+                "nothing to read: this machine was never reset",
+            );
+        };
+        let mut response = EnvResponse::answer(&self.envelope, Status::Ok);
+        response.obs[..obs.len()].copy_from_slice(obs);
+        response.obs_len = obs.len() as u32;
+        if let Some((observables, constraint)) =
+            self.simulator.measure_state(&self.simulator.state_of(obs))
+        {
+            response.observables[..observables.len()].copy_from_slice(&observables);
+            response.observables_len = observables.len() as u32;
+            response.constraint = constraint;
+        }
+        response
+    }
+}
+
 /// A number that differs between server starts, so clients can tell a restarted server.
 fn server_instance() -> u64 {
     let nanos = std::time::SystemTime::now()
@@ -749,6 +928,10 @@ pub fn serve(args: &ServeArgs, shutdown: Option<&AtomicBool>) -> Result<(), Serv
         max_actors: args.max_actors,
     };
     let mut service = EnvService::new(simulator, config, server_instance())?;
+    // A path that cannot be written is bad input now, not a lost record at the end.
+    if let Some(path) = &args.stats_file {
+        write_record(path, &service.record())?;
+    }
     let names = EnvServiceNames::new(&run, &args.problem)?;
     let served = serve_on(&run, &names, &mut service, shutdown);
     // Every port and the node are gone now: clean the run's leftovers if we were its last
@@ -758,10 +941,26 @@ pub fn serve(args: &ServeArgs, shutdown: Option<&AtomicBool>) -> Result<(), Serv
         Ok(alive) => debug!(run = %run, alive, "other processes of the run are still alive"),
         Err(e) => warn!(run = %run, "cleaning up the run: {e}"),
     }
+    // Written however serving ended: the record of what was applied matters most after a
+    // failure.
+    if let Some(path) = &args.stats_file {
+        write_record(path, &service.record())?;
+    }
     let reason = served?;
     info!(reason, "env-server stopped");
     log_summary(&service.status(Instant::now()));
     Ok(())
+}
+
+/// Write `record` to `path` as one JSON object, atomically (a reader never sees half).
+fn write_record(path: &std::path::Path, record: &ServeRecord) -> Result<(), ServeError> {
+    let failed = |e: &dyn std::fmt::Display| {
+        ServeError::BadOption(format!("--stats-file {}: {e}", path.display()))
+    };
+    let text = serde_json::to_string_pretty(record).map_err(|e| failed(&e))?;
+    let partial = path.with_extension("json.partial");
+    std::fs::write(&partial, text + "\n").map_err(|e| failed(&e))?;
+    std::fs::rename(&partial, path).map_err(|e| failed(&e))
 }
 
 /// Serve until a signal or `shutdown`; returns why it stopped. The iceoryx2 node and ports
@@ -1001,7 +1200,7 @@ mod tests {
         }
         fn envelope(&mut self, kind: RequestKind) -> Envelope {
             self.sequence += 1;
-            if kind != RequestKind::Step {
+            if matches!(kind, RequestKind::Reset | RequestKind::ResetTo) {
                 self.episode += 1;
             }
             Envelope::request(kind, self.id, self.episode, self.sequence)
@@ -1017,6 +1216,12 @@ mod tests {
         fn reset_to(&mut self, s: &mut EnvService, state: &[f64]) -> EnvResponse {
             let r = EnvRequest::with_values(self.envelope(RequestKind::ResetTo), state).unwrap();
             s.handle(&r, Instant::now())
+        }
+        fn read(&mut self, s: &mut EnvService) -> EnvResponse {
+            s.handle(
+                &EnvRequest::new(self.envelope(RequestKind::Read)),
+                Instant::now(),
+            )
         }
         fn reset_to_at(&mut self, s: &mut EnvService, state: &[f64], now: Instant) -> EnvResponse {
             let r = EnvRequest::with_values(self.envelope(RequestKind::ResetTo), state).unwrap();
@@ -1207,7 +1412,8 @@ mod tests {
             },
         );
         let mut a = Actor::new(1);
-        a.reset_to(&mut s, &[0.5; 8]);
+        place(&mut s, 1, &[0.5; 8], Instant::now());
+        assert_eq!(status(&a.reset_to(&mut s, &[0.5; 8])), Status::Ok);
         let far = [0.5, 0.5, 0.5, 0.75, 0.5, 0.5, 0.5, 0.5];
         let r = a.step(&mut s, &far);
         assert_eq!(status(&r), Status::ChangeLimited);
@@ -1217,6 +1423,16 @@ mod tests {
         // The reference moved with the applied step: 0.55 + 0.09 passes, 0.55 - 0.2 does not.
         assert_eq!(status(&a.step(&mut s, &[0.64; 8])), Status::Ok);
         assert_eq!(status(&a.step(&mut s, &[0.44; 8])), Status::ChangeLimited);
+    }
+
+    /// Put actor `id`'s machine at `state`, as if earlier moves had brought it there (a
+    /// protected machine starts at its operating setting, far from most test states).
+    fn place(s: &mut EnvService, id: u64, state: &[f64], now: Instant) {
+        let mut probe = Actor::new(id);
+        assert_eq!(status(&probe.read(s)), Status::Ok);
+        let machine = s.machines.get_mut(&id).unwrap();
+        put_back(machine, &s.simulator, state, now).unwrap();
+        machine.last_sequence = 0;
     }
 
     /// Energy of configuration `a` on 8d, from the simulator directly.
@@ -1264,7 +1480,7 @@ mod tests {
     }
 
     #[test]
-    fn watchdog_falls_back_to_the_episode_start_without_a_safe_step() {
+    fn watchdog_falls_back_to_an_in_band_start_never_to_an_out_of_band_one() {
         let silence = Duration::from_millis(50);
         let mut s = service(
             "8d",
@@ -1273,13 +1489,22 @@ mod tests {
                 ..ServiceConfig::default()
             },
         );
-        let start = [-0.2; 8];
+        let band = s.spec().constraint;
+        let (start, outside) = ([0.0; 8], [-0.2; 8]);
+        assert!(band.lower <= energy_8d(&start) && energy_8d(&start) <= band.upper);
+        assert!(energy_8d(&outside) < band.lower, "test premise");
         let mut a = Actor::new(4);
         let t0 = Instant::now();
         a.reset_to(&mut s, &start);
         assert_eq!(status(&a.step_at(&mut s, &[1.0; 8], t0)), Status::Ok);
         assert_eq!(s.watchdog(t0 + silence), 1);
         assert_eq!(s.machines[&4].setting.as_deref(), Some(&start[..]));
+        // A reset target is not safe for being one: out of band, it is never restored to.
+        let mut c = Actor::new(6);
+        c.reset_to(&mut s, &outside);
+        assert_eq!(status(&c.step_at(&mut s, &[1.0; 8], t0)), Status::Ok);
+        assert_eq!(s.watchdog(t0 + silence), 0);
+        assert_eq!(s.machines[&6].setting.as_deref(), Some(&[1.0; 8][..]));
         // A silent actor that never reset has nothing to restore.
         let mut b = Actor::new(5);
         assert_eq!(status(&b.step_at(&mut s, &[0.0; 8], t0)), Status::NotReset);
@@ -1320,9 +1545,12 @@ mod tests {
             ..ServiceConfig::default()
         });
         let mut a = Actor::new(1);
-        // A new machine has no setting yet: its first start is free.
-        assert_eq!(status(&a.reset(&mut s, Some(3))), Status::Ok);
-        let start = s.machines[&1].setting.clone().unwrap();
+        // A protected machine is in operation before any client: its first start is not
+        // free, and it is where the machine stands.
+        assert_eq!(status(&a.reset(&mut s, Some(3))), Status::ChangeLimited);
+        let start = a.read(&mut s).obs[..8].to_vec();
+        assert_eq!(s.machines[&1].setting.as_deref(), Some(&start[..]));
+        assert_eq!(status(&a.reset_to(&mut s, &start)), Status::Ok);
         let far = a.reset_to(&mut s, &[1.0; 8]);
         assert_eq!(status(&far), Status::ChangeLimited, "{}", text(&far));
         assert!(text(&far).contains("reset_to"), "{}", text(&far));
@@ -1347,6 +1575,94 @@ mod tests {
         assert_eq!(status(&b.reset(&mut p, None)), Status::Ok);
     }
 
+    /// The energy the machine of `id` stands at now, from the simulator directly.
+    fn energy_now(s: &EnvService, id: u64) -> f64 {
+        energy_8d(s.machines[&id].setting.as_deref().unwrap())
+    }
+
+    #[test]
+    fn a_new_actor_id_gets_no_free_jump_on_a_protected_machine() {
+        let mut s = limited(ServiceConfig {
+            max_step_change: Some(0.05),
+            max_actors: 1,
+            ..ServiceConfig::default()
+        });
+        let band = s.spec().constraint;
+        let mut first = Actor::new(1);
+        let operating = first.read(&mut s).obs[..8].to_vec();
+        assert!(band.lower <= energy_now(&s, 1) && energy_now(&s, 1) <= band.upper);
+        // A new id's first reset_to is a move from where the machine stands.
+        let jump = first.reset_to(&mut s, &[0.6; 8]);
+        assert_eq!(status(&jump), Status::ChangeLimited, "{}", text(&jump));
+        // A new id after the idle one is evicted: the same, not a free 1.8 jump.
+        let later = Instant::now() + ACTOR_IDLE_EVICTION;
+        let mut other = Actor::new(7);
+        let r = other.reset_to_at(&mut s, &[-0.9; 8], later);
+        assert_eq!(status(&r), Status::ChangeLimited, "{}", text(&r));
+        assert_eq!(s.machines[&7].setting.as_deref(), Some(&operating[..]));
+        // Every id's machine starts at the same operating setting.
+        assert_eq!(other.read(&mut s).obs[..8], operating[..]);
+    }
+
+    #[test]
+    fn resets_cannot_walk_the_machine_past_the_energy_interlock() {
+        let mut s = limited(ServiceConfig {
+            max_step_change: Some(0.1),
+            energy_interlock: Some(0.0),
+            ..ServiceConfig::default()
+        });
+        let band = s.spec().constraint;
+        let mut a = Actor::new(1);
+        let mut target = a.read(&mut s).obs[..8].to_vec();
+        assert_eq!(status(&a.reset_to(&mut s, &target)), Status::Ok);
+        let mut faults = 0;
+        for _ in 0..12 {
+            let in_band_before = s.machines[&1].setting.clone().unwrap();
+            target.iter_mut().for_each(|x| *x = (*x + 0.09).min(1.0));
+            let r = a.reset_to(&mut s, &target);
+            let energy = energy_now(&s, 1);
+            // Whatever the answer, the machine is never left outside the band.
+            assert!(
+                band.lower <= energy && energy <= band.upper,
+                "{energy} MeV after {:?}: {}",
+                status(&r),
+                text(&r)
+            );
+            if status(&r) == Status::MachineFault {
+                faults += 1;
+                assert!(text(&r).contains("interlock"), "{}", text(&r));
+                // Back at the last measured in-band setting, not at a reset target.
+                assert_eq!(s.machines[&1].setting.as_ref(), Some(&in_band_before));
+                target = in_band_before;
+            }
+        }
+        assert!(faults > 0, "the walk never reached the interlock");
+        assert_eq!(s.record().interlock_trips, faults);
+        assert!(s.record().max_step_change_applied <= 0.1);
+    }
+
+    #[test]
+    fn a_read_moves_nothing_and_measures_what_a_step_would() {
+        let mut s = limited(ServiceConfig::default());
+        let mut a = Actor::new(1);
+        assert_eq!(
+            status(&a.read(&mut s)),
+            Status::NotReset,
+            "nothing to read yet"
+        );
+        let start = [0.2; 8];
+        a.reset_to(&mut s, &start);
+        let read = a.read(&mut s);
+        assert_eq!(status(&read), Status::Ok);
+        assert_eq!(read.obs[..8], start[..]);
+        let stepped = a.step(&mut s, &start);
+        assert_eq!(status(&stepped), Status::Ok, "the read kept the episode");
+        assert_eq!(read.observables[..3], stepped.observables[..3]);
+        assert_eq!(read.constraint, stepped.constraint);
+        let counts = s.status(Instant::now());
+        assert_eq!((counts.resets_served, counts.steps_served), (1, 1));
+    }
+
     fn text(r: &EnvResponse) -> String {
         lcrl_proto::layout::read_text(&r.message)
     }
@@ -1359,6 +1675,7 @@ mod tests {
         });
         let mut a = Actor::new(1);
         let t0 = Instant::now();
+        place(&mut s, 1, &[-1.0; 8], t0);
         assert_eq!(status(&a.reset_to_at(&mut s, &[-1.0; 8], t0)), Status::Ok);
         // 0.1 needs 100 ms at 1 per second.
         let ms = |m| t0 + Duration::from_millis(m);
@@ -1398,7 +1715,7 @@ mod tests {
             "test premise: all-max gradients above the band and its margin"
         );
         let mut a = Actor::new(3);
-        a.reset_to(&mut s, &[0.3; 8]);
+        a.reset_to(&mut s, &safe);
         assert_eq!(status(&a.step(&mut s, &safe)), Status::Ok);
         let r = a.step(&mut s, &unsafe_);
         assert_eq!(status(&r), Status::MachineFault, "{}", text(&r));
@@ -1473,8 +1790,8 @@ mod tests {
         let r = a.step(&mut s, &[0.2; 8]);
         assert_eq!(status(&r), Status::MachineFault, "{}", text(&r));
         assert!(text(&r).contains("observables[0] = NaN"), "{}", text(&r));
-        // Back at the episode's start, its last safe state.
-        assert_eq!(s.machines[&4].setting.as_deref(), Some(&[0.1; 8][..]));
+        // Back at the last in-band step's setting: the episode's start is out of band.
+        assert_eq!(s.machines[&4].setting.as_deref(), Some(&safe[..]));
         assert_eq!(s.status(Instant::now()).steps_served, 1);
     }
 

@@ -125,6 +125,60 @@ impl Simulator {
     pub fn has_settings(&self) -> bool {
         matches!(self.kind, Kind::Cebaf { .. })
     }
+
+    /// What the machine measures standing at `state`, without a step: the observables and
+    /// the constraint's value there (CEBAF: energy, heat and trip at those gradients). A
+    /// pendulum's observables belong to a step, so it has none. `None` also for a state of
+    /// the wrong length.
+    pub fn measure_state(&self, state: &[f64]) -> Option<(Vec<f64>, f64)> {
+        match &self.kind {
+            Kind::Cebaf { problem, linac } if state.len() == linac.len() => {
+                let g = linac.gradients_from_actions(state);
+                let energy = linac.energy(&g);
+                Some((
+                    vec![energy, linac.heat(&g), linac.trip_rate(&g)],
+                    problem.band().value(energy),
+                ))
+            }
+            _ => None,
+        }
+    }
+
+    /// Where a protected machine stands before any client moves it: a setting in operation,
+    /// the energy at the middle of its band. Drawn from `seed` (a start of the unit ball
+    /// like every reset's), then shifted along the all-ones direction until the energy is
+    /// centred; every actor id gets the same one. `None` for Pendulum, which has no setting,
+    /// and for a table that cannot reach the band at all.
+    pub fn operating_state(&self, seed: u64) -> Option<Vec<f64>> {
+        let Kind::Cebaf { problem, linac } = &self.kind else {
+            return None;
+        };
+        let start = build(&self.kind, self.objective, seed)
+            .ok()?
+            .reset(None)
+            .ok()?;
+        let band = problem.band();
+        let target = 0.5 * (band.lower + band.upper);
+        let shifted =
+            |t: f64| -> Vec<f64> { start.iter().map(|a| (a + t).clamp(-1.0, 1.0)).collect() };
+        let energy = |t: f64| linac.energy(&linac.gradients_from_actions(&shifted(t)));
+        // Every component saturates at t = ±2, and the energy rises with every gradient:
+        // bisection on t finds the centre whenever the band is reachable.
+        let (mut lo, mut hi) = (-2.0, 2.0);
+        if !(energy(lo) <= target && target <= energy(hi)) {
+            return None;
+        }
+        for _ in 0..100 {
+            let mid = 0.5 * (lo + hi);
+            if energy(mid) < target {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let state = shifted(0.5 * (lo + hi));
+        band.contains(energy(0.5 * (lo + hi))).then_some(state)
+    }
 }
 
 fn build(kind: &Kind, objective: Objective, seed: u64) -> Result<Box<dyn Env>, EnvError> {
@@ -139,6 +193,38 @@ fn build(kind: &Kind, objective: Objective, seed: u64) -> Result<Box<dyn Env>, E
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_operating_state_is_in_band_seeded_and_measured_as_a_step_would() {
+        for name in ["8d", "16d", "32d", "north-linac"] {
+            let s = Simulator::new(name, None, None).unwrap();
+            let state = s.operating_state(7).unwrap();
+            assert_eq!(
+                state,
+                s.operating_state(7).unwrap(),
+                "{name}: not reproducible"
+            );
+            assert_ne!(state, s.operating_state(8).unwrap(), "{name}: not seeded");
+            let (observables, constraint) = s.measure_state(&state).unwrap();
+            let band = s.spec().constraint;
+            assert!(
+                band.contains(observables[0]),
+                "{name}: {observables:?} out of {band:?}"
+            );
+            assert_eq!(constraint, 0.0);
+            // A step to the same setting measures the same numbers.
+            let mut env = s.make_env(0).unwrap();
+            env.reset_to(&state).unwrap();
+            let step = env.step(&state).unwrap();
+            assert_eq!(step.observables, observables, "{name}");
+        }
+        assert!(
+            Simulator::new("pendulum", None, None)
+                .unwrap()
+                .operating_state(0)
+                .is_none()
+        );
+    }
 
     #[test]
     fn every_known_problem_builds_with_its_default_objective() {

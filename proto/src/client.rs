@@ -331,6 +331,13 @@ impl EnvClient {
         Ok(self.reply.clone())
     }
 
+    /// Read the machine without moving it: the observation now (CEBAF: the setting in
+    /// action units) and the observables measured there. The episode stays as it is.
+    pub fn read(&mut self) -> Result<Reply, ClientError> {
+        let envelope = self.next_envelope(RequestKind::Read, self.episode_id);
+        self.accepted(EnvRequest::new(envelope)).cloned()
+    }
+
     /// Apply `action` in the current episode.
     pub fn step(&mut self, action: &[f64]) -> Result<Reply, ClientError> {
         self.step_reply(action).cloned()

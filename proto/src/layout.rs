@@ -16,8 +16,10 @@ use iceoryx2::prelude::ZeroCopySend;
 /// The protocol version this crate speaks. Every request and every published message carries
 /// it; a server answers a request of another version with [`Status::VersionMismatch`].
 /// Bump it whenever a layout or a meaning below changes (v2: `EnvRequest::client_node`,
-/// the rate limit and energy interlock in `EnvSpecMsg`, [`Status::ActorInUse`]).
-pub const PROTOCOL_VERSION: u32 = 2;
+/// the rate limit and energy interlock in `EnvSpecMsg`, [`Status::ActorInUse`]; v3:
+/// [`RequestKind::Read`], resets measured and interlocked like steps, a protected simulator
+/// starting at an in-band setting).
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Capacity of every state, observation and action array: the north linac (197 cavities)
 /// with room to spare. A larger problem is refused when its spec is encoded.
@@ -44,6 +46,10 @@ pub enum RequestKind {
     ResetTo = 2,
     /// Apply the action in `values[..len]`.
     Step = 3,
+    /// Read the machine without moving it: the observation now (on a machine whose state is
+    /// its setting, such as CEBAF, the setting in action units) and the observables measured
+    /// there. Changes no episode and no counter of the protection.
+    Read = 4,
 }
 
 impl RequestKind {
@@ -52,6 +58,7 @@ impl RequestKind {
             1 => Some(Self::Reset),
             2 => Some(Self::ResetTo),
             3 => Some(Self::Step),
+            4 => Some(Self::Read),
             _ => None,
         }
     }
@@ -61,6 +68,7 @@ impl RequestKind {
             Self::Reset => "reset",
             Self::ResetTo => "reset_to",
             Self::Step => "step",
+            Self::Read => "read",
         }
     }
 }
@@ -490,7 +498,12 @@ mod tests {
         names.dedup();
         assert_eq!(names.len(), Status::ALL.len());
         assert_eq!(Status::from_code(99), None);
-        for k in [RequestKind::Reset, RequestKind::ResetTo, RequestKind::Step] {
+        for k in [
+            RequestKind::Reset,
+            RequestKind::ResetTo,
+            RequestKind::Step,
+            RequestKind::Read,
+        ] {
             assert_eq!(RequestKind::from_code(k as u32), Some(k));
         }
         assert_eq!(RequestKind::from_code(0), None);

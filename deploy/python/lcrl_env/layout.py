@@ -12,7 +12,7 @@ import ctypes
 import enum
 from typing import Sequence
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MAX_DIM = 256
 MAX_OBSERVABLES = 8
 MAX_OBJECTIVES = 4
@@ -32,6 +32,8 @@ class RequestKind(enum.IntEnum):
     RESET = 1
     RESET_TO = 2
     STEP = 3
+    # Read the machine without moving it (the observation and observables now).
+    READ = 4
 
 
 class Status(enum.IntEnum):

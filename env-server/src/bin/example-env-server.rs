@@ -207,6 +207,12 @@ fn answer(
             response.constraint = penalty;
             response.terminated = 1;
         }
+        // Where the knobs are, nothing moved (what a real machine reads off its readbacks).
+        RequestKind::Read => {
+            let [a0, a1] = actor.knobs;
+            response.observables[0] = 10.0 + a0 + 2.0 * a1;
+            response.observables_len = 1;
+        }
     }
     response.obs[..KNOBS].copy_from_slice(&actor.knobs);
     response.obs_len = KNOBS as u32;
