@@ -12,6 +12,7 @@
 pub mod frozen;
 pub mod mailbox;
 pub mod process;
+pub mod ramp;
 pub mod remote;
 
 use lcrl_nn::Mlp;

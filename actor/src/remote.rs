@@ -16,6 +16,7 @@ use lcrl_proto::runtime::{
 };
 use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo};
 
+use crate::ramp::{RampPlan, largest_change};
 use crate::{Adder, TransitionView};
 
 thread_local! {
@@ -166,6 +167,17 @@ pub enum Rejoin {
 /// A failed round trip is [`EnvError::Remote`] with the connection's [`ClientError`] in it
 /// ([`client_error`] gets it back). After a failed reset no episode runs: a step before the
 /// next successful reset is [`EnvError::NotReset`], and nothing is sent.
+///
+/// On a protected machine (the server advertises a change or rate limit, or an energy
+/// interlock) whose state is its setting (CEBAF), the env moves it as an operator would:
+/// - a reset starts the episode where the machine stands (a read, then `reset_to` that
+///   setting; the seed is not used), and `reset_to` ramps there first;
+/// - a step ramps from the setting now to the action ([`crate::ramp`]): every intermediate
+///   setting is a step the server applies and measures, and the last one is the step
+///   returned. The intermediate steps are kept for the caller ([`RemoteEnv::ramp_steps`]).
+///
+/// A ramp stops at the first refusal or fault, which is returned: the machine is then at
+/// the last setting the server applied, or back at its last safe one.
 pub struct RemoteEnv {
     spec: EnvSpec,
     /// The spec as the server published it, to compare a restarted server's with.
@@ -181,6 +193,25 @@ pub struct RemoteEnv {
     first_seed: Option<u64>,
     /// The last reset (or reset_to) failed: there is no episode to step.
     reset_failed: bool,
+    /// `Some` on a protected machine with settings: how this env moves it.
+    ramp: Option<RampPlan>,
+    /// The setting the server last applied (on a protected machine), and when we heard.
+    setting: Option<(Vec<f64>, Instant)>,
+    /// The intermediate steps of the last step's ramp: the setting sent and the step.
+    ramp_steps: Vec<(Vec<f64>, Step)>,
+    /// Settings the server applied by steps, ramps included.
+    machine_steps: u64,
+}
+
+/// How a client moves the machine `info` describes: `Some` when it is protected and its
+/// state is its setting (the observation is then the setting, in action units).
+fn ramp_plan(info: &SpecInfo) -> Option<RampPlan> {
+    let p = &info.protection;
+    let protected = p.max_step_change.is_some()
+        || p.max_change_per_s.is_some()
+        || p.energy_interlock_margin.is_some();
+    let has_settings = info.state_dim == info.action_dim && info.obs_dim == info.action_dim;
+    (protected && has_settings).then(|| RampPlan::of(p))
 }
 
 fn spec_from_info(info: &SpecInfo) -> EnvSpec {
@@ -218,7 +249,6 @@ impl RemoteEnv {
         CLIENT.with(|c| *c.borrow_mut() = Some(client));
         Ok(Self {
             spec: spec_from_info(&info),
-            info,
             run: run.clone(),
             problem: problem.to_string(),
             actor_id,
@@ -227,7 +257,75 @@ impl RemoteEnv {
             reconnects: 0,
             first_seed: Some(first_seed),
             reset_failed: false,
+            ramp: ramp_plan(&info),
+            setting: None,
+            ramp_steps: Vec::new(),
+            machine_steps: 0,
+            info,
         })
+    }
+
+    /// Read the machine without moving it: the observation now (CEBAF: the setting) and the
+    /// observables measured there.
+    pub fn read(&mut self) -> Result<lcrl_proto::Reply, EnvError> {
+        Self::with_client(|c| c.read())
+    }
+
+    /// Send every move as asked, never ramped: for a client that plans its own moves (the
+    /// server still refuses any that breaks its limits).
+    pub fn plan_own_moves(&mut self) {
+        self.ramp = None;
+    }
+
+    /// The intermediate steps of the last step's ramp (empty without protection or for a
+    /// move within the limit), each with the setting it applied.
+    pub fn ramp_steps(&self) -> &[(Vec<f64>, Step)] {
+        &self.ramp_steps
+    }
+
+    /// Settings the server applied by steps so far, every ramp's steps included.
+    pub fn machine_steps(&self) -> u64 {
+        self.machine_steps
+    }
+
+    /// One step to `to`, after the pause the rate limit asks for since the last setting.
+    fn apply(&mut self, plan: RampPlan, to: &[f64], out: &mut Step) -> Result<(), EnvError> {
+        if let Some((at, when)) = &self.setting {
+            let wait = plan
+                .pause_before(largest_change(at, to))
+                .saturating_sub(when.elapsed());
+            std::thread::sleep(wait);
+        }
+        Self::with_client(|c| c.step_reply(to).map(|reply| fill_step(out, reply)))?;
+        self.machine_steps += 1;
+        self.setting = Some((out.next_obs.clone(), Instant::now()));
+        Ok(())
+    }
+
+    /// Ramp the machine from its setting to `to`; the last step's outcome in `out`.
+    fn ramp_to(&mut self, plan: RampPlan, to: &[f64], out: &mut Step) -> Result<(), EnvError> {
+        self.ramp_steps.clear();
+        let from = match &self.setting {
+            Some((at, _)) => at.clone(),
+            None => return Err(EnvError::NotReset),
+        };
+        let mut waypoints = plan.waypoints(&from, to).map_err(EnvError::remote)?;
+        let last = waypoints.pop().unwrap_or_else(|| to.to_vec());
+        for point in waypoints {
+            let mut step = Step::empty();
+            self.apply(plan, &point, &mut step)?;
+            self.ramp_steps.push((point, step));
+        }
+        self.apply(plan, &last, out)
+    }
+
+    /// Start an episode where the machine stands (protected machines): read its setting,
+    /// then a `reset_to` there, which moves nothing.
+    fn reset_in_place(&mut self) -> Result<Vec<f64>, EnvError> {
+        let here = Self::with_client(|c| c.read())?.obs;
+        let obs = Self::with_client(|c| c.reset_to(&here))?.obs;
+        self.setting = Some((obs.clone(), Instant::now()));
+        Ok(obs)
     }
 
     /// The spec the server published (with its instance number).
@@ -265,6 +363,9 @@ impl RemoteEnv {
         CLIENT.with(|c| *c.borrow_mut() = Some(client));
         self.reconnects += 1;
         self.first_seed = Some(per_actor_seed(self.base_seed, self.reconnects));
+        self.ramp = ramp_plan(&new);
+        // Where the machine is now is for the successor to say, at the next reset.
+        self.setting = None;
         self.info = new;
         Ok(Some(&self.info))
     }
@@ -341,14 +442,25 @@ impl Env for RemoteEnv {
         let seed = seed.or(self.first_seed);
         self.first_seed = None;
         obs.clear();
-        let result =
-            Self::with_client(|c| c.reset_reply(seed).map(|r| obs.extend_from_slice(&r.obs)));
+        let result = if self.ramp.is_some() {
+            self.reset_in_place().map(|here| obs.extend_from_slice(&here))
+        } else {
+            Self::with_client(|c| c.reset_reply(seed).map(|r| obs.extend_from_slice(&r.obs)))
+        };
         self.reset_failed = result.is_err();
         result
     }
 
     fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
-        let result = Self::with_client(|c| c.reset_to(state)).map(|r| r.obs);
+        let result = match self.ramp {
+            // Walk there within an episode that starts where the machine is, then start
+            // the asked-for one there (a move of nothing).
+            Some(plan) => self.reset_in_place().and_then(|_| {
+                self.ramp_to(plan, state, &mut Step::empty())?;
+                Self::with_client(|c| c.reset_to(state)).map(|r| r.obs)
+            }),
+            None => Self::with_client(|c| c.reset_to(state)).map(|r| r.obs),
+        };
         self.reset_failed = result.is_err();
         result
     }
@@ -367,21 +479,27 @@ impl Env for RemoteEnv {
         if self.reset_failed {
             return Err(EnvError::NotReset);
         }
-        Self::with_client(|c| {
-            c.step_reply(action).map(|reply| {
-                let refill = |dst: &mut Vec<f64>, src: &[f64]| {
-                    dst.clear();
-                    dst.extend_from_slice(src);
-                };
-                refill(&mut out.next_obs, &reply.obs);
-                refill(&mut out.reward, &reply.reward);
-                refill(&mut out.observables, &reply.observables);
-                out.constraint = reply.constraint;
-                out.terminated = reply.terminated;
-                out.truncated = reply.truncated;
-            })
-        })
+        if let Some(plan) = self.ramp {
+            return self.ramp_to(plan, action, out);
+        }
+        Self::with_client(|c| c.step_reply(action).map(|reply| fill_step(out, reply)))?;
+        self.machine_steps += 1;
+        Ok(())
     }
+}
+
+/// Copy a step's reply into `out`'s buffers (no allocation once they have grown).
+fn fill_step(out: &mut Step, reply: &lcrl_proto::Reply) {
+    let refill = |dst: &mut Vec<f64>, src: &[f64]| {
+        dst.clear();
+        dst.extend_from_slice(src);
+    };
+    refill(&mut out.next_obs, &reply.obs);
+    refill(&mut out.reward, &reply.reward);
+    refill(&mut out.observables, &reply.observables);
+    out.constraint = reply.constraint;
+    out.terminated = reply.terminated;
+    out.truncated = reply.truncated;
 }
 
 /// Publishes each transition with the actor's id, this process's incarnation, its

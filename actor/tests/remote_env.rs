@@ -7,10 +7,12 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
+use lcrl_actor::ramp::largest_change;
 use lcrl_actor::remote::{RemoteEnv, client_error, into_client_error, server_lost};
 use lcrl_env_server::serve::{ServeArgs, ServeError, serve};
+use lcrl_env_server::simulator::Simulator;
 use lcrl_physics::{Env, EnvError};
 use lcrl_proto::{ClientError, RunId, Status};
 
@@ -49,19 +51,26 @@ struct Server {
 
 impl Server {
     fn start(run: &RunId, problem: &str, max_step_change: Option<f64>) -> Self {
-        let args = ServeArgs {
+        Self::start_with(run, problem, |a| a.max_step_change = max_step_change)
+    }
+
+    /// A server with the defaults of [`Server::start`] and `edit`'s changes.
+    fn start_with(run: &RunId, problem: &str, edit: impl FnOnce(&mut ServeArgs)) -> Self {
+        let mut args = ServeArgs {
             problem: problem.into(),
             table: None,
             objective: None,
             run_id: run.to_string(),
-            max_step_change,
+            max_step_change: None,
             max_change_per_s: None,
             energy_interlock: None,
             watchdog_ms: None,
             seed: 0,
             action_tolerance: lcrl_env_server::protection::DEFAULT_TOLERANCE,
             max_actors: 4,
+            stats_file: None,
         };
+        edit(&mut args);
         let shutdown = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&shutdown);
         let thread = std::thread::spawn(move || serve(&args, Some(&flag)));
@@ -93,14 +102,80 @@ impl Drop for Server {
 }
 
 #[test]
+fn a_protected_machine_is_moved_by_ramps_whose_every_step_the_server_applies() {
+    let run = Run::new("ramp");
+    let stats = std::env::temp_dir().join(format!("{}-stats.json", run.0.as_str()));
+    let (limit, rate) = (0.05, 20.0);
+    let file = stats.clone();
+    let mut server = Server::start_with(&run.0, "8d", |a| {
+        a.max_step_change = Some(limit);
+        a.max_change_per_s = Some(rate);
+        a.energy_interlock = Some(0.0);
+        a.stats_file = Some(file);
+    });
+    let mut env = RemoteEnv::connect(&run.0, "8d", 1, TIMEOUT, 7).expect("connecting");
+    let band = env.spec().constraint;
+    let in_band = |e: f64| band.lower <= e && e <= band.upper;
+    // The episode starts where the machine stands: its operating setting.
+    let start = env.reset(None).expect("a reset in place");
+    assert_eq!(start, env.read().expect("read").obs);
+    // A far in-band setting: another seed's operating setting.
+    let target = Simulator::new("8d", None, None)
+        .unwrap()
+        .operating_state(99)
+        .unwrap();
+    let far = largest_change(&start, &target);
+    assert!(far > 0.3, "test premise: {far}");
+    let began = Instant::now();
+    let step = env.step(&target).expect("every ramp step applied");
+    assert_eq!(step.next_obs, target);
+    assert!(in_band(step.observables[0]));
+    let ramp = env.ramp_steps().to_vec();
+    assert!(ramp.len() as f64 >= far / limit, "{} steps for {far}", ramp.len());
+    // Straight between two in-band settings: in band all the way.
+    for (setting, s) in &ramp {
+        assert_eq!(&s.next_obs, setting);
+        assert!(in_band(s.observables[0]), "{} MeV", s.observables[0]);
+    }
+    // Paced to the rate limit: the whole move no faster than it allows.
+    assert!(began.elapsed().as_secs_f64() >= far / rate);
+    assert_eq!(env.machine_steps(), ramp.len() as u64 + 1);
+    // reset_to walks back, then starts its episode there.
+    assert_eq!(env.reset_to(&start).expect("a ramped reset_to"), start);
+    server.stop();
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("the stats file"))
+            .expect("JSON");
+    let _ = std::fs::remove_file(&stats);
+    assert_eq!(record["refused"], serde_json::json!({}), "{record}");
+    assert_eq!(record["interlock_trips"], 0);
+    assert!(record["max_step_change_applied"].as_f64().unwrap() <= limit);
+    assert!(record["steps_applied"].as_u64().unwrap() >= 2 * ramp.len() as u64);
+}
+
+#[test]
 fn a_refused_or_lost_reset_is_the_servers_typed_error_not_not_reset() {
     let run = Run::new("rerr");
     // Under a change limit a random reset of a machine with a setting cannot be checked:
-    // the server refuses every reset after the first (ChangeLimited), and any step far
-    // from the current setting.
+    // the server refuses every one (ChangeLimited), and any move far from the current
+    // setting, the machine's operating setting to start with.
     let mut server = Server::start(&run.0, "8d", Some(1e-6));
     let mut env = RemoteEnv::connect(&run.0, "8d", 1, TIMEOUT, 7).expect("connecting");
-    let obs = env.reset(None).expect("the first reset");
+    // Every request as sent, so that the server's own refusals come back.
+    env.plan_own_moves();
+    let first = env.reset_to(&[0.0; 8]).expect_err("a jump from the operating setting");
+    assert!(
+        matches!(
+            client_error(&first),
+            Some(ClientError::Refused {
+                status: Status::ChangeLimited,
+                ..
+            })
+        ),
+        "{first}"
+    );
+    let here = env.read().expect("reading the machine").obs;
+    let obs = env.reset_to(&here).expect("a reset where the machine stands");
     assert_eq!(obs.len(), env.spec().obs_dim);
 
     // A refused step: the server's status and message, not NotReset.
