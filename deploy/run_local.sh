@@ -54,6 +54,13 @@ Options:
   --episodes N    with --policy: episodes to run (a CEBAF episode is one setting) (default 1)
   --preference U  with --policy, for a Pareto policy: preference weights (U, 1 - U)
   --log FILE      with --policy: the CSV log instead of DIR/deploy/<time>.csv
+  --max-step-change X, --max-change-per-s R, --energy-interlock[=M]
+                  machine protection, passed to the env-server (the simulator's, or
+                  --env-cmd's): no move of any cavity by more than X per step, or faster
+                  than R per second, and a MachineFault with the last safe setting restored
+                  when the energy leaves its band by more than M (default 0). Training and
+                  --policy then move the machine in ramps inside the limits, every episode
+                  starting where the machine stands (docs/protected-machine.md)
   --no-build      do not run cargo: use the binaries in target/release as they are (an
                   error if one is missing). Without it the script builds only when a binary
                   is missing or older than the Rust sources or Cargo.lock
@@ -84,7 +91,7 @@ USAGE
 
 problem=8d agent=sparse-lc-td3 objective="" steps="" actors=2 seed=0 run_dir="" config="" serial=0
 env_cmd="" evaluate_on="" checkpoint_every="" resume="" fixed=() policy="" episodes="" preference=""
-policy_log="" no_build=0
+policy_log="" no_build=0 protection=()
 need() { [ $# -ge 2 ] || { echo "run_local.sh: $1 needs a value" >&2; usage >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -107,6 +114,9 @@ while [ $# -gt 0 ]; do
         --preference) need "$@"; preference="$2"; shift 2 ;;
         --log) need "$@"; policy_log="$2"; shift 2 ;;
         --no-build) no_build=1; shift ;;
+        --max-step-change|--max-change-per-s) need "$@"; protection+=("$1" "$2"); shift 2 ;;
+        --energy-interlock) protection+=(--energy-interlock); shift ;;
+        --energy-interlock=*) protection+=(--energy-interlock "${1#*=}"); shift ;;
         *) echo "run_local.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
     esac
 done
@@ -295,11 +305,14 @@ case "$objective" in
     pareto) server_args+=(--objective vector) ;;
     *) server_args+=(--objective "$objective") ;;
 esac
+# The simulator's record of what it applied and refused, written when it stops.
+server_args+=(--stats-file "$run_dir/env-server.json" ${protection[@]+"${protection[@]}"})
 # The run's env-server (the simulator, or --env-cmd's), in the background; its PID joins pids.
 start_env_server() {
     if [ -n "$env_cmd" ]; then
         # exec: the PID cleanup signals is the user's server itself, not a shell around it.
-        LCRL_RUN_ID="$run_id" RUST_LOG="${RUST_LOG:-warn}" bash -c "exec $env_cmd --run-id $run_id" \
+        LCRL_RUN_ID="$run_id" RUST_LOG="${RUST_LOG:-warn}" \
+            bash -c "exec $env_cmd --run-id $run_id ${protection[*]+${protection[*]}}" \
             >> "$logs/env-server.log" 2>&1 &
     else
         RUST_LOG="${RUST_LOG:-warn}" "$bin/env-server" serve "${server_args[@]}" >> "$logs/env-server.log" 2>&1 &

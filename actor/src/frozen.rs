@@ -356,6 +356,8 @@ pub struct Summary {
     pub refused: u64,
     /// Steps the env-server applied.
     pub steps: u64,
+    /// Intermediate steps of ramps on a protected machine (also applied; not in `steps`).
+    pub ramp_steps: u64,
     /// Sum of each observable over the applied steps.
     pub observable_sums: Vec<f64>,
     /// Applied steps whose constrained observable lay in its band.
@@ -398,6 +400,13 @@ impl Summary {
                     100.0 * self.in_band as f64 / n
                 ));
             }
+        }
+        if self.ramp_steps > 0 {
+            text.push_str(&format!(
+                "; {} ramp step{} on the way",
+                self.ramp_steps,
+                if self.ramp_steps == 1 { "" } else { "s" }
+            ));
         }
         if self.interrupted {
             text.push_str("; stopped by a signal");
@@ -534,7 +543,11 @@ fn drive(
                 .map_err(|e| FrozenError::Refused(format!("the policy: {e}")))?;
             to_env_units(&action, &spec.action_low, &spec.action_high, &mut request);
             step += 1;
-            let outcome = match env.step(&request) {
+            let result = env.step(&request);
+            // On a protected machine the step was a ramp: its settings on the way, each
+            // applied and measured by the server, logged before the step's own row.
+            log_ramp(&mut log, dep, env, episode, step, &spec, &mut summary)?;
+            let outcome = match result {
                 Ok(s) => Ok(s),
                 Err(e) => Err(failure(o, env, e, termination)?),
             };
@@ -613,6 +626,49 @@ fn drive(
     log.flush()?;
     println!("{}", summary.line(&spec));
     Ok(summary)
+}
+
+/// One `ramp` row per intermediate step of the last step's ramp.
+fn log_ramp(
+    log: &mut StepLog,
+    dep: &Deployable,
+    env: &RemoteEnv,
+    episode: u64,
+    step: u64,
+    spec: &SpecInfo,
+    summary: &mut Summary,
+) -> Result<(), FrozenError> {
+    let band = spec.constraint;
+    let mut from = None;
+    for (setting, s) in env.ramp_steps() {
+        let in_band = s
+            .observables
+            .get(band.observable)
+            .is_some_and(|&v| v >= band.lower && v <= band.upper);
+        // The setting back in the policy's [-1, 1] (the inverse of `to_env_units`), then
+        // in the card's units, as the policy's own rows.
+        let normalised: Vec<f32> = setting
+            .iter()
+            .zip(spec.action_low.iter().zip(&spec.action_high))
+            .map(|(a, (lo, hi))| (2.0 * (a - lo) / (hi - lo) - 1.0) as f32)
+            .collect();
+        let mut physical = Vec::new();
+        dep.file.card.to_physical(&normalised, &mut physical);
+        let obs = from.unwrap_or(setting);
+        log.row(
+            episode,
+            step,
+            "ramp",
+            obs,
+            &physical,
+            Some((&s.observables, &s.reward, in_band, false)),
+            spec,
+            "",
+        )?;
+        summary.ramp_steps += 1;
+        from = Some(&s.next_obs);
+    }
+    Ok(())
 }
 
 /// Account for a refusal: counted, shown, and the end of the run after

@@ -12,7 +12,6 @@
 pub mod frozen;
 pub mod mailbox;
 pub mod process;
-pub mod ramp;
 pub mod remote;
 
 use lcrl_nn::Mlp;

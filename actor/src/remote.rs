@@ -10,13 +10,13 @@ use lcrl_physics::{BandConstraint, Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::publisher::Publisher;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
 use lcrl_proto::iceoryx2::prelude::ipc;
+use lcrl_proto::ramp::{RampPlan, largest_change};
 use lcrl_proto::register::RegisterError;
 use lcrl_proto::runtime::{
     PolicyHeader, RuntimeError, TransitionMsg, TransitionSample, loan_transition, per_actor_seed,
 };
 use lcrl_proto::{ClientError, EnvClient, RunId, SpecInfo};
 
-use crate::ramp::{RampPlan, largest_change};
 use crate::{Adder, TransitionView};
 
 thread_local! {
@@ -172,7 +172,7 @@ pub enum Rejoin {
 /// interlock) whose state is its setting (CEBAF), the env moves it as an operator would:
 /// - a reset starts the episode where the machine stands (a read, then `reset_to` that
 ///   setting; the seed is not used), and `reset_to` ramps there first;
-/// - a step ramps from the setting now to the action ([`crate::ramp`]): every intermediate
+/// - a step ramps from the setting now to the action ([`lcrl_proto::ramp`]): every intermediate
 ///   setting is a step the server applies and measures, and the last one is the step
 ///   returned. The intermediate steps are kept for the caller ([`RemoteEnv::ramp_steps`]).
 ///
@@ -443,7 +443,8 @@ impl Env for RemoteEnv {
         self.first_seed = None;
         obs.clear();
         let result = if self.ramp.is_some() {
-            self.reset_in_place().map(|here| obs.extend_from_slice(&here))
+            self.reset_in_place()
+                .map(|here| obs.extend_from_slice(&here))
         } else {
             Self::with_client(|c| c.reset_reply(seed).map(|r| obs.extend_from_slice(&r.obs)))
         };

@@ -9,11 +9,11 @@ use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use lcrl_actor::ramp::largest_change;
 use lcrl_actor::remote::{RemoteEnv, client_error, into_client_error, server_lost};
 use lcrl_env_server::serve::{ServeArgs, ServeError, serve};
 use lcrl_env_server::simulator::Simulator;
 use lcrl_physics::{Env, EnvError};
+use lcrl_proto::ramp::largest_change;
 use lcrl_proto::{ClientError, RunId, Status};
 
 /// Generous: the machine is shared, and the server may start while others build.
@@ -131,7 +131,11 @@ fn a_protected_machine_is_moved_by_ramps_whose_every_step_the_server_applies() {
     assert_eq!(step.next_obs, target);
     assert!(in_band(step.observables[0]));
     let ramp = env.ramp_steps().to_vec();
-    assert!(ramp.len() as f64 >= far / limit, "{} steps for {far}", ramp.len());
+    assert!(
+        ramp.len() as f64 >= far / limit,
+        "{} steps for {far}",
+        ramp.len()
+    );
     // Straight between two in-band settings: in band all the way.
     for (setting, s) in &ramp {
         assert_eq!(&s.next_obs, setting);
@@ -163,7 +167,9 @@ fn a_refused_or_lost_reset_is_the_servers_typed_error_not_not_reset() {
     let mut env = RemoteEnv::connect(&run.0, "8d", 1, TIMEOUT, 7).expect("connecting");
     // Every request as sent, so that the server's own refusals come back.
     env.plan_own_moves();
-    let first = env.reset_to(&[0.0; 8]).expect_err("a jump from the operating setting");
+    let first = env
+        .reset_to(&[0.0; 8])
+        .expect_err("a jump from the operating setting");
     assert!(
         matches!(
             client_error(&first),
@@ -175,7 +181,9 @@ fn a_refused_or_lost_reset_is_the_servers_typed_error_not_not_reset() {
         "{first}"
     );
     let here = env.read().expect("reading the machine").obs;
-    let obs = env.reset_to(&here).expect("a reset where the machine stands");
+    let obs = env
+        .reset_to(&here)
+        .expect("a reset where the machine stands");
     assert_eq!(obs.len(), env.spec().obs_dim);
 
     // A refused step: the server's status and message, not NotReset.

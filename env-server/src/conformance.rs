@@ -10,6 +10,7 @@ use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 
 use lcrl_proto::iceoryx2::prelude::*;
+use lcrl_proto::ramp::{RampPlan, largest_change};
 use lcrl_proto::{
     EnvClient, EnvRequest, EnvServiceNames, MAX_DIM, PROTOCOL_VERSION, Reply, RequestKind, RunId,
     SpecInfo, Status, StatusInfo,
@@ -167,17 +168,50 @@ fn midpoint(spec: &SpecInfo) -> Vec<f64> {
         .collect()
 }
 
-/// Start an episode that the midpoint action may follow. With a change or rate limit, a
-/// random start may lie too far from the midpoint for one step (and is refused once the
-/// machine has a setting), so start from state 0 instead (CEBAF: the midpoint of every
-/// gradient range; Pendulum: no setting before its first step).
+/// Whether the server advertises a limit on moves or an energy interlock.
+fn protected(spec: &SpecInfo) -> bool {
+    let p = &spec.protection;
+    p.max_step_change.is_some()
+        || p.max_change_per_s.is_some()
+        || p.energy_interlock_margin.is_some()
+}
+
+/// Start an episode that the midpoint action may follow. On a protected server a random
+/// start is refused (a limit) or may trip (the interlock), and the machine stands wherever
+/// it was left, so start from state 0 instead (CEBAF: the midpoint of every gradient range,
+/// walked to inside the limits; Pendulum: no setting before its first step).
 fn start_episode(client: &mut EnvClient, spec: &SpecInfo, seed: u64) -> Result<Reply, String> {
-    if spec.protection.max_step_change.is_some() || spec.protection.max_change_per_s.is_some() {
-        client.reset_to(&vec![0.0; spec.state_dim])
+    let zero = vec![0.0; spec.state_dim];
+    if protected(spec) && states_are_settings(spec) {
+        walk_to(client, spec, &zero)
+    } else if protected(spec) {
+        client.reset_to(&zero).map_err(|e| e.to_string())
     } else {
-        client.reset(Some(seed))
+        client.reset(Some(seed)).map_err(|e| e.to_string())
     }
-    .map_err(|e| e.to_string())
+}
+
+/// Start an episode where the machine stands: read its setting, reset_to there.
+fn start_in_place(client: &mut EnvClient) -> Result<Reply, String> {
+    let here = client.read().map_err(|e| format!("read: {e}"))?.obs;
+    client
+        .reset_to(&here)
+        .map_err(|e| format!("reset_to where the machine stands: {e}"))
+}
+
+/// Walk a protected machine whose state is its setting to `target` in a straight ramp
+/// inside the advertised limits, then start an episode there.
+fn walk_to(client: &mut EnvClient, spec: &SpecInfo, target: &[f64]) -> Result<Reply, String> {
+    let mut at = start_in_place(client)?.obs;
+    let plan = RampPlan::of(&spec.protection);
+    for point in plan.waypoints(&at, target).map_err(|e| e.to_string())? {
+        pace(spec, largest_change(&at, &point));
+        client
+            .step(&point)
+            .map_err(|e| format!("walking to {target:?}: {e}"))?;
+        at = point;
+    }
+    client.reset_to(target).map_err(|e| e.to_string())
 }
 
 /// Wait until a move of `change` is allowed by the published rate limit, counted from now.
@@ -286,6 +320,10 @@ pub fn check_server(run: &RunId, problem: &str, options: &Options) -> Report {
     record(
         "reset_to round trip",
         own(&mut kit, &|c| reset_to_round_trip(c, &spec)),
+    );
+    record(
+        "read round trip",
+        own(&mut kit, &|c| read_round_trip(c, &spec)),
     );
     record(
         "step round trip",
@@ -411,7 +449,12 @@ fn finite_of_len(what: &str, v: &[f64], n: usize) -> Result<(), String> {
 }
 
 fn reset_round_trip(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
-    let reply = client.reset(Some(7)).map_err(|e| e.to_string())?;
+    // A protected machine is not jumped to a random start: the episode starts in place.
+    let reply = if protected(spec) && states_are_settings(spec) {
+        start_in_place(client)?
+    } else {
+        client.reset(Some(7)).map_err(|e| e.to_string())?
+    };
     finite_of_len("obs", &reply.obs, spec.obs_dim)?;
     if reply.envelope.episode_id != client.episode_id() {
         return Err("the reply does not echo the episode id".into());
@@ -429,11 +472,42 @@ fn reset_round_trip(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
 }
 
 fn reset_to_round_trip(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
-    let reply = client
-        .reset_to(&vec![0.0; spec.state_dim])
-        .map_err(|e| e.to_string())?;
+    let reply = start_episode(client, spec, 8)?;
     finite_of_len("obs", &reply.obs, spec.obs_dim)?;
     pass(format!("reset_to(0^{}) accepted", spec.state_dim))
+}
+
+/// A read answers where the machine is and moves nothing: twice the same, and the episode
+/// it found goes on.
+fn read_round_trip(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
+    let started = start_episode(client, spec, 9)?;
+    let first = client.read().map_err(|e| format!("read: {e}"))?;
+    finite_of_len("obs", &first.obs, spec.obs_dim)?;
+    if first.obs != started.obs {
+        return Err(format!(
+            "read {:?} right after a reset to {:?}",
+            first.obs, started.obs
+        ));
+    }
+    let second = client.read().map_err(|e| format!("read again: {e}"))?;
+    if second.obs != first.obs || second.observables != first.observables {
+        return Err("two reads in a row differ: the read moved the machine".into());
+    }
+    if !second.observables.is_empty() {
+        finite_of_len(
+            "observables",
+            &second.observables,
+            spec.observable_names.len(),
+        )?;
+    }
+    client
+        .step(&midpoint(spec))
+        .map_err(|e| format!("a step after the reads: {e}"))?;
+    pass(format!(
+        "obs of {} values and {} observables, unchanged by reading; the episode goes on",
+        first.obs.len(),
+        first.observables.len()
+    ))
 }
 
 /// `C(o)` recomputed from the published band, to check the server's.
@@ -506,7 +580,7 @@ fn episode_length(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
 }
 
 fn version_mismatch(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
-    client.reset(None).map_err(|e| e.to_string())?;
+    start_episode(client, spec, 20)?;
     let theirs = PROTOCOL_VERSION + 1;
     let episode = client.episode_id();
     let reply = send(client, RequestKind::Step, episode, &midpoint(spec), |r| {
@@ -542,7 +616,7 @@ fn dimension_message(reply: &Reply, expected: usize, got: usize) -> Result<(), S
 }
 
 fn action_dimension_mismatch(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
-    client.reset(None).map_err(|e| e.to_string())?;
+    start_episode(client, spec, 21)?;
     let episode = client.episode_id();
     let n = spec.action_dim;
     let mut lengths = vec![n + 1];
@@ -587,8 +661,12 @@ fn state_dimension_mismatch(client: &mut EnvClient, spec: &SpecInfo) -> CheckRes
 }
 
 fn bad_actions(client: &mut EnvClient, spec: &SpecInfo, timeout: Duration) -> CheckResult {
-    let before = status_now(client, timeout)?;
+    // Counted after the start: on a protected machine it may walk there in steps.
     start_episode(client, spec, 10)?;
+    let before = status_until(client, timeout, |s| {
+        s.steps_served > 0 || s.resets_served > 0
+    })?
+    .ok_or("the status does not count the episode's start")?;
     let episode = client.episode_id();
     let n = spec.action_dim;
     let (low, high) = (spec.action_low[n - 1], spec.action_high[n - 1]);
@@ -646,7 +724,7 @@ fn step_before_reset(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
 }
 
 fn wrong_episode(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
-    client.reset(None).map_err(|e| e.to_string())?;
+    start_episode(client, spec, 22)?;
     let stale = client.episode_id() + 100;
     let reply = send(client, RequestKind::Step, stale, &midpoint(spec), |_| {})?;
     expect_status(&reply, Status::WrongEpisode, "a step for another episode")?;
@@ -691,12 +769,10 @@ fn change_limit(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
             "limit {limit} too wide for action[0]'s range to exceed it"
         )));
     }
-    // reset_to(0) puts a CEBAF machine at the midpoint of its range; a machine with no
-    // setting after a reset (Pendulum) accepts any first move. Either way the midpoint step
-    // below is allowed and becomes the reference.
-    client
-        .reset_to(&vec![0.0; spec.state_dim])
-        .map_err(|e| e.to_string())?;
+    // State 0 puts a CEBAF machine at the midpoint of its range; a machine with no setting
+    // after a reset (Pendulum) accepts any first move. Either way the midpoint step below
+    // is allowed and becomes the reference.
+    start_episode(client, spec, 23)?;
     let first = send(client, RequestKind::Step, client.episode_id(), &mid, |_| {})?;
     expect_status(&first, Status::Ok, "the midpoint step after reset_to(0)")?;
     let mut far = mid.clone();
@@ -745,10 +821,8 @@ fn reset_change_limit(client: &mut EnvClient, spec: &SpecInfo) -> CheckResult {
             "limit {limit} too wide for state[0] to move 1.5 times it from 0"
         )));
     }
-    // A new machine's first start is free; from then on every reset is a move.
-    client
-        .reset_to(&vec![0.0; spec.state_dim])
-        .map_err(|e| format!("the first reset_to(0): {e}"))?;
+    // Every reset is a move from where the machine stands: walk it to 0 first.
+    start_episode(client, spec, 24).map_err(|e| format!("the first reset_to(0): {e}"))?;
     let episode = client.episode_id();
     let mut far = vec![0.0; spec.state_dim];
     far[0] = 1.5 * limit;

@@ -223,16 +223,6 @@ fn restore_safe(machine: &mut Machine, simulator: &Simulator, actor: u64, now: I
     }
 }
 
-/// The largest change of any component between two settings (0 without a previous one).
-fn largest_change(from: Option<&[f64]>, to: &[f64]) -> f64 {
-    from.map_or(0.0, |from| {
-        from.iter()
-            .zip(to)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max)
-    })
-}
-
 /// What an env-server did, for `--stats-file`: written once, when it stops.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct ServeRecord {
@@ -270,7 +260,8 @@ struct Tally {
 
 impl Tally {
     fn moved(&mut self, from: Option<&[f64]>, to: &[f64]) {
-        self.max_step_change_applied = self.max_step_change_applied.max(largest_change(from, to));
+        let change = from.map_or(0.0, |from| lcrl_proto::ramp::largest_change(from, to));
+        self.max_step_change_applied = self.max_step_change_applied.max(change);
     }
 }
 

@@ -44,6 +44,7 @@
 
 pub mod client;
 pub mod layout;
+pub mod ramp;
 pub mod register;
 pub mod run;
 pub mod runtime;

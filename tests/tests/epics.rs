@@ -282,6 +282,7 @@ fn the_epics_server_passes_the_conformance_kit_and_steps_with_lcrls_physics() {
     );
     for check in [
         "handshake",
+        "read round trip",
         "step round trip",
         "bad actions refused",
         "change limit",
@@ -312,6 +313,8 @@ fn the_epics_server_passes_the_conformance_kit_and_steps_with_lcrls_physics() {
         // Both in the energy band (the interlock is on).
         let start = [0.1, -0.1, 0.2, 0.0, -0.1, 0.1, 0.0, -0.1];
         let action = [0.2, -0.2, 0.1, 0.1, -0.1, 0.0, 0.1, -0.2];
+        // The rate limit is the linac's, whoever moved it last (the kit, just now).
+        std::thread::sleep(Duration::from_millis(100));
         let reply = a.reset_to(&start).expect("reset_to");
         for (o, s) in reply.obs.iter().zip(&start) {
             assert!(close(*o, *s), "{:?} vs {start:?}", reply.obs);
@@ -457,6 +460,85 @@ fn read_only_mode_reads_the_machine_and_never_writes() {
         "{out:?}"
     );
     stop(&mut procs, "env-server");
+    assert_nothing_left(&run);
+    stop(&mut procs, "ioc");
+    assert_ioc_gone(&ca, &[physics]);
+}
+
+#[test]
+fn the_shared_linac_is_protected_as_one_machine_whoever_moves_it() {
+    let Some(python) = python("the_shared_linac_is_protected_as_one_machine_whoever_moves_it")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (ioc_log, log) = (dir.path().join("ioc.log"), dir.path().join("server.log"));
+    let stats = dir.path().join("stats.json");
+    let run = run_id("epsh");
+    let ca = Ca::new();
+    let mut procs = Processes::new(&run);
+    let physics = start_ioc(&mut procs, &python, &ca, "ioc", &[], &ioc_log);
+    let stats_arg = stats.to_str().expect("utf-8 path");
+    let protection = [
+        "--max-step-change",
+        "0.1",
+        "--energy-interlock",
+        "--max-actors",
+        "2",
+        "--stats-file",
+        stats_arg,
+    ];
+    start_epics_server(&mut procs, &python, &ca, &run, &protection, &log);
+    let band = lcrl_physics::problem::Problem::by_name("8d")
+        .expect("8d")
+        .band();
+    let in_band = |e: f64| band.lower <= e && e <= band.upper;
+    {
+        let mut a = EnvClient::connect(&run, "8d", 1, CONNECT).expect("actor 1");
+        let start = a.read().expect("a read moves nothing");
+        assert!(in_band(start.observables[0]), "{:?}", start.observables);
+        // A new actor id's first reset_to is a move of the one linac, from where it stands.
+        let mut newcomer = EnvClient::connect(&run, "8d", 7, CONNECT).expect("actor 7");
+        let (status, message) = refused(newcomer.reset_to(&[0.6; 8]));
+        assert_eq!(status, Status::ChangeLimited, "{message}");
+        let after = a.read().expect("read").observables[0];
+        assert!(
+            close(after, start.observables[0]),
+            "{after} MeV: the IOC moved"
+        );
+        // Resets cannot walk the linac out of its band: each is measured and interlocked.
+        let mut target = start.obs.clone();
+        a.reset_to(&target).expect("a reset where the linac stands");
+        let mut faults = 0;
+        for _ in 0..12 {
+            target.iter_mut().for_each(|x| *x = (*x + 0.09).min(1.0));
+            let answer = a.reset_to(&target);
+            let here = a.read().expect("read");
+            assert!(
+                in_band(here.observables[0]),
+                "{} MeV after {answer:?}",
+                here.observables[0]
+            );
+            if let Err(e) = answer {
+                let (status, message) = refused(Err(e));
+                assert_eq!(status, Status::MachineFault, "{message}");
+                assert!(message.contains("interlock"), "{message}");
+                faults += 1;
+                target = here.obs;
+            }
+        }
+        assert!(faults > 0, "the walk never reached the interlock");
+    }
+    stop(&mut procs, "env-server");
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("--stats-file written"))
+            .expect("JSON");
+    assert!(record["interlock_trips"].as_u64().unwrap() > 0, "{record}");
+    assert_eq!(record["refused"]["change_limited"], 1, "{record}");
+    assert!(
+        record["max_step_change_applied"].as_f64().unwrap() <= 0.1,
+        "{record}"
+    );
     assert_nothing_left(&run);
     stop(&mut procs, "ioc");
     assert_ioc_gone(&ca, &[physics]);

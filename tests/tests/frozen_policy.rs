@@ -220,46 +220,135 @@ fn a_checkpoint_of_another_problem_table_or_none_is_refused_with_status_2() {
     lcrl_tests::assert_nothing_left(&run);
 }
 
+/// The trained checkpoint with its actor's last layer replaced: every output at its top
+/// (tanh(10)), so every cavity at its highest gradient, far above the energy band.
+fn all_at_the_top(dir: &Path) -> PathBuf {
+    let original = TensorFile::read(&trained().join("checkpoint.safetensors")).expect("read");
+    let last = original
+        .names()
+        .filter_map(|n| n.strip_prefix("actor.layers.")?.strip_suffix(".bias"))
+        .filter_map(|i| i.parse::<usize>().ok())
+        .max()
+        .expect("actor layers");
+    let tensors: Vec<_> = original
+        .names()
+        .map(|n| {
+            let (shape, values) = original.tensor(n).expect("tensor");
+            let values = if n == format!("actor.layers.{last}.weight") {
+                vec![0.0; values.len()]
+            } else if n == format!("actor.layers.{last}.bias") {
+                vec![10.0; values.len()]
+            } else {
+                values.to_vec()
+            };
+            (n.to_string(), shape.to_vec(), values)
+        })
+        .collect();
+    let out = dir.join("top");
+    std::fs::create_dir_all(&out).unwrap();
+    let meta = original.metadata.clone().into_iter().collect();
+    std::fs::write(
+        out.join("checkpoint.safetensors"),
+        write_tensors(&tensors, meta).expect("write"),
+    )
+    .unwrap();
+    out
+}
+
 #[test]
 fn a_step_the_protection_refuses_is_shown_logged_and_not_sent_again() {
-    let policy = trained();
     let dir = tempfile::tempdir().expect("tempdir");
+    let policy = all_at_the_top(dir.path());
     let run = run_id("fr");
     let mut procs = Processes::new(&run);
-    // No setting of a trained policy stays this close to the reset's gradients.
     procs.spawn(
         "env-server",
-        env_server(&run).args(["--max-step-change", "1e-12"]),
+        env_server(&run).args(["--max-step-change", "0.05", "--energy-interlock"]),
         &dir.path().join("es.log"),
     );
     let log = dir.path().join("refused.csv");
     let (code, text) = frozen(
         &run,
         "8d",
-        policy,
+        &policy,
         &["--episodes", "2", "--log", log.to_str().unwrap()],
     );
     assert_eq!(code, 3, "ended with refusals: {text}");
-    // The first episode's step, then the second episode's random reset (a change-limited
-    // machine refuses those once it has a setting): each shown with the server's reason.
+    // Each episode ramps up from the in-band operating setting until the interlock trips:
+    // the step is refused (the machine is put back where it was last in band), shown with
+    // the server's reason, and the next episode starts where the machine is again.
     assert_eq!(
         text.matches("REFUSED by the env-server").count(),
-        1,
+        2,
         "{text}"
     );
-    assert!(text.contains("refused step: change_limited"), "{text}");
-    assert!(text.contains("refused reset: change_limited"), "{text}");
+    assert!(text.contains("energy interlock"), "{text}");
     assert!(text.contains("0 episodes completed, 2 refused"), "{text}");
-    let (_, rows) = rows(&log);
+    let (header, rows) = rows(&log);
     let status: Vec<&str> = rows.iter().map(|r| r[2].as_str()).collect();
-    assert_eq!(status, ["refused", "reset_refused"], "{rows:?}");
-    // The server's reason is the row's last field.
+    let refused: Vec<usize> = (0..rows.len())
+        .filter(|&i| status[i] == "refused")
+        .collect();
+    assert_eq!(refused.len(), 2, "{status:?}");
     assert!(
-        rows.iter()
-            .all(|r| r.last().unwrap().contains("change_limited")),
-        "{rows:?}"
+        status.iter().all(|s| *s == "ramp" || *s == "refused"),
+        "{status:?}"
     );
-    assert_eq!(steps_served(&run, 0), 0);
+    assert!(refused[0] > 0, "a ramp came before the trip: {status:?}");
+    // Every ramp step was applied in band; the refused row carries the server's reason.
+    let in_band = header.iter().position(|h| h == "in_band").expect("in_band");
+    for (r, s) in rows.iter().zip(&status) {
+        match *s {
+            "ramp" => assert_eq!(r[in_band], "1", "{r:?}"),
+            _ => assert!(r.last().unwrap().contains("machine_fault"), "{r:?}"),
+        }
+    }
+    let ramps = status.iter().filter(|s| **s == "ramp").count() as u64;
+    assert_eq!(steps_served(&run, ramps), ramps);
     lcrl_tests::stop_env_server(&mut procs, &run);
+    lcrl_tests::assert_nothing_left(&run);
+}
+
+#[test]
+fn a_policy_reaches_its_settings_on_a_protected_machine_in_ramps_never_refused() {
+    let policy = trained();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = run_id("fp");
+    let stats = dir.path().join("stats.json");
+    let mut procs = Processes::new(&run);
+    procs.spawn(
+        "env-server",
+        env_server(&run)
+            .args(["--max-step-change", "0.05", "--stats-file"])
+            .arg(&stats),
+        &dir.path().join("es.log"),
+    );
+    let log = dir.path().join("ramped.csv");
+    let (code, text) = frozen(
+        &run,
+        "8d",
+        policy,
+        &["--episodes", "4", "--log", log.to_str().unwrap()],
+    );
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("4 episodes completed, 0 refused"), "{text}");
+    assert!(text.contains("ramp steps on the way"), "{text}");
+    let (_, rows) = rows(&log);
+    let applied = rows.iter().filter(|r| r[2] == "applied").count() as u64;
+    let ramps = rows.iter().filter(|r| r[2] == "ramp").count() as u64;
+    assert_eq!(applied, 4, "{rows:?}");
+    assert!(
+        ramps > 0,
+        "the policy's first setting is more than one step away"
+    );
+    lcrl_tests::stop_env_server(&mut procs, &run);
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("JSON");
+    assert_eq!(record["refused"], serde_json::json!({}), "{record}");
+    assert_eq!(record["steps_applied"], applied + ramps, "{record}");
+    assert!(
+        record["max_step_change_applied"].as_f64().unwrap() <= 0.05,
+        "{record}"
+    );
     lcrl_tests::assert_nothing_left(&run);
 }

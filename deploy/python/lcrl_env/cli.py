@@ -180,6 +180,13 @@ def add_protection_args(p: argparse.ArgumentParser, max_actors: int = 1024) -> N
     g.add_argument(
         "--seed", type=int, default=0, help="seed of the actors' environments (mixed with each actor id)"
     )
+    p.add_argument(
+        "--stats-file",
+        metavar="FILE",
+        help="when the server stops, write what it did here as JSON (the keys of env-server "
+        "serve --stats-file: steps and resets applied, refusals by reason, interlock trips, "
+        "the largest change applied in one move)",
+    )
 
 
 class BadInput(ValueError):
@@ -389,11 +396,32 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except BadInput as e:
         print(f"lcrl_env: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    return serve_until_signal(run, service, termination)
+    return serve_until_signal(run, service, termination, args.stats_file)
 
 
-def serve_until_signal(run: RunId, service: EnvService, termination: Termination) -> int:
-    """Serve until SIGINT/SIGTERM, close the service, release the run; the exit status."""
+def write_record(path: Optional[str], service: EnvService) -> None:
+    """Write the service's record to ``path`` (JSON, atomically); nothing without a path."""
+    if path is None:
+        return
+    partial = f"{path}.partial"
+    with open(partial, "w", encoding="utf-8") as f:
+        json.dump(service.record(), f, indent=2)
+        f.write("\n")
+    os.replace(partial, path)
+
+
+def serve_until_signal(
+    run: RunId, service: EnvService, termination: Termination, stats_file: Optional[str] = None
+) -> int:
+    """Serve until SIGINT/SIGTERM, close the service, release the run; the exit status.
+    ``stats_file``: written now (a path that cannot be written is bad input, exit 2) and
+    again when serving ends, however it ends."""
+    try:
+        write_record(stats_file, service)
+    except OSError as e:
+        print(f"lcrl_env: --stats-file {stats_file}: {e}", file=sys.stderr)
+        service.close()
+        return EXIT_BAD_INPUT
     if termination.requested:
         service.close()
         return 0
@@ -419,6 +447,11 @@ def serve_until_signal(run: RunId, service: EnvService, termination: Termination
         code = 1
     finally:
         log.info("served", extra=service.summary())
+        try:
+            write_record(stats_file, service)
+        except OSError as e:
+            log.error("writing --stats-file %s: %s", stats_file, e)
+            code = code or 1
         service.close()
     # Our node is gone: remove the run's shared memory if we were its last process.
     try:

@@ -203,6 +203,8 @@ class EpicsLinac:
     # As lcrl's CEBAF env: a step after an episode's end starts the next one from the
     # gradients now set (only a fault or the watchdog asks for a reset).
     steps_after_end = True
+    # Every actor id drives the one linac: its protection is the machine's, not the id's.
+    shared_machine = True
 
     def __init__(
         self, link: MachineLink, problem: lin.Problem, objective: str, settings: argparse.Namespace
@@ -278,6 +280,18 @@ class LinacState:
 
     def setting_of_state(self, env: EpicsLinac, state: Sequence[float]) -> list[float]:
         return [float(x) for x in state]
+
+    def current_setting(self, env: EpicsLinac) -> list[float]:
+        """Where the linac is, whoever set it (another actor, the control room): the
+        readbacks, the change limit's reference."""
+        return self.get_state(env)
+
+    def measure(self, env: EpicsLinac) -> list[float]:
+        """The observables where the linac stands (a reset is measured like a step)."""
+        observables, mps = env.link.measure()
+        if mps != 0:
+            raise EnvRefusal(Status.MACHINE_FAULT, f"machine protection: {env.link.map.linac['mps']} = {mps:g}")
+        return observables
 
 
 def observables(obs: Any, action: Any, next_obs: Any, info: dict) -> list[float]:
@@ -464,7 +478,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             },
         )
         assert run is not None and termination is not None
-        return cli.serve_until_signal(run, service, termination)
+        return cli.serve_until_signal(run, service, termination, args.stats_file)
     finally:
         link.close()
 

@@ -1,6 +1,13 @@
 """The request logic of an env-server without IPC, as ``EnvService`` in
 ``env-server/src/serve.rs``: one environment per actor, the protocol's rules in the
 documented order, machine protection ahead of the environment, the watchdog, counters.
+
+Protection is the machine's, not the client's. An environment whose class sets
+``shared_machine = True`` (the EPICS linac: every actor id drives the one machine) has one
+record of when its setting was applied and of its last safe state, whoever moved it. A
+state access with ``current_setting(env)`` gives the machine's actual setting, the change
+limit's reference; with ``measure(env)`` (the observables where the machine stands) a reset
+is measured and interlocked like a step, and a read answers them.
 """
 
 from __future__ import annotations
@@ -110,25 +117,37 @@ class Counters:
 
 
 @dataclass
+class Plant:
+    """What protection remembers of one physical machine, whichever actor moved it."""
+
+    # Current setting in action units: the change limit's reference (when the state
+    # access cannot read the machine's own).
+    setting: Optional[list[float]] = None
+    # When the current setting was applied: the rate limit's reference.
+    applied_at: float = 0.0
+    # The last measured in-band state: what a fault or the watchdog restores.
+    safe_state: Optional[list[float]] = None
+    # The watchdog's clock: the last request of any actor driving this machine, and
+    # whether one came since the last restore (a silent machine is restored once).
+    last_activity: float = 0.0
+    armed: bool = False
+
+
+@dataclass
 class Machine:
     """One actor's environment and what the server remembers about it."""
 
     env: Any
     # The seed of the actor's first reset without one (then None: the stream goes on).
     first_seed: Optional[int]
+    plant: Plant = field(default_factory=Plant)
     episode: Optional[int] = None
     done: bool = False
     last_sequence: int = 0
-    # Current setting in action units: the change limit's reference.
-    setting: Optional[list[float]] = None
-    # When ``setting`` was applied: the rate limit's reference.
-    applied_at: float = 0.0
     # (client port id, node id) of the actor id's first client, kept while its node lives.
     owner: Optional[tuple[int, int]] = None
+    # The last request of this actor id (the idlest is evicted to make room).
     last_activity: float = 0.0
-    safe_state: Optional[list[float]] = None
-    # Activity since the last restore: a silent machine is restored once, not every tick.
-    armed: bool = False
     # The watchdog restored the machine since the last reset: the episode is void.
     voided: bool = False
     obs: Any = None
@@ -176,6 +195,10 @@ class EnvService:
         self.counters = Counters()
         self.started = time.monotonic()
         self.prefix = f"env-server {spec.problem}"
+        # The one plant of a shared machine (created with its first environment).
+        self.shared_plant: Optional[Plant] = None
+        self.interlock_trips = 0
+        self.max_step_change_applied = 0.0
 
     # --- bookkeeping -------------------------------------------------------------------
 
@@ -203,7 +226,7 @@ class EnvService:
         if status == Status.OK:
             if request.envelope.kind == RequestKind.STEP:
                 self.counters.steps_served += 1
-            else:
+            elif request.envelope.kind != RequestKind.READ:
                 self.counters.resets_served += 1
         else:
             # Every refusal at debug; at warning the 1st, 2nd, 4th, 8th, … of each kind.
@@ -247,7 +270,7 @@ class EnvService:
                 Status.VERSION_MISMATCH,
                 f"speaks lcrl protocol v{L.PROTOCOL_VERSION}, the request v{e.protocol_version}",
             )
-        if e.kind not in (RequestKind.RESET, RequestKind.RESET_TO, RequestKind.STEP):
+        if e.kind not in tuple(RequestKind):
             return self._refuse(e, Status.UNKNOWN_REQUEST, f"unknown request kind {e.kind}")
         if request.len > L.MAX_DIM:
             return self._refuse(
@@ -291,9 +314,12 @@ class EnvService:
             )
         machine.last_sequence = e.sequence
         machine.last_activity = now
-        machine.armed = True
+        machine.plant.last_activity = now
+        machine.plant.armed = True
         if kind == RequestKind.STEP:
             return self._step(request, machine, values, now)
+        if kind == RequestKind.READ:
+            return self._read(e, machine)
         return self._reset(request, machine, kind, values, now)
 
     def _make_room(self, e: Envelope, now: float) -> Optional[EnvResponse]:
@@ -311,6 +337,10 @@ class EnvService:
     def _new_machine(self, actor_id: int, now: float) -> Machine:
         env = self.make_env()
         machine = Machine(env=env, first_seed=actor_seed(self.seed, actor_id), last_activity=now)
+        if getattr(env, "shared_machine", False):
+            if self.shared_plant is None:
+                self.shared_plant = Plant(applied_at=now)
+            machine.plant = self.shared_plant
         self.machines[actor_id] = machine
         log.info("new actor", extra={"actor": actor_id})
         return machine
@@ -329,6 +359,60 @@ class EnvService:
             self.state = self.state_factory(env)
         return self.state
 
+    def _reference(self, machine: Machine) -> Optional[list[float]]:
+        """The setting a move is measured from: the machine's own where it can be read,
+        else the last one this server applied."""
+        hook = getattr(self._state_access(machine.env), "current_setting", None)
+        if hook is not None:
+            return _floats(hook(machine.env))
+        return machine.plant.setting
+
+    def _measure(self, env: Any) -> Optional[list[float]]:
+        """The observables where the machine stands, when the state access can measure."""
+        hook = getattr(self._state_access(env), "measure", None)
+        return None if hook is None else [float(o) for o in hook(env)]
+
+    def _moved(self, before: Optional[list[float]], after: Optional[list[float]]) -> None:
+        if before is not None and after is not None:
+            change = max((abs(a - b) for a, b in zip(before, after)), default=0.0)
+            self.max_step_change_applied = max(self.max_step_change_applied, change)
+
+    def _interlocked(
+        self, e: Envelope, machine: Machine, what: str, measured: list, now: float
+    ) -> Optional[EnvResponse]:
+        """Check what a move measured; on a fault (the move was applied) restore the last
+        safe settings, end the episode and answer MachineFault."""
+        band = self.spec.band
+        fault = check_measurement(
+            measured, band.observable, band.lower, band.upper, self.spec.energy_interlock_margin
+        )
+        if fault is None:
+            return None
+        if fault.startswith("energy interlock"):
+            self.interlock_trips += 1
+        restored = self._restore_safe(machine, now)
+        machine.done = True
+        machine.episode = None
+        return self._refuse(e, Status.MACHINE_FAULT, f"{what}{fault}; {restored}; reset to start a new episode")
+
+    def _read(self, e: Envelope, machine: Machine) -> EnvResponse:
+        """Where the machine is and what it measures there; nothing moves."""
+        here = self._reference(machine) if self._state_access(machine.env) is not None else None
+        if here is None and machine.obs is not None:
+            here = self.flatten_obs(machine.obs)
+        if here is None:
+            return self._refuse(e, Status.NOT_RESET, "nothing to read: this machine was never reset")
+        response = L.answer(e, Status.OK)
+        response.obs_len = L.fill(response.obs, here)
+        try:
+            observables = self._measure(machine.env)
+        except EnvRefusal as err:
+            return self._refuse(e, err.status, f"read: {err}")
+        if observables is not None:
+            response.observables_len = L.fill(response.observables, observables)
+            response.constraint = self.spec.band.penalty(observables)
+        return response
+
     def _setting_after_reset(self, env: Any, obs: Any) -> Optional[list[float]]:
         access = self._state_access(env)
         hook = getattr(access, "setting_after_reset", None)
@@ -342,22 +426,23 @@ class EnvService:
     ) -> EnvResponse:
         e = request.envelope
         env = machine.env
-        since = now - machine.applied_at
+        since = now - machine.plant.applied_at
+        reference = self._reference(machine)
         if kind == RequestKind.RESET:
             access = self._state_access(env)
             # A random start is known only once applied, so under a change or rate limit it
             # cannot be checked: refused, as any move that may be too far.
             if (
                 self.protection.limits_moves
-                and machine.setting is not None
+                and reference is not None
                 and getattr(access, "setting_of_state", None) is not None
             ):
                 return self._refuse(
                     e,
                     Status.CHANGE_LIMITED,
                     "a reset to a random start cannot be checked against the change and rate "
-                    "limits before it is applied; nothing applied (reset_to a state within the "
-                    "limits of the current setting)",
+                    "limits before it is applied; nothing applied (read the machine and "
+                    "reset_to its setting, then step within the limits)",
                 )
             if request.has_seed:
                 seed: Optional[int] = int(request.seed)
@@ -391,7 +476,7 @@ class EnvService:
             setting_of_state = getattr(access, "setting_of_state", None)
             if setting_of_state is not None:
                 refused = self.protection.check_move(
-                    _floats(setting_of_state(env, values)), machine.setting, since
+                    _floats(setting_of_state(env, values)), reference, since
                 )
                 if refused is not None:
                     return self._refuse(e, refused.status, f"reset_to: {refused.message}")
@@ -403,15 +488,27 @@ class EnvService:
                 return self._refuse(e, Status.INVALID_STATE, f"{err}; nothing applied")
         flat = self.flatten_obs(obs)
         machine.obs = obs
+        machine.plant.setting = self._setting_after_reset(env, obs)
+        machine.plant.applied_at = now
+        self._moved(reference, machine.plant.setting)
+        access = self._state_access(env)
+        # A reset is a move like any other: measured, interlocked, and safe only in band.
+        try:
+            observables = self._measure(env)
+        except EnvRefusal as err:
+            return self._refused_by_machine(e, machine, err, now)
+        if observables is not None:
+            faulted = self._interlocked(e, machine, "reset: ", [("observables", observables)], now)
+            if faulted is not None:
+                return faulted
+            if self.spec.band.contains(observables) and access is not None:
+                machine.plant.safe_state = _floats(access.get_state(env))
+        elif access is not None:
+            # Nothing to measure before a step: the start is what the watchdog can return to.
+            machine.plant.safe_state = _floats(access.get_state(env))
         machine.episode = e.episode_id
         machine.done = False
         machine.voided = False
-        machine.setting = self._setting_after_reset(env, obs)
-        machine.applied_at = now
-        access = self._state_access(env)
-        if access is not None:
-            # The start of an episode is the operator's configuration: safe by definition.
-            machine.safe_state = _floats(access.get_state(env))
         response = L.answer(e, Status.OK)
         response.obs_len = L.fill(response.obs, flat)
         return response
@@ -433,7 +530,8 @@ class EnvService:
                 Status.WRONG_EPISODE,
                 f"step for episode {e.episode_id}, the actor's current episode is {machine.episode}",
             )
-        checked = self.protection.check(values, machine.setting, now - machine.applied_at)
+        reference = self._reference(machine)
+        checked = self.protection.check(values, reference, now - machine.plant.applied_at)
         if not isinstance(checked, list):
             return self._refuse(e, checked.status, checked.message)
         # An environment with ``steps_after_end`` (a linac: the next one-step episode starts
@@ -446,8 +544,9 @@ class EnvService:
             next_obs, reward, terminated, truncated, info = machine.env.step(action)
         except EnvRefusal as err:
             return self._refused_by_machine(e, machine, err, now)
-        machine.setting = checked
-        machine.applied_at = now
+        machine.plant.setting = checked
+        machine.plant.applied_at = now
+        self._moved(reference, checked)
         machine.done = bool(terminated or truncated)
         observables = [float(o) for o in self.observables(machine.obs, action, next_obs, info)]
         machine.obs = next_obs
@@ -471,23 +570,14 @@ class EnvService:
         flat = self.flatten_obs(next_obs)
         band = self.spec.band
         constraint = band.penalty(observables)
-        fault = check_measurement(
-            [("next_obs", flat), ("reward", rewards), ("observables", observables), ("constraint", [constraint])],
-            band.observable,
-            band.lower,
-            band.upper,
-            self.spec.energy_interlock_margin,
-        )
-        if fault is not None:
-            # The step was applied: put the machine back where it was last safe, end the episode.
-            restored = self._restore_safe(machine, now)
-            machine.done = True
-            machine.episode = None
-            return self._refuse(e, Status.MACHINE_FAULT, f"{fault}; {restored}; reset to start a new episode")
+        measured = [("next_obs", flat), ("reward", rewards), ("observables", observables), ("constraint", [constraint])]
+        faulted = self._interlocked(e, machine, "", measured, now)
+        if faulted is not None:
+            return faulted
         if self.spec.band.contains(observables):
             access = self._state_access(machine.env)
             if access is not None:
-                machine.safe_state = _floats(access.get_state(machine.env))
+                machine.plant.safe_state = _floats(access.get_state(machine.env))
         response = L.answer(e, Status.OK)
         response.obs_len = L.fill(response.obs, flat)
         response.reward_len = L.fill(response.reward, rewards)
@@ -518,14 +608,14 @@ class EnvService:
             raise RuntimeError("no state access (--state) to restore a machine with")
         obs = access.set_state(machine.env, state)
         machine.obs = obs
-        machine.setting = self._setting_after_reset(machine.env, obs)
-        machine.applied_at = now
+        machine.plant.setting = self._setting_after_reset(machine.env, obs)
+        machine.plant.applied_at = now
 
     def _restore_safe(self, machine: Machine, now: float) -> str:
-        if machine.safe_state is None:
+        if machine.plant.safe_state is None:
             return "no safe settings are known to restore"
         try:
-            self._put_back(machine, machine.safe_state, now)
+            self._put_back(machine, machine.plant.safe_state, now)
         except Exception as err:  # a real machine may refuse; say so loudly
             log.error("restoring the last safe settings failed: %s", err)
             return f"restoring the last safe settings failed: {err}"
@@ -537,23 +627,32 @@ class EnvService:
         if silence is None:
             return 0
         restored = 0
+        # A shared machine is silent when every actor driving it is: restored once, and
+        # every episode on it void.
+        plants: dict[int, tuple[Plant, list[tuple[int, Machine]]]] = {}
         for actor, machine in self.machines.items():
-            if not (machine.armed and now - machine.last_activity >= silence):
+            plants.setdefault(id(machine.plant), (machine.plant, []))[1].append((actor, machine))
+        for plant, members in plants.values():
+            if not (plant.armed and now - plant.last_activity >= silence):
                 continue
-            machine.armed = False
-            if machine.safe_state is None or machine.episode is None:
-                continue  # never reset: this actor never moved the machine
+            plant.armed = False
+            # Never reset: these actors never moved the machine.
+            driving = [(a, m) for a, m in members if m.episode is not None]
+            if plant.safe_state is None or not driving:
+                continue
+            actor, machine = driving[0]
             if self._state_access(machine.env) is None:
                 continue
             try:
-                self._put_back(machine, machine.safe_state, now)
+                self._put_back(machine, plant.safe_state, now)
             except Exception as err:  # a real machine may refuse; say so loudly
                 log.error(
                     "watchdog: restoring the last safe settings failed: %s", err, extra={"actor": actor}
                 )
                 continue
-            machine.voided = True
-            machine.done = False
+            for _, m in driving:
+                m.voided = True
+                m.done = False
             restored += 1
             self.counters.watchdog_restores += 1
             log.warning(
@@ -570,6 +669,18 @@ class EnvService:
         for machine in self.machines.values():
             self._close(machine)
         self.machines.clear()
+
+    def record(self) -> dict[str, Any]:
+        """What ``--stats-file`` writes: the keys of ``env-server serve --stats-file``."""
+        return {
+            "steps_applied": self.counters.steps_served,
+            "resets_applied": self.counters.resets_served,
+            "refused": {
+                Status(i).label: n for i, n in enumerate(self.counters.responses) if i != 0 and n > 0
+            },
+            "interlock_trips": self.interlock_trips,
+            "max_step_change_applied": self.max_step_change_applied,
+        }
 
     def summary(self) -> dict[str, Any]:
         refusals = {Status(i).label: n for i, n in enumerate(self.counters.responses) if i != 0 and n > 0}

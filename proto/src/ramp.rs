@@ -14,7 +14,7 @@
 
 use std::time::Duration;
 
-use lcrl_proto::ProtectionInfo;
+use crate::ProtectionInfo;
 
 /// The share of an advertised limit a planned step uses: room for rounding, for a server's
 /// clock that runs ahead of ours, and for readback noise on a real machine.
@@ -170,12 +170,20 @@ mod tests {
         let from = [0.9, -0.4, -0.9, 0.0];
         let to = [-0.6, 0.4, 0.6, -0.1];
         for s in [&from[..], &to[..]] {
-            assert!((lower..=upper).contains(&energy(s)), "premise: {}", energy(s));
+            assert!(
+                (lower..=upper).contains(&energy(s)),
+                "premise: {}",
+                energy(s)
+            );
         }
         let points = plan(Some(0.01), None).waypoints(&from, &to).unwrap();
         assert!(points.len() > 100);
         for p in &points {
-            assert!((lower..=upper).contains(&energy(p)), "{} at {p:?}", energy(p));
+            assert!(
+                (lower..=upper).contains(&energy(p)),
+                "{} at {p:?}",
+                energy(p)
+            );
         }
     }
 }
