@@ -321,9 +321,14 @@ impl RemoteEnv {
 
     /// Start an episode where the machine stands (protected machines): read its setting,
     /// then a `reset_to` there, which moves nothing.
-    fn reset_in_place(&mut self) -> Result<Vec<f64>, EnvError> {
-        let here = Self::with_client(|c| c.read())?.obs;
-        let obs = Self::with_client(|c| c.reset_to(&here))?.obs;
+    /// A machine that was never set (a fresh simulated one without an operating setting)
+    /// has nothing to read: its first start is a reset, which the server checks as ever.
+    fn reset_in_place(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
+        let obs = match Self::with_client(|c| c.read()) {
+            Ok(here) => Self::with_client(|c| c.reset_to(&here.obs))?.obs,
+            Err(e) if never_set(&e) => Self::with_client(|c| c.reset(seed))?.obs,
+            Err(e) => return Err(e),
+        };
         self.setting = Some((obs.clone(), Instant::now()));
         Ok(obs)
     }
@@ -443,7 +448,7 @@ impl Env for RemoteEnv {
         self.first_seed = None;
         obs.clear();
         let result = if self.ramp.is_some() {
-            self.reset_in_place()
+            self.reset_in_place(seed)
                 .map(|here| obs.extend_from_slice(&here))
         } else {
             Self::with_client(|c| c.reset_reply(seed).map(|r| obs.extend_from_slice(&r.obs)))
@@ -456,7 +461,7 @@ impl Env for RemoteEnv {
         let result = match self.ramp {
             // Walk there within an episode that starts where the machine is, then start
             // the asked-for one there (a move of nothing).
-            Some(plan) => self.reset_in_place().and_then(|_| {
+            Some(plan) => self.reset_in_place(None).and_then(|_| {
                 self.ramp_to(plan, state, &mut Step::empty())?;
                 Self::with_client(|c| c.reset_to(state)).map(|r| r.obs)
             }),
@@ -487,6 +492,17 @@ impl Env for RemoteEnv {
         self.machine_steps += 1;
         Ok(())
     }
+}
+
+/// Whether a read was refused because the machine has no setting yet (never reset).
+fn never_set(e: &EnvError) -> bool {
+    matches!(
+        client_error(e),
+        Some(ClientError::Refused {
+            status: lcrl_proto::Status::NotReset,
+            ..
+        })
+    )
 }
 
 /// Copy a step's reply into `out`'s buffers (no allocation once they have grown).

@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 use lcrl_proto::iceoryx2::prelude::*;
 use lcrl_proto::ramp::{RampPlan, largest_change};
 use lcrl_proto::{
-    EnvClient, EnvRequest, EnvServiceNames, MAX_DIM, PROTOCOL_VERSION, Reply, RequestKind, RunId,
-    SpecInfo, Status, StatusInfo,
+    ClientError, EnvClient, EnvRequest, EnvServiceNames, MAX_DIM, PROTOCOL_VERSION, Reply,
+    RequestKind, RunId, SpecInfo, Status, StatusInfo,
 };
 
 /// Options of `env-server conformance`.
@@ -191,9 +191,21 @@ fn start_episode(client: &mut EnvClient, spec: &SpecInfo, seed: u64) -> Result<R
     }
 }
 
-/// Start an episode where the machine stands: read its setting, reset_to there.
+/// Start an episode where the machine stands: read its setting, reset_to there. A
+/// machine never set has nothing to read: its first start is a reset.
 fn start_in_place(client: &mut EnvClient) -> Result<Reply, String> {
-    let here = client.read().map_err(|e| format!("read: {e}"))?.obs;
+    let here = match client.read() {
+        Ok(reply) => reply.obs,
+        Err(ClientError::Refused {
+            status: Status::NotReset,
+            ..
+        }) => {
+            return client
+                .reset(Some(5))
+                .map_err(|e| format!("the first reset: {e}"));
+        }
+        Err(e) => return Err(format!("read: {e}")),
+    };
     client
         .reset_to(&here)
         .map_err(|e| format!("reset_to where the machine stands: {e}"))

@@ -149,14 +149,16 @@ fn an_actor_refused_every_time_gives_up_after_the_limit_naming_it() {
     let dir = tempfile::tempdir().expect("tempdir");
     let run = run_id("rg");
     let mut procs = Processes::new(&run);
-    // No random action moves every gradient from the reset's setting by less than this.
-    // (On CEBAF the reset's state is the setting the first step is limited from; on
-    // pendulum the first step of an episode is free.)
     procs.spawn(
         "env-server",
-        env_server(&run).args(["--max-step-change", "1e-12"]),
+        &mut env_server(&run),
         &dir.path().join("es.log"),
     );
+    // Actor id 0's machine belongs to this live client: every request of the actor below,
+    // which takes the same id, is refused (ActorInUse), and nothing is applied.
+    let mut owner = lcrl_proto::EnvClient::connect(&run, "8d", 0, Duration::from_secs(20))
+        .expect("the owner's client");
+    owner.reset(None).expect("the owner's reset");
     let config = small_config(dir.path());
     procs.spawn(
         "learner",
@@ -186,6 +188,7 @@ fn an_actor_refused_every_time_gives_up_after_the_limit_naming_it() {
         3,
         "{text}"
     );
+    drop(owner);
     procs.signal("learner", "-TERM");
     procs.wait("learner", Duration::from_secs(30));
     stop_env_server(&mut procs, &run);
