@@ -677,23 +677,23 @@ impl Move<'_> {
     }
 
     /// Check what a move measured; on a fault (the move was applied) put the machine back
-    /// at its last safe settings and end the episode.
+    /// at its last safe settings, end the episode, and return the refusal to answer.
     fn check_measured(
         &mut self,
         machine: &mut Machine,
         what: &str,
         measured: &[(&'static str, &[f64])],
-    ) -> Result<(), EnvResponse> {
+    ) -> Option<EnvResponse> {
         let margin = self.spec.protection.energy_interlock_margin;
         let Err(fault) = check_measurement(measured, &self.spec.constraint, margin) else {
-            return Ok(());
+            return None;
         };
         if matches!(fault, Fault::Interlock { .. }) {
             self.tally.interlock_trips += 1;
         }
         let restore = restore_safe(machine, self.simulator, self.envelope.actor_id, self.now);
         machine.episode = None;
-        Err(self.refuse(
+        Some(self.refuse(
             Status::MachineFault,
             format!("{what}{fault}; {restore}; reset to start a new episode"),
         ))
@@ -777,7 +777,7 @@ impl Move<'_> {
                     ("observables", observables.as_slice()),
                     ("constraint", std::slice::from_ref(&constraint)),
                 ];
-                if let Err(refusal) = self.check_measured(machine, "reset: ", &measured) {
+                if let Some(refusal) = self.check_measured(machine, "reset: ", &measured) {
                     return refusal;
                 }
                 if in_band(&self.spec.constraint, &observables) {
@@ -848,7 +848,7 @@ impl Move<'_> {
             ("observables", step.observables.as_slice()),
             ("constraint", std::slice::from_ref(&step.constraint)),
         ];
-        if let Err(refusal) = self.check_measured(machine, "", &measured) {
+        if let Some(refusal) = self.check_measured(machine, "", &measured) {
             return refusal;
         }
         if in_band(&self.spec.constraint, &step.observables) {

@@ -218,6 +218,47 @@ pub fn learner(run: Option<&RunId>, steps: u64, seed: u64, config: &Path, out: &
     c
 }
 
+/// The checkpoint of run directory `run` with its actor's last layer replaced: weights 0
+/// and every bias `bias`, so that every output is `tanh(bias)` whatever the input. Written
+/// as `dir/constant/checkpoint.safetensors`; the run directory `dir/constant`.
+pub fn constant_policy(run: &Path, bias: f32, dir: &Path) -> PathBuf {
+    use lcrl_nn::policy_file::{TensorFile, write_tensors};
+    let original = TensorFile::read(&run.join("checkpoint.safetensors")).expect("read");
+    let last = original
+        .names()
+        .filter_map(|n| n.strip_prefix("actor.layers.")?.strip_suffix(".bias"))
+        .filter_map(|i| i.parse::<usize>().ok())
+        .max()
+        .expect("actor layers");
+    let (weight, bias_name) = (
+        format!("actor.layers.{last}.weight"),
+        format!("actor.layers.{last}.bias"),
+    );
+    let tensors: Vec<_> = original
+        .names()
+        .map(|n| {
+            let (shape, values) = original.tensor(n).expect("tensor");
+            let values = if n == weight {
+                vec![0.0; values.len()]
+            } else if n == bias_name {
+                vec![bias; values.len()]
+            } else {
+                values.to_vec()
+            };
+            (n.to_string(), shape.to_vec(), values)
+        })
+        .collect();
+    let out = dir.join("constant");
+    std::fs::create_dir_all(&out).expect("creating the policy's directory");
+    let meta = original.metadata.clone().into_iter().collect();
+    std::fs::write(
+        out.join("checkpoint.safetensors"),
+        write_tensors(&tensors, meta).expect("write"),
+    )
+    .expect("writing the policy");
+    out
+}
+
 /// An actor of the 8d env-server in `run`.
 pub fn actor(run: &RunId, id: u64) -> Command {
     let mut c = Command::new(bin("actor"));

@@ -16,8 +16,8 @@ use std::time::{Duration, Instant};
 
 use lcrl_proto::{ClientError, EnvClient, RunId, Status};
 use lcrl_tests::{
-    Processes, assert_nothing_left, bin, log_of, processes_of, python, run_id, transport,
-    wait_until, workspace_root,
+    Processes, assert_nothing_left, bin, log_of, processes_of, python, run_id, small_config,
+    transport, wait_until, workspace_root,
 };
 
 /// Python start-up (caproto, numpy, iceoryx2 imports) and the first CA search.
@@ -539,6 +539,92 @@ fn the_shared_linac_is_protected_as_one_machine_whoever_moves_it() {
         record["max_step_change_applied"].as_f64().unwrap() <= 0.1,
         "{record}"
     );
+    assert_nothing_left(&run);
+    stop(&mut procs, "ioc");
+    assert_ioc_gone(&ca, &[physics]);
+}
+
+#[test]
+fn a_policy_deploys_through_the_ioc_in_ramps_never_refused_always_in_band() {
+    let Some(python) =
+        python("a_policy_deploys_through_the_ioc_in_ramps_never_refused_always_in_band")
+    else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (ioc_log, log) = (dir.path().join("ioc.log"), dir.path().join("server.log"));
+    let (stats, deploy) = (dir.path().join("stats.json"), dir.path().join("deploy.csv"));
+    // A policy that sets every cavity to 0.02 (20.19 MeV, in band), from a tiny run's
+    // checkpoint; the linac starts at -0.04 (19.71 MeV, in band too), 0.06 away.
+    let trained = dir.path().join("run");
+    let status = lcrl_tests::learner(None, 200, 1, &small_config(dir.path()), &trained)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .expect("learner");
+    assert!(status.success(), "training the policy");
+    let policy = lcrl_tests::constant_policy(&trained, 0.02f32.atanh(), dir.path());
+    let run = run_id("epdep");
+    let ca = Ca::new();
+    let mut procs = Processes::new(&run);
+    let physics = start_ioc(
+        &mut procs,
+        &python,
+        &ca,
+        "ioc",
+        &["--start", "-0.04"],
+        &ioc_log,
+    );
+    let stats_arg = stats.to_str().expect("utf-8 path");
+    let protection = [
+        "--max-step-change",
+        "0.05",
+        "--energy-interlock",
+        "--stats-file",
+        stats_arg,
+    ];
+    start_epics_server(&mut procs, &python, &ca, &run, &protection, &log);
+    let began = Instant::now();
+    let out = Command::new(bin("actor"))
+        .args(["--run-id", run.as_str(), "--problem", "8d", "--policy"])
+        .arg(&policy)
+        .args(["--episodes", "3", "--timeout-s", "20", "--log"])
+        .arg(&deploy)
+        .output()
+        .expect("actor --policy");
+    let wall = began.elapsed();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "{text}
+{}",
+        procs.log_tails()
+    );
+    assert!(text.contains("3 episodes completed, 0 refused"), "{text}");
+    let mut reader = csv::Reader::from_path(&deploy).expect("the deploy log");
+    let header = reader.headers().expect("header").clone();
+    let (status_at, in_band_at) = (
+        header.iter().position(|h| h == "status").expect("status"),
+        header.iter().position(|h| h == "in_band").expect("in_band"),
+    );
+    let rows: Vec<csv::StringRecord> = reader.records().map(|r| r.expect("row")).collect();
+    let ramps = rows.iter().filter(|r| &r[status_at] == "ramp").count();
+    // 0.06 in steps of at most 0.045: one step on the way, then the policy's own.
+    assert_eq!(ramps, 1, "{rows:?}");
+    // Measured by the IOC's PVs at every applied step: in band all the way.
+    assert!(rows.iter().all(|r| &r[in_band_at] == "1"), "{rows:?}");
+    stop(&mut procs, "env-server");
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("--stats-file"))
+            .expect("JSON");
+    assert_eq!(record["refused"], serde_json::json!({}), "{record}");
+    assert_eq!(record["interlock_trips"], 0, "{record}");
+    assert!(
+        record["max_step_change_applied"].as_f64().unwrap() <= 0.05,
+        "{record}"
+    );
+    eprintln!("deployment through the IOC: 3 episodes, {ramps} ramp step(s), {wall:.2?}");
     assert_nothing_left(&run);
     stop(&mut procs, "ioc");
     assert_ioc_gone(&ca, &[physics]);

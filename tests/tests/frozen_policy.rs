@@ -220,45 +220,11 @@ fn a_checkpoint_of_another_problem_table_or_none_is_refused_with_status_2() {
     lcrl_tests::assert_nothing_left(&run);
 }
 
-/// The trained checkpoint with its actor's last layer replaced: every output at its top
-/// (tanh(10)), so every cavity at its highest gradient, far above the energy band.
-fn all_at_the_top(dir: &Path) -> PathBuf {
-    let original = TensorFile::read(&trained().join("checkpoint.safetensors")).expect("read");
-    let last = original
-        .names()
-        .filter_map(|n| n.strip_prefix("actor.layers.")?.strip_suffix(".bias"))
-        .filter_map(|i| i.parse::<usize>().ok())
-        .max()
-        .expect("actor layers");
-    let tensors: Vec<_> = original
-        .names()
-        .map(|n| {
-            let (shape, values) = original.tensor(n).expect("tensor");
-            let values = if n == format!("actor.layers.{last}.weight") {
-                vec![0.0; values.len()]
-            } else if n == format!("actor.layers.{last}.bias") {
-                vec![10.0; values.len()]
-            } else {
-                values.to_vec()
-            };
-            (n.to_string(), shape.to_vec(), values)
-        })
-        .collect();
-    let out = dir.join("top");
-    std::fs::create_dir_all(&out).unwrap();
-    let meta = original.metadata.clone().into_iter().collect();
-    std::fs::write(
-        out.join("checkpoint.safetensors"),
-        write_tensors(&tensors, meta).expect("write"),
-    )
-    .unwrap();
-    out
-}
-
 #[test]
 fn a_step_the_protection_refuses_is_shown_logged_and_not_sent_again() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let policy = all_at_the_top(dir.path());
+    // Every cavity at its highest gradient (tanh(10)), far above the energy band.
+    let policy = lcrl_tests::constant_policy(trained(), 10.0, dir.path());
     let run = run_id("fr");
     let mut procs = Processes::new(&run);
     procs.spawn(
