@@ -158,6 +158,50 @@ fn a_protected_machine_is_moved_by_ramps_whose_every_step_the_server_applies() {
 }
 
 #[test]
+fn a_server_restarted_mid_ramp_leaves_the_machine_in_band_and_the_client_starts_there() {
+    let run = Run::new("rrst");
+    // Small, slow steps: a far move takes dozens of them, paced over a good part of a
+    // second, so the server can go away in the middle.
+    let protect = |a: &mut ServeArgs| {
+        a.max_step_change = Some(0.02);
+        a.max_change_per_s = Some(0.5);
+        a.energy_interlock = Some(0.0);
+    };
+    let server = Server::start_with(&run.0, "8d", protect);
+    let mut env = RemoteEnv::connect(&run.0, "8d", 1, TIMEOUT, 7).expect("connecting");
+    let band = env.spec().constraint;
+    let in_band = |e: f64| band.lower <= e && e <= band.upper;
+    let start = env.reset(None).expect("a reset in place");
+    let target = Simulator::new("8d", None, None)
+        .unwrap()
+        .operating_state(99)
+        .unwrap();
+    let whole = (largest_change(&start, &target) / (0.9 * 0.02)).ceil() as usize;
+    let stopper = std::thread::spawn(move || {
+        let mut server = server;
+        std::thread::sleep(Duration::from_millis(300));
+        server.stop();
+    });
+    let e = env.step(&target).expect_err("the server went away mid-ramp");
+    stopper.join().expect("the stopper");
+    let cause = client_error(&e).expect("the client's error");
+    assert!(server_lost(cause), "{cause:?}");
+    let done = env.ramp_steps().len();
+    assert!(done > 0 && done < whole, "{done} of {whole} steps before the stop");
+    // Every step applied on the way was in band: the ramp left the machine at a safe
+    // setting when its server went.
+    assert!(env.ramp_steps().iter().all(|(_, s)| in_band(s.observables[0])));
+    // A new server: the client starts where its machine stands, in band, and the ramp
+    // goes through.
+    let _again = Server::start_with(&run.0, "8d", protect);
+    let back = env.reconnect(TIMEOUT).expect("reconnecting");
+    assert!(back.is_some(), "the restarted server was not found");
+    let here = env.reset(None).expect("a reset in place on the new server");
+    assert!(in_band(env.read().expect("read").observables[0]), "{here:?}");
+    env.step(&target).expect("the whole ramp on the new server");
+}
+
+#[test]
 fn a_refused_or_lost_reset_is_the_servers_typed_error_not_not_reset() {
     let run = Run::new("rerr");
     // Under a change limit a random reset of a machine with a setting cannot be checked:
