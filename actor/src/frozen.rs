@@ -546,7 +546,15 @@ fn drive(
             let result = env.step(&request);
             // On a protected machine the step was a ramp: its settings on the way, each
             // applied and measured by the server, logged before the step's own row.
-            log_ramp(&mut log, dep, env, episode, step, &spec, &mut summary)?;
+            log_ramp(
+                &mut log,
+                dep,
+                env,
+                (episode, step),
+                &obs,
+                &spec,
+                &mut summary,
+            )?;
             let outcome = match result {
                 Ok(s) => Ok(s),
                 Err(e) => Err(failure(o, env, e, termination)?),
@@ -628,18 +636,19 @@ fn drive(
     Ok(summary)
 }
 
-/// One `ramp` row per intermediate step of the last step's ramp.
+/// One `ramp` row per intermediate step of the last step's ramp; its input columns hold
+/// the observation the step started from (`start` for the first).
 fn log_ramp(
     log: &mut StepLog,
     dep: &Deployable,
     env: &RemoteEnv,
-    episode: u64,
-    step: u64,
+    (episode, step): (u64, u64),
+    start: &[f64],
     spec: &SpecInfo,
     summary: &mut Summary,
 ) -> Result<(), FrozenError> {
     let band = spec.constraint;
-    let mut from = None;
+    let mut from = start;
     for (setting, s) in env.ramp_steps() {
         let in_band = s
             .observables
@@ -654,19 +663,18 @@ fn log_ramp(
             .collect();
         let mut physical = Vec::new();
         dep.file.card.to_physical(&normalised, &mut physical);
-        let obs = from.unwrap_or(setting);
         log.row(
             episode,
             step,
             "ramp",
-            obs,
+            from,
             &physical,
             Some((&s.observables, &s.reward, in_band, false)),
             spec,
             "",
         )?;
         summary.ramp_steps += 1;
-        from = Some(&s.next_obs);
+        from = &s.next_obs;
     }
     Ok(())
 }

@@ -182,22 +182,34 @@ fn a_server_restarted_mid_ramp_leaves_the_machine_in_band_and_the_client_starts_
         std::thread::sleep(Duration::from_millis(300));
         server.stop();
     });
-    let e = env.step(&target).expect_err("the server went away mid-ramp");
+    let e = env
+        .step(&target)
+        .expect_err("the server went away mid-ramp");
     stopper.join().expect("the stopper");
     let cause = client_error(&e).expect("the client's error");
     assert!(server_lost(cause), "{cause:?}");
     let done = env.ramp_steps().len();
-    assert!(done > 0 && done < whole, "{done} of {whole} steps before the stop");
+    assert!(
+        done > 0 && done < whole,
+        "{done} of {whole} steps before the stop"
+    );
     // Every step applied on the way was in band: the ramp left the machine at a safe
     // setting when its server went.
-    assert!(env.ramp_steps().iter().all(|(_, s)| in_band(s.observables[0])));
+    assert!(
+        env.ramp_steps()
+            .iter()
+            .all(|(_, s)| in_band(s.observables[0]))
+    );
     // A new server: the client starts where its machine stands, in band, and the ramp
     // goes through.
     let _again = Server::start_with(&run.0, "8d", protect);
     let back = env.reconnect(TIMEOUT).expect("reconnecting");
     assert!(back.is_some(), "the restarted server was not found");
     let here = env.reset(None).expect("a reset in place on the new server");
-    assert!(in_band(env.read().expect("read").observables[0]), "{here:?}");
+    assert!(
+        in_band(env.read().expect("read").observables[0]),
+        "{here:?}"
+    );
     env.step(&target).expect("the whole ramp on the new server");
 }
 
