@@ -521,6 +521,8 @@ fn step_loop(
     let mut refusals = 0u32;
     // MachineFault answers in a row, and when the first of them came.
     let mut faults: Option<(u32, Instant)> = None;
+    // Moves the energy interlock undid (the server restored the last safe setting).
+    let mut trips = 0u64;
     loop {
         if termination.requested() || mailbox.stopped().is_some() {
             return Ok(actor.steps());
@@ -620,6 +622,23 @@ fn step_loop(
                         Wake::Stop(_) | Wake::Policy(_) => return Ok(actor.steps()),
                         Wake::TimedOut => continue,
                     }
+                }
+                // The move asked for left the band: the server undid it and the machine is
+                // fine. Not a fault to wait out, nor a bad request: exploration (a warm-up's
+                // random action) meets the interlock; the next episode starts at once, and
+                // the move leaves no transition.
+                cause @ ClientError::Refused {
+                    status: Status::InterlockTripped,
+                    ..
+                } => {
+                    trips += 1;
+                    if trips.is_power_of_two() {
+                        info!(
+                            "actor {}: {cause} ({trips} interlock trips so far); starting the next                              episode where the machine stands",
+                            o.actor_id
+                        );
+                    }
+                    continue;
                 }
                 cause @ ClientError::Refused { status, .. } if refusal_passes(status) => {
                     refusals += 1;

@@ -1024,7 +1024,7 @@ fn energy_interlock(kit: &mut Kit, spec: &SpecInfo) -> CheckResult {
                     done = reply.done();
                     setting = next;
                 }
-                Status::MachineFault => {
+                Status::InterlockTripped => {
                     let after = send(
                         client,
                         RequestKind::Step,
@@ -1045,7 +1045,7 @@ fn energy_interlock(kit: &mut Kit, spec: &SpecInfo) -> CheckResult {
                 }
                 other => {
                     return Err(format!(
-                        "step {n} toward the bounds: expected ok or machine_fault, got {other} ({})",
+                        "step {n} toward the bounds: expected ok or interlock_tripped, got {other} ({})",
                         reply.message
                     ));
                 }

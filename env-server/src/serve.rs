@@ -83,9 +83,9 @@ pub struct ServeArgs {
     /// units per second, counted from when the current setting was applied.
     #[arg(long, value_name = "RATE", allow_negative_numbers = true)]
     pub max_change_per_s: Option<f64>,
-    /// Energy interlock: a step whose constrained observable (CEBAF: the energy) lies more
-    /// than MARGIN outside the band is answered MachineFault and the last safe settings are
-    /// restored; without a value, MARGIN is 0.
+    /// Energy interlock: a step or reset whose constrained observable (CEBAF: the energy)
+    /// lies more than MARGIN outside the band is answered InterlockTripped and the last safe
+    /// settings are restored; without a value, MARGIN is 0.
     #[arg(long, value_name = "MARGIN", num_args = 0..=1, default_missing_value = "0",
           allow_negative_numbers = true)]
     pub energy_interlock: Option<f64>,
@@ -688,13 +688,17 @@ impl Move<'_> {
         let Err(fault) = check_measurement(measured, &self.spec.constraint, margin) else {
             return None;
         };
-        if matches!(fault, Fault::Interlock { .. }) {
-            self.tally.interlock_trips += 1;
-        }
+        let status = match fault {
+            Fault::Interlock { .. } => {
+                self.tally.interlock_trips += 1;
+                Status::InterlockTripped
+            }
+            Fault::NonFinite { .. } => Status::MachineFault,
+        };
         let restore = restore_safe(machine, self.simulator, self.envelope.actor_id, self.now);
         machine.episode = None;
         Some(self.refuse(
-            Status::MachineFault,
+            status,
             format!("{what}{fault}; {restore}; reset to start a new episode"),
         ))
     }
@@ -1619,7 +1623,7 @@ mod tests {
                 status(&r),
                 text(&r)
             );
-            if status(&r) == Status::MachineFault {
+            if status(&r) == Status::InterlockTripped {
                 faults += 1;
                 assert!(text(&r).contains("interlock"), "{}", text(&r));
                 // Back at the last measured in-band setting, not at a reset target.
@@ -1709,7 +1713,7 @@ mod tests {
         a.reset_to(&mut s, &safe);
         assert_eq!(status(&a.step(&mut s, &safe)), Status::Ok);
         let r = a.step(&mut s, &unsafe_);
-        assert_eq!(status(&r), Status::MachineFault, "{}", text(&r));
+        assert_eq!(status(&r), Status::InterlockTripped, "{}", text(&r));
         assert!(
             text(&r).contains("interlock") && text(&r).contains("restored"),
             "{}",
@@ -1719,7 +1723,8 @@ mod tests {
         // The episode is over; a reset serves again.
         assert_eq!(status(&a.step(&mut s, &safe)), Status::NotReset);
         assert_eq!(status(&a.reset(&mut s, None)), Status::Ok);
-        assert_eq!(s.status(Instant::now()).count(Status::MachineFault), 1);
+        assert_eq!(s.status(Instant::now()).count(Status::InterlockTripped), 1);
+        assert_eq!(s.record().interlock_trips, 1);
         // Margins that cannot be enforced are refused.
         for bad in [-1.0, f64::NAN, f64::INFINITY] {
             let config = ServiceConfig {

@@ -18,7 +18,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// Bump it whenever a layout or a meaning below changes (v2: `EnvRequest::client_node`,
 /// the rate limit and energy interlock in `EnvSpecMsg`, [`Status::ActorInUse`]; v3:
 /// [`RequestKind::Read`], resets measured and interlocked like steps, a protected simulator
-/// starting at an in-band setting).
+/// starting at an in-band setting, [`Status::InterlockTripped`]).
 pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Capacity of every state, observation and action array: the north linac (197 cavities)
@@ -111,10 +111,15 @@ pub enum Status {
     MachineFault = 13,
     /// Another client, whose node is still alive, already holds this actor id's machine.
     ActorInUse = 14,
+    /// The move (a step or a reset) was applied and measured, and its constrained
+    /// observable lay outside the band by more than the energy interlock's margin: the
+    /// last safe settings are restored and the episode is over. Not a failure of the
+    /// machine: the next move may go ahead at once.
+    InterlockTripped = 15,
 }
 
 impl Status {
-    pub const ALL: [Status; 15] = [
+    pub const ALL: [Status; 16] = [
         Status::Ok,
         Status::VersionMismatch,
         Status::WrongDimension,
@@ -130,6 +135,7 @@ impl Status {
         Status::InvalidState,
         Status::MachineFault,
         Status::ActorInUse,
+        Status::InterlockTripped,
     ];
 
     pub fn code(self) -> u32 {
@@ -158,6 +164,7 @@ impl Status {
             Status::InvalidState => "invalid_state",
             Status::MachineFault => "machine_fault",
             Status::ActorInUse => "actor_in_use",
+            Status::InterlockTripped => "interlock_tripped",
         }
     }
 }

@@ -521,7 +521,7 @@ fn the_shared_linac_is_protected_as_one_machine_whoever_moves_it() {
             );
             if let Err(e) = answer {
                 let (status, message) = refused(Err(e));
-                assert_eq!(status, Status::MachineFault, "{message}");
+                assert_eq!(status, Status::InterlockTripped, "{message}");
                 assert!(message.contains("interlock"), "{message}");
                 faults += 1;
                 target = here.obs;

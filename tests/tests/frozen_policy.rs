@@ -266,7 +266,7 @@ fn a_step_the_protection_refuses_is_shown_logged_and_not_sent_again() {
     for (r, s) in rows.iter().zip(&status) {
         match *s {
             "ramp" => assert_eq!(r[in_band], "1", "{r:?}"),
-            _ => assert!(r.last().unwrap().contains("machine_fault"), "{r:?}"),
+            _ => assert!(r.last().unwrap().contains("interlock_tripped"), "{r:?}"),
         }
     }
     let ramps = status.iter().filter(|s| **s == "ramp").count() as u64;

@@ -262,6 +262,56 @@ fn the_quick_8d_run_converges_and_leaves_nothing_behind() {
     assert_nothing_left(&script, &run);
 }
 
+#[test]
+fn a_protected_machine_trains_through_ramps_and_the_run_counts_its_machine_steps() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run_dir = dir.path().join("run");
+    let config = workspace_root().join(QUICK);
+    let protection = [
+        "--steps",
+        "1500",
+        "--max-step-change",
+        "0.1",
+        "--energy-interlock",
+    ];
+    let mut script = Script::run(&config, &run_dir, &protection, dir.path());
+    let run = script.run_id();
+    let code = script.wait(Duration::from_secs(240));
+    assert_eq!(
+        code,
+        0,
+        "stdout:\n{}\nstderr:\n{}",
+        script.out(),
+        script.err()
+    );
+    let read = |name: &str| -> serde_json::Value {
+        let text = std::fs::read_to_string(run_dir.join(name)).expect(name);
+        serde_json::from_str(&text).expect("JSON")
+    };
+    let (summary, server) = (read("summary.json"), read("env-server.json"));
+    // --steps counts transitions; the machine took more settings than that: the ramps.
+    assert_eq!(summary["steps"], 1500, "{summary}");
+    let machine_steps = summary["machine_steps"].as_u64().expect("machine_steps");
+    assert!(machine_steps > 1500, "{summary}");
+    assert!(
+        server["steps_applied"].as_u64().unwrap() >= machine_steps,
+        "{server}"
+    );
+    // No move was refused for a limit: every one the interlock undid is counted, in the
+    // run and by the server alike.
+    let trips = summary["interlock_trips"]
+        .as_u64()
+        .expect("interlock_trips");
+    assert_eq!(server["interlock_trips"], trips, "{server}");
+    let refused = server["refused"].as_object().expect("refused");
+    assert!(refused.keys().all(|k| k == "interlock_tripped"), "{server}");
+    assert!(
+        server["max_step_change_applied"].as_f64().unwrap() <= 0.1,
+        "{server}"
+    );
+    assert_nothing_left(&script, &run);
+}
+
 /// Start a long run, wait until it trains (its first evaluation is written), interrupt it.
 fn interrupt_mid_run(signal_the_group: bool) {
     let dir = tempfile::tempdir().expect("tempdir");

@@ -652,6 +652,36 @@ pub(crate) fn handshake(
         .map_err(|e| DistributedError::Mismatch(e.to_string()))
 }
 
+/// What the env-server applied for the run: `(machine_steps, interlock_trips)` from its
+/// latest published counters; `None` (with a warning) when it cannot be asked.
+fn machine_record(options: &DistributedOptions, cfg: &TrainConfig) -> Option<(u64, u64)> {
+    let asked = EnvClient::connect(
+        &options.run,
+        &cfg.problem,
+        HANDSHAKE_ACTOR_ID,
+        options.timeout,
+    )
+    .and_then(|mut client| client.wait_for_status(Duration::from_secs(2), |_| true));
+    match asked {
+        Ok(Some(status)) => Some((
+            status.steps_served,
+            status.count(lcrl_proto::Status::InterlockTripped),
+        )),
+        Ok(None) => {
+            tracing::warn!(
+                "the env-server published no counters: summary.json has no machine_steps"
+            );
+            None
+        }
+        Err(e) => {
+            tracing::warn!(
+                "asking the env-server for its counters: {e}; summary.json has no machine_steps"
+            );
+            None
+        }
+    }
+}
+
 /// Train as the learner process of `options.run`: the training loop on a thread of its
 /// own, supervised from a tokio runtime on this thread (see the module docs). Writes the
 /// run directory (and `transport.json`) and returns the summary and the transport counts.
@@ -1384,6 +1414,7 @@ fn train_loop(
     // The last checkpoint is on disk before the end-of-run files (which rewrite
     // `checkpoint.safetensors` with the same final weights) and before success is reported.
     link.checkpoints.flush()?;
+    let machine = machine_record(options, cfg);
     let summary = finish_run(RunEnd {
         cfg,
         run: &run,
@@ -1396,6 +1427,7 @@ fn train_loop(
         last_eval: &scorer.last_eval,
         started,
         wall_before,
+        machine,
     })?;
     let json = serde_json::to_vec_pretty(&stats.public())
         .map_err(|e| TrainError::Checkpoint(e.to_string()))?;

@@ -111,6 +111,13 @@ pub struct Summary {
     pub nh: Option<f64>,
     #[serde(default)]
     pub optimum_nh: Option<f64>,
+    /// Distributed runs: the settings the env-server applied (steps, ramps' included) and
+    /// the moves its energy interlock undid, as it counted them when the run ended (since
+    /// the server started; with `--evaluate-on env-server`, the evaluations' too).
+    #[serde(default)]
+    pub machine_steps: Option<u64>,
+    #[serde(default)]
+    pub interlock_trips: Option<u64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -1027,6 +1034,7 @@ fn serial(
         last_eval: &scorer.last_eval,
         started,
         wall_before,
+        machine: None,
     })
 }
 
@@ -1044,6 +1052,8 @@ pub(crate) struct RunEnd<'a> {
     pub started: Instant,
     /// Wall time of the run before a resume.
     pub wall_before: f64,
+    /// The env-server's `(machine_steps, interlock_trips)` (distributed runs).
+    pub machine: Option<(u64, u64)>,
 }
 
 /// Write the end-of-run files (fronts, equation, final weights, summary) and return the
@@ -1061,6 +1071,7 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
         last_eval,
         started,
         wall_before,
+        machine,
     } = end;
     let optimum = match cebaf {
         Some((problem, linac)) => Some(reference_optimum(problem, linac, 0)?),
@@ -1108,6 +1119,8 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
         started,
     );
     summary.wall_s += wall_before;
+    summary.machine_steps = machine.map(|(steps, _)| steps);
+    summary.interlock_trips = machine.map(|(_, trips)| trips);
     if let Some((front, optimum_front)) = &fronts {
         summary.nh = Some(front.nh);
         summary.optimum_nh = Some(optimum_front.nh);
@@ -1201,6 +1214,8 @@ fn summarise(
         }),
         nh: None,
         optimum_nh: None,
+        machine_steps: None,
+        interlock_trips: None,
     }
 }
 

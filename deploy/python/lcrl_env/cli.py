@@ -158,7 +158,7 @@ def add_protection_args(p: argparse.ArgumentParser, max_actors: int = 1024) -> N
         const=0.0,
         metavar="MARGIN",
         help="a step whose constrained observable lies more than MARGIN (default 0) outside the "
-        "band is answered MachineFault and the last safe state is restored (off by default; "
+        "band is answered InterlockTripped and the last safe state is restored (off by default; "
         "restoring needs state access)",
     )
     watchdog = g.add_mutually_exclusive_group()

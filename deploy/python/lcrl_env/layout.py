@@ -54,6 +54,8 @@ class Status(enum.IntEnum):
     INVALID_STATE = 12
     MACHINE_FAULT = 13
     ACTOR_IN_USE = 14
+    # The move was applied, tripped the energy interlock, and was undone (not a failure).
+    INTERLOCK_TRIPPED = 15
 
     @property
     def label(self) -> str:

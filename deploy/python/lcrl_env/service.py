@@ -388,12 +388,14 @@ class EnvService:
         )
         if fault is None:
             return None
-        if fault.startswith("energy interlock"):
+        tripped = fault.startswith("energy interlock")
+        if tripped:
             self.interlock_trips += 1
         restored = self._restore_safe(machine, now)
         machine.done = True
         machine.episode = None
-        return self._refuse(e, Status.MACHINE_FAULT, f"{what}{fault}; {restored}; reset to start a new episode")
+        status = Status.INTERLOCK_TRIPPED if tripped else Status.MACHINE_FAULT
+        return self._refuse(e, status, f"{what}{fault}; {restored}; reset to start a new episode")
 
     def _read(self, e: Envelope, machine: Machine) -> EnvResponse:
         """Where the machine is and what it measures there; nothing moves."""
