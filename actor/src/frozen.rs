@@ -276,27 +276,23 @@ impl StepLog {
             std::fs::create_dir_all(dir).map_err(err)?;
         }
         let mut out = BufWriter::new(File::create(path).map_err(err)?);
-        let units = &dep.file.card.action_units;
+        // The column names of `learner evaluate`'s evaluation.csv where they mean the same:
+        // the policy card's input and output names (a cavity's id; its setting in the card's
+        // units), the observables, the reward and in_band. So `load_policy.py --obs-csv`
+        // reads a deploy log as it reads an evaluation.
         let mut header = vec!["episode".to_string(), "step".into(), "status".into()];
         // What the policy read (the observation; preference weights are fixed for the run).
         header.extend(
             dep.file.card.inputs[..spec.obs_dim]
                 .iter()
-                .map(|i| field(&format!("input: {i}"))),
+                .map(|i| field(i)),
         );
-        header.extend(
-            dep.file
-                .card
-                .outputs
-                .iter()
-                .map(|o| field(&format!("{o} ({units})"))),
-        );
+        header.extend(dep.file.card.outputs.iter().map(|o| field(o)));
         header.extend(spec.observable_names.iter().map(|n| field(n)));
-        header.extend(
-            spec.objective_names
-                .iter()
-                .map(|n| field(&format!("reward.{n}"))),
-        );
+        match spec.objective_names.as_slice() {
+            [_] => header.push("reward".into()),
+            names => header.extend(names.iter().map(|n| field(&format!("reward.{n}")))),
+        }
         header.extend(["in_band".into(), "done".into(), "reason".into()]);
         writeln!(out, "{}", header.join(",")).map_err(err)?;
         Ok(Self {

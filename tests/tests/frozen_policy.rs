@@ -128,11 +128,20 @@ fn the_frozen_policy_logs_its_own_settings_and_the_server_served_exactly_those()
     assert_eq!(rows.len(), EPISODES, "one setting per CEBAF episode");
     let obs_dim = 8;
     let first_setting = 3 + obs_dim;
-    assert!(header[first_setting].ends_with("(MV/m)"), "{header:?}");
+    // evaluation.csv's names: the card's inputs and outputs, the observables, the reward.
     assert_eq!(
-        header[first_setting].trim_end_matches(" (MV/m)"),
-        file.card.outputs[0]
+        header[3..first_setting],
+        file.card.inputs[..obs_dim],
+        "{header:?}"
     );
+    assert_eq!(
+        header[first_setting..first_setting + 8],
+        file.card.outputs[..],
+        "{header:?}"
+    );
+    for name in ["energy", "heat", "trip", "reward", "in_band"] {
+        assert!(header.iter().any(|h| h == name), "no {name} in {header:?}");
+    }
     let (mut action, mut expected) = (vec![0.0f32; 8], Vec::new());
     for (k, row) in rows.iter().enumerate() {
         assert_eq!(row[0], (k + 1).to_string(), "episode");
@@ -158,6 +167,59 @@ fn the_frozen_policy_logs_its_own_settings_and_the_server_served_exactly_those()
     assert_ne!(rows[0][3..first_setting], rows[1][3..first_setting]);
     assert_eq!(steps_served(&run, EPISODES as u64), EPISODES as u64);
     lcrl_tests::stop_env_server(&mut procs, &run);
+    lcrl_tests::assert_nothing_left(&run);
+}
+
+#[test]
+fn load_policy_py_reads_a_deploy_log_as_it_reads_an_evaluation() {
+    let Some(python) =
+        lcrl_tests::python("load_policy_py_reads_a_deploy_log_as_it_reads_an_evaluation")
+    else {
+        return;
+    };
+    let policy = trained();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = run_id("fl");
+    let mut procs = Processes::new(&run);
+    procs.spawn(
+        "env-server",
+        &mut env_server(&run),
+        &dir.path().join("es.log"),
+    );
+    let log = dir.path().join("deploy.csv");
+    let (code, text) = frozen(
+        &run,
+        "8d",
+        policy,
+        &["--episodes", "3", "--log", log.to_str().unwrap()],
+    );
+    assert_eq!(code, 0, "{text}");
+    lcrl_tests::stop_env_server(&mut procs, &run);
+    let settings = dir.path().join("settings.csv");
+    let output = Command::new(&python)
+        .arg(lcrl_tests::workspace_root().join("deploy/python/load_policy.py"))
+        .arg(policy.join("checkpoint.safetensors"))
+        .arg("--obs-csv")
+        .arg(&log)
+        .arg("--out")
+        .arg(&settings)
+        .output()
+        .expect("python load_policy.py");
+    assert!(output.status.success(), "{output:?}");
+    // Every setting the actor logged, recomputed from the log's inputs by numpy alone.
+    let (header, logged) = rows(&log);
+    let (theirs_header, theirs) = rows(&settings);
+    assert_eq!(theirs.len(), logged.len());
+    for (name, column) in theirs_header.iter().zip(0..) {
+        let ours = header
+            .iter()
+            .position(|h| h == name)
+            .expect("the same column names");
+        for (row, their) in logged.iter().zip(&theirs) {
+            let (a, b): (f64, f64) = (row[ours].parse().unwrap(), their[column].parse().unwrap());
+            assert!((a - b).abs() < 1e-5, "{name}: {a} against {b}");
+        }
+    }
     lcrl_tests::assert_nothing_left(&run);
 }
 
