@@ -297,6 +297,19 @@ impl Actor {
             &mut self.env_action,
         );
         env.step_into(&self.env_action, &mut self.step)?;
+        // A ramp stopped short: the transition is the move the machine made, not the one
+        // asked for (the inverse of `to_env_units`).
+        if let Some(applied) = env.applied_action() {
+            let spec = env.spec();
+            for ((a, x), (lo, hi)) in self
+                .action
+                .iter_mut()
+                .zip(applied)
+                .zip(spec.action_low.iter().zip(&spec.action_high))
+            {
+                *a = (2.0 * (x - lo) / (hi - lo) - 1.0) as f32;
+            }
+        }
         self.steps += 1;
         let step = &self.step;
         copy_to_f32(&mut self.next_obs, &step.next_obs);
@@ -413,6 +426,58 @@ mod tests {
             t.iter()
                 .all(|x| x.1.iter().all(|a| (-1.0..=1.0).contains(a)))
         );
+    }
+
+    /// A pendulum whose every step "stops short" at half the torque asked for, as a ramp
+    /// the interlock stopped would: it applies that and says so.
+    struct StopsShort {
+        inner: PendulumEnv,
+        applied: Vec<f64>,
+    }
+
+    impl Env for StopsShort {
+        fn spec(&self) -> &lcrl_physics::EnvSpec {
+            self.inner.spec()
+        }
+        fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, lcrl_physics::EnvError> {
+            self.inner.reset(seed)
+        }
+        fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, lcrl_physics::EnvError> {
+            self.inner.reset_to(state)
+        }
+        fn step(&mut self, action: &[f64]) -> Result<lcrl_physics::Step, lcrl_physics::EnvError> {
+            self.applied = action.iter().map(|a| 0.5 * a).collect();
+            self.inner.step(&self.applied)
+        }
+        fn applied_action(&self) -> Option<&[f64]> {
+            Some(&self.applied)
+        }
+    }
+
+    #[test]
+    fn a_step_that_stopped_short_is_recorded_with_the_action_applied() {
+        let inner = PendulumEnv::new(Objective::Reward, 2.0, 1).expect("pendulum");
+        let mut env = StopsShort {
+            inner,
+            applied: Vec::new(),
+        };
+        let exploration = Exploration {
+            warmup: 50,
+            sigma: 0.5,
+            decay: 1.0,
+            decay_every: 1000,
+            decades: 0.0,
+        };
+        let mut actor = pendulum_actor(exploration);
+        let mut adder = Collect::default();
+        for _ in 0..20 {
+            actor.step(&mut env, &mut adder).expect("step");
+        }
+        // Every recorded action is half a uniform one (the pendulum's torque bound is 2, the
+        // policy's units 1): none beyond ±0.5, and not all at zero.
+        let actions: Vec<f32> = adder.0.iter().map(|t| t.1[0]).collect();
+        assert!(actions.iter().all(|a| a.abs() <= 0.5 + 1e-6), "{actions:?}");
+        assert!(actions.iter().any(|a| a.abs() > 0.1), "{actions:?}");
     }
 
     #[test]

@@ -478,6 +478,9 @@ fn step_loop(
         o.timeout,
         per_actor_seed(env_base, o.actor_id),
     )?;
+    // On a protected machine a move the interlock stops on the way still yields the
+    // transition of the setting it reached.
+    env.keep_stopped_ramps();
     progress.set_env(EnvState::Connected);
     {
         use lcrl_physics::Env;

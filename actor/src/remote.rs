@@ -201,6 +201,11 @@ pub struct RemoteEnv {
     ramp_steps: Vec<(Vec<f64>, Step)>,
     /// Settings the server applied by steps, ramps included.
     machine_steps: u64,
+    /// A ramp the interlock stops after some way is the step's outcome (training), rather
+    /// than its refusal ([`RemoteEnv::keep_stopped_ramps`]).
+    keep_stopped: bool,
+    /// The last step's ramp stopped at the interlock: the setting it reached instead.
+    stopped_at: Option<Vec<f64>>,
 }
 
 /// How a client moves the machine `info` describes: `Some` when it is protected and its
@@ -261,6 +266,8 @@ impl RemoteEnv {
             setting: None,
             ramp_steps: Vec::new(),
             machine_steps: 0,
+            keep_stopped: false,
+            stopped_at: None,
             info,
         })
     }
@@ -269,6 +276,14 @@ impl RemoteEnv {
     /// observables measured there.
     pub fn read(&mut self) -> Result<lcrl_proto::Reply, EnvError> {
         Self::with_client(|c| c.read())
+    }
+
+    /// A step whose ramp the energy interlock stopped after it made some way succeeds with
+    /// the last setting reached, measured in band, as its outcome ([`Env::applied_action`]
+    /// says which): a training actor's transition is then the move the machine made. Off
+    /// by default: a deployment reports the refusal.
+    pub fn keep_stopped_ramps(&mut self) {
+        self.keep_stopped = true;
     }
 
     /// Send every move as asked, never ramped: for a client that plans its own moves (the
@@ -305,6 +320,7 @@ impl RemoteEnv {
     /// Ramp the machine from its setting to `to`; the last step's outcome in `out`.
     fn ramp_to(&mut self, plan: RampPlan, to: &[f64], out: &mut Step) -> Result<(), EnvError> {
         self.ramp_steps.clear();
+        self.stopped_at = None;
         let from = match &self.setting {
             Some((at, _)) => at.clone(),
             None => return Err(EnvError::NotReset),
@@ -486,12 +502,53 @@ impl Env for RemoteEnv {
             return Err(EnvError::NotReset);
         }
         if let Some(plan) = self.ramp {
-            return self.ramp_to(plan, action, out);
+            let ramped = self.ramp_to(plan, action, out);
+            // The interlock stopped the ramp on the way out of the band after it made some
+            // way: the last setting reached, measured in band, is the step's outcome
+            // (`applied_action`), so the move still teaches something. The server put the
+            // machine back at its last safe setting; the episode is over either way.
+            if let Err(e) = &ramped
+                && self.keep_stopped
+                && tripped(e)
+            {
+                let (reached, step) = match self.ramp_steps.pop() {
+                    Some(last) => last,
+                    // Not one step of the way: the move is to where the machine was put
+                    // back, measured there, so that a policy aiming out of the band still
+                    // gets a transition, and learns, instead of tripping for ever.
+                    None => {
+                        let here = self.reset_in_place(None)?;
+                        let mut step = Step::empty();
+                        self.apply(plan, &here, &mut step)?;
+                        (here, step)
+                    }
+                };
+                *out = step;
+                out.terminated = true;
+                self.stopped_at = Some(reached);
+                return Ok(());
+            }
+            return ramped;
         }
         Self::with_client(|c| c.step_reply(action).map(|reply| fill_step(out, reply)))?;
         self.machine_steps += 1;
         Ok(())
     }
+
+    fn applied_action(&self) -> Option<&[f64]> {
+        self.stopped_at.as_deref()
+    }
+}
+
+/// Whether a step was undone by the energy interlock.
+fn tripped(e: &EnvError) -> bool {
+    matches!(
+        client_error(e),
+        Some(ClientError::Refused {
+            status: lcrl_proto::Status::InterlockTripped,
+            ..
+        })
+    )
 }
 
 /// Whether a read was refused because the machine has no setting yet (never reset).

@@ -158,6 +158,51 @@ fn a_protected_machine_is_moved_by_ramps_whose_every_step_the_server_applies() {
 }
 
 #[test]
+fn a_ramp_the_interlock_stops_is_refused_or_for_training_the_setting_it_reached() {
+    let run = Run::new("rtrip");
+    let _server = Server::start_with(&run.0, "8d", |a| {
+        a.max_step_change = Some(0.05);
+        a.energy_interlock = Some(0.0);
+    });
+    let mut env = RemoteEnv::connect(&run.0, "8d", 1, TIMEOUT, 7).expect("connecting");
+    let band = env.spec().constraint;
+    let in_band = |e: f64| band.lower <= e && e <= band.upper;
+    // Every cavity at its top: far above the band.
+    let top = vec![1.0; 8];
+    // A training actor's: the last setting the ramp reached, in band, is the outcome.
+    env.keep_stopped_ramps();
+    let start = env.reset(None).expect("a reset in place");
+    let step = env.step(&top).expect("the ramp's last setting");
+    let reached = env.applied_action().expect("stopped short").to_vec();
+    assert_eq!(step.next_obs, reached);
+    assert!(in_band(step.observables[0]), "{:?}", step.observables);
+    assert!(step.terminated);
+    // On the straight line toward the target, short of it.
+    let t = (reached[0] - start[0]) / (top[0] - start[0]);
+    assert!(0.0 < t && t < 1.0, "{t}");
+    for i in 0..8 {
+        assert!((start[i] + t * (top[i] - start[i]) - reached[i]).abs() < 1e-9);
+    }
+    // A deployment's (the default): the trip is the step's refusal.
+    let mut deploying = RemoteEnv::connect(&run.0, "8d", 2, TIMEOUT, 7).expect("connecting");
+    deploying.reset(None).expect("a reset in place");
+    let e = deploying
+        .step(&top)
+        .expect_err("a deployment's ramp out of the band");
+    assert!(
+        matches!(
+            client_error(&e),
+            Some(ClientError::Refused {
+                status: Status::InterlockTripped,
+                ..
+            })
+        ),
+        "{e}"
+    );
+    assert!(deploying.applied_action().is_none());
+}
+
+#[test]
 fn a_server_restarted_mid_ramp_leaves_the_machine_in_band_and_the_client_starts_there() {
     let run = Run::new("rrst");
     // Small, slow steps: a far move takes dozens of them, paced over a good part of a

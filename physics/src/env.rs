@@ -170,6 +170,14 @@ pub trait Env: Send {
         *out = self.step(action)?;
         Ok(())
     }
+
+    /// The action the last step really applied, when it is not the one asked for: a
+    /// protected machine's ramp that the energy interlock stopped on the way reports the
+    /// last setting it reached, and the step's outcome is that setting's. `None` (every
+    /// simulator): the action asked for was applied.
+    fn applied_action(&self) -> Option<&[f64]> {
+        None
+    }
 }
 
 /// Check a vector's length and finiteness: shared by every `Env` implementation.

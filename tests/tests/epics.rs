@@ -545,6 +545,75 @@ fn the_shared_linac_is_protected_as_one_machine_whoever_moves_it() {
 }
 
 #[test]
+fn training_through_the_ioc_under_protection_ramps_every_move_and_only_the_interlock_refuses() {
+    let Some(python) = python(
+        "training_through_the_ioc_under_protection_ramps_every_move_and_only_the_interlock_refuses",
+    ) else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ioc_log = dir.path().join("ioc.log");
+    let ca = Ca::new();
+    let mut procs = Processes::new(&run_id("epprot"));
+    let physics = start_ioc(&mut procs, &python, &ca, "ioc", &[], &ioc_log);
+    let config = dir.path().join("config.toml");
+    std::fs::write(
+        &config,
+        "[td3]\nwarmup = 50\nbatch_size = 32\nhidden = [32, 32]\n\n\
+         [eval]\nevery = 50\nconfigurations = 3\n",
+    )
+    .expect("config");
+    let (run_dir, log) = (dir.path().join("run"), dir.path().join("run_local.log"));
+    let steps = 150u64;
+    let env_cmd = format!("{} -m lcrl_env.epics --problem 8d", python.display());
+    let mut command = Command::new("bash");
+    command
+        .arg(workspace_root().join("deploy/run_local.sh"))
+        .args(["--env-cmd", &env_cmd, "--problem", "8d", "--actors", "1"])
+        .args(["--steps", &steps.to_string(), "--seed", "3"])
+        .args(["--max-step-change", "0.1", "--energy-interlock"])
+        .arg("--config")
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .env("CARGO", "true");
+    ca.env(&mut command);
+    let pid = procs.spawn("run_local", &mut command, &log);
+    let _stop_run = StopOnDrop(pid);
+    let server_log = run_dir.join("logs/env-server.log");
+    assert_eq!(
+        procs.wait("run_local", Duration::from_secs(180)),
+        0,
+        "{}\n{}",
+        log_of(&log),
+        log_of(&server_log)
+    );
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json"),
+    )
+    .expect("JSON");
+    // Transitions counted by --steps; the linac took the ramps' settings too.
+    assert_eq!(summary["steps"], steps, "{summary}");
+    assert!(
+        summary["machine_steps"].as_u64().unwrap() > steps,
+        "{summary}"
+    );
+    // Nothing was refused for a limit: the ramps kept to it. The only refusals are the
+    // interlock's, which undid the exploration's moves out of the band.
+    let text = log_of(&server_log);
+    let refusals: Vec<&str> = text.lines().filter(|l| l.contains("refused:")).collect();
+    assert!(
+        refusals
+            .iter()
+            .all(|l| l.contains("status=interlock_tripped")),
+        "{refusals:?}"
+    );
+    assert!(summary["interlock_trips"].as_u64().is_some(), "{summary}");
+    stop(&mut procs, "ioc");
+    assert_ioc_gone(&ca, &[physics]);
+}
+
+#[test]
 fn a_policy_deploys_through_the_ioc_in_ramps_never_refused_always_in_band() {
     let Some(python) =
         python("a_policy_deploys_through_the_ioc_in_ramps_never_refused_always_in_band")
