@@ -23,7 +23,7 @@ use lcrl_proto::{ClientError, RunId, SpecInfo, Status, Termination};
 use tracing::{info, warn};
 
 use crate::remote::{Rejoin, RemoteEnv, RemoteError, into_client_error, server_lost};
-use lcrl_physics::to_env_units;
+use lcrl_physics::{from_env_units, to_env_units};
 
 /// One attempt to find a restarted env-server's spec.
 const RECONNECT_SLICE: Duration = Duration::from_millis(500);
@@ -559,8 +559,7 @@ fn drive(
                 Ok(s) => {
                     refusals = 0;
                     faults = 0;
-                    let value = s.observables.get(band.observable).copied();
-                    let in_band = value.is_some_and(|v| v >= band.lower && v <= band.upper);
+                    let in_band = band.holds(&s.observables);
                     let done = s.terminated || s.truncated;
                     log.row(
                         episode,
@@ -646,17 +645,16 @@ fn log_ramp(
     let band = spec.constraint;
     let mut from = start;
     for (setting, s) in env.ramp_steps() {
-        let in_band = s
-            .observables
-            .get(band.observable)
-            .is_some_and(|&v| v >= band.lower && v <= band.upper);
-        // The setting back in the policy's [-1, 1] (the inverse of `to_env_units`), then
-        // in the card's units, as the policy's own rows.
-        let normalised: Vec<f32> = setting
-            .iter()
-            .zip(spec.action_low.iter().zip(&spec.action_high))
-            .map(|(a, (lo, hi))| (2.0 * (a - lo) / (hi - lo) - 1.0) as f32)
-            .collect();
+        let in_band = band.holds(&s.observables);
+        // The setting back in the policy's [-1, 1], then in the card's units, as the
+        // policy's own rows.
+        let mut normalised = Vec::new();
+        from_env_units(
+            setting,
+            &spec.action_low,
+            &spec.action_high,
+            &mut normalised,
+        );
         let mut physical = Vec::new();
         dep.file.card.to_physical(&normalised, &mut physical);
         log.row(

@@ -15,7 +15,7 @@ pub mod process;
 pub mod remote;
 
 use lcrl_nn::Mlp;
-use lcrl_physics::{Env, EnvError, Step, to_env_units};
+use lcrl_physics::{Env, EnvError, Step, from_env_units, to_env_units};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -298,17 +298,15 @@ impl Actor {
         );
         env.step_into(&self.env_action, &mut self.step)?;
         // A ramp stopped short: the transition is the move the machine made, not the one
-        // asked for (the inverse of `to_env_units`).
+        // asked for.
         if let Some(applied) = env.applied_action() {
             let spec = env.spec();
-            for ((a, x), (lo, hi)) in self
-                .action
-                .iter_mut()
-                .zip(applied)
-                .zip(spec.action_low.iter().zip(&spec.action_high))
-            {
-                *a = (2.0 * (x - lo) / (hi - lo) - 1.0) as f32;
-            }
+            from_env_units(
+                applied,
+                &spec.action_low,
+                &spec.action_high,
+                &mut self.action,
+            );
         }
         self.steps += 1;
         let step = &self.step;

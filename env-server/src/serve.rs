@@ -650,13 +650,6 @@ impl EnvService {
     }
 }
 
-/// Whether the band's observable lies in the band.
-fn in_band(band: &Band, observables: &[f64]) -> bool {
-    observables
-        .get(band.observable)
-        .is_some_and(|&o| o >= band.lower && o <= band.upper)
-}
-
 /// One request's handling: what it reads beside its machine, and what it counts.
 struct Move<'a> {
     simulator: &'a Simulator,
@@ -784,7 +777,7 @@ impl Move<'_> {
                 if let Some(refusal) = self.check_measured(machine, "reset: ", &measured) {
                     return refusal;
                 }
-                if in_band(&self.spec.constraint, &observables) {
+                if self.spec.constraint.holds(&observables) {
                     machine.guard.record_safe(state);
                 }
             }
@@ -855,7 +848,7 @@ impl Move<'_> {
         if let Some(refusal) = self.check_measured(machine, "", &measured) {
             return refusal;
         }
-        if in_band(&self.spec.constraint, &step.observables) {
+        if self.spec.constraint.holds(&step.observables) {
             machine
                 .guard
                 .record_safe(self.simulator.state_of(&step.next_obs));

@@ -206,3 +206,36 @@ pub fn to_env_units(action: &[f32], low: &[f64], high: &[f64], out: &mut Vec<f64
             .map(|(&a, (&lo, &hi))| lo + (f64::from(a) + 1.0) / 2.0 * (hi - lo)),
     );
 }
+
+/// The inverse of [`to_env_units`]: an action in the environment's units back in the
+/// policy's [-1, 1] (a setting the machine reached, not one the policy chose).
+pub fn from_env_units(action: &[f64], low: &[f64], high: &[f64], out: &mut Vec<f32>) {
+    out.clear();
+    out.extend(
+        action
+            .iter()
+            .zip(low.iter().zip(high))
+            .map(|(&x, (&lo, &hi))| (2.0 * (x - lo) / (hi - lo) - 1.0) as f32),
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn from_env_units_inverts_to_env_units() {
+        let (low, high) = ([-2.0, -1.0, 3.0], [2.0, 1.0, 19.5]);
+        let action = [-1.0f32, 0.25, 0.8];
+        let (mut env_units, mut back) = (Vec::new(), Vec::new());
+        to_env_units(&action, &low, &high, &mut env_units);
+        assert_eq!(env_units[0], -2.0);
+        from_env_units(&env_units, &low, &high, &mut back);
+        for (a, b) in action.iter().zip(&back) {
+            assert!(
+                (a - b).abs() < 1e-6,
+                "{action:?} → {env_units:?} → {back:?}"
+            );
+        }
+    }
+}

@@ -22,7 +22,7 @@ pub mod tablegen;
 pub use cavity::{Cavity, CavityType, Linac};
 pub use cebaf::{CebafEnv, Measurement};
 pub use constraint::BandConstraint;
-pub use env::{Env, EnvError, EnvSpec, Objective, Step, to_env_units};
+pub use env::{Env, EnvError, EnvSpec, Objective, Step, from_env_units, to_env_units};
 pub use pendulum::PendulumEnv;
 pub use problem::{PROBLEMS, Problem, UnknownProblem};
 pub use table::{TableError, parse_table, read_table, table_hash, write_table};

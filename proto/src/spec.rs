@@ -22,6 +22,16 @@ pub struct Band {
     pub weight: f64,
 }
 
+impl Band {
+    /// Whether the band's observable in `observables` lies in the band (a missing or NaN
+    /// one does not).
+    pub fn holds(&self, observables: &[f64]) -> bool {
+        observables
+            .get(self.observable)
+            .is_some_and(|&o| o >= self.lower && o <= self.upper)
+    }
+}
+
 /// The machine-protection settings a server runs with, published so a client knows which
 /// requests will be refused.
 #[derive(Debug, Clone, Copy, PartialEq)]

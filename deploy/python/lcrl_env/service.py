@@ -399,7 +399,7 @@ class EnvService:
 
     def _read(self, e: Envelope, machine: Machine) -> EnvResponse:
         """Where the machine is and what it measures there; nothing moves."""
-        here = self._reference(machine) if self._state_access(machine.env) is not None else None
+        here = self._reference(machine)
         if here is None and machine.obs is not None:
             here = self.flatten_obs(machine.obs)
         if here is None:
