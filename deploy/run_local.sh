@@ -57,10 +57,14 @@ Options:
   --max-step-change X, --max-change-per-s R, --energy-interlock[=M]
                   machine protection, passed to the env-server (the simulator's, or
                   --env-cmd's): no move of any cavity by more than X per step, or faster
-                  than R per second, and a MachineFault with the last safe setting restored
+                  than R per second, and an interlock trip (the last safe setting restored)
                   when the energy leaves its band by more than M (default 0). Training and
                   --policy then move the machine in ramps inside the limits, every episode
                   starting where the machine stands (docs/protected-machine.md)
+  --no-safety-filter
+                  under --energy-interlock, training actors send their targets as drawn.
+                  By default each is first projected onto the band the agent's own model of
+                  the energy predicts (LC-TD3 and Sparse-LC-TD3; TD3 has no model)
   --no-build      do not run cargo: use the binaries in target/release as they are (an
                   error if one is missing). Without it the script builds only when a binary
                   is missing or older than the Rust sources or Cargo.lock
@@ -91,7 +95,7 @@ USAGE
 
 problem=8d agent=sparse-lc-td3 objective="" steps="" actors=2 seed=0 run_dir="" config="" serial=0
 env_cmd="" evaluate_on="" checkpoint_every="" resume="" fixed=() policy="" episodes="" preference=""
-policy_log="" no_build=0 protection=()
+policy_log="" no_build=0 protection=() actor_extra=()
 need() { [ $# -ge 2 ] || { echo "run_local.sh: $1 needs a value" >&2; usage >&2; exit 2; }; }
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -117,6 +121,7 @@ while [ $# -gt 0 ]; do
         --max-step-change|--max-change-per-s) need "$@"; protection+=("$1" "$2"); shift 2 ;;
         --energy-interlock) protection+=(--energy-interlock); shift ;;
         --energy-interlock=*) protection+=(--energy-interlock "${1#*=}"); shift ;;
+        --no-safety-filter) actor_extra+=(--no-safety-filter); shift ;;
         *) echo "run_local.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
     esac
 done
@@ -126,6 +131,10 @@ case "$seed" in ''|*[!0-9]*) echo "run_local.sh: --seed must be a non-negative i
 case "$checkpoint_every" in *[!0-9]*) echo "run_local.sh: --checkpoint-every must be a non-negative integer, got '$checkpoint_every'" >&2; exit 2 ;; esac
 if [ -z "$policy" ] && { [ -n "$episodes" ] || [ -n "$preference" ] || [ -n "$policy_log" ]; }; then
     echo "run_local.sh: --episodes, --preference and --log go with --policy" >&2
+    exit 2
+fi
+if [ ${#actor_extra[@]} != 0 ] && { [ -n "$policy" ] || [ "$serial" = 1 ]; }; then
+    echo "run_local.sh: --no-safety-filter is for training actors; --policy and --serial run none" >&2
     exit 2
 fi
 if [ -n "$policy" ]; then
@@ -364,7 +373,7 @@ learner=$!
 pids+=($learner)
 for k in $(seq 0 $((actors - 1))); do
     RUST_LOG="${RUST_LOG:-warn}" "$bin/actor" --run-id "$run_id" --problem "$problem" --actor-id "$k" \
-        >> "$logs/actor-$k.log" 2>&1 &
+        ${actor_extra[@]+"${actor_extra[@]}"} >> "$logs/actor-$k.log" 2>&1 &
     pids+=($!)
 done
 set +m

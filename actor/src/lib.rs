@@ -4,16 +4,18 @@
 //! env-server across iceoryx2, nor whether the adder writes the replay buffer directly or
 //! publishes to a learner process.
 //!
-//! Within lcrl it depends on `lcrl-physics` (the `Env` trait), `lcrl-nn` (the policy) and
-//! `lcrl-proto` (the wire), never on the learner, whose serial mode runs this crate's
-//! [`Actor`] in its own process. Its tests also serve a simulator with `lcrl-env-server`
+//! Within lcrl it depends on `lcrl-physics` (the `Env` trait), `lcrl-nn` (the policy),
+//! `lcrl-proto` (the wire) and `lcrl-agents` (the safety filter's projection alone), never on
+//! the learner, whose serial mode runs this crate's [`Actor`] in its own process. Its tests also serve a simulator with `lcrl-env-server`
 //! (a dev-dependency only).
 
 pub mod frozen;
 pub mod mailbox;
 pub mod process;
 pub mod remote;
+pub mod safety;
 
+use lcrl_agents::safety::{SafetyError, SafetyFilter};
 use lcrl_nn::Mlp;
 use lcrl_physics::{Env, EnvError, Step, from_env_units, to_env_units};
 use rand::{Rng, SeedableRng};
@@ -39,6 +41,8 @@ pub enum ActorError<E: std::error::Error + 'static> {
     Policy(#[from] lcrl_nn::NnError),
     #[error("adder: {0}")]
     Adder(#[source] E),
+    #[error(transparent)]
+    Safety(#[from] SafetyError),
 }
 
 /// Exploration schedule: uniform random actions for the first `warmup` steps, then
@@ -112,6 +116,11 @@ pub struct Actor {
     reward: Vec<f32>,
     observables: Vec<f32>,
     input: Vec<f32>,
+    /// The safety filter: every target projected onto the band the agent's model predicts
+    /// before it is sent ([`Actor::set_safety_filter`]).
+    safety: Option<SafetyFilter>,
+    /// Targets the filter moved.
+    filtered: u64,
 }
 
 impl Actor {
@@ -134,11 +143,31 @@ impl Actor {
             reward: Vec::new(),
             observables: Vec::new(),
             input: Vec::new(),
+            safety: None,
+            filtered: 0,
         }
     }
 
     pub fn policy(&self) -> &Mlp {
         &self.policy
+    }
+
+    /// From the next step on, project each target (the warm-up's random ones too) onto the
+    /// band `filter`'s model predicts for the step's state, before it is sent; `None`
+    /// sends targets as drawn. The filter's model must take the env's observation as its
+    /// state and give one value per action component.
+    pub fn set_safety_filter(&mut self, filter: Option<SafetyFilter>) {
+        self.safety = filter;
+    }
+
+    /// Whether a safety filter is set.
+    pub fn has_safety_filter(&self) -> bool {
+        self.safety.is_some()
+    }
+
+    /// Targets the safety filter has moved so far.
+    pub fn filtered(&self) -> u64 {
+        self.filtered
     }
 
     /// Swap in new policy weights (same layout).
@@ -288,6 +317,11 @@ impl Actor {
             // and step again.
             self.action = action;
             acted?;
+        }
+        if let Some(filter) = &mut self.safety
+            && filter.project(&self.obs, &mut self.action)?.moved
+        {
+            self.filtered += 1;
         }
         let spec = env.spec();
         to_env_units(

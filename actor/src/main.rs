@@ -99,6 +99,13 @@ struct Cli {
     /// sent again. --seed seeds the resets (default 0).
     #[arg(long, value_name = "RUN_DIR")]
     policy: Option<PathBuf>,
+    /// Send targets as the policy and its exploration drew them. By default, on an
+    /// env-server with an energy interlock, a training actor first projects each target
+    /// onto the band the agent's own model of the energy predicts (LC-TD3, Sparse-LC-TD3,
+    /// once the learner has fitted it; TD3 has no model), so that a move the model expects
+    /// out of band is not tried (docs/protected-machine.md).
+    #[arg(long, conflicts_with = "policy")]
+    no_safety_filter: bool,
     /// With --policy: episodes to run (a CEBAF episode is one setting, a Pendulum one 200
     /// steps) before exiting 0.
     #[arg(long, default_value_t = 1, value_name = "N", requires = "policy",
@@ -138,6 +145,7 @@ fn options(cli: &Cli) -> Result<ActorOptions, String> {
             .transpose()?,
         status_every: (!status_every.is_zero()).then_some(status_every),
         max_refusals: cli.max_consecutive_refusals,
+        safety_filter: !cli.no_safety_filter,
     })
 }
 

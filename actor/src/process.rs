@@ -30,6 +30,7 @@ use crate::remote::{
     PolicyUpdate, PublishAdder, Rejoin, RemoteEnv, RemoteError, check_hash, into_client_error,
     latest_policy, server_lost,
 };
+use crate::safety::SafetyModels;
 use crate::{Actor, ActorError, Exploration};
 
 /// Longest wait on `policy-ready` before looking at the subscriber anyway: the current
@@ -72,6 +73,9 @@ pub struct ActorOptions {
     /// Requests refused by the env-server in a row (its machine protection, a watchdog
     /// restore) after which the actor gives up; each one before resets and carries on.
     pub max_refusals: u32,
+    /// Under an energy interlock, project each target onto the band the agent's model
+    /// predicts ([`crate::safety`]); false: send targets as drawn.
+    pub safety_filter: bool,
 }
 
 /// Whether a refusal of `status` is the machine's answer to this one request (a reset and
@@ -113,6 +117,11 @@ struct StepStatus {
     lockstep_wait: AtomicU64,
     /// When the pending transition began waiting for a learner to take it (same encoding).
     pending: AtomicU64,
+    /// Moves the energy interlock undid, in all and after the warm-up, and targets the
+    /// safety filter moved.
+    trips: AtomicU64,
+    trips_after_warmup: AtomicU64,
+    filtered: AtomicU64,
 }
 
 impl StepStatus {
@@ -129,6 +138,9 @@ impl StepStatus {
             round_trip: AtomicU64::new(0),
             lockstep_wait: AtomicU64::new(0),
             pending: AtomicU64::new(0),
+            trips: AtomicU64::new(0),
+            trips_after_warmup: AtomicU64::new(0),
+            filtered: AtomicU64::new(0),
         }
     }
 
@@ -389,9 +401,19 @@ fn log_status(options: &ActorOptions, progress: &StepStatus, last: &mut (Instant
     } else {
         String::new()
     };
+    let trips = progress.trips.load(Ordering::Relaxed);
+    let filtered = progress.filtered.load(Ordering::Relaxed);
+    let protection = match (trips, filtered) {
+        (0, 0) => String::new(),
+        _ => format!(
+            "; {trips} interlock trips ({} after the warm-up), {filtered} targets moved by the \
+             safety filter",
+            progress.trips_after_warmup.load(Ordering::Relaxed)
+        ),
+    };
     info!(
         "actor {}: {steps} steps ({rate:.0} steps/s), {sent} transitions sent{interrupted}, \
-         policy version {}, env-server {env}{held}",
+         policy version {}, env-server {env}{held}{protection}",
         options.actor_id,
         progress.version.load(Ordering::Relaxed)
     );
@@ -507,6 +529,14 @@ fn step_loop(
     };
     let mut actor = Actor::new(policy, exploration, per_actor_seed(actor_base, o.actor_id))
         .with_preferences(settings.preferences as usize);
+    // Under an energy interlock, each target is first projected onto the band the agent's
+    // own model predicts (once the learner has sent one).
+    let (obs_dim, action_dim) = (env.info().obs_dim, env.info().action_dim);
+    let interlocked = env.info().protection.energy_interlock_margin.is_some();
+    let mut safety_models = match o.safety_filter && interlocked {
+        true => Some(SafetyModels::subscribe(&node, &names)?),
+        false => None,
+    };
     let transitions = runtime::transition_service(&node, &names)?;
     let publisher = runtime::transition_publisher(&transitions)?;
     let notifier = runtime::notifier(&node, &names.transitions_ready)?;
@@ -524,8 +554,6 @@ fn step_loop(
     let mut refusals = 0u32;
     // MachineFault answers in a row, and when the first of them came.
     let mut faults: Option<(u32, Instant)> = None;
-    // Moves the energy interlock undid (the server restored the last safe setting).
-    let mut trips = 0u64;
     loop {
         if termination.requested() || mailbox.stopped().is_some() {
             return Ok(actor.steps());
@@ -561,9 +589,33 @@ fn step_loop(
             }
             continue;
         }
+        if let Some(models) = &mut safety_models
+            && let Some(filter) = models.newest(obs_dim, action_dim)?
+        {
+            if !actor.has_safety_filter() {
+                let (lower, upper) = filter.band();
+                info!(
+                    "actor {}: safety filter on: targets projected onto the agent's predicted \
+                     band [{lower}, {upper}]",
+                    o.actor_id
+                );
+            }
+            actor.set_safety_filter(Some(filter));
+        }
+        progress.filtered.store(actor.filtered(), Ordering::Relaxed);
+        // The warm-up's random actions are the first `warmup` steps' (`Actor::step`).
+        let after_warmup = actor.steps() >= exploration.warmup;
+        let trips_before = env.interlock_trips();
         progress.begin(&progress.round_trip);
         let stepped = actor.step(&mut env, &mut adder);
         progress.end(&progress.round_trip);
+        let tripped = env.interlock_trips() - trips_before;
+        progress.trips.fetch_add(tripped, Ordering::Relaxed);
+        if after_warmup {
+            progress
+                .trips_after_warmup
+                .fetch_add(tripped, Ordering::Relaxed);
+        }
         if let Err(e) = stepped {
             // A failed round trip (of the reset or the step) carries the connection's own
             // error; anything else ends the actor.
@@ -574,6 +626,7 @@ fn step_loop(
                     Err(e) => return Err(RemoteError::Mismatch(format!("environment: {e}"))),
                 },
                 ActorError::Policy(e) => return Err(RemoteError::Mismatch(e.to_string())),
+                ActorError::Safety(e) => return Err(RemoteError::Mismatch(e.to_string())),
             };
             match cause {
                 cause if server_lost(&cause) => {
@@ -634,10 +687,11 @@ fn step_loop(
                     status: Status::InterlockTripped,
                     ..
                 } => {
-                    trips += 1;
+                    let trips = progress.trips.load(Ordering::Relaxed);
                     if trips.is_power_of_two() {
                         info!(
-                            "actor {}: {cause} ({trips} interlock trips so far); starting the next                              episode where the machine stands",
+                            "actor {}: {cause} ({trips} interlock trips so far); starting the \
+                             next episode where the machine stands",
                             o.actor_id
                         );
                     }

@@ -201,6 +201,8 @@ pub struct RemoteEnv {
     ramp_steps: Vec<(Vec<f64>, Step)>,
     /// Settings the server applied by steps, ramps included.
     machine_steps: u64,
+    /// Moves the energy interlock undid.
+    interlock_trips: u64,
     /// A ramp the interlock stops after some way is the step's outcome (training), rather
     /// than its refusal ([`RemoteEnv::keep_stopped_ramps`]).
     keep_stopped: bool,
@@ -266,6 +268,7 @@ impl RemoteEnv {
             setting: None,
             ramp_steps: Vec::new(),
             machine_steps: 0,
+            interlock_trips: 0,
             keep_stopped: false,
             stopped_at: None,
             info,
@@ -299,6 +302,11 @@ impl RemoteEnv {
     }
 
     /// Settings the server applied by steps so far, every ramp's steps included.
+    /// Moves of this env that the energy interlock undid (kept or not).
+    pub fn interlock_trips(&self) -> u64 {
+        self.interlock_trips
+    }
+
     pub fn machine_steps(&self) -> u64 {
         self.machine_steps
     }
@@ -503,6 +511,11 @@ impl Env for RemoteEnv {
         }
         if let Some(plan) = self.ramp {
             let ramped = self.ramp_to(plan, action, out);
+            if let Err(e) = &ramped
+                && tripped(e)
+            {
+                self.interlock_trips += 1;
+            }
             // The interlock stopped the ramp on the way out of the band after it made some
             // way: the last setting reached, measured in band, is the step's outcome
             // (`applied_action`), so the move still teaches something. The server put the

@@ -334,3 +334,91 @@ fn a_refused_or_lost_reset_is_the_servers_typed_error_not_not_reset() {
         "{cause:?}"
     );
 }
+
+/// Collects each transition's energy (observable 0) and action.
+struct Energies(Vec<(f64, Vec<f32>)>);
+
+impl lcrl_actor::Adder for Energies {
+    type Error = std::convert::Infallible;
+    fn add(&mut self, t: &lcrl_actor::TransitionView<'_>) -> Result<(), Self::Error> {
+        self.0
+            .push((f64::from(t.observables[0]), t.action.to_vec()));
+        Ok(())
+    }
+}
+
+#[test]
+fn the_safety_filter_keeps_a_random_explorer_inside_the_interlock() {
+    use lcrl_actor::{Actor, Exploration};
+    use lcrl_agents::library::{LibraryConfig, PolynomialLibrary};
+    use lcrl_agents::safety::{ObservableModel, SafetyFilter, SafetyModel};
+    use lcrl_nn::{Activation, Layout, Mlp};
+
+    let run = Run::new("sfilt");
+    let _server = Server::start_with(&run.0, "8d", |a| {
+        a.max_step_change = Some(0.1);
+        a.energy_interlock = Some(0.0);
+    });
+    // The filter's model: the exact energy equation, as a converged Sparse-LC-TD3 has it,
+    // with the band narrowed by a training margin (a target projected onto the model's
+    // band edge must not straddle the true one).
+    let linac = lcrl_physics::Problem::by_name("8d")
+        .unwrap()
+        .shipped_table()
+        .unwrap();
+    let (intercept, coefs) = linac.energy_equation();
+    let config = LibraryConfig::cebaf();
+    let library = PolynomialLibrary::new(config.clone(), 8, 8).unwrap();
+    let weights = library.linear_action_weights(intercept, &coefs).unwrap();
+    let mut trips = Vec::new();
+    for (id, filtered) in [(1, true), (2, false)] {
+        let mut env = RemoteEnv::connect(&run.0, "8d", id, TIMEOUT, 7).expect("connecting");
+        env.keep_stopped_ramps();
+        let band = env.spec().constraint;
+        let margin = 0.02 * (band.upper - band.lower);
+        // Every action a warm-up draw, uniform over the box: most targets far out of band.
+        let exploration = Exploration {
+            warmup: u64::MAX,
+            sigma: 0.0,
+            decay: 1.0,
+            decay_every: 1,
+            decades: 0.0,
+        };
+        let policy = Mlp::new(Layout::mlp(8, &[4], 8, Activation::Tanh).unwrap(), 0);
+        let mut actor = Actor::new(policy, exploration, 11);
+        if filtered {
+            let model = SafetyModel {
+                lower: band.lower + margin,
+                upper: band.upper - margin,
+                model: ObservableModel::Library {
+                    config: config.clone(),
+                    state_dim: 8,
+                    action_dim: 8,
+                    weights: weights.clone(),
+                },
+            };
+            actor.set_safety_filter(Some(SafetyFilter::new(model).unwrap()));
+        }
+        let mut seen = Energies(Vec::new());
+        for _ in 0..24 {
+            actor.step(&mut env, &mut seen).expect("a step");
+        }
+        if filtered {
+            assert!(
+                actor.filtered() >= 12,
+                "{} of 24 draws moved",
+                actor.filtered()
+            );
+            for (e, a) in &seen.0 {
+                assert!(band.lower <= *e && *e <= band.upper, "{e} MeV at {a:?}");
+            }
+        }
+        trips.push(env.interlock_trips());
+    }
+    assert_eq!(trips[0], 0, "with the filter");
+    assert!(
+        trips[1] >= 12,
+        "without the filter: {} of 24 tripped",
+        trips[1]
+    );
+}

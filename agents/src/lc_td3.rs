@@ -7,6 +7,7 @@ use crate::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, Td3Config};
 use crate::lc::LcUpdate;
 use crate::replay::{Batch, ReplayBuffer};
+use crate::safety::{ObservableModel, SafetyModel};
 use crate::surrogate::NeuralSurrogate;
 use crate::td3::{Td3Core, derive_seed};
 use crate::{
@@ -93,6 +94,27 @@ impl Agent for LcTd3 {
             rows,
             self.core.batch_capacity(),
         )
+    }
+
+    fn safety_model(&self) -> Option<SafetyModel> {
+        let net = self.surrogate.net();
+        let band = self.lc.constraint();
+        let scale = self.surrogate.scale()?;
+        let layout = net.layout();
+        let (state_dim, action_dim) = self.surrogate.dims();
+        Some(SafetyModel {
+            lower: band.lower,
+            upper: band.upper,
+            model: ObservableModel::Network {
+                state_dim,
+                action_dim,
+                sizes: layout.sizes().to_vec(),
+                activations: layout.activations().to_vec(),
+                params: net.params().to_vec(),
+                mean: scale.mean,
+                std: scale.std,
+            },
+        })
     }
 
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {

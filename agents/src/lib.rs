@@ -22,6 +22,7 @@ pub mod lc;
 pub mod lc_td3;
 pub mod library;
 pub mod replay;
+pub mod safety;
 pub mod sparse_lc_td3;
 pub mod state;
 pub mod stlsq;
@@ -156,6 +157,11 @@ pub trait Agent: Send {
     }
     /// Sparse agents: the library's term names, in the order of `library.weights`.
     fn library_terms(&self) -> Option<Vec<String>> {
+        None
+    }
+    /// LC agents, once their surrogate has been fitted: the surrogate and the training band,
+    /// for the actors' safety filter ([`safety`]). `None` for TD3, which has no model.
+    fn safety_model(&self) -> Option<safety::SafetyModel> {
         None
     }
     /// Every learnable tensor by name (`actor.layers.0.weight`, `critic1...`, `surrogate...`,

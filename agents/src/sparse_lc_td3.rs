@@ -13,6 +13,7 @@ use crate::equation::{
 };
 use crate::lc::LcUpdate;
 use crate::replay::{Batch, ReplayBuffer};
+use crate::safety::{ObservableModel, SafetyModel};
 use crate::stlsq::StlsqConfig;
 use crate::surrogate::LibrarySurrogate;
 use crate::td3::Td3Core;
@@ -160,6 +161,21 @@ impl Agent for SparseLcTd3 {
             self.surrogate.weights(),
             tau,
         ))
+    }
+
+    fn safety_model(&self) -> Option<SafetyModel> {
+        let library = self.surrogate.library();
+        let band = self.lc.constraint();
+        self.surrogate.is_fitted().then(|| SafetyModel {
+            lower: band.lower,
+            upper: band.upper,
+            model: ObservableModel::Library {
+                config: library.config().clone(),
+                state_dim: library.state_dim(),
+                action_dim: library.action_dim(),
+                weights: self.surrogate.weights().to_vec(),
+            },
+        })
     }
 
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {

@@ -153,6 +153,11 @@ impl NeuralSurrogate {
         })
     }
 
+    /// `(state_dim, action_dim)` of its input `[s, a]`.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.state_dim, self.action_dim)
+    }
+
     pub fn net(&self) -> &Mlp {
         &self.net
     }
@@ -359,6 +364,11 @@ impl LibrarySurrogate {
 
     pub fn library(&self) -> &PolynomialLibrary {
         &self.library
+    }
+
+    /// Whether `w` has been fitted (its first gradient step or STLSQ refit).
+    pub fn is_fitted(&self) -> bool {
+        self.initialised
     }
 
     /// The learning rate of its gradient fit (constant).

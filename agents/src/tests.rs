@@ -668,6 +668,44 @@ fn predictions_come_in_chunks_of_any_length() {
     assert!(td3.predict_observable(&[0.0; 2], &[0.0; 2], 1).is_none());
 }
 
+#[test]
+fn the_safety_model_an_agent_sends_predicts_what_the_agent_predicts() {
+    for kind in [AgentKind::LcTd3, AgentKind::SparseLcTd3] {
+        let mut agent = build(&config(kind, 5), &shape()).unwrap();
+        assert!(agent.safety_model().is_none(), "{kind:?} before any fit");
+        let replay = ReplayBuffer::new(transition_shape(), 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..20 {
+            agent
+                .update(&random_batch(&mut rng, 64, true), &replay)
+                .unwrap();
+        }
+        let model = agent.safety_model().expect("fitted");
+        // Sent as the actors receive it: bytes.
+        let model = crate::safety::SafetyModel::from_bytes(&model.to_bytes().unwrap()).unwrap();
+        let band = shape().constraint;
+        assert_eq!((model.lower, model.upper), (band.lower, band.upper));
+        let mut filter = crate::safety::SafetyFilter::new(model).unwrap();
+        let b = random_batch(&mut rng, 16, true);
+        let expected = agent.predict_observable(&b.obs, &b.action, 16).unwrap();
+        let rows = b
+            .obs
+            .chunks_exact(STATE_DIM)
+            .zip(b.action.chunks_exact(ACTION_DIM));
+        for (r, ((s, a), &want)) in rows.zip(&expected).enumerate() {
+            let p = filter.project(s, &mut a.to_vec()).unwrap();
+            let want = f64::from(want);
+            assert!(
+                (p.predicted_before - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                "{kind:?} row {r}: the filter's model says {}, the agent's {want}",
+                p.predicted_before
+            );
+        }
+    }
+    let td3 = build(&config(AgentKind::Td3, 5), &shape()).unwrap();
+    assert!(td3.safety_model().is_none());
+}
+
 /// One update at the paper's sizes (batch 256, hidden 256-256) on 8D: run with
 /// `cargo test --release -p lcrl-agents update_timing -- --ignored --nocapture`.
 #[test]

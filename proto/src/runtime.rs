@@ -457,6 +457,9 @@ pub struct RuntimeServiceNames {
     pub transitions_ready: String,
     pub policy: String,
     pub policy_ready: String,
+    /// The LC agents' model of the constrained observable, for the actors' safety filter
+    /// (bytes the learner encodes and the actor decodes; see [`SafetyModelHeader`]).
+    pub safety_model: String,
     /// Request-response: actors register with the learner ([`crate::register`]).
     pub register: String,
 }
@@ -469,6 +472,7 @@ impl RuntimeServiceNames {
             transitions_ready: format!("{base}/transitions-ready"),
             policy: format!("{base}/policy"),
             policy_ready: format!("{base}/policy-ready"),
+            safety_model: format!("{base}/safety-model"),
             register: format!("{base}/register"),
         }
     }
@@ -512,6 +516,84 @@ pub fn policy_service(
         .max_nodes(MAX_ACTORS + 4)
         .open_or_create()
         .map_err(|e| ipc(format!("opening {}", names.policy), e))
+}
+
+/// The user header of a safety-model publication; the payload is the model's bytes, whose
+/// encoding belongs to the agents (`lcrl_agents::safety::SafetyModel`), not to this crate.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("lcrl::SafetyModelHeader")]
+pub struct SafetyModelHeader {
+    /// The learner's updates when it published the model (its policy's version).
+    pub version: u64,
+    pub protocol_version: u32,
+    pub _pad: u32,
+}
+
+/// Payload capacity a safety-model publisher starts with; a larger model grows it.
+const SAFETY_MODEL_INITIAL_BYTES: usize = 4096;
+
+/// The safety-model service (bytes with a [`SafetyModelHeader`]): the newest model only.
+pub fn safety_model_service(
+    node: &Node<Ipc>,
+    names: &RuntimeServiceNames,
+) -> Result<PubSubFactory<Ipc, [u8], SafetyModelHeader>, RuntimeError> {
+    node.service_builder(&service_name(&names.safety_model)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<SafetyModelHeader>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(2)
+        .max_publishers(1)
+        .max_subscribers(MAX_ACTORS)
+        .max_nodes(MAX_ACTORS + 4)
+        .open_or_create()
+        .map_err(|e| ipc(format!("opening {}", names.safety_model), e))
+}
+
+/// The learner's safety-model publisher; its payload grows with the model.
+pub fn safety_model_publisher(
+    service: &PubSubFactory<Ipc, [u8], SafetyModelHeader>,
+) -> Result<Publisher<Ipc, [u8], SafetyModelHeader>, RuntimeError> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(SAFETY_MODEL_INITIAL_BYTES)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(|e| ipc("creating the safety-model publisher", e))
+}
+
+/// An actor's safety-model subscriber, asking for the newest model (history 1).
+pub fn safety_model_subscriber(
+    service: &PubSubFactory<Ipc, [u8], SafetyModelHeader>,
+) -> Result<Subscriber<Ipc, [u8], SafetyModelHeader>, RuntimeError> {
+    service
+        .subscriber_builder()
+        .history_request(1)
+        .buffer_size(2)
+        .create()
+        .map_err(|e| ipc("creating the safety-model subscriber", e))
+}
+
+/// Publish a model's `bytes` as of the learner's `version`.
+pub fn publish_safety_model(
+    publisher: &Publisher<Ipc, [u8], SafetyModelHeader>,
+    version: u64,
+    bytes: &[u8],
+) -> Result<(), RuntimeError> {
+    let mut sample = publisher
+        .loan_slice_uninit(bytes.len())
+        .map_err(|e| ipc("loaning a safety-model sample", e))?;
+    *sample.user_header_mut() = SafetyModelHeader {
+        version,
+        protocol_version: RUNTIME_VERSION,
+        _pad: 0,
+    };
+    sample
+        .write_from_slice(bytes)
+        .send()
+        .map_err(|e| ipc("sending the safety model", e))?;
+    Ok(())
 }
 
 fn event_service(
@@ -1024,6 +1106,37 @@ mod tests {
                 let got = sub.receive().unwrap().expect("a transition");
                 assert_eq!(got.payload().sequence, seq);
             }
+        }
+        assert_eq!(run.release().unwrap(), 0);
+        assert!(
+            run.leftover_files().is_empty(),
+            "{:?}",
+            run.leftover_files()
+        );
+    }
+
+    #[test]
+    fn a_late_subscriber_gets_the_newest_safety_model_of_any_size() {
+        let run = RunId::new(&format!("sm{}", std::process::id())).unwrap();
+        {
+            let names = RuntimeServiceNames::new(&run);
+            let node = run_node(&run).unwrap();
+            let service = safety_model_service(&node, &names).unwrap();
+            let publisher = safety_model_publisher(&service).unwrap();
+            publish_safety_model(&publisher, 1, &[7; 10]).unwrap();
+            // Larger than the initial payload: the publisher grows it.
+            let big: Vec<u8> = (0..3 * SAFETY_MODEL_INITIAL_BYTES)
+                .map(|i| i as u8)
+                .collect();
+            publish_safety_model(&publisher, 2, &big).unwrap();
+            let subscriber = safety_model_subscriber(&service).unwrap();
+            use iceoryx2::port::update_connections::UpdateConnections;
+            publisher.update_connections().unwrap();
+            let sample = subscriber.receive().unwrap().expect("history sample");
+            assert_eq!(sample.user_header().version, 2);
+            assert_eq!(sample.user_header().protocol_version, RUNTIME_VERSION);
+            assert_eq!(sample.payload(), &big[..]);
+            assert!(subscriber.receive().unwrap().is_none());
         }
         assert_eq!(run.release().unwrap(), 0);
         assert!(

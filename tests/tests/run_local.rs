@@ -40,6 +40,12 @@ impl Script {
     /// As [`Script::start`], from the working directory `cwd` (where a default run
     /// directory, `runs/…`, goes).
     fn start_in(args: &[&str], logs: &Path, cwd: &Path) -> Self {
+        Self::start_logging(args, logs, cwd, None)
+    }
+
+    /// As [`Script::start_in`], with the processes' `RUST_LOG` (`None`: the script's own
+    /// defaults).
+    fn start_logging(args: &[&str], logs: &Path, cwd: &Path, rust_log: Option<&str>) -> Self {
         let stdout = logs.join("script.out");
         let stderr = logs.join("script.err");
         // <target>/release/learner → <target>
@@ -61,12 +67,15 @@ impl Script {
                 Ok(())
             });
         }
+        command.env_remove("RUST_LOG");
+        if let Some(filter) = rust_log {
+            command.env("RUST_LOG", filter);
+        }
         let child = command
             .args(args)
             .current_dir(cwd)
             .env("CARGO", "true")
             .env("CARGO_TARGET_DIR", target)
-            .env_remove("RUST_LOG")
             .process_group(0)
             .stdin(Stdio::null())
             .stdout(std::fs::File::create(&stdout).expect("stdout file"))
@@ -274,7 +283,12 @@ fn a_protected_machine_trains_through_ramps_and_the_run_counts_its_machine_steps
         "0.1",
         "--energy-interlock",
     ];
-    let mut script = Script::run(&config, &run_dir, &protection, dir.path());
+    let config = config.to_str().expect("utf-8 path");
+    let run_dir_arg = run_dir.to_str().expect("utf-8 path");
+    let mut args = vec!["--config", config, "--run-dir", run_dir_arg];
+    args.extend_from_slice(&protection);
+    // At info the actors say when their safety filter comes on, and count their trips.
+    let mut script = Script::start_logging(&args, dir.path(), &workspace_root(), Some("info"));
     let run = script.run_id();
     let code = script.wait(Duration::from_secs(240));
     assert_eq!(
@@ -309,6 +323,22 @@ fn a_protected_machine_trains_through_ramps_and_the_run_counts_its_machine_steps
         server["max_step_change_applied"].as_f64().unwrap() <= 0.1,
         "{server}"
     );
+    // The learner's energy model reached the actors, which filtered their targets with it.
+    let logs: String = (0..2)
+        .map(|k| std::fs::read_to_string(run_dir.join(format!("logs/actor-{k}.log"))).unwrap())
+        .collect();
+    assert!(logs.contains("safety filter on"), "{logs}");
+    let moved = logs
+        .lines()
+        .filter_map(|l| {
+            l.split(" targets moved by the safety filter")
+                .next()?
+                .rsplit(' ')
+                .next()
+        })
+        .filter_map(|n| n.parse::<u64>().ok())
+        .max();
+    assert!(moved.is_some_and(|n| n > 0), "{logs}");
     assert_nothing_left(&script, &run);
 }
 

@@ -47,6 +47,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
 use lcrl_actor::remote::{Rejoin, RemoteEnv, RemoteError, into_client_error, server_lost};
+use lcrl_agents::Agent;
 use lcrl_physics::{Env, EnvError, EnvSpec, Step};
 use lcrl_proto::iceoryx2::port::listener::ListenerWaitError;
 use lcrl_proto::iceoryx2::port::update_connections::UpdateConnections;
@@ -916,34 +917,24 @@ fn claim_run(
     }
 }
 
-/// The policy publisher, after the resources of dead nodes (a learner killed with -9 left
-/// its publisher behind, and the service allows one) are gone: node creation removes them,
-/// unless another process was removing them at that moment; then wait for it.
-fn create_policy_publisher(
+/// A publisher of a service that allows one (the policy's, the safety model's), after the
+/// resources of dead nodes (a learner killed with -9 left its publisher behind) are gone:
+/// node creation removes them, unless another process was removing them at that moment;
+/// then wait for it.
+fn create_sole_publisher<P>(
     node: &lcrl_proto::iceoryx2::prelude::Node<lcrl_proto::iceoryx2::prelude::ipc::Service>,
-    service: &lcrl_proto::iceoryx2::service::port_factory::publish_subscribe::PortFactory<
-        lcrl_proto::iceoryx2::prelude::ipc::Service,
-        [f32],
-        PolicyHeader,
-    >,
-    param_count: usize,
-) -> Result<
-    lcrl_proto::iceoryx2::port::publisher::Publisher<
-        lcrl_proto::iceoryx2::prelude::ipc::Service,
-        [f32],
-        PolicyHeader,
-    >,
-    RuntimeError,
-> {
+    clean_service: impl Fn(),
+    create: impl Fn() -> Result<P, RuntimeError>,
+) -> Result<P, RuntimeError> {
     let deadline = Instant::now() + Duration::from_secs(5);
     loop {
-        match runtime::policy_publisher(service, param_count) {
+        match create() {
             Ok(p) => return Ok(p),
             Err(e) if Instant::now() >= deadline => return Err(e),
             Err(e) => {
                 tracing::warn!("{e}; removing dead nodes' resources and retrying");
                 let cleaned = node.blocking_cleanup_dead_nodes(Duration::from_millis(500));
-                let _ = service.blocking_cleanup_dead_nodes(Duration::from_millis(500));
+                clean_service();
                 tracing::info!(
                     cleanups = cleaned.cleanups,
                     failed = cleaned.failed_cleanups,
@@ -954,6 +945,11 @@ fn create_policy_publisher(
         }
     }
 }
+
+/// Learner updates between two publications of the safety model. The actors' filter needs
+/// a model that agrees with the surrogate's fit, not its newest bits; a network surrogate
+/// is tens of thousands of weights, which every update (`publish_every = 1`) would copy.
+const SAFETY_MODEL_EVERY: u64 = 25;
 
 /// The training loop, on the training thread: it owns every iceoryx2 port.
 ///
@@ -1047,11 +1043,23 @@ fn train_loop(
     let mut intake = Intake::new();
     let transitions_ready = runtime::listener(&node, &names.transitions_ready)?;
     let policy_service = runtime::policy_service(&node, &names)?;
-    let policy_pub = create_policy_publisher(
+    let param_count = learner.agent().policy().params().len();
+    let policy_pub = create_sole_publisher(
         &node,
-        &policy_service,
-        learner.agent().policy().params().len(),
+        || {
+            let _ = policy_service.blocking_cleanup_dead_nodes(Duration::from_millis(500));
+        },
+        || runtime::policy_publisher(&policy_service, param_count),
     )?;
+    let safety_service = runtime::safety_model_service(&node, &names)?;
+    let safety_pub = create_sole_publisher(
+        &node,
+        || {
+            let _ = safety_service.blocking_cleanup_dead_nodes(Duration::from_millis(500));
+        },
+        || runtime::safety_model_publisher(&safety_service),
+    )?;
+    let mut safety_published: Option<u64> = None;
     let policy_ready = runtime::notifier(&node, &names.policy_ready)?;
 
     // The actors' exploration schedule: told to each actor once, with its registration, and
@@ -1075,14 +1083,25 @@ fn train_loop(
     // Without losses, refusals or duplicates it is the number inserted.
     let publish = |header: &mut PolicyHeader,
                    stats: &mut TransportStats,
-                   params: &[f32],
-                   version: u64,
-                   accounted: u64|
+                   agent: &dyn Agent,
+                   accounted: u64,
+                   safety_published: &mut Option<u64>|
      -> Result<(), DistributedError> {
+        let version = agent.updates();
         header.version = version;
         header.transitions = accounted;
-        runtime::publish_policy(&policy_pub, header, params)?;
+        runtime::publish_policy(&policy_pub, header, agent.policy().params())?;
         stats.policies_published += 1;
+        // The LC agents' surrogate for the actors' safety filter, once fitted.
+        let due = safety_published
+            .is_none_or(|last| header.final_flag != 0 || version >= last + SAFETY_MODEL_EVERY);
+        if due && let Some(model) = agent.safety_model() {
+            let bytes = model
+                .to_bytes()
+                .map_err(|e| DistributedError::Supervision(format!("encoding the {e}")))?;
+            runtime::publish_safety_model(&safety_pub, version, &bytes)?;
+            *safety_published = Some(version);
+        }
         // A missed wake-up only delays an actor to its next wait slice.
         let _ = policy_ready.notify();
         Ok(())
@@ -1117,9 +1136,9 @@ fn train_loop(
     publish(
         &mut header,
         &mut stats,
-        learner.agent().policy().params(),
-        learner.updates(),
+        learner.agent(),
         first_accounted,
+        &mut safety_published,
     )?;
     // The weights' hash lets a reader of the log tell which weights went out first (a
     // resumed run's must be its checkpoint's).
@@ -1261,9 +1280,9 @@ fn train_loop(
                     publish(
                         &mut header,
                         &mut stats,
-                        learner.agent().policy().params(),
-                        learner.updates(),
+                        learner.agent(),
                         accounted,
+                        &mut safety_published,
                     )?;
                 }
                 last_publish = Instant::now();
@@ -1352,9 +1371,9 @@ fn train_loop(
             publish(
                 &mut header,
                 &mut stats,
-                learner.agent().policy().params(),
-                learner.updates(),
+                learner.agent(),
                 accounted,
+                &mut safety_published,
             )?;
             since_publish = 0;
         }
@@ -1384,9 +1403,9 @@ fn train_loop(
     publish(
         &mut header,
         &mut stats,
-        learner.agent().policy().params(),
-        learner.updates(),
+        learner.agent(),
         accounted,
+        &mut safety_published,
     )?;
     stats.after_end += intake.len() as u64;
     while let Ok(Some(sample)) = transition_sub.receive() {

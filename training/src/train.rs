@@ -959,6 +959,10 @@ fn serial(
                 lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
                 lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
                 lcrl_actor::ActorError::Adder(e) => TrainError::Replay(e),
+                // Serial mode sets no safety filter.
+                lcrl_actor::ActorError::Safety(e) => {
+                    TrainError::Agent(lcrl_agents::AgentError::Config(e.to_string()))
+                }
             })?;
         // The rewards as the replay buffer holds them (f32), as distributed mode sums them.
         episode_return += outcome

@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# The protected-machine grid: Sparse-LC-TD3 heat, 50,000 transitions, trained through
+# deploy/run_local.sh (env-server, 2 actors, learner) once per (mode, problem, seed), with the
+# committed heat sweep's configuration. A finished cell (its summary.json present) is skipped,
+# so a stopped grid resumes where it was.
+#
+#   bench/protected_grid.sh MODE OUT [PROBLEM...]
+#
+# Every cell trains with `td3.state_input = false` (STATE_INPUT=true keeps the sweep's
+# `true`): on a protected machine every episode starts where the machine stands, in band,
+# so a policy that reads the start state learns it only there, and the evaluation's starts,
+# drawn over the whole unit ball, find it untrained (8d seed 1 with the state read: 81 % of
+# the evaluation in band at step 50,000). The CEBAF reward does not depend on the start
+# state, so the policy loses nothing by ignoring it.
+#
+# MODE: unprotected | protected (--max-step-change 0.1 --energy-interlock, the safety filter
+# on) | no-filter (the same protection, --no-safety-filter). SEEDS (default "1 2 3") and STEPS
+# (default 50000) come from the environment; the binaries are run_local.sh's (CARGO_TARGET_DIR,
+# --no-build when NO_BUILD=1). RUN_LOCAL names the script (default deploy/run_local.sh; give a
+# copy while editing the checkout: bash reads a script as it runs it). Each cell keeps its
+# small files under OUT/MODE/PROBLEM/seed-S/.
+set -euo pipefail
+mode=${1:?usage: bench/protected_grid.sh MODE OUT [PROBLEM...]}
+out=${2:?usage: bench/protected_grid.sh MODE OUT [PROBLEM...]}
+shift 2
+problems=("$@")
+[ ${#problems[@]} -gt 0 ] || problems=(8d 32d)
+case "$mode" in
+    unprotected) protection=() ;;
+    protected) protection=(--max-step-change 0.1 --energy-interlock) ;;
+    no-filter) protection=(--max-step-change 0.1 --energy-interlock --no-safety-filter) ;;
+    *) echo "bench/protected_grid.sh: MODE must be unprotected, protected or no-filter, not $mode" >&2; exit 2 ;;
+esac
+# The checkout (configs, run_local.sh); LCRL_REPO for a copy of this script run elsewhere.
+here=${LCRL_REPO:-$(cd "$(dirname "$0")/.." && pwd)}
+build=()
+[ "${NO_BUILD:-0}" = 1 ] && build=(--no-build)
+for problem in "${problems[@]}"; do
+    for seed in ${SEEDS:-1 2 3}; do
+        cell="$out/$mode/$problem/seed-$seed"
+        [ -f "$cell/summary.json" ] && continue
+        sweep_config="$here/results/heat/$problem/heat/sparse-lc-td3/trial-0/config.toml"
+        config=$(mktemp "${TMPDIR:-/tmp}/lcrl-grid-config-XXXXXX.toml")
+        if [ "${STATE_INPUT:-false}" = true ]; then
+            cp "$sweep_config" "$config"
+        else
+            sed 's/^\[td3\]$/[td3]\nstate_input = false/' "$sweep_config" > "$config"
+        fi
+        run_dir=$(mktemp -d "${TMPDIR:-/tmp}/lcrl-grid-XXXXXX")
+        rmdir "$run_dir"
+        "${RUN_LOCAL:-$here/deploy/run_local.sh}" "${build[@]}" --config "$config" --problem "$problem" \
+            --seed "$seed" --steps "${STEPS:-50000}" --checkpoint-every 0 \
+            --run-dir "$run_dir" "${protection[@]}" > "$run_dir.log" 2>&1 || {
+            echo "$mode $problem seed $seed failed: see $run_dir.log" >&2
+            continue
+        }
+        mkdir -p "$cell"
+        for f in summary.json config.toml metrics.csv env-server.json; do
+            [ -f "$run_dir/$f" ] && cp "$run_dir/$f" "$cell/"
+        done
+        tail -n 40 "$run_dir.log" > "$cell/run_local.log"
+        # Each actor's last status line (its interlock trips, after the warm-up too, at
+        # RUST_LOG=info).
+        for log in "$run_dir"/logs/actor-*.log; do
+            grep "steps/s" "$log" | tail -n 1
+        done > "$cell/actors.log" || true
+        rm -rf "$run_dir" "$run_dir.log" "$config"
+        echo "$mode $problem seed $seed done"
+    done
+done
