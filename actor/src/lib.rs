@@ -121,6 +121,9 @@ pub struct Actor {
     safety: Option<SafetyFilter>,
     /// Targets the filter moved.
     filtered: u64,
+    /// The warm-up's draws around the episode's start instead of over the whole box
+    /// ([`Actor::set_local_warmup`]).
+    local_warmup: Option<f32>,
 }
 
 impl Actor {
@@ -145,6 +148,7 @@ impl Actor {
             input: Vec::new(),
             safety: None,
             filtered: 0,
+            local_warmup: None,
         }
     }
 
@@ -158,6 +162,17 @@ impl Actor {
     /// state and give one value per action component.
     pub fn set_safety_filter(&mut self, filter: Option<SafetyFilter>) {
         self.safety = filter;
+    }
+
+    /// Draw each warm-up action uniformly within `radius` (policy units) of the episode's
+    /// start in every component, inside the box, instead of over the whole box: on a
+    /// machine behind an energy interlock (whose state is its setting), a target drawn over
+    /// the box lies far out of the band, and a ramp toward it trips at its first step, so the
+    /// warm-up would measure nothing but its start. Draws around the setting walk the
+    /// machine through the band instead, and give the surrogate the spread of settings its
+    /// fit needs. `None`: over the whole box.
+    pub fn set_local_warmup(&mut self, radius: Option<f32>) {
+        self.local_warmup = radius;
     }
 
     /// Whether a safety filter is set.
@@ -300,8 +315,18 @@ impl Actor {
         // and the next one resets.
         self.in_episode = false;
         if self.steps < self.exploration.warmup {
-            for a in &mut self.action {
-                *a = self.rng.random_range(-1.0..=1.0);
+            match self.local_warmup {
+                Some(r) if self.obs.len() == self.action.len() => {
+                    for (a, &s) in self.action.iter_mut().zip(&self.obs) {
+                        let (lo, hi) = ((s - r).max(-1.0), (s + r).min(1.0));
+                        *a = self.rng.random_range(lo..=hi.max(lo));
+                    }
+                }
+                _ => {
+                    for a in &mut self.action {
+                        *a = self.rng.random_range(-1.0..=1.0);
+                    }
+                }
             }
         } else {
             let mut action = std::mem::take(&mut self.action);
@@ -424,6 +449,46 @@ mod tests {
     fn pendulum_actor(exploration: Exploration) -> Actor {
         let layout = Layout::mlp(3, &[8], 1, Activation::Tanh).expect("valid layout");
         Actor::new(Mlp::new(layout, 3), exploration, 9)
+    }
+
+    #[test]
+    fn a_local_warm_up_draws_around_the_start_and_a_global_one_over_the_box() {
+        let problem = lcrl_physics::Problem::by_name("8d").unwrap();
+        let exploration = Exploration {
+            warmup: u64::MAX,
+            sigma: 0.0,
+            decay: 1.0,
+            decay_every: 1,
+            decades: 0.0,
+        };
+        let layout = Layout::mlp(8, &[4], 8, Activation::Tanh).expect("valid layout");
+        let farthest = |radius: Option<f32>| {
+            let mut env = lcrl_physics::CebafEnv::new(
+                problem,
+                problem.shipped_table().unwrap(),
+                Objective::Heat,
+                4,
+            )
+            .unwrap();
+            let mut actor = Actor::new(Mlp::new(layout.clone(), 1), exploration, 2);
+            actor.set_local_warmup(radius);
+            let mut adder = Collect::default();
+            for _ in 0..50 {
+                actor.step(&mut env, &mut adder).expect("step");
+            }
+            adder
+                .0
+                .iter()
+                .flat_map(|(obs, action, _, _)| {
+                    assert!(action.iter().all(|a| (-1.0..=1.0).contains(a)));
+                    obs.iter().zip(action).map(|(s, a)| (a - s).abs())
+                })
+                .fold(0.0f32, f32::max)
+        };
+        let local = farthest(Some(0.09));
+        assert!(local <= 0.09 + 1e-6, "{local}");
+        assert!(local > 0.05, "{local}");
+        assert!(farthest(None) > 0.5);
     }
 
     #[test]

@@ -441,6 +441,49 @@ fn swap_in(
     Ok(true)
 }
 
+/// The warm-up's reach around the setting on an interlocked machine
+/// ([`Actor::set_local_warmup`]): one ramp step under a step limit (0.9 of it), else 0.1 of
+/// the action range's half-width; in policy units.
+fn local_warmup_radius(spec: &lcrl_proto::SpecInfo) -> f32 {
+    let half_range = spec
+        .action_low
+        .iter()
+        .zip(&spec.action_high)
+        .map(|(lo, hi)| (hi - lo) / 2.0)
+        .fold(f64::INFINITY, f64::min);
+    let reach = spec
+        .protection
+        .max_step_change
+        .map_or(0.1 * half_range, |x| lcrl_proto::ramp::SAFETY * x);
+    (reach / half_range) as f32
+}
+
+/// Sets the learner's newest safety model, if one came since the last step, as the
+/// actor's filter.
+fn take_safety_model(
+    actor: &mut Actor,
+    models: Option<&mut SafetyModels>,
+    (obs_dim, action_dim): (usize, usize),
+    actor_id: u64,
+) -> Result<(), RemoteError> {
+    let Some(filter) = models
+        .map(|m| m.newest(obs_dim, action_dim))
+        .transpose()?
+        .flatten()
+    else {
+        return Ok(());
+    };
+    if !actor.has_safety_filter() {
+        let (lower, upper) = filter.band();
+        info!(
+            "actor {actor_id}: safety filter on: targets projected onto the agent's predicted \
+             band [{lower}, {upper}]"
+        );
+    }
+    actor.set_safety_filter(Some(filter));
+    Ok(())
+}
+
 /// How a wait for the env-server ended.
 enum Resume {
     /// It is back; the next step starts a fresh episode.
@@ -537,6 +580,9 @@ fn step_loop(
         true => Some(SafetyModels::subscribe(&node, &names)?),
         false => None,
     };
+    if interlocked {
+        actor.set_local_warmup(Some(local_warmup_radius(env.info())));
+    }
     let transitions = runtime::transition_service(&node, &names)?;
     let publisher = runtime::transition_publisher(&transitions)?;
     let notifier = runtime::notifier(&node, &names.transitions_ready)?;
@@ -589,19 +635,12 @@ fn step_loop(
             }
             continue;
         }
-        if let Some(models) = &mut safety_models
-            && let Some(filter) = models.newest(obs_dim, action_dim)?
-        {
-            if !actor.has_safety_filter() {
-                let (lower, upper) = filter.band();
-                info!(
-                    "actor {}: safety filter on: targets projected onto the agent's predicted \
-                     band [{lower}, {upper}]",
-                    o.actor_id
-                );
-            }
-            actor.set_safety_filter(Some(filter));
-        }
+        take_safety_model(
+            &mut actor,
+            safety_models.as_mut(),
+            (obs_dim, action_dim),
+            o.actor_id,
+        )?;
         progress.filtered.store(actor.filtered(), Ordering::Relaxed);
         // The warm-up's random actions are the first `warmup` steps' (`Actor::step`).
         let after_warmup = actor.steps() >= exploration.warmup;

@@ -274,6 +274,32 @@ impl Default for LogConfig {
     }
 }
 
+/// What the learner learns from, where it differs from the reward the environment sends.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// The trip objective's reward (`objective = "trip"` only).
+    pub trip: TripReward,
+}
+
+/// The trip objective's reward, from the trip rate `T` the step measured.
+///
+/// - `linear` (the environment's): `−T̂ = −(T − T_ideal)/(T_ref − T_ideal)`, normalised by the
+///   problem's hypervolume box.
+/// - `log` **(ours)**: `−ln(T / T_ideal) / ln(T_ref / T_ideal)`, over the same box. `T` grows
+///   exponentially with each cavity's gradient, so on the linear scale the last tens of per
+///   cent above the minimum are a sliver of the reward's range (on 32d, 0.011 against the
+///   minimum 0.0078 /h is 0.008 of a range of 1) that the critic must resolve; on the log
+///   scale that gap is 0.09. A one-step episode's reward is deterministic, so any increasing
+///   function of `−T` has the same maximiser: the objective's optimum is unchanged.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TripReward {
+    #[default]
+    Linear,
+    Log,
+}
+
 /// Everything a training run needs; written to `config.toml` in the run directory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -306,6 +332,8 @@ pub struct TrainConfig {
     pub runtime: RuntimeConfig,
     #[serde(default)]
     pub log: LogConfig,
+    #[serde(default)]
+    pub reward: RewardConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -365,6 +393,7 @@ impl TrainConfig {
             eval: EvalConfig::default(),
             runtime: RuntimeConfig::default(),
             log: LogConfig::default(),
+            reward: RewardConfig::default(),
         };
         if pendulum {
             // Pendulum is a 200-step control task, not a one-step configuration choice:

@@ -650,7 +650,23 @@ pub(crate) fn handshake(
             &model,
             &format!("learner {}", cfg.problem),
         )
-        .map_err(|e| DistributedError::Mismatch(e.to_string()))
+        .map_err(|e| DistributedError::Mismatch(e.to_string()))?;
+    let p = &remote.protection;
+    let protected = p.max_step_change.is_some()
+        || p.max_change_per_s.is_some()
+        || p.energy_interlock_margin.is_some();
+    // A protected CEBAF machine (its state is its setting) starts every episode where it
+    // stands, in band: a policy that reads the start state learns it there alone.
+    if protected && cfg.td3.state_input && remote.state_dim == remote.action_dim {
+        tracing::warn!(
+            "the env-server protects its machine, so every episode starts where the machine \
+             stands, in band; with td3.state_input = true the policy learns its start state \
+             there alone, and the evaluation's starts over the whole unit ball may find it \
+             out of band. The reward does not depend on the start state: td3.state_input = \
+             false avoids this (docs/protected-machine.md)"
+        );
+    }
+    Ok(())
 }
 
 /// What the env-server applied for the run: `(machine_steps, interlock_trips)` from its
