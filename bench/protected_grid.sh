@@ -13,6 +13,14 @@
 # the evaluation in band at step 50,000). The CEBAF reward does not depend on the start
 # state, so the policy loses nothing by ignoring it.
 #
+# Every cell also fits the energy equation by STLSQ on the replay buffer
+# (`constraint.library_fit = "stlsq"`; LIBRARY_FIT=gradient-descent keeps the sweep's). Under
+# the interlock the warm-up walks the machine around its setting, and gradient descent on
+# that narrow spread had not found the equation by the end of the warm-up on 32d (surrogate
+# MSE 0.23 MeV²): the filter then trusted a wrong band, every move tripped at its first step,
+# and nothing more was learned (10,000 transitions, 9,252 trips). STLSQ solves the least
+# squares on the whole buffer and has the exact equation by its first refit.
+#
 # MODE: unprotected | protected (--max-step-change 0.1 --energy-interlock, the safety filter
 # on) | no-filter (the same protection, --no-safety-filter). SEEDS (default "1 2 3") and STEPS
 # (default 50000) come from the environment; the binaries are run_local.sh's (CARGO_TARGET_DIR,
@@ -41,11 +49,11 @@ for problem in "${problems[@]}"; do
         [ -f "$cell/summary.json" ] && continue
         sweep_config="$here/results/heat/$problem/heat/sparse-lc-td3/trial-0/config.toml"
         config=$(mktemp "${TMPDIR:-/tmp}/lcrl-grid-config-XXXXXX.toml")
-        if [ "${STATE_INPUT:-false}" = true ]; then
-            cp "$sweep_config" "$config"
-        else
-            sed 's/^\[td3\]$/[td3]\nstate_input = false/' "$sweep_config" > "$config"
-        fi
+        edits=()
+        [ "${STATE_INPUT:-false}" = true ] || edits+=(-e 's/^\[td3\]$/[td3]\nstate_input = false/')
+        fit=${LIBRARY_FIT:-stlsq}
+        edits+=(-e "s/^library_fit = .*/library_fit = \"$fit\"/")
+        sed "${edits[@]}" "$sweep_config" > "$config"
         run_dir=$(mktemp -d "${TMPDIR:-/tmp}/lcrl-grid-XXXXXX")
         rmdir "$run_dir"
         "${RUN_LOCAL:-$here/deploy/run_local.sh}" "${build[@]}" --config "$config" --problem "$problem" \

@@ -567,12 +567,25 @@ pub fn safety_model_publisher(
 pub fn safety_model_subscriber(
     service: &PubSubFactory<Ipc, [u8], SafetyModelHeader>,
 ) -> Result<Subscriber<Ipc, [u8], SafetyModelHeader>, RuntimeError> {
+    newest_value_subscriber(service, "safety-model")
+}
+
+/// A subscriber to a service of latest values (the policy, the safety model) that asks for
+/// the current one on joining (history 1).
+fn newest_value_subscriber<T, H>(
+    service: &PubSubFactory<Ipc, [T], H>,
+    what: &str,
+) -> Result<Subscriber<Ipc, [T], H>, RuntimeError>
+where
+    T: std::fmt::Debug + ZeroCopySend + 'static,
+    H: std::fmt::Debug + ZeroCopySend + 'static,
+{
     service
         .subscriber_builder()
         .history_request(1)
         .buffer_size(2)
         .create()
-        .map_err(|e| ipc("creating the safety-model subscriber", e))
+        .map_err(|e| ipc(format!("creating the {what} subscriber"), e))
 }
 
 /// Publish a model's `bytes` as of the learner's `version`.
@@ -721,12 +734,7 @@ pub fn transition_subscriber(
 pub fn policy_subscriber(
     service: &PubSubFactory<Ipc, [f32], PolicyHeader>,
 ) -> Result<Subscriber<Ipc, [f32], PolicyHeader>, RuntimeError> {
-    service
-        .subscriber_builder()
-        .history_request(1)
-        .buffer_size(2)
-        .create()
-        .map_err(|e| ipc("creating the policy subscriber", e))
+    newest_value_subscriber(service, "policy")
 }
 
 /// The learner's policy publisher for `param_count` parameters.
