@@ -21,6 +21,9 @@
 # and nothing more was learned (10,000 transitions, 9,252 trips). STLSQ solves the least
 # squares on the whole buffer and has the exact equation by its first refit.
 #
+# ACTOR_LR overrides td3.actor_lr (without the state input the policy is one vector that the
+# actor's Adam steps move by about its learning rate; docs/tuning.md).
+#
 # MODE: unprotected | protected (--max-step-change 0.1 --energy-interlock, the safety filter
 # on) | no-filter (the same protection, --no-safety-filter). SEEDS (default "1 2 3") and STEPS
 # (default 50000) come from the environment; the binaries are run_local.sh's (CARGO_TARGET_DIR,
@@ -53,6 +56,7 @@ for problem in "${problems[@]}"; do
         [ "${STATE_INPUT:-false}" = true ] || edits+=(-e 's/^\[td3\]$/[td3]\nstate_input = false/')
         fit=${LIBRARY_FIT:-stlsq}
         edits+=(-e "s/^library_fit = .*/library_fit = \"$fit\"/")
+        [ -z "${ACTOR_LR:-}" ] || edits+=(-e "s/^actor_lr = .*/actor_lr = $ACTOR_LR/")
         sed "${edits[@]}" "$sweep_config" > "$config"
         run_dir=$(mktemp -d "${TMPDIR:-/tmp}/lcrl-grid-XXXXXX")
         rmdir "$run_dir"

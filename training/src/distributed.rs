@@ -666,6 +666,20 @@ pub(crate) fn handshake(
              false avoids this (docs/protected-machine.md)"
         );
     }
+    // Behind an interlock the warm-up walks the machine around its setting: too narrow a
+    // spread for the library's gradient descent to find the equation the filter needs.
+    if p.energy_interlock_margin.is_some()
+        && cfg.agent == lcrl_agents::config::AgentKind::SparseLcTd3
+        && cfg.constraint.library_fit == lcrl_agents::config::LibraryFit::GradientDescent
+    {
+        tracing::warn!(
+            "the env-server has an energy interlock: its warm-up stays near the machine's \
+             setting, where constraint.library_fit = gradient-descent may not find the energy \
+             equation the safety filter needs (32d: every move tripped); \
+             constraint.library_fit = stlsq finds it at its first refit \
+             (docs/protected-machine.md)"
+        );
+    }
     Ok(())
 }
 
