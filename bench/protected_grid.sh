@@ -21,8 +21,10 @@
 # and nothing more was learned (10,000 transitions, 9,252 trips). STLSQ solves the least
 # squares on the whole buffer and has the exact equation by its first refit.
 #
-# ACTOR_LR overrides td3.actor_lr (without the state input the policy is one vector that the
-# actor's Adam steps move by about its learning rate; docs/tuning.md).
+# And td3.actor_lr = 1e-3 (ACTOR_LR overrides it; ACTOR_LR=0.0003 is the sweep's): without
+# the state input the policy is one vector that the actor's Adam moves by about its learning
+# rate per step (docs/tuning.md), and 3e-4 left 8d at 2.1 % and 32d at 5.5 % after 50,000
+# transitions, 1e-3 at 1.2 % and 2.1 %.
 #
 # MODE: unprotected | protected (--max-step-change 0.1 --energy-interlock, the safety filter
 # on) | no-filter (the same protection, --no-safety-filter). SEEDS (default "1 2 3") and STEPS
@@ -56,7 +58,7 @@ for problem in "${problems[@]}"; do
         [ "${STATE_INPUT:-false}" = true ] || edits+=(-e 's/^\[td3\]$/[td3]\nstate_input = false/')
         fit=${LIBRARY_FIT:-stlsq}
         edits+=(-e "s/^library_fit = .*/library_fit = \"$fit\"/")
-        [ -z "${ACTOR_LR:-}" ] || edits+=(-e "s/^actor_lr = .*/actor_lr = $ACTOR_LR/")
+        edits+=(-e "s/^actor_lr = .*/actor_lr = ${ACTOR_LR:-0.001}/")
         sed "${edits[@]}" "$sweep_config" > "$config"
         run_dir=$(mktemp -d "${TMPDIR:-/tmp}/lcrl-grid-XXXXXX")
         rmdir "$run_dir"

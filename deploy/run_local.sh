@@ -6,6 +6,9 @@
 # With --policy RUN_DIR: that run's trained policy against the simulator's env-server, no
 # learner (docs/deploy.md).
 set -euo pipefail
+# A run's directory, logs and checkpoints are its user's alone (the binaries restrict what
+# they create themselves; this covers what the script creates: the run directory, logs/).
+umask 077
 
 usage() {
     cat <<'USAGE'
@@ -125,7 +128,10 @@ while [ $# -gt 0 ]; do
         *) echo "run_local.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
     esac
 done
-case "$actors" in ''|*[!0-9]*|0) echo "run_local.sh: --actors must be a positive integer, got '$actors'" >&2; exit 2 ;; esac
+case "$actors" in ''|*[!0-9]*) echo "run_local.sh: --actors must be a positive integer, got '$actors'" >&2; exit 2 ;; esac
+# Decimal, whatever its leading zeros (bash reads 08 as a bad octal number, 010 as 8).
+actors=$((10#$actors))
+[ "$actors" -ge 1 ] || { echo "run_local.sh: --actors must be a positive integer, got 0" >&2; exit 2; }
 case "$steps" in *[!0-9]*|0) echo "run_local.sh: --steps must be a positive integer, got '$steps'" >&2; exit 2 ;; esac
 case "$seed" in ''|*[!0-9]*) echo "run_local.sh: --seed must be a non-negative integer, got '$seed'" >&2; exit 2 ;; esac
 case "$checkpoint_every" in *[!0-9]*) echo "run_local.sh: --checkpoint-every must be a non-negative integer, got '$checkpoint_every'" >&2; exit 2 ;; esac

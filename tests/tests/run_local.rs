@@ -323,6 +323,12 @@ fn a_protected_machine_trains_through_ramps_and_the_run_counts_its_machine_steps
         server["max_step_change_applied"].as_f64().unwrap() <= 0.1,
         "{server}"
     );
+    // The run's directory and what the script writes in it are the user's alone.
+    for path in [run_dir.clone(), run_dir.join("logs"), run_dir.join("logs/actor-0.log")] {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&path).expect("exists").permissions().mode();
+        assert_eq!(mode & 0o077, 0, "{} is {mode:o}", path.display());
+    }
     // The learner's energy model reached the actors, which filtered their targets with it.
     let logs: String = (0..2)
         .map(|k| std::fs::read_to_string(run_dir.join(format!("logs/actor-{k}.log"))).unwrap())
@@ -492,6 +498,15 @@ fn a_bad_option_exits_2_with_the_usage_naming_it() {
         (
             &["--actors", "0"][..],
             "--actors must be a positive integer",
+        ),
+        // Zero however it is written: bash would read 00 as 0 actors and wait for none.
+        (
+            &["--actors", "00"][..],
+            "--actors must be a positive integer",
+        ),
+        (
+            &["--no-safety-filter", "--serial"][..],
+            "--no-safety-filter is for training actors",
         ),
     ] {
         let mut script = Script::start(args, dir.path());
