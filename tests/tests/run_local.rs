@@ -324,9 +324,16 @@ fn a_protected_machine_trains_through_ramps_and_the_run_counts_its_machine_steps
         "{server}"
     );
     // The run's directory and what the script writes in it are the user's alone.
-    for path in [run_dir.clone(), run_dir.join("logs"), run_dir.join("logs/actor-0.log")] {
+    for path in [
+        run_dir.clone(),
+        run_dir.join("logs"),
+        run_dir.join("logs/actor-0.log"),
+    ] {
         use std::os::unix::fs::PermissionsExt;
-        let mode = std::fs::metadata(&path).expect("exists").permissions().mode();
+        let mode = std::fs::metadata(&path)
+            .expect("exists")
+            .permissions()
+            .mode();
         assert_eq!(mode & 0o077, 0, "{} is {mode:o}", path.display());
     }
     // The learner's energy model reached the actors, which filtered their targets with it.
