@@ -137,6 +137,23 @@ pub enum ProtectionError {
     BadRateLimit(f64),
     #[error("energy interlock margin {0} must be finite and non-negative")]
     BadInterlockMargin(f64),
+    #[error(
+        "tolerance {tolerance} is not below the narrowest action range ({width}): every action \
+         would be clamped in and none refused as out of range"
+    )]
+    ToleranceTooWide { tolerance: f64, width: f64 },
+    #[error(
+        "energy interlock margin {margin}: the band [{lower}, {upper}] widened by it covers \
+         every energy the machine can reach ([{reach_low}, {reach_high}]), so the interlock \
+         could never trip"
+    )]
+    InterlockNeverTrips {
+        margin: f64,
+        lower: f64,
+        upper: f64,
+        reach_low: f64,
+        reach_high: f64,
+    },
 }
 
 /// Why a step's measurement is a fault: the step was applied, so the server must put the
@@ -244,6 +261,14 @@ impl Protection {
         }
         if !(tolerance.is_finite() && tolerance >= 0.0) {
             return Err(ProtectionError::BadTolerance(tolerance));
+        }
+        let width = low
+            .iter()
+            .zip(&high)
+            .map(|(l, h)| h - l)
+            .fold(f64::INFINITY, f64::min);
+        if tolerance >= width {
+            return Err(ProtectionError::ToleranceTooWide { tolerance, width });
         }
         if let Some(limit) = max_step_change
             && !(limit.is_finite() && limit > 0.0)
@@ -453,6 +478,19 @@ mod tests {
             assert!(matches!(r, Refusal::NonFinite { index: 2, .. }), "{r:?}");
             assert_eq!(r.status(), Status::NonFiniteAction);
         }
+    }
+
+    #[test]
+    fn a_tolerance_as_wide_as_an_action_range_is_refused() {
+        let new = |t: f64| Protection::new(vec![-1.0, 0.0], vec![1.0, 0.5], t, None);
+        // The narrowest range is 0.5 wide: a tolerance of 0.5 would clamp in any action.
+        for t in [0.5, 1.0, 1e308] {
+            assert!(
+                matches!(new(t), Err(ProtectionError::ToleranceTooWide { .. })),
+                "{t}"
+            );
+        }
+        assert!(new(0.49).is_ok());
     }
 
     #[test]

@@ -292,6 +292,22 @@ impl EnvService {
         {
             return Err(ProtectionError::BadInterlockMargin(margin).into());
         }
+        // A margin past every energy the machine can reach is advertised and does nothing.
+        if let (Some(margin), Some((reach_low, reach_high))) =
+            (config.energy_interlock, simulator.energy_range())
+        {
+            let band = env_spec.constraint;
+            if band.lower - margin <= reach_low && band.upper + margin >= reach_high {
+                return Err(ProtectionError::InterlockNeverTrips {
+                    margin,
+                    lower: band.lower,
+                    upper: band.upper,
+                    reach_low,
+                    reach_high,
+                }
+                .into());
+            }
+        }
         if config.watchdog.is_some_and(|w| w.is_zero()) {
             return Err(ServeError::BadOption(
                 "the watchdog silence must be positive".into(),
@@ -1725,6 +1741,23 @@ mod tests {
                 ..ServiceConfig::default()
             };
             assert!(EnvService::new(Simulator::new("8d", None, None).unwrap(), config, 1).is_err());
+        }
+        // So is one that could never trip: the band widened by it holds every energy the
+        // machine reaches. Just short of that, it is served.
+        let sim = Simulator::new("8d", None, None).unwrap();
+        let (reach_low, reach_high) = sim.energy_range().unwrap();
+        let band = sim.spec().constraint;
+        let covering = (band.lower - reach_low).max(reach_high - band.upper);
+        for (margin, served) in [(1e308, false), (covering, false), (0.99 * covering, true)] {
+            let config = ServiceConfig {
+                energy_interlock: Some(margin),
+                ..ServiceConfig::default()
+            };
+            let made = EnvService::new(sim.clone(), config, 1);
+            assert_eq!(made.is_ok(), served, "margin {margin}");
+            if let Err(e) = made {
+                assert!(e.to_string().contains("could never trip"), "{e}");
+            }
         }
     }
 

@@ -71,6 +71,19 @@ impl Simulator {
         })
     }
 
+    /// CEBAF: the lowest and highest energy any setting gives, `E₀ ∓ Σ|cᵢ|` (the energy is
+    /// linear in the normalised gradients, each in [−1, 1]); `None` for Pendulum.
+    pub fn energy_range(&self) -> Option<(f64, f64)> {
+        match &self.kind {
+            Kind::Cebaf { linac, .. } => {
+                let (intercept, coefs) = linac.energy_equation();
+                let spread: f64 = coefs.iter().map(|c| c.abs()).sum();
+                Some((intercept - spread, intercept + spread))
+            }
+            Kind::Pendulum => None,
+        }
+    }
+
     pub fn spec(&self) -> &EnvSpec {
         &self.spec
     }

@@ -31,20 +31,12 @@ fn help_lists_only_the_problems_a_subcommand_accepts() {
     assert!(help("step").contains("pendulum"));
 }
 
-/// `serve --max-actors 0` would serve no actor at all: refused before anything starts
-/// (were it accepted, the server would run until stopped: it is stopped after 5 s).
-#[test]
-fn serve_refuses_max_actors_0_naming_the_flag() {
+/// `env-server serve --problem 8d --run-id ID EXTRA…` must exit 2 at once with `says` on
+/// stderr; were it accepted, the server would run until stopped (it is stopped after 5 s).
+fn serve_refuses(run_id: &str, extra: &[&str], says: &str) {
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_env-server"))
-        .args([
-            "serve",
-            "--problem",
-            "8d",
-            "--run-id",
-            "maxact0",
-            "--max-actors",
-            "0",
-        ])
+        .args(["serve", "--problem", "8d", "--run-id", run_id])
+        .args(extra)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -57,12 +49,30 @@ fn serve_refuses_max_actors_0_naming_the_flag() {
                 .args(["-TERM", &child.id().to_string()])
                 .status();
             let _ = child.wait();
-            panic!("--max-actors 0 was accepted: the server kept serving");
+            panic!("{extra:?} was accepted: the server kept serving");
         }
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     let o = child.wait_with_output().expect("output");
-    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(o.status.code(), Some(2), "{extra:?}");
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("--max-actors"), "{err}");
+    assert!(err.contains(says), "{extra:?}: {err}");
+}
+
+/// `serve --max-actors 0` would serve no actor at all.
+#[test]
+fn serve_refuses_max_actors_0_naming_the_flag() {
+    serve_refuses("maxact0", &["--max-actors", "0"], "--max-actors");
+}
+
+/// Protection that is advertised but does nothing is refused: a tolerance that clamps any
+/// action into range, an interlock margin past every energy the machine reaches.
+#[test]
+fn serve_refuses_protection_that_would_do_nothing() {
+    serve_refuses(
+        "tol308",
+        &["--action-tolerance", "1e308"],
+        "none refused as out of range",
+    );
+    serve_refuses("ilk308", &["--energy-interlock=1e308"], "could never trip");
 }
