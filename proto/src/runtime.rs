@@ -505,9 +505,22 @@ pub fn policy_service(
     node: &Node<Ipc>,
     names: &RuntimeServiceNames,
 ) -> Result<PubSubFactory<Ipc, [f32], PolicyHeader>, RuntimeError> {
-    node.service_builder(&service_name(&names.policy)?)
-        .publish_subscribe::<[f32]>()
-        .user_header::<PolicyHeader>()
+    newest_value_service(node, &names.policy)
+}
+
+/// A service of latest values (the policy, the safety model): one publisher, every actor a
+/// subscriber, the newest sample kept for late joiners and overwriting unread ones.
+fn newest_value_service<T, H>(
+    node: &Node<Ipc>,
+    name: &str,
+) -> Result<PubSubFactory<Ipc, [T], H>, RuntimeError>
+where
+    T: std::fmt::Debug + ZeroCopySend + 'static,
+    H: std::fmt::Debug + ZeroCopySend + 'static,
+{
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[T]>()
+        .user_header::<H>()
         .enable_safe_overflow(true)
         .history_size(1)
         .subscriber_max_buffer_size(2)
@@ -515,7 +528,7 @@ pub fn policy_service(
         .max_subscribers(MAX_ACTORS)
         .max_nodes(MAX_ACTORS + 4)
         .open_or_create()
-        .map_err(|e| ipc(format!("opening {}", names.policy), e))
+        .map_err(|e| ipc(format!("opening {name}"), e))
 }
 
 /// The user header of a safety-model publication; the payload is the model's bytes, whose
@@ -538,17 +551,7 @@ pub fn safety_model_service(
     node: &Node<Ipc>,
     names: &RuntimeServiceNames,
 ) -> Result<PubSubFactory<Ipc, [u8], SafetyModelHeader>, RuntimeError> {
-    node.service_builder(&service_name(&names.safety_model)?)
-        .publish_subscribe::<[u8]>()
-        .user_header::<SafetyModelHeader>()
-        .enable_safe_overflow(true)
-        .history_size(1)
-        .subscriber_max_buffer_size(2)
-        .max_publishers(1)
-        .max_subscribers(MAX_ACTORS)
-        .max_nodes(MAX_ACTORS + 4)
-        .open_or_create()
-        .map_err(|e| ipc(format!("opening {}", names.safety_model), e))
+    newest_value_service(node, &names.safety_model)
 }
 
 /// The learner's safety-model publisher; its payload grows with the model.
