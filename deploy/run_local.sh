@@ -68,6 +68,9 @@ Options:
                   under --energy-interlock, training actors send their targets as drawn.
                   By default each is first projected onto the band the agent's own model of
                   the energy predicts (LC-TD3 and Sparse-LC-TD3; TD3 has no model)
+  --ramp-transitions
+                  under --max-step-change, training actors hand over every setting a ramp
+                  applies as a transition, not only its target's (each counts in --steps)
   --no-build      do not run cargo: use the binaries in target/release as they are (an
                   error if one is missing). Without it the script builds only when a binary
                   is missing or older than the Rust sources or Cargo.lock
@@ -124,7 +127,7 @@ while [ $# -gt 0 ]; do
         --max-step-change|--max-change-per-s) need "$@"; protection+=("$1" "$2"); shift 2 ;;
         --energy-interlock) protection+=(--energy-interlock); shift ;;
         --energy-interlock=*) protection+=(--energy-interlock "${1#*=}"); shift ;;
-        --no-safety-filter) actor_extra+=(--no-safety-filter); shift ;;
+        --no-safety-filter|--ramp-transitions) actor_extra+=("$1"); shift ;;
         *) echo "run_local.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
     esac
 done
@@ -140,7 +143,7 @@ if [ -z "$policy" ] && { [ -n "$episodes" ] || [ -n "$preference" ] || [ -n "$po
     exit 2
 fi
 if [ ${#actor_extra[@]} != 0 ] && { [ -n "$policy" ] || [ "$serial" = 1 ]; }; then
-    echo "run_local.sh: --no-safety-filter is for training actors; --policy and --serial run none" >&2
+    echo "run_local.sh: ${actor_extra[*]} is for training actors; --policy and --serial run none" >&2
     exit 2
 fi
 if [ -n "$policy" ]; then
@@ -188,14 +191,18 @@ fi
 
 root="$(cd "$(dirname "$0")/.." && pwd)"
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
-# Whether a binary is missing or older than a Rust source, manifest or Cargo.lock of the
-# crates the three binaries are built from (cargo itself would take seconds to say so, or
-# minutes to rebuild on a shared machine).
+# Whether a binary is missing or older than a Rust source or manifest of any workspace
+# member (the list read from the workspace's Cargo.toml, so that a new crate is covered), or
+# than Cargo.lock: cargo itself takes seconds to say so, or minutes to rebuild on a shared
+# machine. A manifest whose members cannot be read counts as stale: cargo then decides.
 stale() {
-    local b newer
+    local b newer crates=()
+    mapfile -t crates < <(sed -n '/^members[[:space:]]*=/,/]/p' "$root/Cargo.toml" \
+        | grep -o '"[^"]*"' | tr -d '"')
+    [ ${#crates[@]} -gt 0 ] || return 0
     for b in learner actor env-server; do
         [ -x "$bin/$b" ] || return 0
-        newer=$(find "$root/Cargo.toml" "$root/Cargo.lock" "$root"/{proto,physics,nn,env-server,actor,learner} \
+        newer=$(find "$root/Cargo.toml" "$root/Cargo.lock" "${crates[@]/#/$root/}" \
             -newer "$bin/$b" \( -name '*.rs' -o -name Cargo.toml -o -name Cargo.lock \) -print -quit 2>/dev/null)
         [ -n "$newer" ] && return 0
     done
@@ -209,7 +216,8 @@ if [ "$no_build" = 1 ]; then
         fi
     done
 elif stale; then
-    if ! "${CARGO:-cargo}" build --release --quiet --manifest-path "$root/Cargo.toml" \
+    echo "run_local.sh: building the learner, actor and env-server in release mode (a first build takes about 6 minutes on 2 cores; later ones rebuild what changed)" >&2
+    if ! "${CARGO:-cargo}" build --release --manifest-path "$root/Cargo.toml" \
         -p lcrl-learner -p lcrl-actor -p lcrl-env-server; then
         echo "run_local.sh: the build failed" >&2
         exit 1

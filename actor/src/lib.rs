@@ -15,6 +15,8 @@ pub mod process;
 pub mod remote;
 pub mod safety;
 
+use std::collections::VecDeque;
+
 use lcrl_agents::safety::{SafetyError, SafetyFilter};
 use lcrl_nn::Mlp;
 use lcrl_physics::{Env, EnvError, Step, from_env_units, to_env_units};
@@ -124,6 +126,12 @@ pub struct Actor {
     /// The warm-up's draws around the episode's start instead of over the whole box
     /// ([`Actor::set_local_warmup`]).
     local_warmup: Option<f32>,
+    /// Hand over a ramp's intermediate settings as transitions of their own
+    /// ([`Actor::set_ramp_transitions`]).
+    ramp_transitions: bool,
+    /// Those not handed over yet, one per step: the state, the setting (policy units) and
+    /// what the machine measured there.
+    ramp_queue: VecDeque<(Vec<f32>, Vec<f32>, Step)>,
 }
 
 impl Actor {
@@ -149,6 +157,8 @@ impl Actor {
             safety: None,
             filtered: 0,
             local_warmup: None,
+            ramp_transitions: false,
+            ramp_queue: VecDeque::new(),
         }
     }
 
@@ -173,6 +183,20 @@ impl Actor {
     /// fit needs. `None`: over the whole box.
     pub fn set_local_warmup(&mut self, radius: Option<f32>) {
         self.local_warmup = radius;
+    }
+
+    /// Whether the settings a protected machine's ramp passes through on its way to a
+    /// target ([`Env::ramp_steps`]) become transitions too: each is a setting the machine
+    /// applied and measured, so the surrogate and the critics can learn from it. The step
+    /// that ramped hands over its target's transition, and each later step one of the
+    /// ramp's, oldest first, without moving the machine, until none is left: one
+    /// transition per step, so the run's step budget counts them all. Those not handed over
+    /// when the actor stops are dropped. Off (the default): a transition is a target.
+    pub fn set_ramp_transitions(&mut self, on: bool) {
+        self.ramp_transitions = on;
+        if !on {
+            self.ramp_queue.clear();
+        }
     }
 
     /// Whether a safety filter is set.
@@ -302,6 +326,9 @@ impl Actor {
         env: &mut dyn Env,
         adder: &mut A,
     ) -> Result<StepOutcome<'_>, ActorError<A::Error>> {
+        if let Some((obs, action, step)) = self.ramp_queue.pop_front() {
+            return self.hand_over_ramp_step(&obs, &action, step, adder);
+        }
         if !self.in_episode {
             // A new episode: a new preference for conditional policies.
             if self.preferences > 0 {
@@ -367,6 +394,9 @@ impl Actor {
                 &mut self.action,
             );
         }
+        if self.ramp_transitions {
+            self.queue_ramp_steps(env);
+        }
         self.steps += 1;
         let step = &self.step;
         copy_to_f32(&mut self.next_obs, &step.next_obs);
@@ -394,6 +424,62 @@ impl Actor {
             constraint: step.constraint,
             observables: &step.observables,
             episode_done,
+        })
+    }
+}
+
+impl Actor {
+    /// Queue the last step's ramp settings as transitions ([`Actor::set_ramp_transitions`]):
+    /// each starts where the one before it left the machine, and the step's own transition
+    /// starts where the last of them did.
+    fn queue_ramp_steps(&mut self, env: &dyn Env) {
+        let ramp = env.ramp_steps();
+        if ramp.is_empty() {
+            return;
+        }
+        let spec = env.spec();
+        let mut state = self.obs.clone();
+        for (setting, step) in ramp {
+            let mut action = Vec::with_capacity(setting.len());
+            from_env_units(setting, &spec.action_low, &spec.action_high, &mut action);
+            let mut reached = Vec::with_capacity(step.next_obs.len());
+            copy_to_f32(&mut reached, &step.next_obs);
+            let from = std::mem::replace(&mut state, reached);
+            self.ramp_queue.push_back((from, action, step.clone()));
+        }
+        self.obs = state;
+    }
+
+    /// Hand over one queued ramp setting as this step's transition.
+    fn hand_over_ramp_step<A: Adder>(
+        &mut self,
+        obs: &[f32],
+        action: &[f32],
+        step: Step,
+        adder: &mut A,
+    ) -> Result<StepOutcome<'_>, ActorError<A::Error>> {
+        self.step = step;
+        copy_to_f32(&mut self.next_obs, &self.step.next_obs);
+        copy_to_f32(&mut self.reward, &self.step.reward);
+        copy_to_f32(&mut self.observables, &self.step.observables);
+        adder
+            .add(&TransitionView {
+                obs,
+                action,
+                reward: &self.reward,
+                next_obs: &self.next_obs,
+                done: if self.step.terminated { 1.0 } else { 0.0 },
+                observables: &self.observables,
+                alpha: &self.alpha,
+            })
+            .map_err(ActorError::Adder)?;
+        self.steps += 1;
+        Ok(StepOutcome {
+            reward: &self.step.reward,
+            constraint: self.step.constraint,
+            observables: &self.step.observables,
+            // The episode that ramped has already ended or goes on: this adds no episode.
+            episode_done: false,
         })
     }
 }
@@ -523,6 +609,165 @@ mod tests {
             t.iter()
                 .all(|x| x.1.iter().all(|a| (-1.0..=1.0).contains(a)))
         );
+    }
+
+    /// An 8d linac that reaches each target through straight-line moves of at most
+    /// `RAMP_STEP` in every gradient, as a protected machine's ramp does, keeping the
+    /// intermediate settings and their steps.
+    struct Ramps {
+        inner: lcrl_physics::CebafEnv,
+        setting: Vec<f64>,
+        ramp: Vec<(Vec<f64>, Step)>,
+    }
+
+    const RAMP_STEP: f64 = 0.1;
+
+    impl Env for Ramps {
+        fn spec(&self) -> &lcrl_physics::EnvSpec {
+            self.inner.spec()
+        }
+        fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
+            self.setting = self.inner.reset(seed)?;
+            Ok(self.setting.clone())
+        }
+        fn reset_to(&mut self, state: &[f64]) -> Result<Vec<f64>, EnvError> {
+            self.setting = self.inner.reset_to(state)?;
+            Ok(self.setting.clone())
+        }
+        fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+            let from = self.setting.clone();
+            let farthest = from
+                .iter()
+                .zip(action)
+                .map(|(f, t)| (t - f).abs())
+                .fold(0.0, f64::max);
+            let moves = (farthest / RAMP_STEP).ceil().max(1.0) as usize;
+            self.ramp.clear();
+            for k in 1..moves {
+                let u = k as f64 / moves as f64;
+                let point: Vec<f64> = from
+                    .iter()
+                    .zip(action)
+                    .map(|(f, t)| f + u * (t - f))
+                    .collect();
+                let step = self.inner.step(&point)?;
+                self.ramp.push((point, step));
+            }
+            let step = self.inner.step(action)?;
+            self.setting = step.next_obs.clone();
+            Ok(step)
+        }
+        fn ramp_steps(&self) -> &[(Vec<f64>, Step)] {
+            &self.ramp
+        }
+    }
+
+    /// (obs, action, next_obs, done, energy) of each transition.
+    type EnergyRecord = (Vec<f32>, Vec<f32>, Vec<f32>, f32, f32);
+
+    #[derive(Default)]
+    struct CollectEnergy(Vec<EnergyRecord>);
+
+    impl Adder for CollectEnergy {
+        type Error = std::convert::Infallible;
+        fn add(&mut self, t: &TransitionView<'_>) -> Result<(), Self::Error> {
+            self.0.push((
+                t.obs.to_vec(),
+                t.action.to_vec(),
+                t.next_obs.to_vec(),
+                t.done,
+                t.observables[0],
+            ));
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn ramp_transitions_hand_over_every_measured_setting_one_per_step() {
+        let problem = lcrl_physics::Problem::by_name("8d").unwrap();
+        let env = || Ramps {
+            inner: lcrl_physics::CebafEnv::new(
+                problem,
+                problem.shipped_table().unwrap(),
+                Objective::Heat,
+                4,
+            )
+            .unwrap(),
+            setting: Vec::new(),
+            ramp: Vec::new(),
+        };
+        // Warm-up draws over the whole box: most targets are several ramp steps away.
+        let exploration = Exploration {
+            warmup: u64::MAX,
+            sigma: 0.0,
+            decay: 1.0,
+            decay_every: 1,
+            decades: 0.0,
+        };
+        let layout = Layout::mlp(8, &[4], 8, Activation::Tanh).expect("valid layout");
+        let run = |on: bool| {
+            let mut env = env();
+            let mut actor = Actor::new(Mlp::new(layout.clone(), 1), exploration, 2);
+            actor.set_ramp_transitions(on);
+            let mut adder = CollectEnergy::default();
+            let mut settings_applied = 0;
+            for _ in 0..200 {
+                let outcome = actor.step(&mut env, &mut adder).expect("step");
+                // A queued ramp setting is handed over without touching the machine.
+                if outcome.episode_done {
+                    settings_applied += env.ramp.len() + 1;
+                }
+            }
+            assert_eq!(actor.steps(), 200, "one transition per step");
+            (adder.0, settings_applied)
+        };
+        let (targets, applied_for_targets) = run(false);
+        let (all, applied) = run(true);
+        assert_eq!(targets.len(), 200);
+        assert_eq!(all.len(), 200);
+        // With them on, a transition costs one setting (the last ramp's queue aside, at
+        // most 2 / RAMP_STEP settings); without, a whole ramp.
+        assert!(
+            (200..200 + 20).contains(&applied),
+            "{applied} settings for 200 transitions"
+        );
+        assert!(
+            applied_for_targets > 3 * 200,
+            "{applied_for_targets} settings for 200 targets"
+        );
+        assert!(
+            all.iter().all(|t| t.3 == 1.0),
+            "every CEBAF step ends its episode"
+        );
+        // Every transition is one setting the machine applied: its action is where it went
+        // (next_obs), its energy the energy there, and a ramp's first setting starts from
+        // the state its target's transition came from.
+        let mut check = env();
+        for (obs, action, next_obs, _, energy) in &all {
+            assert_eq!(action, next_obs);
+            let at: Vec<f64> = action.iter().map(|&a| a as f64).collect();
+            check.inner.reset_to(&at).unwrap();
+            let e = check.inner.step(&at).unwrap().observables[0] as f32;
+            assert!((e - energy).abs() <= 1e-3 * e.abs(), "{e} vs {energy}");
+            // No move between a transition's state and its setting is over one ramp step.
+            let farthest = obs
+                .iter()
+                .zip(action)
+                .map(|(s, a)| (a - s).abs())
+                .fold(0.0f32, f32::max);
+            assert!(farthest <= RAMP_STEP as f32 + 1e-5, "a move of {farthest}");
+        }
+        // Without, a transition is a whole ramp: from its start straight to the target.
+        let longest = targets
+            .iter()
+            .map(|(obs, action, ..)| {
+                obs.iter()
+                    .zip(action)
+                    .map(|(s, a)| (a - s).abs())
+                    .fold(0.0f32, f32::max)
+            })
+            .fold(0.0f32, f32::max);
+        assert!(longest > 5.0 * RAMP_STEP as f32, "{longest}");
     }
 
     /// A pendulum whose every step "stops short" at half the torque asked for, as a ramp

@@ -106,6 +106,13 @@ struct Cli {
     /// out of band is not tried (docs/protected-machine.md).
     #[arg(long, conflicts_with = "policy")]
     no_safety_filter: bool,
+    /// On an env-server with a step limit, where each target is reached through a ramp of
+    /// smaller moves: hand over every setting the ramp applied and measured as a transition
+    /// of its own, not only the target's. Each counts against --steps like any transition,
+    /// so a run costs about one machine step per transition instead of one ramp per
+    /// transition (docs/protected-machine.md compares the two).
+    #[arg(long, conflicts_with = "policy")]
+    ramp_transitions: bool,
     /// With --policy: episodes to run (a CEBAF episode is one setting, a Pendulum one 200
     /// steps) before exiting 0.
     #[arg(long, default_value_t = 1, value_name = "N", requires = "policy",
@@ -146,6 +153,7 @@ fn options(cli: &Cli) -> Result<ActorOptions, String> {
         status_every: (!status_every.is_zero()).then_some(status_every),
         max_refusals: cli.max_consecutive_refusals,
         safety_filter: !cli.no_safety_filter,
+        ramp_transitions: cli.ramp_transitions,
     })
 }
 

@@ -76,6 +76,9 @@ pub struct ActorOptions {
     /// Under an energy interlock, project each target onto the band the agent's model
     /// predicts ([`crate::safety`]); false: send targets as drawn.
     pub safety_filter: bool,
+    /// On a machine that ramps, hand over the ramp's intermediate settings as transitions
+    /// too ([`Actor::set_ramp_transitions`]).
+    pub ramp_transitions: bool,
 }
 
 /// Whether a refusal of `status` is the machine's answer to this one request (a reset and
@@ -583,6 +586,7 @@ fn step_loop(
     if interlocked {
         actor.set_local_warmup(Some(local_warmup_radius(env.info())));
     }
+    actor.set_ramp_transitions(o.ramp_transitions);
     let transitions = runtime::transition_service(&node, &names)?;
     let publisher = runtime::transition_publisher(&transitions)?;
     let notifier = runtime::notifier(&node, &names.transitions_ready)?;

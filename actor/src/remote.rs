@@ -295,18 +295,12 @@ impl RemoteEnv {
         self.ramp = None;
     }
 
-    /// The intermediate steps of the last step's ramp (empty without protection or for a
-    /// move within the limit), each with the setting it applied.
-    pub fn ramp_steps(&self) -> &[(Vec<f64>, Step)] {
-        &self.ramp_steps
-    }
-
-    /// Settings the server applied by steps so far, every ramp's steps included.
     /// Moves of this env that the energy interlock undid (kept or not).
     pub fn interlock_trips(&self) -> u64 {
         self.interlock_trips
     }
 
+    /// Settings the server applied by steps so far, every ramp's steps included.
     pub fn machine_steps(&self) -> u64 {
         self.machine_steps
     }
@@ -550,6 +544,12 @@ impl Env for RemoteEnv {
 
     fn applied_action(&self) -> Option<&[f64]> {
         self.stopped_at.as_deref()
+    }
+
+    /// The intermediate steps of the last step's ramp (empty without protection or for a
+    /// move within the limit), each with the setting it applied.
+    fn ramp_steps(&self) -> &[(Vec<f64>, Step)] {
+        &self.ramp_steps
     }
 }
 

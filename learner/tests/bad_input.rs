@@ -28,7 +28,7 @@ fn assert_refused(dir: &Path, problem: &str, toml: &str, key: &str) {
             "--problem",
             problem,
             "--steps",
-            "20",
+            "600",
             "--config",
             "bad.toml",
             "--out",
@@ -111,7 +111,7 @@ fn a_threads_flag_other_than_1_or_2_exits_2_naming_the_value() {
     for bad in ["3", "0", "two"] {
         let o = learner(
             tmp.path(),
-            &["--steps", "20", "--threads", bad, "--out", "run"],
+            &["--steps", "600", "--threads", bad, "--out", "run"],
         );
         assert_eq!(o.status.code(), Some(2), "--threads {bad}: {}", stderr(&o));
         let e = stderr(&o);
@@ -151,7 +151,7 @@ fn an_existing_out_and_a_foreign_objective_exit_2_with_one_message() {
     let dir = tmp.path();
     std::fs::create_dir(dir.join("run")).expect("mkdir");
     std::fs::write(dir.join("run/metrics.csv"), "step\n").expect("metrics");
-    let o = learner(dir, &["--steps", "10", "--out", "run"]);
+    let o = learner(dir, &["--steps", "600", "--out", "run"]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert_eq!(
         stderr(&o).matches("already holds a run").count(),
@@ -206,7 +206,7 @@ fn a_table_whose_trip_rate_overflows_exits_2_naming_the_row() {
     .expect("table");
     let o = learner(
         tmp.path(),
-        &["--table", "t.csv", "--steps", "10", "--out", "run"],
+        &["--table", "t.csv", "--steps", "600", "--out", "run"],
     );
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     // The header is line 1, so the third cavity is line 4.
@@ -215,4 +215,37 @@ fn a_table_whose_trip_rate_overflows_exits_2_naming_the_row() {
         "{}",
         stderr(&o)
     );
+}
+
+#[test]
+fn a_budget_within_the_warm_up_exits_2_naming_both_and_writes_nothing() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    // The default warm-up is 500 steps: a run of 500 would only ever act at random.
+    for (steps, extra) in [("500", None), ("300", Some("[td3]\nwarmup = 300\n"))] {
+        let mut args = vec!["--steps", steps, "--out", "run"];
+        if let Some(config) = extra {
+            std::fs::write(tmp.path().join("short.toml"), config).expect("config");
+            args.extend(["--config", "short.toml"]);
+        }
+        for distributed in [false, true] {
+            let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_learner"));
+            command.current_dir(tmp.path()).arg("train");
+            match distributed {
+                // Refused before it looks for an env-server: none runs under this id.
+                true => command.args(["--run-id", &format!("warm{}", std::process::id())]),
+                false => command.arg("--serial"),
+            };
+            let o = command.args(&args).output().expect("learner");
+            let e = stderr(&o);
+            assert_eq!(o.status.code(), Some(2), "--steps {steps}: {e}");
+            assert!(
+                e.contains("td3.warmup") && e.contains("--steps") && e.contains(steps),
+                "{e}"
+            );
+            assert!(
+                !tmp.path().join("run").exists(),
+                "nothing written for a refused run"
+            );
+        }
+    }
 }

@@ -178,6 +178,14 @@ pub trait Env: Send {
     fn applied_action(&self) -> Option<&[f64]> {
         None
     }
+
+    /// The settings the last step passed through on its way, each applied and measured, in
+    /// order, with the step it made (a protected machine's ramp; the last setting, the
+    /// step's own outcome, is not among them). Empty (every simulator): the step went
+    /// straight there.
+    fn ramp_steps(&self) -> &[(Vec<f64>, Step)] {
+        &[]
+    }
 }
 
 /// Check a vector's length and finiteness: shared by every `Env` implementation.

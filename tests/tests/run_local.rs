@@ -705,3 +705,88 @@ fn one_actor_is_one_actor_and_the_run_is_named_by_its_resolved_objective() {
     assert!(runs[0].starts_with("8d-sparse-lc-td3-heat-s0-"), "{runs:?}");
     assert_nothing_left(&script, &run);
 }
+
+/// An edit under any workspace member rebuilds, wherever the crate sits in the list (the
+/// script reads the members from Cargo.toml); an edit outside them does not.
+#[test]
+fn an_edit_in_any_workspace_crate_rebuilds_and_one_elsewhere_does_not() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path().join("ws");
+    std::fs::create_dir_all(root.join("deploy")).expect("mkdir");
+    std::fs::copy(
+        workspace_root().join("deploy/run_local.sh"),
+        root.join("deploy/run_local.sh"),
+    )
+    .expect("copy the script");
+    std::fs::write(
+        root.join("Cargo.toml"),
+        "[workspace]\nmembers = [\n    \"learner\",\n    \"agents\",\n    \"deploy/python/gym\",\n]\n",
+    )
+    .expect("manifest");
+    std::fs::write(root.join("Cargo.lock"), "").expect("lock");
+    for source in [
+        "learner/src/main.rs",
+        "agents/src/lib.rs",
+        "deploy/python/gym/src/lib.rs",
+        "notes/scratch.rs",
+    ] {
+        let path = root.join(source);
+        std::fs::create_dir_all(path.parent().expect("parent")).expect("mkdir");
+        std::fs::write(&path, "").expect("source");
+    }
+    // Binaries newer than every source: each a script that fails, so the run stops at once.
+    let release = root.join("target/release");
+    std::fs::create_dir_all(&release).expect("mkdir");
+    std::thread::sleep(Duration::from_millis(1100));
+    for b in ["learner", "actor", "env-server"] {
+        let path = release.join(b);
+        std::fs::write(&path, "#!/bin/sh\nexit 3\n").expect("binary");
+        let mut perms = std::fs::metadata(&path).expect("meta").permissions();
+        std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
+        std::fs::set_permissions(&path, perms).expect("chmod");
+    }
+    // CARGO records each call and fails, so a build attempt ends the script.
+    let called = dir.path().join("cargo-called");
+    let cargo = dir.path().join("cargo.sh");
+    std::fs::write(
+        &cargo,
+        format!("#!/bin/sh\ntouch '{}'\nexit 1\n", called.display()),
+    )
+    .expect("cargo stand-in");
+    let mut perms = std::fs::metadata(&cargo).expect("meta").permissions();
+    std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
+    std::fs::set_permissions(&cargo, perms).expect("chmod");
+    let run = || {
+        let _ = std::fs::remove_file(&called);
+        let out = Command::new(root.join("deploy/run_local.sh"))
+            .args(["--steps", "10"])
+            .current_dir(dir.path())
+            .env("CARGO", &cargo)
+            .env_remove("CARGO_TARGET_DIR")
+            .output()
+            .expect("run_local.sh");
+        (
+            called.exists(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let touch = |source: &str| {
+        std::thread::sleep(Duration::from_millis(1100));
+        std::fs::write(root.join(source), "// edited\n").expect("edit");
+    };
+    let (built, err) = run();
+    assert!(!built, "binaries newer than every source: no build\n{err}");
+    touch("notes/scratch.rs");
+    let (built, err) = run();
+    assert!(
+        !built,
+        "an edit outside the workspace's crates: no build\n{err}"
+    );
+    touch("agents/src/lib.rs");
+    let (built, err) = run();
+    assert!(built, "an edit under agents/ must rebuild\n{err}");
+    assert!(
+        err.contains("building") && err.contains("the build failed"),
+        "{err}"
+    );
+}

@@ -286,7 +286,7 @@ pub struct RewardConfig {
 ///
 /// - `linear` (the environment's): `−T̂ = −(T − T_ideal)/(T_ref − T_ideal)`, normalised by the
 ///   problem's hypervolume box.
-/// - `log` **(ours)**: `−ln(T / T_ideal) / ln(T_ref / T_ideal)`, over the same box. `T` grows
+/// - `log` **(ours, the default)**: `−ln(T / T_ideal) / ln(T_ref / T_ideal)`, over the same box. `T` grows
 ///   exponentially with each cavity's gradient, so on the linear scale the last tens of per
 ///   cent above the minimum are a sliver of the reward's range (on 32d, 0.011 against the
 ///   minimum 0.0078 /h is 0.008 of a range of 1) that the critic must resolve; on the log
@@ -295,8 +295,8 @@ pub struct RewardConfig {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TripReward {
-    #[default]
     Linear,
+    #[default]
     Log,
 }
 
@@ -646,6 +646,15 @@ impl TrainConfig {
                  CEBAF problems heat, trip, multi and pareto)",
                 objective_name(self.objective),
                 self.problem
+            ));
+        }
+        // Last, so that a bad value elsewhere is named first.
+        if self.steps <= t.warmup {
+            return bad(format!(
+                "steps (--steps, {}) must exceed td3.warmup ({}): the warm-up's actions are \
+                 random and no update runs before it ends, so such a run would train nothing; \
+                 give more steps or a shorter td3.warmup",
+                self.steps, t.warmup
             ));
         }
         Ok(())
