@@ -249,3 +249,25 @@ fn a_budget_within_the_warm_up_exits_2_naming_both_and_writes_nothing() {
         }
     }
 }
+
+/// The help names the actor ids the evaluations really use.
+#[test]
+fn the_help_names_the_evaluation_actor_ids_the_code_uses() {
+    let help = |sub: &str| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_learner"))
+            .args([sub, "--help"])
+            .output()
+            .expect("learner --help");
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let as_power = |id: u64| format!("2^64 - {}", u64::MAX - id + 1);
+    let training = as_power(lcrl_training::distributed::EVALUATION_ACTOR_ID);
+    let evaluate = as_power(lcrl_training::evaluate::EVALUATE_ACTOR_ID);
+    for sub in ["train", "evaluate"] {
+        let text = help(sub);
+        assert!(
+            text.contains(&training) && text.contains(&evaluate),
+            "{sub} --help should name {training} and {evaluate}:\n{text}"
+        );
+    }
+}

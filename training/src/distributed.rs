@@ -139,8 +139,9 @@ pub enum EvaluateOn {
     /// numbers the env-server would give
     #[default]
     Model,
-    /// The run's env-server, on a machine of its own (actor id 2^64 - 2): what a real
-    /// machine needs, the policy being judged where it will run
+    /// The run's env-server, on a machine of its own (actor id 2^64 - 2 while training,
+    /// 2^64 - 3 for `learner evaluate`): what a real machine needs, the policy being
+    /// judged where it will run
     EnvServer,
 }
 
