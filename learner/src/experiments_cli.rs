@@ -9,7 +9,7 @@ use lcrl_agents::config::AgentKind;
 use lcrl_experiments::plots::{PlotError, RenderOptions};
 use lcrl_experiments::report::data::read_points_csv;
 use lcrl_experiments::report::local_accuracy::LocalAccuracyOptions;
-use lcrl_experiments::report::summary::SweepSummary;
+use lcrl_experiments::report::summary::{SweepSummary, TrialRecord};
 use lcrl_experiments::report::{ReportError, ReportOptions, write_report};
 use lcrl_experiments::sweep::{
     SlurmOptions, SweepError, SweepEvent, SweepPlan, TrialStatus, run_sweep, write_slurm_script,
@@ -203,11 +203,24 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
                     TrialStatus::AlreadyDone => {
                         eprintln!("[{done}/{total}] {}: done already", trial.name())
                     }
-                    TrialStatus::Finished { wall } => eprintln!(
-                        "[{done}/{total}] {}: finished in {:.1} s",
-                        trial.name(),
-                        wall.as_secs_f64()
-                    ),
+                    TrialStatus::Finished { wall } => {
+                        // The trial's result, read back from its directory; a trial whose
+                        // files cannot be read says so here, and in the summary below.
+                        let result = TrialRecord::load(
+                            &trial.problem,
+                            &trial.objective,
+                            trial.agent.name(),
+                            trial.index,
+                            &trial.dir,
+                        )
+                        .map(|r| r.result_line().unwrap_or_else(|| "no summary.json".into()))
+                        .unwrap_or_else(|e| format!("its results cannot be read: {e}"));
+                        eprintln!(
+                            "[{done}/{total}] {}: finished in {:.1} s: {result}",
+                            trial.name(),
+                            wall.as_secs_f64()
+                        )
+                    }
                     TrialStatus::Failed { reason, log } => eprintln!(
                         "[{done}/{total}] {}: FAILED ({reason}); log: {}",
                         trial.name(),

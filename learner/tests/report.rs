@@ -142,11 +142,22 @@ fn sweep_resumes_summarizes_and_reports() {
     let first = learner(&args);
     assert!(first.status.success(), "{}", text(&first.stderr));
     let trial = |k: usize| out.join(format!("8d/heat/sparse-lc-td3/trial-{k}"));
+    let printed = text(&first.stderr);
     for k in 0..2 {
         let s = json(&trial(k).join("summary.json"));
         assert_eq!(s["seed"], 5 + k as u64);
         assert_eq!(s["steps"], 600);
         assert!(trial(k).join("train.log").is_file());
+        // Each trial's result is printed as it finishes, from its own summary.
+        let gap = s["gap_pct"].as_f64().expect("a CEBAF trial's gap");
+        let line = printed
+            .lines()
+            .find(|l| l.contains(&format!("trial-{k}: finished in")))
+            .unwrap_or_else(|| panic!("no line for trial {k}:\n{printed}"));
+        assert!(
+            line.contains(&format!(": {gap:.2} % above the optimum's heat")),
+            "{line}"
+        );
     }
 
     // The summary's row: the mean of the two trials' final heat, computed here from their

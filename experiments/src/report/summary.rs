@@ -133,6 +133,50 @@ impl TrialRecord {
     }
 }
 
+impl TrialRecord {
+    /// One line of what a finished trial reached, as `learner sweep` prints it when the
+    /// trial ends: its gap to the optimum (or NH for a Pareto run), whether it ended in
+    /// band, and its steps to convergence. `None` for a trial that did not finish.
+    pub fn result_line(&self) -> Option<String> {
+        let s = self.summary.as_ref()?;
+        let mut line = String::new();
+        match (self.nh, self.optimum_nh, s.gap_pct) {
+            (Some(nh), optimum, _) => {
+                let _ = write!(line, "NH {nh:.2}");
+                if let Some(o) = optimum {
+                    let _ = write!(line, " of the optimum's {o:.2}");
+                }
+            }
+            (None, _, Some(gap)) => {
+                let _ = write!(line, "{gap:.2} % above the optimum's {}", s.objective);
+            }
+            (None, _, None) => {
+                let _ = write!(line, "reward {:.4}", s.final_eval.reward);
+            }
+        }
+        let in_band = s.final_eval.in_band;
+        if in_band.is_finite() {
+            let _ = write!(
+                line,
+                ", {}",
+                if s.converged {
+                    "in band".to_string()
+                } else {
+                    format!("{:.0} % in band", 100.0 * in_band)
+                }
+            );
+        }
+        match self.steps_to_convergence {
+            Some(steps) => {
+                let _ = write!(line, ", converged at step {steps}");
+            }
+            None if self.nh.is_none() && s.gap_pct.is_some() => line.push_str(", not converged"),
+            None => {}
+        }
+        Some(line)
+    }
+}
+
 /// Every `OUT/<problem>/<objective>/<agent>/trial-<k>` directory under `out`.
 pub fn gather(out: &Path) -> Result<Vec<TrialRecord>, ReportError> {
     let mut records = Vec::new();
