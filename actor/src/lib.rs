@@ -209,8 +209,16 @@ impl Actor {
         self.filtered
     }
 
-    /// Swap in new policy weights (same layout).
+    /// Swap in new policy weights (same layout). Weights with a NaN or an infinity are
+    /// refused and the policy stays as it was: an action from them would be NaN.
     pub fn load_policy(&mut self, params: &[f32]) -> Result<(), lcrl_nn::NnError> {
+        if let Some(i) = params.iter().position(|x| !x.is_finite()) {
+            return Err(lcrl_nn::NnError::Layout(format!(
+                "policy weight {i} of {} is {}; the last good policy is kept",
+                params.len(),
+                params[i]
+            )));
+        }
         self.policy.load_params(params)
     }
 
@@ -768,6 +776,40 @@ mod tests {
             })
             .fold(0.0f32, f32::max);
         assert!(longest > 5.0 * RAMP_STEP as f32, "{longest}");
+    }
+
+    #[test]
+    fn weights_that_are_not_finite_are_refused_and_the_policy_kept() {
+        let exploration = Exploration {
+            warmup: 0,
+            sigma: 0.0,
+            decay: 1.0,
+            decay_every: 1,
+            decades: 0.0,
+        };
+        let mut actor = pendulum_actor(exploration);
+        let obs = [0.3f32, -0.2, 0.5];
+        let act = |actor: &Actor| {
+            let mut out = [0.0f32];
+            actor.policy().act(&obs, &mut out).unwrap();
+            out[0]
+        };
+        let before = act(&actor);
+        let mut params = actor.policy().params().to_vec();
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let saved = params[3];
+            params[3] = bad;
+            let err = actor
+                .load_policy(&params)
+                .expect_err("non-finite weights loaded");
+            assert!(err.to_string().contains("policy weight 3"), "{err}");
+            assert_eq!(act(&actor), before, "the last good policy acts still");
+            params[3] = saved;
+        }
+        // Finite weights still load.
+        params.iter_mut().for_each(|p| *p *= 1.5);
+        actor.load_policy(&params).unwrap();
+        assert_ne!(act(&actor), before);
     }
 
     /// A pendulum whose every step "stops short" at half the torque asked for, as a ramp

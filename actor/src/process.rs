@@ -435,6 +435,15 @@ fn swap_in(
     }
     check_hash(layout, &update.header)?;
     if update.header.version != current.version {
+        if update.params.iter().any(|x| !x.is_finite()) {
+            // The learner never publishes such weights: whoever did is not to be followed.
+            warn!(
+                "policy version {} refused: its weights are not finite; acting on version {} \
+                 still",
+                update.header.version, current.version
+            );
+            return Ok(true);
+        }
         actor
             .load_policy(&update.params)
             .map_err(|e| RemoteError::Mismatch(format!("policy weights: {e}")))?;

@@ -42,6 +42,31 @@ pub struct AgentState {
     pub f64_arrays: Vec<(String, Vec<f64>)>,
 }
 
+impl AgentState {
+    /// The name of the first tensor, optimiser moment or f64 array holding a NaN or an
+    /// infinity, if any: a state that must never be saved over a good one.
+    pub fn first_non_finite(&self) -> Option<String> {
+        let tensors = self
+            .tensors
+            .iter()
+            .find(|t| t.values.iter().any(|x| !x.is_finite()))
+            .map(|t| t.name.clone());
+        let moments = || {
+            self.optimisers
+                .iter()
+                .find(|a| a.m.iter().chain(&a.v).any(|x| !x.is_finite()) || !a.lr.is_finite())
+                .map(|a| format!("{} (its optimiser)", a.name))
+        };
+        let arrays = || {
+            self.f64_arrays
+                .iter()
+                .find(|(_, v)| v.iter().any(|x| !x.is_finite()))
+                .map(|(name, _)| name.clone())
+        };
+        tensors.or_else(moments).or_else(arrays)
+    }
+}
+
 fn missing(what: &str, name: &str) -> AgentError {
     AgentError::Config(format!(
         "checkpoint: no {what} named {name:?} in the agent state"

@@ -753,11 +753,13 @@ pub fn policy_publisher(
 }
 
 /// Publish `params` with `header` (its `param_count` and protocol version are set here).
+/// Weights with a NaN or an infinity are refused, never sent: an actor would act on them.
 pub fn publish_policy(
     publisher: &Publisher<Ipc, [f32], PolicyHeader>,
     header: &PolicyHeader,
     params: &[f32],
 ) -> Result<(), RuntimeError> {
+    check_finite_policy(params)?;
     let mut sample = publisher
         .loan_slice_uninit(params.len())
         .map_err(|e| ipc("loaning a policy sample", e))?;
@@ -771,6 +773,22 @@ pub fn publish_policy(
         .send()
         .map_err(|e| ipc("sending the policy", e))?;
     Ok(())
+}
+
+/// Refuse policy weights that hold a NaN or an infinity, naming the first.
+pub fn check_finite_policy(params: &[f32]) -> Result<(), RuntimeError> {
+    match params.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(RuntimeError::Malformed {
+            what: "policy weights",
+            reason: format!(
+                "parameter {i} of {} is {} (training diverged; weights that are not finite \
+                 are never published)",
+                params.len(),
+                params[i]
+            ),
+        }),
+    }
 }
 
 /// A transition sample loaned from the publisher's shared memory, filled and ready to send.
@@ -1099,6 +1117,22 @@ mod tests {
             assert_eq!(sample.user_header().version, 3);
             assert_eq!(sample.user_header().param_count, 4);
             assert_eq!(sample.payload(), &[1.0, 2.0, 3.0, 4.0]);
+            drop(sample);
+            // Weights that are not finite never go out: the subscriber sees nothing new.
+            for bad in [f32::NAN, f32::INFINITY] {
+                let next = PolicyHeader {
+                    version: 4,
+                    ..header
+                };
+                let refused = publish_policy(&publisher, &next, &[1.0, bad, 3.0, 4.0]);
+                match refused {
+                    Err(RuntimeError::Malformed { reason, .. }) => {
+                        assert!(reason.contains("parameter 1 of 4"), "{reason}")
+                    }
+                    other => panic!("{bad} weights were not refused: {other:?}"),
+                }
+                assert!(subscriber.receive().unwrap().is_none());
+            }
 
             let transitions = transition_service(&node, &names).unwrap();
             let sub = transition_subscriber(&transitions).unwrap();

@@ -33,7 +33,17 @@ pub enum Refusal {
     NonFinite,
     /// An action component outside the policy's `[−1, 1]`.
     OutOfBounds,
+    /// A finite value beyond [`MAX_VALUE_MAGNITUDE`].
+    TooLarge,
 }
+
+/// The largest magnitude of any value the learner admits (state, reward, next state,
+/// observables, α). Finite values of 1e38 overflow the critics' squares and the optimisers'
+/// moments to infinity, and one such transition in the buffer turns every weight NaN. No
+/// shipped problem comes near it: the largest value any setting gives is the north linac's
+/// heat at every gradient's maximum, 3.5e3 W (its energy there is 1.2e3 MeV). Squares of
+/// values up to 1e6, summed over a batch, stay far inside `f32`.
+pub const MAX_VALUE_MAGNITUDE: f32 = 1e6;
 
 impl Refusal {
     pub fn name(self) -> &'static str {
@@ -43,6 +53,7 @@ impl Refusal {
             Self::Unregistered => "unregistered",
             Self::NonFinite => "non_finite",
             Self::OutOfBounds => "out_of_bounds",
+            Self::TooLarge => "too_large",
         }
     }
 }
@@ -65,7 +76,8 @@ pub fn check_form<'a>(
     Ok(view)
 }
 
-/// The checks of a registered sender's content: every value finite, actions in `[−1, 1]`.
+/// The checks of a registered sender's content: every value finite and within
+/// [`MAX_VALUE_MAGNITUDE`], actions in `[−1, 1]`.
 pub fn check_values(view: &TransitionView<'_>) -> Result<(), Refusal> {
     let fields = [
         view.obs,
@@ -80,6 +92,12 @@ pub fn check_values(view: &TransitionView<'_>) -> Result<(), Refusal> {
     }
     if view.action.iter().any(|a| !(-1.0..=1.0).contains(a)) {
         return Err(Refusal::OutOfBounds);
+    }
+    if fields
+        .iter()
+        .any(|f| f.iter().any(|x| x.abs() > MAX_VALUE_MAGNITUDE))
+    {
+        return Err(Refusal::TooLarge);
     }
     Ok(())
 }
@@ -414,5 +432,38 @@ mod tests {
             ..base
         };
         assert_eq!(check_values(&outside), Err(Refusal::OutOfBounds));
+        // Finite, but past what any update survives: the probe's 3e38, and just past the
+        // bound, in every field; at the bound itself a value passes.
+        for huge in [3e38f32, MAX_VALUE_MAGNITUDE * 1.0001] {
+            for bad in [
+                TransitionView {
+                    reward: &[-huge],
+                    ..base
+                },
+                TransitionView {
+                    observables: &[huge, 3.0, 0.1],
+                    ..base
+                },
+                TransitionView {
+                    obs: &[0.5, huge],
+                    ..base
+                },
+                TransitionView {
+                    next_obs: &[-huge, 0.0],
+                    ..base
+                },
+                TransitionView {
+                    alpha: &[huge],
+                    ..base
+                },
+            ] {
+                assert_eq!(check_values(&bad), Err(Refusal::TooLarge), "{bad:?}");
+            }
+        }
+        let at_bound = TransitionView {
+            observables: &[MAX_VALUE_MAGNITUDE, -MAX_VALUE_MAGNITUDE, 0.0],
+            ..base
+        };
+        assert_eq!(check_values(&at_bound), Ok(()));
     }
 }

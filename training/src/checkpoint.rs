@@ -118,6 +118,11 @@ pub enum CheckpointError {
     Restore(String),
     #[error(transparent)]
     Agent(#[from] AgentError),
+    #[error(
+        "the agent's {what} holds NaN or infinite values at step {step}: training diverged; \
+         no checkpoint was written, and the last one in the run directory is the last good one"
+    )]
+    NonFinite { what: String, step: u64 },
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
@@ -575,6 +580,15 @@ pub fn restore(
     let path = dir.join(STATE_FILE);
     let state = read_state(dir)?;
     check_resumable(&state, cfg, &path)?;
+    // A state written before this build refused to save diverged agents: resuming it would
+    // publish NaN weights to every actor.
+    if let Some(what) = state.agent.first_non_finite() {
+        return Err(CheckpointError::Restore(format!(
+            "{}: the agent's {what} holds NaN or infinite values (training had diverged when \
+             it was written); it cannot be resumed",
+            path.display()
+        )));
+    }
     check_mode(&state, serial.is_some(), &path)?;
     let TrainingState {
         step,
@@ -681,6 +695,14 @@ pub fn state_bytes(
     let last_eval = last_eval.cloned();
     let agent = view.learner.agent();
     let agent_state = agent.save_state();
+    // Checked before either file is written (the weights are encoded beside this state):
+    // a diverged agent never replaces a good checkpoint.
+    if let Some(what) = agent_state.first_non_finite() {
+        return Err(CheckpointError::NonFinite {
+            what,
+            step: counters.step,
+        });
+    }
     let actor = view.actor.map(|a| ActorSnapshot::from(a.state()));
     let runtime = view.distributed.map(|d| RuntimeState {
         policy_version: agent.updates(),
@@ -868,5 +890,76 @@ mod tests {
         }
         small.grow(7);
         assert_eq!(small, large);
+    }
+}
+
+#[cfg(test)]
+mod non_finite_tests {
+    use super::*;
+    use lcrl_agents::config::AgentKind;
+
+    #[test]
+    fn a_diverged_agent_gives_no_checkpoint_bytes_and_names_the_tensor() {
+        let cfg = TrainConfig::defaults("8d", AgentKind::SparseLcTd3);
+        let spec = crate::train::setup(&cfg).unwrap().spec;
+        let mut learner =
+            Learner::new(&cfg, &spec, &crate::train::agent_shape(&spec, &cfg)).unwrap();
+        let counters = Counters {
+            step: 700,
+            episodes: 0,
+            wall_s: 1.0,
+        };
+        let view = |learner: &Learner| -> Result<Vec<u8>, CheckpointError> {
+            let view = CheckpointView {
+                learner,
+                actor: None,
+                distributed: None,
+            };
+            state_bytes(&cfg, counters, None, view)
+        };
+        assert!(view(&learner).is_ok(), "a fresh agent is finite");
+        let mut state = learner.agent().save_state();
+        let name = state.tensors[1].name.clone();
+        state.tensors[1].values[0] = f32::NAN;
+        learner.agent_mut().load_state(&state).unwrap();
+        match view(&learner) {
+            Err(CheckpointError::NonFinite { what, step: 700 }) => assert_eq!(what, name),
+            other => panic!("a NaN weight was encoded: {:?}", other.map(|b| b.len())),
+        }
+        // An optimiser's moment blown to infinity is caught too.
+        let mut state = learner.agent().save_state();
+        state.tensors[1].values[0] = 0.0;
+        state.optimisers[0].v[0] = f32::INFINITY;
+        learner.agent_mut().load_state(&state).unwrap();
+        let err = view(&learner).expect_err("an infinite moment was encoded");
+        assert!(err.to_string().contains("its optimiser"), "{err}");
+    }
+
+    #[test]
+    fn a_state_with_nan_weights_written_elsewhere_is_not_resumed() {
+        let cfg = TrainConfig::defaults("8d", AgentKind::SparseLcTd3);
+        let spec = crate::train::setup(&cfg).unwrap().spec;
+        let shape = crate::train::agent_shape(&spec, &cfg);
+        let mut learner = Learner::new(&cfg, &spec, &shape).unwrap();
+        let counters = Counters {
+            step: 700,
+            episodes: 0,
+            wall_s: 1.0,
+        };
+        let view = CheckpointView {
+            learner: &learner,
+            actor: None,
+            distributed: None,
+        };
+        let bytes = state_bytes(&cfg, counters, None, view).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let mut state = from_bytes(&bytes, &dir.path().join(STATE_FILE)).unwrap();
+        // As an older build (or another tool) could have written it.
+        state.agent.tensors[0].values[2] = f32::NAN;
+        write_state(dir.path(), &state).unwrap();
+        let Err(err) = restore(dir.path(), &cfg, &mut learner, None) else {
+            panic!("a NaN state was resumed");
+        };
+        assert!(err.to_string().contains("cannot be resumed"), "{err}");
     }
 }

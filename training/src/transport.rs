@@ -40,7 +40,7 @@ pub struct TransportStats {
     /// Transitions refused (see `refused_by_reason`); not inserted.
     pub refused: u64,
     /// Refused transitions by [`Refusal::name`]: `version`, `layout`, `unregistered`,
-    /// `non_finite`, `out_of_bounds`.
+    /// `non_finite`, `out_of_bounds`, `too_large`.
     #[serde(default)]
     pub refused_by_reason: BTreeMap<String, u64>,
     /// The actors registered with this run's learner and the key of their tokens (0 in
