@@ -194,6 +194,18 @@ fn foreign_and_broken_transitions_are_refused_by_reason_and_so_are_a_second_acto
         inject.send(m);
     }
     count("out_of_bounds", 3);
+    // Finite but huge, as a lab readback gone wrong or a hostile sender: the probe's 3e38
+    // in the reward, the observables and the state.
+    for field in 0..3 {
+        let mut m = registered(&inject);
+        match field {
+            0 => m.reward[0] = -3e38,
+            1 => m.observables[1] = 3e38,
+            _ => m.obs[0] = 2e7,
+        }
+        inject.send(m);
+    }
+    count("too_large", 3);
     // No registration: actor 999 with no token; the injector's id with a wrong token, and
     // with its token but another incarnation.
     for s in 1..=4 {
