@@ -27,8 +27,9 @@
 # transitions, 1e-3 at 1.2 % and 2.1 %.
 #
 # MODE: unprotected | protected (--max-step-change 0.1 --energy-interlock, the safety filter
-# on) | no-filter (the same protection, --no-safety-filter) | ramp-transitions (the protection
-# and the filter, every setting a ramp applies handed over as a transition). SEEDS (default "1 2 3") and STEPS
+# and the ramps' settings as transitions on: the defaults) | no-filter (the same protection,
+# --no-safety-filter) | targets-only (the same protection, --no-ramp-transitions: one
+# transition per target, however many ramp steps it took). SEEDS (default "1 2 3") and STEPS
 # (default 50000) come from the environment; the binaries are run_local.sh's (CARGO_TARGET_DIR,
 # --no-build when NO_BUILD=1). RUN_LOCAL names the script (default deploy/run_local.sh; give a
 # copy while editing the checkout: bash reads a script as it runs it). Each cell keeps its
@@ -43,8 +44,8 @@ case "$mode" in
     unprotected) protection=() ;;
     protected) protection=(--max-step-change 0.1 --energy-interlock) ;;
     no-filter) protection=(--max-step-change 0.1 --energy-interlock --no-safety-filter) ;;
-    ramp-transitions) protection=(--max-step-change 0.1 --energy-interlock --ramp-transitions) ;;
-    *) echo "bench/protected_grid.sh: MODE must be unprotected, protected, no-filter or ramp-transitions, not $mode" >&2; exit 2 ;;
+    targets-only) protection=(--max-step-change 0.1 --energy-interlock --no-ramp-transitions) ;;
+    *) echo "bench/protected_grid.sh: MODE must be unprotected, protected, no-filter or targets-only, not $mode" >&2; exit 2 ;;
 esac
 # The checkout (configs, run_local.sh); LCRL_REPO for a copy of this script run elsewhere.
 here=${LCRL_REPO:-$(cd "$(dirname "$0")/.." && pwd)}

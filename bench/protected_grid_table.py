@@ -9,7 +9,7 @@ import re
 import sys
 from pathlib import Path
 
-MODES = ["unprotected", "protected", "no-filter"]
+MODES = ["unprotected", "protected", "targets-only", "no-filter"]
 STATUS = re.compile(r"(\d+) interlock trips \((\d+) after the warm-up\), (\d+) targets moved")
 
 
@@ -53,7 +53,7 @@ def main() -> int:
     out = Path(sys.argv[1])
     print("| mode | problem | seeds | converged | gap to the optimum, % (each seed) | "
           "machine steps per transition | interlock trips per 1,000 transitions "
-          "(after the warm-up) | targets moved by the filter |")
+          "(after the warm-up) | targets moved by the filter, per transition |")
     print("|---|---|---|---|---|---|---|---|")
     for mode in MODES:
         for problem in ["8d", "32d"]:
@@ -74,7 +74,7 @@ def main() -> int:
                 f"| {mode} | {problem} | {n} | {conv}/{n} | {mean_gap:.2f} ({gaps}) | "
                 f"{per:.2f} | "
                 + (f"{trips:.1f} ({after:.2f}) | " if protected else "– | ")
-                + (f"{100 * moved:.0f} %" if mode == "protected" else "–")
+                + (f"{100 * moved:.0f} %" if mode in ("protected", "targets-only") else "–")
                 + " |"
             )
     return 0

@@ -68,9 +68,10 @@ Options:
                   under --energy-interlock, training actors send their targets as drawn.
                   By default each is first projected onto the band the agent's own model of
                   the energy predicts (LC-TD3 and Sparse-LC-TD3; TD3 has no model)
-  --ramp-transitions
-                  under --max-step-change, training actors hand over every setting a ramp
-                  applies as a transition, not only its target's (each counts in --steps)
+  --no-ramp-transitions
+                  under --max-step-change, training actors hand over only each target's
+                  transition. By default every setting a ramp applies is a transition of
+                  its own (each counts in --steps): one machine step per transition
   --no-build      do not run cargo: use the binaries in target/release as they are (an
                   error if one is missing). Without it the script builds only when a binary
                   is missing or older than the Rust sources or Cargo.lock
@@ -127,7 +128,7 @@ while [ $# -gt 0 ]; do
         --max-step-change|--max-change-per-s) need "$@"; protection+=("$1" "$2"); shift 2 ;;
         --energy-interlock) protection+=(--energy-interlock); shift ;;
         --energy-interlock=*) protection+=(--energy-interlock "${1#*=}"); shift ;;
-        --no-safety-filter|--ramp-transitions) actor_extra+=("$1"); shift ;;
+        --no-safety-filter|--no-ramp-transitions) actor_extra+=("$1"); shift ;;
         *) echo "run_local.sh: unknown option $1" >&2; usage >&2; exit 2 ;;
     esac
 done

@@ -191,7 +191,8 @@ impl Actor {
     /// that ramped hands over its target's transition, and each later step one of the
     /// ramp's, oldest first, without moving the machine, until none is left: one
     /// transition per step, so the run's step budget counts them all. Those not handed over
-    /// when the actor stops are dropped. Off (the default): a transition is a target.
+    /// when the actor stops are dropped. Off (an actor's default; the training actor
+    /// process turns it on unless told `--no-ramp-transitions`): a transition is a target.
     pub fn set_ramp_transitions(&mut self, on: bool) {
         self.ramp_transitions = on;
         if !on {

@@ -107,12 +107,12 @@ struct Cli {
     #[arg(long, conflicts_with = "policy")]
     no_safety_filter: bool,
     /// On an env-server with a step limit, where each target is reached through a ramp of
-    /// smaller moves: hand over every setting the ramp applied and measured as a transition
-    /// of its own, not only the target's. Each counts against --steps like any transition,
-    /// so a run costs about one machine step per transition instead of one ramp per
-    /// transition (docs/protected-machine.md compares the two).
+    /// smaller moves, hand over only the target's transition. By default every setting the
+    /// ramp applied and measured is a transition of its own: each counts against --steps,
+    /// so a run costs one machine step per transition instead of one ramp, and on 32d it
+    /// reaches the same heat in a quarter of the machine steps (docs/protected-machine.md).
     #[arg(long, conflicts_with = "policy")]
-    ramp_transitions: bool,
+    no_ramp_transitions: bool,
     /// With --policy: episodes to run (a CEBAF episode is one setting, a Pendulum one 200
     /// steps) before exiting 0.
     #[arg(long, default_value_t = 1, value_name = "N", requires = "policy",
@@ -153,7 +153,7 @@ fn options(cli: &Cli) -> Result<ActorOptions, String> {
         status_every: (!status_every.is_zero()).then_some(status_every),
         max_refusals: cli.max_consecutive_refusals,
         safety_filter: !cli.no_safety_filter,
-        ramp_transitions: cli.ramp_transitions,
+        ramp_transitions: !cli.no_ramp_transitions,
     })
 }
 

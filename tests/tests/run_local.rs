@@ -303,10 +303,12 @@ fn a_protected_machine_trains_through_ramps_and_the_run_counts_its_machine_steps
         serde_json::from_str(&text).expect("JSON")
     };
     let (summary, server) = (read("summary.json"), read("env-server.json"));
-    // --steps counts transitions; the machine took more settings than that: the ramps.
+    // --steps counts transitions, and each setting a ramp applied is one: the machine took
+    // one setting per transition, and at most the settings of one unfinished ramp per actor
+    // more (20 steps of 0.1 cross the whole range).
     assert_eq!(summary["steps"], 1500, "{summary}");
     let machine_steps = summary["machine_steps"].as_u64().expect("machine_steps");
-    assert!(machine_steps > 1500, "{summary}");
+    assert!((1500..=1500 + 2 * 20).contains(&machine_steps), "{summary}");
     assert!(
         server["steps_applied"].as_u64().unwrap() >= machine_steps,
         "{server}"
