@@ -517,6 +517,10 @@ fn a_bad_option_exits_2_with_the_usage_naming_it() {
             &["--no-safety-filter", "--serial"][..],
             "--no-safety-filter is for training actors",
         ),
+        (
+            &["--no-ramp-transitions", "--policy", "somewhere"][..],
+            "--no-ramp-transitions is for training actors",
+        ),
     ] {
         let mut script = Script::start(args, dir.path());
         assert_eq!(script.wait(Duration::from_secs(10)), 2, "{args:?}");
