@@ -7,7 +7,9 @@ use anyhow::Context;
 use lcrl_proto::{RunId, Termination};
 use lcrl_training::distributed::{DistributedError, DistributedOptions, train_distributed};
 
-use super::{BadInput, TrainArgs, check_new_out, outcome, refused_resume, resolve, resume_config};
+use super::{
+    BadInput, TrainArgs, check_new_out, outcome, refused_resume, resolve, resume_config, run_in_use,
+};
 
 /// Seconds between the learner's status lines.
 const STATUS_EVERY: Duration = Duration::from_secs(5);
@@ -72,9 +74,9 @@ pub(crate) fn train(args: &TrainArgs) -> anyhow::Result<()> {
             return Err(BadInput(e.to_string()).into());
         }
         Err(e) => {
-            if options.resume
-                && let DistributedError::Train(t) = &e
-                && let Some(why) = refused_resume(t)
+            if let DistributedError::Train(t) = &e
+                && let Some(why) =
+                    run_in_use(t).or_else(|| options.resume.then(|| refused_resume(t)).flatten())
             {
                 return Err(BadInput(why).into());
             }

@@ -26,6 +26,7 @@ use lcrl_training::checkpoint::CheckpointError;
 use lcrl_training::config::{ConfigError, DEFAULT_AGENT, DEFAULT_PROBLEM, TrainConfig};
 use lcrl_training::distributed::DistributedError;
 use lcrl_training::metrics::Evaluation;
+use lcrl_training::run_lock::RunLockError;
 use lcrl_training::train::{
     LogProgress, Progress, SerialOptions, Summary, TrainError, train_serial_interruptible,
 };
@@ -207,8 +208,15 @@ pub(crate) fn refused_resume(e: &TrainError) -> Option<String> {
             | CheckpointError::Restore(_)),
         ) => Some(e.to_string()),
         TrainError::Config(e @ ConfigError::TableChanged { .. }) => Some(e.to_string()),
+        e @ TrainError::RunLock(RunLockError::InUse { .. }) => Some(e.to_string()),
         _ => None,
     }
+}
+
+/// A run directory another learner holds ([`RunLockError::InUse`]): the user's choice of
+/// directory, so bad input, for a new run as for a resume.
+pub(crate) fn run_in_use(e: &TrainError) -> Option<String> {
+    matches!(e, TrainError::RunLock(RunLockError::InUse { .. })).then(|| e.to_string())
 }
 
 /// A finished run's final evaluation: the first line of what `train` prints.
@@ -473,8 +481,8 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         match train_serial_interruptible(&cfg, &out, progress.as_mut(), &options, termination) {
             Ok(summary) => summary,
             Err(e) => {
-                if options.resume
-                    && let Some(why) = refused_resume(&e)
+                if let Some(why) =
+                    run_in_use(&e).or_else(|| options.resume.then(|| refused_resume(&e)).flatten())
                 {
                     return Err(BadInput(why).into());
                 }

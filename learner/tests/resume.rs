@@ -571,3 +571,71 @@ fn another_runs_state_and_an_edited_table_are_refused() {
     assert!(resumed.status.success(), "{}", stderr(&resumed));
     assert_eq!(checkpoint::read_state(&dir_a).expect("state").step, 300);
 }
+
+/// Two learners on one run directory at once: the second, a resume or a new run, exits 2
+/// naming the first one's pid and writes nothing; once the first has ended, a resume
+/// goes ahead (the kernel released its lock).
+#[test]
+fn a_run_directory_in_use_by_a_learner_is_refused_to_a_second_one() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    std::fs::write(tmp.path().join("small.toml"), SMALL_8D).expect("config");
+    let first = learner_in(
+        tmp.path(),
+        &[
+            "--steps",
+            "200",
+            "--checkpoint-every",
+            "50",
+            "--config",
+            "small.toml",
+            "--out",
+            "run",
+        ],
+    );
+    assert!(first.status.success(), "{}", stderr(&first));
+    let dir = tmp.path().join("run");
+    // A long resume holds the directory...
+    let mut holder = std::process::Command::new(env!("CARGO_BIN_EXE_learner"))
+        .current_dir(tmp.path())
+        .args(["train", "--serial", "--resume", "run", "--steps", "2000000"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("learner");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let held = || {
+        std::fs::read_to_string(dir.join("learner.lock"))
+            .is_ok_and(|t| t.trim() == holder.id().to_string())
+    };
+    while !held() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the resume never took the lock"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let rows = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    // ...so a second resume, and a new run there, are refused.
+    let second = learner_in(tmp.path(), &["--resume", "run", "--steps", "400"]);
+    let e = stderr(&second);
+    assert_eq!(second.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains(&format!("in use by another learner (pid {})", holder.id())),
+        "{e}"
+    );
+    let fresh = learner_in(tmp.path(), &["--steps", "600", "--out", "run"]);
+    assert_eq!(fresh.status.code(), Some(2), "{}", stderr(&fresh));
+    let now = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    assert!(
+        now.starts_with(&rows[..rows.len() / 2]),
+        "the refused learners wrote in it"
+    );
+    // SIGTERM: the holder checkpoints and exits; its lock goes with it.
+    let _ = std::process::Command::new("kill")
+        .args(["-TERM", &holder.id().to_string()])
+        .status();
+    let status = holder.wait().expect("wait");
+    assert!(!status.success());
+    let after = learner_in(tmp.path(), &["--resume", "run", "--steps", "2000"]);
+    assert!(after.status.success(), "{}", stderr(&after));
+}

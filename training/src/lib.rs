@@ -21,5 +21,6 @@ pub mod learner;
 pub mod metrics;
 pub mod pareto;
 pub mod pendulum;
+pub mod run_lock;
 pub mod train;
 pub mod transport;

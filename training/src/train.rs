@@ -66,6 +66,8 @@ pub enum TrainError {
     )]
     RunExists(PathBuf),
     #[error(transparent)]
+    RunLock(#[from] crate::run_lock::RunLockError),
+    #[error(transparent)]
     State(#[from] crate::checkpoint::CheckpointError),
     /// SIGINT/SIGTERM (serial mode); with checkpoints on, the state at `step` is in
     /// `state.bin`.
@@ -535,6 +537,8 @@ pub struct RunDir {
     pub path: PathBuf,
     metrics: csv::Writer<std::fs::File>,
     pub diagnostics: crate::diagnostics::TrainLog,
+    /// Held for the run's whole life: no second learner writes here meanwhile.
+    _lock: crate::run_lock::RunLock,
 }
 
 impl RunDir {
@@ -551,6 +555,9 @@ impl RunDir {
     pub fn create(path: &Path, cfg: &TrainConfig) -> Result<Self, TrainError> {
         Self::check_new(path)?;
         std::fs::create_dir_all(path).map_err(FileError::at(path))?;
+        let lock = crate::run_lock::RunLock::acquire(path)?;
+        // Another learner may have made it a run between the check and the lock.
+        Self::check_new(path)?;
         let metrics_path = path.join("metrics.csv");
         let config_path = path.join("config.toml");
         std::fs::write(&config_path, cfg.to_toml()).map_err(FileError::at(&config_path))?;
@@ -564,6 +571,7 @@ impl RunDir {
             path: path.to_path_buf(),
             metrics,
             diagnostics: crate::diagnostics::TrainLog::create(path, &cfg.log)?,
+            _lock: lock,
         })
     }
 
@@ -571,6 +579,7 @@ impl RunDir {
     /// may change `steps`), `metrics.csv` and `train.csv` cut back to their rows up to
     /// `step` (later ones were logged by the run after its checkpoint) and appended to.
     pub fn reopen(path: &Path, cfg: &TrainConfig, step: u64) -> Result<Self, TrainError> {
+        let lock = crate::run_lock::RunLock::acquire(path)?;
         let metrics_path = path.join("metrics.csv");
         keep_rows_up_to(&metrics_path, step)?;
         let config_path = path.join("config.toml");
@@ -584,6 +593,7 @@ impl RunDir {
             path: path.to_path_buf(),
             metrics,
             diagnostics: crate::diagnostics::TrainLog::reopen(path, &cfg.log, step)?,
+            _lock: lock,
         })
     }
 
