@@ -105,6 +105,53 @@ fn every_out_of_range_number_exits_2_naming_its_key() {
     }
 }
 
+/// Sizes that would exhaust memory or time, or that the agent would refuse only once
+/// built: refused up front with exit 2, in serial and distributed mode alike, before any
+/// run directory exists (distributed mode waits for no env-server first).
+const RESOURCE_BOMBS: [(&str, &str); 5] = [
+    (
+        "[eval]\nconfigurations = 1000000000000\n",
+        "eval.configurations 1000000000000",
+    ),
+    (
+        "[td3]\nupdates_per_step = 1000000000\n",
+        "td3.updates_per_step must be at most",
+    ),
+    (
+        "[td3]\nhidden = [8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8]\n",
+        "td3.hidden has 16 layers",
+    ),
+    (
+        "[constraint.library]\ndegree = 1000\n",
+        "constraint.library: library degree 1000",
+    ),
+    (
+        "[constraint.library]\nmax_terms = 0\n",
+        "constraint.library: library over 8 variables",
+    ),
+];
+
+#[test]
+fn resource_bombs_and_unbuildable_libraries_exit_2_in_both_modes_writing_nothing() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path();
+    for (toml, key) in RESOURCE_BOMBS {
+        assert_refused(dir, "8d", toml, key);
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_learner"))
+            .current_dir(dir)
+            .args(["train", "--run-id", &format!("bomb{}", std::process::id())])
+            .args(["--steps", "600", "--config", "bad.toml", "--out", "run"])
+            .output()
+            .expect("learner");
+        assert_eq!(o.status.code(), Some(2), "{toml}: {}", stderr(&o));
+        assert!(stderr(&o).contains(key), "{toml}: {}", stderr(&o));
+        assert!(
+            !dir.join("run").exists(),
+            "{toml}: a run directory was created"
+        );
+    }
+}
+
 #[test]
 fn a_threads_flag_other_than_1_or_2_exits_2_naming_the_value() {
     let tmp = tempfile::tempdir().expect("tempdir");

@@ -553,6 +553,22 @@ impl TrainConfig {
         if t.policy_delay == 0 || t.updates_per_step == 0 {
             return bad("td3.policy_delay and td3.updates_per_step must be at least 1".into());
         }
+        if t.updates_per_step > MAX_UPDATES_PER_STEP {
+            return bad(format!(
+                "td3.updates_per_step must be at most {MAX_UPDATES_PER_STEP}, got {}: each \
+                 transition would wait for that many updates",
+                t.updates_per_step
+            ));
+        }
+        // The runtime's policy header carries at most MAX_LAYERS layers, the output's
+        // included; the same limit in serial mode keeps one configuration valid in both.
+        if t.hidden.len() >= lcrl_proto::runtime::MAX_LAYERS {
+            return bad(format!(
+                "td3.hidden has {} layers; at most {} fit the policy's wire format",
+                t.hidden.len(),
+                lcrl_proto::runtime::MAX_LAYERS - 1
+            ));
+        }
         if self.steps == 0 {
             return bad("steps must be at least 1".into());
         }
@@ -663,6 +679,16 @@ impl TrainConfig {
     /// Checks the settings that depend on the problem's environment: the training margin
     /// must leave a non-empty band (`spec`'s constraint narrowed by it on each side).
     pub fn validate_for(&self, spec: &lcrl_physics::EnvSpec) -> Result<(), ConfigError> {
+        // The library Sparse-LC-TD3 would build: its degree, its variables and its term
+        // budget, refused here as bad input rather than when the agent is built.
+        if self.agent == AgentKind::SparseLcTd3 {
+            lcrl_agents::library::PolynomialLibrary::new(
+                self.constraint.library.clone(),
+                spec.obs_dim,
+                spec.action_dim,
+            )
+            .map_err(|e| ConfigError::Invalid(format!("constraint.library: {e}")))?;
+        }
         let band = spec.constraint;
         let narrowed = band.tightened(self.constraint.margin);
         // NaN bounds compare as no band too.
@@ -676,6 +702,10 @@ impl TrainConfig {
         Ok(())
     }
 }
+
+/// Most updates per transition (`td3.updates_per_step`). The shipped problems use 1–4;
+/// past this a transition waits minutes on the larger networks.
+pub const MAX_UPDATES_PER_STEP: u32 = 1000;
 
 /// Recursive overlay of TOML tables: `top` wins, sub-tables merge key by key.
 fn merge(mut base: toml::Table, top: toml::Table) -> toml::Table {

@@ -204,11 +204,14 @@ pub struct MemoryNeed {
     pub replay: f64,
     pub networks: f64,
     pub workspaces: f64,
+    /// The evaluation's start states and the rows it records, per configuration (and per
+    /// preference, for Pareto runs).
+    pub evaluation: f64,
 }
 
 impl MemoryNeed {
     pub fn total(&self) -> f64 {
-        self.replay + self.networks + self.workspaces
+        self.replay + self.networks + self.workspaces + self.evaluation
     }
 }
 
@@ -246,10 +249,13 @@ pub fn memory_need(cfg: &TrainConfig, spec: &EnvSpec) -> MemoryNeed {
     }
     let capacity = cfg.td3.replay_capacity.min(cfg.steps as usize).max(1) as f64;
     let row = 2.0 * sd + ad + rd + od + kd + 1.0;
+    const F64: f64 = 8.0;
+    let evaluated = cfg.eval.configurations as f64 * (cfg.eval.preferences.max(1) as f64);
     MemoryNeed {
         replay: F32 * capacity * row,
         networks: F32 * networks,
         workspaces: F32 * workspaces,
+        evaluation: F64 * evaluated * (2.0 * sd + ad + rd + od),
     }
 }
 
@@ -282,7 +288,8 @@ pub fn check_memory(
             "the run needs about {} of memory and this machine has {} available \
              (MemAvailable): td3.hidden {:?} and td3.batch_size {} take {} for the networks \
              and {} for their batch workspaces, td3.replay_capacity {} (of {} steps) {} for \
-             the replay buffer; choose smaller sizes",
+             the replay buffer, eval.configurations {} {} for the evaluations; choose \
+             smaller sizes",
             gib(need.total()),
             gib(available),
             cfg.td3.hidden,
@@ -292,6 +299,8 @@ pub fn check_memory(
             cfg.td3.replay_capacity,
             cfg.steps,
             gib(need.replay),
+            cfg.eval.configurations,
+            gib(need.evaluation),
         ),
     )))
 }
