@@ -636,6 +636,14 @@ fn a_run_directory_in_use_by_a_learner_is_refused_to_a_second_one() {
         .status();
     let status = holder.wait().expect("wait");
     assert!(!status.success());
+    // What a kill -9 between a checkpoint's temporary file and its rename leaves: the
+    // resume, holding the lock, clears it.
+    let stale = dir.join(".state.bin.Ab3dEf.tmp");
+    std::fs::write(&stale, vec![0u8; 4096]).expect("stale temporary");
     let after = learner_in(tmp.path(), &["--resume", "run", "--steps", "2000"]);
     assert!(after.status.success(), "{}", stderr(&after));
+    assert!(
+        !stale.exists(),
+        "the interrupted write's temporary file is still there"
+    );
 }

@@ -26,6 +26,23 @@ pub fn write(path: &Path, bytes: &[u8]) -> io::Result<()> {
     sync_dir(parent(path))
 }
 
+/// Remove the temporary files a [`replace`] killed before its rename left in `dir`
+/// (`.<name>.<random>.tmp`); returns how many. Only for a directory no writer uses: the
+/// caller holds the run's lock ([`crate::run_lock`]).
+pub fn remove_leftovers(dir: &Path) -> io::Result<usize> {
+    let mut removed = 0;
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if name.starts_with('.') && name.ends_with(".tmp") && entry.file_type()?.is_file() {
+            std::fs::remove_file(entry.path())?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
 /// Sync a directory, so that the renames into it are on disk.
 pub fn sync_dir(dir: &Path) -> io::Result<()> {
     std::fs::File::open(dir)?.sync_all()
@@ -56,5 +73,22 @@ mod tests {
         assert_eq!(names, ["state.bin"]);
         // A directory that is not there: an error, not a panic or a stray file elsewhere.
         assert!(write(&dir.path().join("missing/state.bin"), b"x").is_err());
+    }
+
+    #[test]
+    fn leftovers_of_a_killed_replace_are_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        write(&dir.path().join("state.bin"), b"kept").expect("write");
+        // What a writer killed between its temporary file and the rename leaves.
+        let stale = tempfile::Builder::new()
+            .prefix(".state.bin.")
+            .suffix(".tmp")
+            .tempfile_in(dir.path())
+            .expect("temporary");
+        let (_, stale_path) = stale.keep().expect("keep");
+        std::fs::write(dir.path().join("notes.tmp"), b"not ours").expect("write");
+        assert_eq!(remove_leftovers(dir.path()).expect("remove"), 1);
+        assert!(!stale_path.exists());
+        assert!(dir.path().join("state.bin").exists() && dir.path().join("notes.tmp").exists());
     }
 }

@@ -589,6 +589,15 @@ impl RunDir {
     /// `step` (later ones were logged by the run after its checkpoint) and appended to.
     pub fn reopen(path: &Path, cfg: &TrainConfig, step: u64) -> Result<Self, TrainError> {
         let lock = crate::run_lock::RunLock::acquire(path)?;
+        // A learner killed while writing a checkpoint left its temporary file (the
+        // checkpoint itself is whole: the old one or the new).
+        let removed = crate::atomic_file::remove_leftovers(path).map_err(FileError::at(path))?;
+        if removed > 0 {
+            tracing::info!(
+                "{}: removed {removed} temporary file(s) of an interrupted checkpoint write",
+                path.display()
+            );
+        }
         let metrics_path = path.join("metrics.csv");
         keep_rows_up_to(&metrics_path, step)?;
         let config_path = path.join("config.toml");
