@@ -206,20 +206,6 @@ fn foreign_and_broken_transitions_are_refused_by_reason_and_so_are_a_second_acto
         inject.send(m);
     }
     count("too_large", 3);
-    // No registration: actor 999 with no token; the injector's id with a wrong token, and
-    // with its token but another incarnation.
-    for s in 1..=4 {
-        let mut m = inject.template;
-        (m.actor_id, m.incarnation, m.sequence) = (999, 1, s);
-        inject.send(m);
-    }
-    let mut m = registered(&inject);
-    m.token ^= 1;
-    inject.send(m);
-    let mut m = registered(&inject);
-    m.incarnation += 1;
-    inject.send(m);
-    count("unregistered", 6);
     for _ in 0..3 {
         let mut m = registered(&inject);
         m.protocol_version = 7;
@@ -235,6 +221,26 @@ fn foreign_and_broken_transitions_are_refused_by_reason_and_so_are_a_second_acto
     m.done = 0.5;
     inject.send(m);
     count("layout", 2);
+    // The registered sender's version- and layout-refused transitions still account for
+    // their sequence numbers: the next one it sends (refused too, for its NaN) shows no gap.
+    let mut m = registered(&inject);
+    m.reward[0] = f32::NAN;
+    inject.send(m);
+    count("non_finite", 1);
+    // No registration: actor 999 with no token; the injector's id with a wrong token, and
+    // with its token but another incarnation.
+    for s in 1..=4 {
+        let mut m = inject.template;
+        (m.actor_id, m.incarnation, m.sequence) = (999, 1, s);
+        inject.send(m);
+    }
+    let mut m = registered(&inject);
+    m.token ^= 1;
+    inject.send(m);
+    let mut m = registered(&inject);
+    m.incarnation += 1;
+    inject.send(m);
+    count("unregistered", 6);
 
     assert_eq!(
         procs.wait("twin", Duration::from_secs(60)),

@@ -1337,6 +1337,18 @@ fn train_loop(
         let view = match admission::check_form(&msg, learner.replay()) {
             Ok(view) => view,
             Err(reason) => {
+                // A registered sender's refused transition still takes its sequence number
+                // (its header is the same at any layout), so that the next one it sends
+                // shows no gap: the refusal counts it already.
+                if stats.registry.admits(&msg) {
+                    let first_since_resume = resuming && !placement.heard.contains(&msg.actor_id);
+                    let _ = stats.arrival(
+                        msg.actor_id,
+                        msg.incarnation,
+                        msg.sequence,
+                        first_since_resume,
+                    );
+                }
                 stats.refuse(msg.actor_id, reason);
                 continue;
             }
