@@ -194,3 +194,47 @@ fn an_actor_refused_every_time_gives_up_after_the_limit_naming_it() {
     stop_env_server(&mut procs, &run);
     assert_nothing_left(&run);
 }
+
+/// A learner waiting for an env-server that is not there yet stops on SIGTERM at once,
+/// with the status of an interrupted run (130), rather than waiting out its timeout.
+#[test]
+fn a_learner_waiting_for_its_env_server_stops_on_sigterm_with_130() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = run_id("ws");
+    let mut child = Command::new(bin("learner"))
+        .current_dir(dir.path())
+        .args(["train", "--run-id", run.as_str(), "--steps", "1000"])
+        .args(["--out", "run"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("learner");
+    // Past its set-up, into the wait for the server's spec.
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        child.try_wait().expect("try_wait").is_none(),
+        "the learner ended early"
+    );
+    let sent = std::time::Instant::now();
+    let _ = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("try_wait") {
+            break status;
+        }
+        if sent.elapsed() > Duration::from_secs(10) {
+            let _ = child.kill();
+            panic!("the learner ignored SIGTERM for 10 s while waiting for its env-server");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let waited = sent.elapsed();
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().expect("stderr"), &mut err).ok();
+    assert_eq!(status.code(), Some(130), "{err}");
+    assert!(
+        waited < Duration::from_secs(2),
+        "stopped {waited:?} after SIGTERM: {err}"
+    );
+}

@@ -623,18 +623,45 @@ struct TrainingLink {
     status: Arc<LearnerStatus>,
 }
 
-/// Check the env-server's spec against the learner's local model of the problem.
+/// Check the env-server's spec against the learner's local model of the problem. Waits
+/// up to `options.timeout` for the server, in slices, so that SIGINT/SIGTERM meanwhile ends
+/// the wait at once ([`DistributedError::Interrupted`]) in a process that took the signals
+/// over (`termination`).
 pub(crate) fn handshake(
     options: &DistributedOptions,
     cfg: &TrainConfig,
     local: &lcrl_physics::EnvSpec,
+    termination: Option<Termination>,
 ) -> Result<(), DistributedError> {
-    let client = EnvClient::connect(
-        &options.run,
-        &cfg.problem,
-        HANDSHAKE_ACTOR_ID,
-        options.timeout,
-    )?;
+    const SLICE: Duration = Duration::from_millis(250);
+    let deadline = Instant::now() + options.timeout;
+    let client = loop {
+        if termination.is_some_and(|t| t.requested()) {
+            return Err(DistributedError::Interrupted {
+                step: 0,
+                checkpointed: false,
+            });
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        match EnvClient::connect(
+            &options.run,
+            &cfg.problem,
+            HANDSHAKE_ACTOR_ID,
+            left.min(SLICE),
+        ) {
+            Ok(client) => break client,
+            Err(ClientError::NoServer { problem, run, .. }) if left <= SLICE => {
+                return Err(ClientError::NoServer {
+                    problem,
+                    run,
+                    waited: options.timeout,
+                }
+                .into());
+            }
+            Err(ClientError::NoServer { .. }) => {}
+            Err(e) => return Err(e.into()),
+        }
+    };
     let remote = client.spec();
     let model = ModelSpec {
         problem: &local.problem,
@@ -1006,7 +1033,7 @@ fn train_loop(
         policy_io,
         ..
     } = setup(cfg)?;
-    handshake(options, cfg, &spec)?;
+    handshake(options, cfg, &spec, Some(termination))?;
     let shape = agent_shape(&spec, cfg);
     let pareto = crate::train::pareto_problem(cfg, &cebaf)?;
     let mut learner = Learner::new(cfg, &spec, &shape)?;

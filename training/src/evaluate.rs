@@ -432,7 +432,8 @@ fn score_served_inner(
         timeout,
         ..DistributedOptions::new(run.clone())
     };
-    match crate::distributed::handshake(&options, cfg, &m.spec) {
+    // `learner evaluate` leaves SIGINT/SIGTERM to their default: they end it at once.
+    match crate::distributed::handshake(&options, cfg, &m.spec, None) {
         Ok(()) => {}
         Err(DistributedError::Mismatch(why)) => return Err(bad(why)),
         Err(e) => return Err(failed(e.to_string())),
