@@ -750,22 +750,32 @@ pub struct LogProgress;
 
 impl Progress for LogProgress {
     fn on_eval(&mut self, e: &Evaluation, total: u64) {
-        if let Some(nh) = e.nh {
-            tracing::info!(
-                "step {}/{}  NH {:.2}  in-band {:.0}% of preferences  mean heat {:.3}  mean trip {:.4}  surrogate err {:.2e}  {:.0} updates/s",
-                e.step,
-                total,
-                nh,
-                100.0 * e.in_band,
-                e.heat,
-                e.trip,
-                e.surrogate_error,
-                e.updates_per_s
-            );
-            return;
-        }
-        tracing::info!(
-            "step {}/{}  reward {:.4}  heat {:.3}  trip {:.4}  energy {:.3}  in-band {:.0}%  surrogate err {:.2e}  {:.0} updates/s",
+        tracing::info!("{}", progress_line(e, total));
+    }
+}
+
+/// The log line of one evaluation. The surrogate error appears only for an agent that has
+/// a surrogate (TD3's is NaN: the CSV leaves its cell empty, and so does this line).
+pub fn progress_line(e: &Evaluation, total: u64) -> String {
+    let surrogate = match e.surrogate_error.is_finite() {
+        true => format!("  surrogate err {:.2e}", e.surrogate_error),
+        false => String::new(),
+    };
+    match e.nh {
+        Some(nh) => format!(
+            "step {}/{}  NH {:.2}  in-band {:.0}% of preferences  mean heat {:.3}  mean trip \
+             {:.4}{surrogate}  {:.0} updates/s",
+            e.step,
+            total,
+            nh,
+            100.0 * e.in_band,
+            e.heat,
+            e.trip,
+            e.updates_per_s
+        ),
+        None => format!(
+            "step {}/{}  reward {:.4}  heat {:.3}  trip {:.4}  energy {:.3}  in-band \
+             {:.0}%{surrogate}  {:.0} updates/s",
             e.step,
             total,
             e.reward,
@@ -773,8 +783,33 @@ impl Progress for LogProgress {
             e.trip,
             e.energy,
             100.0 * e.in_band,
-            e.surrogate_error,
             e.updates_per_s
+        ),
+    }
+}
+
+#[cfg(test)]
+mod progress_line_tests {
+    use super::*;
+
+    #[test]
+    fn the_line_names_the_surrogate_error_only_where_there_is_one() {
+        let mut e = Evaluation {
+            step: 1000,
+            surrogate_error: f64::NAN,
+            ..Evaluation::default()
+        };
+        let td3 = progress_line(&e, 5000);
+        assert!(!td3.contains("surrogate") && !td3.contains("NaN"), "{td3}");
+        assert!(td3.starts_with("step 1000/5000  reward"), "{td3}");
+        e.surrogate_error = 1.5e-7;
+        let lc = progress_line(&e, 5000);
+        assert!(lc.contains("surrogate err 1.50e-7"), "{lc}");
+        e.nh = Some(75.1);
+        let pareto = progress_line(&e, 5000);
+        assert!(
+            pareto.contains("NH 75.10") && pareto.contains("surrogate err"),
+            "{pareto}"
         );
     }
 }
