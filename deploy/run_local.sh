@@ -52,11 +52,12 @@ Options:
                   actor (actor --policy), no learner, no exploration noise. The problem,
                   objective and table are DIR's (--problem, --agent, --objective, --seed,
                   --steps, --config or --resume with it is refused; --env-cmd serves it
-                  another way). Its log (every setting applied and what the server
-                  returned) goes to DIR/deploy/<time>.csv
+                  another way). DIR is left as it is: the deployment's logs and its log
+                  of every setting applied and what the server returned (deploy.csv) go to
+                  a directory of its own, --run-dir or runs/deploy-<DIR's name>-<time>
   --episodes N    with --policy: episodes to run (a CEBAF episode is one setting) (default 1)
   --preference U  with --policy, for a Pareto policy: preference weights (U, 1 - U)
-  --log FILE      with --policy: the CSV log instead of DIR/deploy/<time>.csv
+  --log FILE      with --policy: the CSV log instead of the deployment directory's deploy.csv
   --max-step-change X, --max-change-per-s R, --energy-interlock[=M]
                   machine protection, passed to the env-server (the simulator's, or
                   --env-cmd's): no move of any cavity by more than X per step, or faster
@@ -148,8 +149,11 @@ if [ ${#actor_extra[@]} != 0 ] && { [ -n "$policy" ] || [ "$serial" = 1 ]; }; th
     exit 2
 fi
 if [ -n "$policy" ]; then
-    if [ ${#fixed[@]} != 0 ] || [ -n "$resume" ] || [ "$serial" = 1 ]; then
-        echo "run_local.sh: --policy $policy runs that run's policy on its own problem and table; drop ${fixed[*]}${resume:+ --resume}$([ "$serial" = 1 ] && echo ' --serial')" >&2
+    # --run-dir names the deployment's own directory; the others are the trained run's.
+    blocking=()
+    for f in ${fixed[@]+"${fixed[@]}"}; do [ "$f" = --run-dir ] || blocking+=("$f"); done
+    if [ ${#blocking[@]} != 0 ] || [ -n "$resume" ] || [ "$serial" = 1 ]; then
+        echo "run_local.sh: --policy $policy runs that run's policy on its own problem and table; drop ${blocking[*]}${resume:+ --resume}$([ "$serial" = 1 ] && echo ' --serial')" >&2
         exit 2
     fi
     if [ ! -r "$policy/checkpoint.safetensors" ] || [ ! -r "$policy/config.toml" ]; then
@@ -183,7 +187,9 @@ if [ -n "$policy" ]; then
     key() { sed -n "s/^$1 = \"\(.*\)\"\$/\1/p" "$policy/config.toml" | head -n 1; }
     problem=$(key problem) agent=$(key agent) objective=$(key objective) table=$(key table)
     [ "$objective" = reward ] && objective=""
-    run_dir=$policy
+    # The trained run stays as it is: the deployment writes a directory of its own.
+    [ -n "$run_dir" ] || run_dir="runs/deploy-$(basename "$policy")-$(date +%Y%m%d-%H%M%S)"
+    [ -n "$policy_log" ] || policy_log="$run_dir/deploy.csv"
 fi
 if [ -n "$config" ] && [ ! -r "$config" ]; then
     echo "run_local.sh: --config $config: no such readable file" >&2

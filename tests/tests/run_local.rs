@@ -610,8 +610,9 @@ fn policy_runs_the_trained_policy_against_the_simulator_without_a_learner() {
     let dir = tempfile::tempdir().expect("tempdir");
     let trained = train_tiny(dir.path());
     let trained_arg = trained.to_str().expect("utf-8 path");
-    let mut script = Script::start(
+    let mut script = Script::start_in(
         &["--policy", trained_arg, "--episodes", "3", "--no-build"],
+        dir.path(),
         dir.path(),
     );
     let run = script.run_id();
@@ -623,17 +624,36 @@ fn policy_runs_the_trained_policy_against_the_simulator_without_a_learner() {
         out.contains("frozen policy on 8d: 3 episodes completed, 0 refused, 3 steps applied"),
         "{out}"
     );
-    // The log went to the run directory's deploy/: a header and one row per setting.
-    let logs: Vec<PathBuf> = std::fs::read_dir(trained.join("deploy"))
-        .expect("RUN_DIR/deploy")
+    // The deployment has a directory of its own, runs/deploy-<trained run's name>-<time>:
+    // its deploy.csv (a header and one row per setting) and its logs.
+    let name = trained
+        .file_name()
+        .expect("name")
+        .to_string_lossy()
+        .into_owned();
+    let own: Vec<PathBuf> = std::fs::read_dir(dir.path().join("runs"))
+        .expect("runs/")
         .map(|e| e.expect("entry").path())
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with(&format!("deploy-{name}-")))
+        })
         .collect();
-    assert_eq!(logs.len(), 1, "{logs:?}");
-    assert_eq!(log_of(&logs[0]).lines().count(), 4, "{}", log_of(&logs[0]));
+    assert_eq!(own.len(), 1, "{own:?}");
+    let deploy = &own[0];
+    assert!(
+        out.contains(&format!("logs in {}", deploy.join("logs").display()))
+            || out.contains("logs in runs/deploy-"),
+        "{out}"
+    );
+    let csv = log_of(&deploy.join("deploy.csv"));
+    assert_eq!(csv.lines().count(), 4, "{csv}");
     // Only the env-server and the frozen-policy actor ran.
-    let actor_log = log_of(&trained.join("logs/actor-policy.log"));
+    let actor_log = log_of(&deploy.join("logs/actor-policy.log"));
     assert!(actor_log.contains("3 episodes completed"), "{actor_log}");
-    assert!(!trained.join("logs/learner.log").exists());
+    assert!(!deploy.join("logs/learner.log").exists());
+    // The trained run is left as it was.
+    assert!(!trained.join("logs").exists() && !trained.join("deploy").exists());
     assert_nothing_left(&script, &run);
 
     // Settings of the training run are the checkpoint's, not the command line's.
