@@ -213,6 +213,43 @@ fn a_serial_run_logs_train_csv_and_tensorboard_events_with_the_same_scalars() {
     };
     let tb = tensorboard_scalars(&python, &out.join("tensorboard"));
     assert_same_scalars(&tb, &out);
+    // The configuration, as TensorBoard's text panel reads it: config.toml, at step 0.
+    let (step, plugin, text) = tensorboard_text(&python, &out.join("tensorboard"), "config");
+    assert_eq!((step, plugin.as_str()), (0, "text"));
+    let config = std::fs::read_to_string(out.join("config.toml")).expect("config.toml");
+    let shown: Vec<&str> = text
+        .lines()
+        .map(|l| l.strip_prefix("    ").unwrap_or(l))
+        .collect();
+    assert_eq!(shown, config.lines().collect::<Vec<_>>());
+}
+
+/// The first text summary of `tag` in `dir`, as TensorBoard's reader gives it: its step,
+/// the plugin its metadata names, and the text.
+fn tensorboard_text(python: &Path, dir: &Path, tag: &str) -> (u64, String, String) {
+    const READ: &str = "\
+import json, sys
+from tensorboard.backend.event_processing import event_accumulator as ea
+from tensorboard.util import tensor_util
+acc = ea.EventAccumulator(sys.argv[1], size_guidance={ea.TENSORS: 0})
+acc.Reload()
+e = acc.Tensors(sys.argv[2])[0]
+text = tensor_util.make_ndarray(e.tensor_proto).item().decode()
+plugin = acc.SummaryMetadata(sys.argv[2]).plugin_data.plugin_name
+print(json.dumps([e.step, plugin, text]))
+";
+    let o = Command::new(python)
+        .args(["-c", READ])
+        .arg(dir)
+        .arg(tag)
+        .output()
+        .expect("python");
+    assert!(
+        o.status.success(),
+        "reading the text summary: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).expect("the reader's JSON")
 }
 
 /// The event files hold `train.csv`'s columns and `metrics.csv`'s evaluations, each point

@@ -285,6 +285,19 @@ impl TrainLog {
             None => Ok(()),
         }
     }
+
+    /// The run's configuration (`config.toml`), as TensorBoard's text panel shows it under
+    /// the tag `config`, at `step` (0 for a new run, the checkpoint's for a resume).
+    pub fn configuration(&mut self, step: u64, toml: &str) -> Result<(), FileError> {
+        let Some(events) = &mut self.events else {
+            return Ok(());
+        };
+        // Markdown: indented four spaces, a code block, so the TOML shows as written.
+        let text: String = toml.lines().map(|l| format!("    {l}\n")).collect();
+        events
+            .write_event(step, Payload::Text("config", &text))
+            .map_err(FileError::at(&events.path))
+    }
 }
 
 /// The columns of `train.csv`, in [`TrainRow`]'s order.
@@ -419,6 +432,8 @@ pub enum Payload<'a> {
     FileVersion,
     Scalars(&'a [(&'a str, f64)]),
     SessionStart,
+    /// A text summary: tag and markdown.
+    Text(&'a str, &'a str),
 }
 
 /// The TFRecord framing: length (u64 LE), its masked CRC-32C, the data, the data's masked
@@ -487,6 +502,27 @@ pub fn encode_event(wall_time: f64, step: u64, payload: Payload<'_>) -> Vec<u8> 
             key(&mut log, 1, 0);
             varint(&mut log, 1);
             bytes_field(&mut out, 7, &log);
+        }
+        Payload::Text(tag, text) => {
+            // Summary.Value: tag (1), metadata (9) naming the text plugin (SummaryMetadata
+            // plugin_data (1), PluginData plugin_name (1)), tensor (8): a scalar string
+            // TensorProto, dtype (1) DT_STRING = 7, an empty tensor_shape (2), string_val (8).
+            let mut plugin = Vec::new();
+            bytes_field(&mut plugin, 1, b"text");
+            let mut metadata = Vec::new();
+            bytes_field(&mut metadata, 1, &plugin);
+            let mut tensor = Vec::new();
+            key(&mut tensor, 1, 0);
+            varint(&mut tensor, 7);
+            bytes_field(&mut tensor, 2, &[]);
+            bytes_field(&mut tensor, 8, text.as_bytes());
+            let mut value = Vec::new();
+            bytes_field(&mut value, 1, tag.as_bytes());
+            bytes_field(&mut value, 9, &metadata);
+            bytes_field(&mut value, 8, &tensor);
+            let mut summary = Vec::new();
+            bytes_field(&mut summary, 1, &value);
+            bytes_field(&mut out, 5, &summary);
         }
     }
     out

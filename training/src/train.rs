@@ -576,10 +576,12 @@ impl RunDir {
             .write_record(Evaluation::CSV_COLUMNS)
             .and_then(|()| metrics.flush().map_err(csv::Error::from))
             .map_err(FileError::csv(&metrics_path))?;
+        let mut diagnostics = crate::diagnostics::TrainLog::create(path, &cfg.log)?;
+        diagnostics.configuration(0, &cfg.to_toml())?;
         Ok(Self {
             path: path.to_path_buf(),
             metrics,
-            diagnostics: crate::diagnostics::TrainLog::create(path, &cfg.log)?,
+            diagnostics,
             _lock: lock,
         })
     }
@@ -607,10 +609,13 @@ impl RunDir {
             .open(&metrics_path)
             .map_err(FileError::at(&metrics_path))?;
         let metrics = csv::Writer::from_writer(file);
+        let mut diagnostics = crate::diagnostics::TrainLog::reopen(path, &cfg.log, step)?;
+        // A resume may change steps: the configuration it runs under, from where it goes on.
+        diagnostics.configuration(step, &cfg.to_toml())?;
         Ok(Self {
             path: path.to_path_buf(),
             metrics,
-            diagnostics: crate::diagnostics::TrainLog::reopen(path, &cfg.log, step)?,
+            diagnostics,
             _lock: lock,
         })
     }
