@@ -384,6 +384,8 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     cfg.table_hash = cfg
         .current_table_hash()
         .map_err(|e| BadInput(e.to_string()))?;
+    // A new run, a new identity: also where the config file is another run's config.toml.
+    cfg.run_id = Some(lcrl_training::config::new_run_id());
     lcrl_training::train::preflight(&cfg).map_err(|e| BadInput(e.to_string()))?;
     Ok(cfg)
 }

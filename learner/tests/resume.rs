@@ -551,6 +551,36 @@ fn another_runs_state_and_an_edited_table_are_refused() {
     );
     std::fs::write(dir_a.join(checkpoint::STATE_FILE), &own).expect("restore");
 
+    // Another run's state.bin with every setting the same (a twin of a, same seed and
+    // steps): refused too, by the runs' identities.
+    let twin = learner_in(root, &[&common[..], &["--out", "twin"]].concat());
+    assert!(twin.status.success(), "{}", stderr(&twin));
+    let id = |dir: &str| {
+        let text = checkpoint::read_state(&root.join(dir))
+            .expect("state")
+            .config_toml;
+        let line = text
+            .lines()
+            .find(|l| l.starts_with("run_id = "))
+            .map(str::to_string);
+        line.expect("a run id in the state's configuration")
+    };
+    assert_ne!(id("twin"), id("a"), "two runs, one identity");
+    std::fs::copy(
+        root.join("twin").join(checkpoint::STATE_FILE),
+        dir_a.join(checkpoint::STATE_FILE),
+    )
+    .expect("copy");
+    let foreign = learner_in(root, &["--resume", "a", "--steps", "300"]);
+    assert_eq!(foreign.status.code(), Some(2), "{}", stderr(&foreign));
+    assert!(
+        stderr(&foreign).contains("is not the checkpoint of the run in")
+            && stderr(&foreign).contains("run_id: "),
+        "{}",
+        stderr(&foreign)
+    );
+    std::fs::write(dir_a.join(checkpoint::STATE_FILE), &own).expect("restore");
+
     // The table edited (one cavity's length): refused, naming the table.
     let mut edited = shipped.clone();
     edited.cavities[0].length *= 1.01;

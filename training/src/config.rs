@@ -314,6 +314,11 @@ pub struct TrainConfig {
     /// so that a resume refuses a table edited since ([`TrainConfig::check_table`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub table_hash: Option<String>,
+    /// The run's identity: 16 hex digits drawn at random when `learner train` starts a run
+    /// ([`new_run_id`]), in its `config.toml` and every `state.bin`, so that a resume
+    /// refuses another run's `state.bin` even when every setting is the same.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run_id: Option<String>,
     pub agent: AgentKind,
     /// `heat`, `trip`, `multi`, `pareto` (CEBAF) or `reward` (Pendulum); see
     /// [`parse_objective`].
@@ -380,6 +385,7 @@ impl TrainConfig {
             problem: problem.to_string(),
             table: None,
             table_hash: None,
+            run_id: None,
             agent,
             objective: if pendulum {
                 lcrl_physics::Objective::Reward
@@ -701,6 +707,11 @@ impl TrainConfig {
         }
         Ok(())
     }
+}
+
+/// A fresh run identity ([`TrainConfig::run_id`]), from the operating system's generator.
+pub fn new_run_id() -> String {
+    format!("{:016x}", rand::random::<u64>())
 }
 
 /// Most updates per transition (`td3.updates_per_step`). The shipped problems use 1–4;
