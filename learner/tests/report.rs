@@ -248,6 +248,22 @@ fn sweep_resumes_summarizes_and_reports() {
     }
     let index = std::fs::read_to_string(report.join("index.html")).unwrap();
     assert!(index.contains("curves-8d-heat.svg") && index.contains("Sparse-LC-TD3"));
+    // No path of this machine in the page (its source, the equation file): it reads the
+    // same moved or published.
+    let here = dir.path().canonicalize().unwrap();
+    for p in [dir.path().to_path_buf(), here] {
+        assert!(
+            !index.contains(&*p.to_string_lossy()),
+            "{} in index.html",
+            p.display()
+        );
+    }
+    assert!(
+        index.contains("8d/heat/sparse-lc-td3/trial-0/equation.txt"),
+        "the equation file, relative to the sweep"
+    );
+    // The coefficients' panels are stacked in one column, and the caption says so.
+    assert!(index.contains("(top: learned against exact") && !index.contains("(left: "));
 }
 
 #[test]

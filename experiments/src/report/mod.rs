@@ -243,7 +243,7 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
             figures::coefficients(problem, objective, &agents),
             "coefficients",
             "Sparse-LC-TD3's learned energy coefficients against the simulator's exact ones \
-             (left: learned against exact, spurious terms at exact = 0; right: by term, a0, a1, \
+             (top: learned against exact, spurious terms at exact = 0; bottom: by term, a0, a1, \
              … then spurious terms)"
                 .into(),
         )?;
@@ -347,10 +347,16 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
         }
         for e in in_cell.iter().filter(|e| e.agent == "sparse-lc-td3") {
             if let Some(text) = &e.run.equation_text {
+                // Relative to the source: the page names no path of this machine, so it
+                // reads the same moved or published.
+                let file = e.run.dir.join("equation.txt");
+                let shown = file
+                    .strip_prefix(source)
+                    .unwrap_or(Path::new("equation.txt"));
                 blocks.push(Block::Paragraph(format!(
                     "Sparse-LC-TD3 equation, trial {} ({}):",
                     e.index,
-                    e.run.dir.join("equation.txt").display()
+                    shown.display()
                 )));
                 blocks.push(Block::Pre(text.clone()));
                 break;
@@ -397,7 +403,13 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
         }
     }
     let index = out.join("index.html");
-    std::fs::write(&index, html::page(&title, source, &blocks)).map_err(io(&index))?;
+    // The source by its name alone, not its absolute path (see above).
+    let source_name = source
+        .canonicalize()
+        .ok()
+        .and_then(|p| p.file_name().map(std::path::PathBuf::from))
+        .unwrap_or_else(|| source.to_path_buf());
+    std::fs::write(&index, html::page(&title, &source_name, &blocks)).map_err(io(&index))?;
     Ok(ReportOutput {
         dir: out,
         index,
