@@ -592,12 +592,12 @@ fn training_through_the_ioc_under_protection_ramps_every_move_and_only_the_inter
         &std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json"),
     )
     .expect("JSON");
-    // Transitions counted by --steps; the linac took the ramps' settings too.
+    // Transitions counted by --steps, each setting a ramp applied among them: the linac
+    // took one setting per transition, and at most one unfinished ramp's more (20 steps of
+    // 0.1 cross the whole range).
     assert_eq!(summary["steps"], steps, "{summary}");
-    assert!(
-        summary["machine_steps"].as_u64().unwrap() > steps,
-        "{summary}"
-    );
+    let machine_steps = summary["machine_steps"].as_u64().expect("machine_steps");
+    assert!((steps..=steps + 20).contains(&machine_steps), "{summary}");
     // Nothing was refused for a limit: the ramps kept to it. The only refusals are the
     // interlock's, which undid the exploration's moves out of the band.
     let text = log_of(&server_log);
