@@ -536,20 +536,24 @@ fn another_runs_state_and_an_edited_table_are_refused() {
     assert!(other.status.success(), "{}", stderr(&other));
     let dir_a = root.join("a");
     let own = std::fs::read(dir_a.join(checkpoint::STATE_FILE)).expect("state");
-    std::fs::copy(
-        root.join("b").join(checkpoint::STATE_FILE),
-        dir_a.join(checkpoint::STATE_FILE),
-    )
-    .expect("copy");
-    let foreign = learner_in(root, &["--resume", "a", "--steps", "300"]);
-    assert_eq!(foreign.status.code(), Some(2), "{}", stderr(&foreign));
-    assert!(
-        stderr(&foreign).contains("is not the checkpoint of the run in")
-            && stderr(&foreign).contains("seed: 9 → 0"),
-        "{}",
-        stderr(&foreign)
-    );
-    std::fs::write(dir_a.join(checkpoint::STATE_FILE), &own).expect("restore");
+    // Run `other`'s state.bin in a's directory: the resume is refused naming `key`, and
+    // a's own state goes back.
+    let refused_with_state_of = |other: &str, key: &str| {
+        std::fs::copy(
+            root.join(other).join(checkpoint::STATE_FILE),
+            dir_a.join(checkpoint::STATE_FILE),
+        )
+        .expect("copy");
+        let foreign = learner_in(root, &["--resume", "a", "--steps", "300"]);
+        let e = stderr(&foreign);
+        assert_eq!(foreign.status.code(), Some(2), "{e}");
+        assert!(
+            e.contains("is not the checkpoint of the run in") && e.contains(key),
+            "{e}"
+        );
+        std::fs::write(dir_a.join(checkpoint::STATE_FILE), &own).expect("restore");
+    };
+    refused_with_state_of("b", "seed: 9 → 0");
 
     // Another run's state.bin with every setting the same (a twin of a, same seed and
     // steps): refused too, by the runs' identities.
@@ -566,20 +570,7 @@ fn another_runs_state_and_an_edited_table_are_refused() {
         line.expect("a run id in the state's configuration")
     };
     assert_ne!(id("twin"), id("a"), "two runs, one identity");
-    std::fs::copy(
-        root.join("twin").join(checkpoint::STATE_FILE),
-        dir_a.join(checkpoint::STATE_FILE),
-    )
-    .expect("copy");
-    let foreign = learner_in(root, &["--resume", "a", "--steps", "300"]);
-    assert_eq!(foreign.status.code(), Some(2), "{}", stderr(&foreign));
-    assert!(
-        stderr(&foreign).contains("is not the checkpoint of the run in")
-            && stderr(&foreign).contains("run_id: "),
-        "{}",
-        stderr(&foreign)
-    );
-    std::fs::write(dir_a.join(checkpoint::STATE_FILE), &own).expect("restore");
+    refused_with_state_of("twin", "run_id: ");
 
     // The table edited (one cavity's length): refused, naming the table.
     let mut edited = shipped.clone();
