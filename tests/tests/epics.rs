@@ -229,6 +229,23 @@ fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-9 * b.abs().max(1.0)
 }
 
+/// `request` again, up to 10 times 30 ms apart, while the rate limit refuses it (the
+/// watchdog's restores move the linac too, at times the test does not choose).
+fn past_the_rate_limit<T>(
+    mut request: impl FnMut() -> Result<T, ClientError>,
+) -> Result<T, ClientError> {
+    for _ in 0..10 {
+        match request() {
+            Err(ClientError::Refused {
+                status: Status::ChangeLimited,
+                ..
+            }) => std::thread::sleep(Duration::from_millis(30)),
+            other => return other,
+        }
+    }
+    request()
+}
+
 #[test]
 fn the_epics_server_passes_the_conformance_kit_and_steps_with_lcrls_physics() {
     let Some(python) =
@@ -313,15 +330,17 @@ fn the_epics_server_passes_the_conformance_kit_and_steps_with_lcrls_physics() {
         // Both in the energy band (the interlock is on).
         let start = [0.1, -0.1, 0.2, 0.0, -0.1, 0.1, 0.0, -0.1];
         let action = [0.2, -0.2, 0.1, 0.1, -0.1, 0.0, 0.1, -0.2];
-        // The rate limit is the linac's, whoever moved it last (the kit, just now).
+        // The rate limit is the linac's, whoever moved it last: the kit just now, or the
+        // watchdog, which restores the last safe setting each time the linac has been idle
+        // for 150 ms. A move refused for the rate limit is tried again a little later.
         std::thread::sleep(Duration::from_millis(100));
-        let reply = a.reset_to(&start).expect("reset_to");
+        let reply = past_the_rate_limit(|| a.reset_to(&start)).expect("reset_to");
         for (o, s) in reply.obs.iter().zip(&start) {
             assert!(close(*o, *s), "{:?} vs {start:?}", reply.obs);
         }
         // Within the rate limit (5 per second) for a move of 0.2.
         std::thread::sleep(Duration::from_millis(100));
-        let step = a.step(&action).expect("step");
+        let step = past_the_rate_limit(|| a.step(&action)).expect("step");
         let want = lcrl_step(&start, &action);
         let f = |v: &serde_json::Value| v.as_f64().expect("number");
         let observables: Vec<f64> = want["observables"]
