@@ -47,6 +47,15 @@ pub enum ActorError<E: std::error::Error + 'static> {
     Safety(#[from] SafetyError),
 }
 
+/// Why [`Actor::load_policy`] kept the policy it had.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadPolicyError {
+    #[error("{0}; the last good policy is kept")]
+    NotFinite(lcrl_proto::runtime::RuntimeError),
+    #[error(transparent)]
+    Layout(#[from] lcrl_nn::NnError),
+}
+
 /// Exploration schedule: uniform random actions for the first `warmup` steps, then
 /// Gaussian noise σ on the policy's action, decayed ×`decay` every `decay_every` actions.
 /// With `decades` > 0 (ours) each action's σ is that one times 10^(−decades·u), u uniform
@@ -212,15 +221,9 @@ impl Actor {
 
     /// Swap in new policy weights (same layout). Weights with a NaN or an infinity are
     /// refused and the policy stays as it was: an action from them would be NaN.
-    pub fn load_policy(&mut self, params: &[f32]) -> Result<(), lcrl_nn::NnError> {
-        if let Some(i) = params.iter().position(|x| !x.is_finite()) {
-            return Err(lcrl_nn::NnError::Layout(format!(
-                "policy weight {i} of {} is {}; the last good policy is kept",
-                params.len(),
-                params[i]
-            )));
-        }
-        self.policy.load_params(params)
+    pub fn load_policy(&mut self, params: &[f32]) -> Result<(), LoadPolicyError> {
+        lcrl_proto::runtime::check_finite_policy(params).map_err(LoadPolicyError::NotFinite)?;
+        Ok(self.policy.load_params(params)?)
     }
 
     /// Actions taken so far.
@@ -522,21 +525,32 @@ mod tests {
     use lcrl_nn::{Activation, Layout};
     use lcrl_physics::{Objective, PendulumEnv};
 
-    /// (obs, action, next_obs, done) of each transition.
-    type Record = (Vec<f32>, Vec<f32>, Vec<f32>, f32);
+    /// One handed-over transition, owned.
+    #[derive(Debug, Clone, PartialEq)]
+    struct Record {
+        obs: Vec<f32>,
+        action: Vec<f32>,
+        next_obs: Vec<f32>,
+        done: f32,
+        observables: Vec<f32>,
+        alpha: Vec<f32>,
+    }
 
+    /// An adder that keeps every transition it is given.
     #[derive(Default)]
     struct Collect(Vec<Record>);
 
     impl Adder for Collect {
         type Error = std::convert::Infallible;
         fn add(&mut self, t: &TransitionView<'_>) -> Result<(), Self::Error> {
-            self.0.push((
-                t.obs.to_vec(),
-                t.action.to_vec(),
-                t.next_obs.to_vec(),
-                t.done,
-            ));
+            self.0.push(Record {
+                obs: t.obs.to_vec(),
+                action: t.action.to_vec(),
+                next_obs: t.next_obs.to_vec(),
+                done: t.done,
+                observables: t.observables.to_vec(),
+                alpha: t.alpha.to_vec(),
+            });
             Ok(())
         }
     }
@@ -574,9 +588,9 @@ mod tests {
             adder
                 .0
                 .iter()
-                .flat_map(|(obs, action, _, _)| {
-                    assert!(action.iter().all(|a| (-1.0..=1.0).contains(a)));
-                    obs.iter().zip(action).map(|(s, a)| (a - s).abs())
+                .flat_map(|t| {
+                    assert!(t.action.iter().all(|a| (-1.0..=1.0).contains(a)));
+                    t.obs.iter().zip(&t.action).map(|(s, a)| (a - s).abs())
                 })
                 .fold(0.0f32, f32::max)
         };
@@ -604,19 +618,22 @@ mod tests {
         let t = &adder.0;
         for (i, pair) in t.windows(2).enumerate() {
             // Truncation (200 steps) is not terminal: done stays 0 for Pendulum.
-            assert_eq!(pair[0].3, 0.0);
+            assert_eq!(pair[0].done, 0.0);
             if (i + 1) % 200 != 0 {
                 assert_eq!(
-                    pair[0].2, pair[1].0,
+                    pair[0].next_obs, pair[1].obs,
                     "next_obs must be the next transition's obs"
                 );
             } else {
-                assert_ne!(pair[0].2, pair[1].0, "a new episode starts from a reset");
+                assert_ne!(
+                    pair[0].next_obs, pair[1].obs,
+                    "a new episode starts from a reset"
+                );
             }
         }
         assert!(
             t.iter()
-                .all(|x| x.1.iter().all(|a| (-1.0..=1.0).contains(a)))
+                .all(|x| x.action.iter().all(|a| (-1.0..=1.0).contains(a)))
         );
     }
 
@@ -672,25 +689,6 @@ mod tests {
     }
 
     /// (obs, action, next_obs, done, energy) of each transition.
-    type EnergyRecord = (Vec<f32>, Vec<f32>, Vec<f32>, f32, f32);
-
-    #[derive(Default)]
-    struct CollectEnergy(Vec<EnergyRecord>);
-
-    impl Adder for CollectEnergy {
-        type Error = std::convert::Infallible;
-        fn add(&mut self, t: &TransitionView<'_>) -> Result<(), Self::Error> {
-            self.0.push((
-                t.obs.to_vec(),
-                t.action.to_vec(),
-                t.next_obs.to_vec(),
-                t.done,
-                t.observables[0],
-            ));
-            Ok(())
-        }
-    }
-
     #[test]
     fn ramp_transitions_hand_over_every_measured_setting_one_per_step() {
         let problem = lcrl_physics::Problem::by_name("8d").unwrap();
@@ -718,7 +716,7 @@ mod tests {
             let mut env = env();
             let mut actor = Actor::new(Mlp::new(layout.clone(), 1), exploration, 2);
             actor.set_ramp_transitions(on);
-            let mut adder = CollectEnergy::default();
+            let mut adder = Collect::default();
             let mut settings_applied = 0;
             for _ in 0..200 {
                 let outcome = actor.step(&mut env, &mut adder).expect("step");
@@ -745,14 +743,22 @@ mod tests {
             "{applied_for_targets} settings for 200 targets"
         );
         assert!(
-            all.iter().all(|t| t.3 == 1.0),
+            all.iter().all(|t| t.done == 1.0),
             "every CEBAF step ends its episode"
         );
         // Every transition is one setting the machine applied: its action is where it went
         // (next_obs), its energy the energy there, and a ramp's first setting starts from
         // the state its target's transition came from.
         let mut check = env();
-        for (obs, action, next_obs, _, energy) in &all {
+        for Record {
+            obs,
+            action,
+            next_obs,
+            observables,
+            ..
+        } in &all
+        {
+            let energy = observables[0];
             assert_eq!(action, next_obs);
             let at: Vec<f64> = action.iter().map(|&a| a as f64).collect();
             check.inner.reset_to(&at).unwrap();
@@ -769,9 +775,10 @@ mod tests {
         // Without, a transition is a whole ramp: from its start straight to the target.
         let longest = targets
             .iter()
-            .map(|(obs, action, ..)| {
-                obs.iter()
-                    .zip(action)
+            .map(|t| {
+                t.obs
+                    .iter()
+                    .zip(&t.action)
                     .map(|(s, a)| (a - s).abs())
                     .fold(0.0f32, f32::max)
             })
@@ -803,7 +810,7 @@ mod tests {
             let err = actor
                 .load_policy(&params)
                 .expect_err("non-finite weights loaded");
-            assert!(err.to_string().contains("policy weight 3"), "{err}");
+            assert!(err.to_string().contains("parameter 3 of"), "{err}");
             assert_eq!(act(&actor), before, "the last good policy acts still");
             params[3] = saved;
         }
@@ -860,7 +867,7 @@ mod tests {
         }
         // Every recorded action is half a uniform one (the pendulum's torque bound is 2, the
         // policy's units 1): none beyond ±0.5, and not all at zero.
-        let actions: Vec<f32> = adder.0.iter().map(|t| t.1[0]).collect();
+        let actions: Vec<f32> = adder.0.iter().map(|t| t.action[0]).collect();
         assert!(actions.iter().all(|a| a.abs() <= 0.5 + 1e-6), "{actions:?}");
         assert!(actions.iter().any(|a| a.abs() > 0.1), "{actions:?}");
     }
@@ -1038,25 +1045,15 @@ mod tests {
                 .expect("step after the failure");
         }
         assert_eq!(adder.0.len(), 3);
-        assert!(adder.0.iter().all(|t| t.1.len() == 1 && t.0.len() == 3));
+        assert!(
+            adder
+                .0
+                .iter()
+                .all(|t| t.action.len() == 1 && t.obs.len() == 3)
+        );
     }
 
-    /// (obs, action, α) of a transition.
-    type AlphaRecord = (Vec<f32>, Vec<f32>, Vec<f32>);
-
-    #[derive(Default)]
-    struct CollectAlpha(Vec<AlphaRecord>);
-
-    impl Adder for CollectAlpha {
-        type Error = std::convert::Infallible;
-        fn add(&mut self, t: &TransitionView<'_>) -> Result<(), Self::Error> {
-            self.0
-                .push((t.obs.to_vec(), t.action.to_vec(), t.alpha.to_vec()));
-            Ok(())
-        }
-    }
-
-    fn conditional_run(seed: u64, steps: usize) -> (Actor, Vec<AlphaRecord>) {
+    fn conditional_run(seed: u64, steps: usize) -> (Actor, Vec<Record>) {
         let mut env = PendulumEnv::new(Objective::Reward, 2.0, 4).expect("pendulum");
         let e = Exploration {
             warmup: 0,
@@ -1068,7 +1065,7 @@ mod tests {
         // π(s | α) reads the 3 observations and 2 weights.
         let layout = Layout::mlp(5, &[8], 1, Activation::Tanh).expect("valid layout");
         let mut actor = Actor::new(Mlp::new(layout, 3), e, seed).with_preferences(2);
-        let mut adder = CollectAlpha::default();
+        let mut adder = Collect::default();
         for _ in 0..steps {
             actor.step(&mut env, &mut adder).expect("step");
         }
@@ -1078,11 +1075,14 @@ mod tests {
     #[test]
     fn preferences_are_drawn_per_episode_and_condition_the_policy() {
         let (actor, t) = conditional_run(9, 1000);
-        let episodes: Vec<&[f32]> = t.chunks(200).map(|e| e[0].2.as_slice()).collect();
+        let episodes: Vec<&[f32]> = t.chunks(200).map(|e| e[0].alpha.as_slice()).collect();
         for (k, episode) in t.chunks(200).enumerate() {
             // One α per episode, on the simplex.
-            assert!(episode.iter().all(|x| x.2 == episode[0].2), "episode {k}");
-            let a = &episode[0].2;
+            assert!(
+                episode.iter().all(|x| x.alpha == episode[0].alpha),
+                "episode {k}"
+            );
+            let a = &episode[0].alpha;
             assert_eq!(a.len(), 2);
             assert!((0.0..=1.0).contains(&a[0]) && (a[0] + a[1] - 1.0).abs() < 1e-6);
         }
@@ -1090,16 +1090,16 @@ mod tests {
             assert_ne!(pair[0], pair[1], "a new episode draws a new α");
         }
         // Without noise the action is π([s, α]).
-        for (obs, action, alpha) in t.iter().step_by(37) {
-            let input: Vec<f32> = obs.iter().chain(alpha).copied().collect();
+        for r in t.iter().step_by(37) {
+            let input: Vec<f32> = r.obs.iter().chain(&r.alpha).copied().collect();
             let mut expected = [0.0f32];
             actor.policy().act(&input, &mut expected).expect("act");
-            assert_eq!(action.as_slice(), &expected);
+            assert_eq!(r.action.as_slice(), &expected);
         }
-        assert_eq!(actor.alpha(), t[999].2.as_slice());
+        assert_eq!(actor.alpha(), t[999].alpha.as_slice());
         // Seeded: the same seed draws the same α, another seed others.
         assert_eq!(conditional_run(9, 1000).1, t);
-        assert_ne!(conditional_run(10, 1000).1[0].2, t[0].2);
+        assert_ne!(conditional_run(10, 1000).1[0].alpha, t[0].alpha);
     }
 
     #[test]
@@ -1117,7 +1117,7 @@ mod tests {
             if conditional {
                 actor = actor.with_preferences(1);
             }
-            let mut adder = CollectAlpha::default();
+            let mut adder = Collect::default();
             for _ in 0..450 {
                 actor.step(&mut env, &mut adder).expect("step");
             }
@@ -1125,6 +1125,6 @@ mod tests {
         };
         let plain = run(false);
         assert_eq!(run(true), plain);
-        assert!(plain.iter().all(|x| x.2.is_empty()));
+        assert!(plain.iter().all(|x| x.alpha.is_empty()));
     }
 }

@@ -31,7 +31,7 @@ use crate::remote::{
     latest_policy, server_lost,
 };
 use crate::safety::SafetyModels;
-use crate::{Actor, ActorError, Exploration};
+use crate::{Actor, ActorError, Exploration, LoadPolicyError};
 
 /// Longest wait on `policy-ready` before looking at the subscriber anyway: the current
 /// policy reaches a late joiner from the history, without a notification.
@@ -435,18 +435,20 @@ fn swap_in(
     }
     check_hash(layout, &update.header)?;
     if update.header.version != current.version {
-        if update.params.iter().any(|x| !x.is_finite()) {
+        match actor.load_policy(&update.params) {
+            Ok(()) => {}
             // The learner never publishes such weights: whoever did is not to be followed.
-            warn!(
-                "policy version {} refused: its weights are not finite; acting on version {} \
-                 still",
-                update.header.version, current.version
-            );
-            return Ok(true);
+            Err(e @ LoadPolicyError::NotFinite(_)) => {
+                warn!(
+                    "policy version {} refused: {e}; acting on version {} still",
+                    update.header.version, current.version
+                );
+                return Ok(true);
+            }
+            Err(e @ LoadPolicyError::Layout(_)) => {
+                return Err(RemoteError::Mismatch(format!("policy weights: {e}")));
+            }
         }
-        actor
-            .load_policy(&update.params)
-            .map_err(|e| RemoteError::Mismatch(format!("policy weights: {e}")))?;
     }
     *current = update.header;
     progress.version.store(current.version, Ordering::Relaxed);

@@ -175,14 +175,24 @@ acc = ea.EventAccumulator(sys.argv[1], size_guidance={ea.SCALARS: 0})
 acc.Reload()
 print(json.dumps({t: [[e.step, e.value] for e in acc.Scalars(t)] for t in acc.Tags()['scalars']}))
 ";
+    read_with(python, READ, &[dir.as_os_str()], "the event files' scalars")
+}
+
+/// Runs the TensorBoard reader `script` on `args` and parses the JSON it prints.
+fn read_with<T: serde::de::DeserializeOwned>(
+    python: &Path,
+    script: &str,
+    args: &[&std::ffi::OsStr],
+    what: &str,
+) -> T {
     let o = Command::new(python)
-        .args(["-c", READ])
-        .arg(dir)
+        .args(["-c", script])
+        .args(args)
         .output()
         .expect("python");
     assert!(
         o.status.success(),
-        "reading the event files: {}",
+        "reading {what}: {}",
         String::from_utf8_lossy(&o.stderr)
     );
     serde_json::from_slice(&o.stdout).expect("the reader's JSON")
@@ -238,18 +248,12 @@ text = tensor_util.make_ndarray(e.tensor_proto).item().decode()
 plugin = acc.SummaryMetadata(sys.argv[2]).plugin_data.plugin_name
 print(json.dumps([e.step, plugin, text]))
 ";
-    let o = Command::new(python)
-        .args(["-c", READ])
-        .arg(dir)
-        .arg(tag)
-        .output()
-        .expect("python");
-    assert!(
-        o.status.success(),
-        "reading the text summary: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    serde_json::from_slice(&o.stdout).expect("the reader's JSON")
+    read_with(
+        python,
+        READ,
+        &[dir.as_os_str(), tag.as_ref()],
+        "the text summary",
+    )
 }
 
 /// The event files hold `train.csv`'s columns and `metrics.csv`'s evaluations, each point

@@ -524,43 +524,78 @@ impl TrainConfig {
 
     /// Checks that cross fields and ranges make sense, naming the offending key.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let bad = |m: String| Err(ConfigError::Invalid(m));
+        self.validate_networks()?;
+        if self.steps == 0 {
+            return invalid("steps must be at least 1".into());
+        }
+        if self.eval.configurations == 0 || self.eval.every == 0 {
+            return invalid("eval.configurations and eval.every must be at least 1".into());
+        }
+        if self.objective == Objective::Vector
+            && (self.eval.preferences < 2 || self.eval.optimum_front_points < 2)
+        {
+            return invalid(format!(
+                "pareto runs need eval.preferences and eval.optimum_front_points ≥ 2, got {} \
+                 and {}",
+                self.eval.preferences, self.eval.optimum_front_points
+            ));
+        }
+        self.validate_rates()?;
+        if self.log.train_every == 0 {
+            return invalid("log.train_every must be at least 1".into());
+        }
+        if self.runtime.publish_every == 0 {
+            return invalid("runtime.publish_every must be at least 1".into());
+        }
+        let pendulum = self.problem == lcrl_physics::pendulum::PROBLEM_NAME;
+        if pendulum != (self.objective == Objective::Reward) {
+            return invalid(format!(
+                "objective {} does not apply to problem {} (pendulum has only reward; the \
+                 CEBAF problems heat, trip, multi and pareto)",
+                objective_name(self.objective),
+                self.problem
+            ));
+        }
+        // Last, so that a bad value elsewhere is named first.
+        if self.steps <= self.td3.warmup {
+            return invalid(format!(
+                "steps (--steps, {}) must exceed td3.warmup ({}): the warm-up's actions are \
+                 random and no update runs before it ends, so such a run would train nothing; \
+                 give more steps or a shorter td3.warmup",
+                self.steps, self.td3.warmup
+            ));
+        }
+        Ok(())
+    }
+
+    /// The networks' shapes and the update loop's sizes: each bounded, so that no
+    /// configuration asks for more memory or updates than a run can give.
+    fn validate_networks(&self) -> Result<(), ConfigError> {
         let t = &self.td3;
+        let c = &self.constraint;
         if t.batch_size == 0 {
-            return bad("td3.batch_size must be at least 1".into());
+            return invalid("td3.batch_size must be at least 1".into());
         }
         if t.hidden.is_empty() || t.hidden.contains(&0) {
-            return bad(format!(
+            return invalid(format!(
                 "td3.hidden must list positive layer sizes, got {:?}",
                 t.hidden
             ));
         }
         if !(0.0..=1.0).contains(&t.tau) || !(0.0..=1.0).contains(&t.gamma) {
-            return bad(format!(
+            return invalid(format!(
                 "td3.tau ({}) and td3.gamma ({}) must lie in [0, 1]",
                 t.tau, t.gamma
             ));
         }
-        if !(t.preactivation_penalty.is_finite() && t.preactivation_penalty >= 0.0) {
-            return bad(format!(
-                "td3.preactivation_penalty must be ≥ 0, got {}",
-                t.preactivation_penalty
-            ));
-        }
-        if !(self.constraint.penalty_weight.is_finite() && self.constraint.penalty_weight > 0.0) {
-            return bad(format!(
-                "constraint.penalty_weight must be a positive number, got {}",
-                self.constraint.penalty_weight
-            ));
-        }
         if !(1..=2).contains(&t.threads) {
-            return bad(format!("td3.threads must be 1 or 2, got {}", t.threads));
+            return invalid(format!("td3.threads must be 1 or 2, got {}", t.threads));
         }
         if t.policy_delay == 0 || t.updates_per_step == 0 {
-            return bad("td3.policy_delay and td3.updates_per_step must be at least 1".into());
+            return invalid("td3.policy_delay and td3.updates_per_step must be at least 1".into());
         }
         if t.updates_per_step > MAX_UPDATES_PER_STEP {
-            return bad(format!(
+            return invalid(format!(
                 "td3.updates_per_step must be at most {MAX_UPDATES_PER_STEP}, got {}: each \
                  transition would wait for that many updates",
                 t.updates_per_step
@@ -569,30 +604,47 @@ impl TrainConfig {
         // The runtime's policy header carries at most MAX_LAYERS layers, the output's
         // included; the same limit in serial mode keeps one configuration valid in both.
         if t.hidden.len() >= lcrl_proto::runtime::MAX_LAYERS {
-            return bad(format!(
+            return invalid(format!(
                 "td3.hidden has {} layers; at most {} fit the policy's wire format",
                 t.hidden.len(),
                 lcrl_proto::runtime::MAX_LAYERS - 1
             ));
         }
-        if self.steps == 0 {
-            return bad("steps must be at least 1".into());
+        if c.surrogate_hidden.is_empty() || c.surrogate_hidden.contains(&0) {
+            return invalid(format!(
+                "constraint.surrogate_hidden must list positive layer sizes, got {:?}",
+                c.surrogate_hidden
+            ));
         }
-        if self.eval.configurations == 0 || self.eval.every == 0 {
-            return bad("eval.configurations and eval.every must be at least 1".into());
+        if c.stlsq_every == 0 {
+            return invalid("constraint.stlsq_every must be at least 1".into());
         }
-        if self.objective == Objective::Vector
-            && (self.eval.preferences < 2 || self.eval.optimum_front_points < 2)
-        {
-            return bad(format!(
-                "pareto runs need eval.preferences and eval.optimum_front_points ≥ 2, got {} \
-                 and {}",
-                self.eval.preferences, self.eval.optimum_front_points
+        if t.replay_capacity < t.batch_size {
+            return invalid(format!(
+                "td3.replay_capacity ({}) must be at least td3.batch_size ({})",
+                t.replay_capacity, t.batch_size
+            ));
+        }
+        Ok(())
+    }
+
+    /// Every rate, weight, noise scale and decay: a NaN or an infinity here would train NaN
+    /// weights, and a negative one the wrong way.
+    fn validate_rates(&self) -> Result<(), ConfigError> {
+        let t = &self.td3;
+        if !(t.preactivation_penalty.is_finite() && t.preactivation_penalty >= 0.0) {
+            return invalid(format!(
+                "td3.preactivation_penalty must be ≥ 0, got {}",
+                t.preactivation_penalty
+            ));
+        }
+        if !(self.constraint.penalty_weight.is_finite() && self.constraint.penalty_weight > 0.0) {
+            return invalid(format!(
+                "constraint.penalty_weight must be a positive number, got {}",
+                self.constraint.penalty_weight
             ));
         }
         let c = &self.constraint;
-        // Every rate, weight and noise scale: a NaN or an infinity here would train NaN
-        // weights, and a negative one the wrong way.
         let positive = [
             ("td3.actor_lr", f64::from(t.actor_lr)),
             ("td3.critic_lr", f64::from(t.critic_lr)),
@@ -601,13 +653,13 @@ impl TrainConfig {
         ];
         for (key, value) in positive {
             if !(value.is_finite() && value > 0.0) {
-                return bad(format!("{key} must be a positive number, got {value}"));
+                return invalid(format!("{key} must be a positive number, got {value}"));
             }
         }
         // T_max = inf is the unconstrained pendulum (the paper's TD3 "with no energy
         // penalty"); NaN, 0 and below leave no allowed kinetic energy.
         if c.tmax.is_nan() || c.tmax <= 0.0 {
-            return bad(format!(
+            return invalid(format!(
                 "constraint.tmax must be positive (inf: no bound), got {}",
                 c.tmax
             ));
@@ -622,12 +674,12 @@ impl TrainConfig {
         ];
         for (key, value) in non_negative {
             if !(value.is_finite() && value >= 0.0) {
-                return bad(format!("{key} must be a number ≥ 0, got {value}"));
+                return invalid(format!("{key} must be a number ≥ 0, got {value}"));
             }
         }
         let decades = t.exploration_decades;
         if !exploration_decades_valid(decades) {
-            return bad(format!(
+            return invalid(format!(
                 "td3.exploration_decades must lie in [0, {MAX_EXPLORATION_DECADES}], got {decades}"
             ));
         }
@@ -637,47 +689,8 @@ impl TrainConfig {
             ("td3.exploration_decay", t.exploration_decay),
         ] {
             if !(value > 0.0 && value <= 1.0) {
-                return bad(format!("{key} must lie in (0, 1], got {value}"));
+                return invalid(format!("{key} must lie in (0, 1], got {value}"));
             }
-        }
-        if c.surrogate_hidden.is_empty() || c.surrogate_hidden.contains(&0) {
-            return bad(format!(
-                "constraint.surrogate_hidden must list positive layer sizes, got {:?}",
-                c.surrogate_hidden
-            ));
-        }
-        if c.stlsq_every == 0 {
-            return bad("constraint.stlsq_every must be at least 1".into());
-        }
-        if t.replay_capacity < t.batch_size {
-            return bad(format!(
-                "td3.replay_capacity ({}) must be at least td3.batch_size ({})",
-                t.replay_capacity, t.batch_size
-            ));
-        }
-        if self.log.train_every == 0 {
-            return bad("log.train_every must be at least 1".into());
-        }
-        if self.runtime.publish_every == 0 {
-            return bad("runtime.publish_every must be at least 1".into());
-        }
-        let pendulum = self.problem == lcrl_physics::pendulum::PROBLEM_NAME;
-        if pendulum != (self.objective == Objective::Reward) {
-            return bad(format!(
-                "objective {} does not apply to problem {} (pendulum has only reward; the \
-                 CEBAF problems heat, trip, multi and pareto)",
-                objective_name(self.objective),
-                self.problem
-            ));
-        }
-        // Last, so that a bad value elsewhere is named first.
-        if self.steps <= t.warmup {
-            return bad(format!(
-                "steps (--steps, {}) must exceed td3.warmup ({}): the warm-up's actions are \
-                 random and no update runs before it ends, so such a run would train nothing; \
-                 give more steps or a shorter td3.warmup",
-                self.steps, t.warmup
-            ));
         }
         Ok(())
     }
@@ -731,6 +744,11 @@ fn merge(mut base: toml::Table, top: toml::Table) -> toml::Table {
         }
     }
     base
+}
+
+/// A refusal naming the offending key, as [`TrainConfig::validate`] gives it.
+fn invalid(message: String) -> Result<(), ConfigError> {
+    Err(ConfigError::Invalid(message))
 }
 
 #[cfg(test)]

@@ -1360,6 +1360,7 @@ fn train_loop(
             }
             continue;
         };
+        let first_since_resume = resuming && !placement.heard.contains(&msg.actor_id);
         // Version and layout first: nothing else is read of a message of another layout.
         let view = match admission::check_form(&msg, learner.replay()) {
             Ok(view) => view,
@@ -1368,7 +1369,6 @@ fn train_loop(
                 // (its header is the same at any layout), so that the next one it sends
                 // shows no gap: the refusal counts it already.
                 if stats.registry.admits(&msg) {
-                    let first_since_resume = resuming && !placement.heard.contains(&msg.actor_id);
                     let _ = stats.arrival(
                         msg.actor_id,
                         msg.incarnation,
@@ -1385,7 +1385,6 @@ fn train_loop(
             continue;
         }
         liveness.last_heard.insert(msg.actor_id, Instant::now());
-        let first_since_resume = resuming && !placement.heard.contains(&msg.actor_id);
         if stats.arrival(
             msg.actor_id,
             msg.incarnation,

@@ -46,6 +46,8 @@ pub enum TrainError {
     Agent(#[from] lcrl_agents::AgentError),
     #[error(transparent)]
     Nn(#[from] lcrl_nn::NnError),
+    #[error("policy: {0}")]
+    Policy(#[from] lcrl_actor::LoadPolicyError),
     #[error(transparent)]
     Replay(#[from] ReplayError),
     #[error(transparent)]
