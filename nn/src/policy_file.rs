@@ -219,7 +219,40 @@ pub fn write_tensors(
         })
         .collect::<Result<Vec<_>, _>>()?;
     let meta = metadata.into_iter().collect();
-    safetensors::serialize(views, Some(meta)).map_err(|e| PolicyFileError::Write(e.to_string()))
+    let bytes = safetensors::serialize(views, Some(meta))
+        .map_err(|e| PolicyFileError::Write(e.to_string()))?;
+    Ok(with_sorted_header(bytes))
+}
+
+/// The same safetensors file with its JSON header's keys in sorted order. The crate writes
+/// the metadata from a `HashMap`, whose order changes from one process to the next, so that
+/// the same weights would give other bytes each time; sorted, a checkpoint's bytes (and its
+/// hash) depend on its content alone. The offsets are explicit, so reordering is safe; the
+/// header keeps its length (compact JSON both ways, its padding kept).
+fn with_sorted_header(mut bytes: Vec<u8>) -> Vec<u8> {
+    let Some(n) = bytes
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .map(|b| u64::from_le_bytes(b) as usize)
+    else {
+        return bytes;
+    };
+    let Some(header) = bytes.get(8..8 + n) else {
+        return bytes;
+    };
+    // serde_json's map is a BTreeMap (no preserve_order feature): parsing sorts the keys.
+    let Ok(value) = serde_json::from_slice::<serde_json::Value>(header) else {
+        return bytes;
+    };
+    let Ok(mut sorted) = serde_json::to_vec(&value) else {
+        return bytes;
+    };
+    if sorted.len() > n {
+        return bytes;
+    }
+    sorted.resize(n, b' ');
+    bytes[8..8 + n].copy_from_slice(&sorted);
+    bytes
 }
 
 /// What running a policy needs beyond its weights (the module docs list the keys).
@@ -474,6 +507,30 @@ mod tests {
             })
             .collect();
         write_tensors(&tensors, meta).unwrap()
+    }
+
+    #[test]
+    fn the_same_content_gives_the_same_bytes() {
+        let p = policy();
+        let meta: Vec<(String, String)> = card(&p)
+            .to_metadata()
+            .into_iter()
+            .chain((0..12).map(|i| (format!("key{i}"), format!("value {i}"))))
+            .collect();
+        let reversed: Vec<_> = meta.iter().rev().cloned().collect();
+        // Each write builds its metadata map anew: with the crate's order, the header's keys
+        // would come out in another order almost every time.
+        let first = bytes(&p, meta.clone());
+        for other in [bytes(&p, meta), bytes(&p, reversed)] {
+            assert!(first == other, "the same checkpoint written twice differs");
+        }
+        let file = TensorFile::from_bytes(&first, Path::new("mem")).unwrap();
+        let loaded = PolicyFile::from_tensors(&file).unwrap();
+        assert_eq!(loaded.policy.params(), p.params());
+        assert_eq!(
+            loaded.metadata.get("key7").map(String::as_str),
+            Some("value 7")
+        );
     }
 
     #[test]
