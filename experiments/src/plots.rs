@@ -981,56 +981,117 @@ fn label_of(labels: &[(f64, String)], v: f64) -> String {
         .unwrap_or_default()
 }
 
+/// Lengths given in points, as pixels of the figure being drawn.
+#[derive(Debug, Clone, Copy)]
+struct Pen {
+    /// Pixels per point.
+    pt: f64,
+}
+
+impl Pen {
+    /// A margin, tick mark, marker radius or dash: at least one pixel, so it never vanishes.
+    fn px(self, points: f64) -> u32 {
+        (points * self.pt).round().max(1.0) as u32
+    }
+
+    /// A stroke width, at least one pixel.
+    fn line(self, points: f64) -> u32 {
+        (points * self.pt).max(1.0).round() as u32
+    }
+
+    fn font(self, points: f64) -> (&'static str, f64) {
+        (FAMILY, style_size(points, self.pt))
+    }
+}
+
+/// A panel's plot area, in axis units (log10 of the values on a logarithmic axis).
+type PanelChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<Axis, Axis>>;
+/// What drawing on a panel returns: the backend's error, if any.
+type Drawn<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
+
+/// One panel, back to front: title, axes and grid, the shaded and outlined references, the
+/// series, then the reference lines.
 fn draw_panel<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     panel: &Panel,
     layout: &Layout,
     f: &FontRef<'_>,
-) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
-    let pt = layout.pt;
-    let px = |points: f64| (points * pt).round().max(1.0) as u32;
-    let font = |points: f64| (FAMILY, style_size(points, pt));
-    let (xs, ys) = (panel.x_scale, panel.y_scale);
-    let axes = panel_axes(panel, layout.cell, pt, f);
-    let (x0, x1, y0, y1) = (axes.x.lo, axes.x.hi, axes.y.lo, axes.y.hi);
+) -> Drawn<DB> {
+    let pen = Pen { pt: layout.pt };
+    let axes = panel_axes(panel, layout.cell, layout.pt, f);
     if !panel.title.is_empty() {
-        // Centred over the plot, not the cell (the y labels take the cell's left part).
-        let centre = (axes.y_area as i32 + area.dim_in_pixel().0 as i32 - axes.right as i32) / 2;
-        area.draw(&Text::new(
-            panel.title.clone(),
-            (centre, (0.15 * TITLE_PT * pt).round() as i32),
-            TextStyle::from(font(TITLE_PT)).pos(Pos::new(HPos::Center, VPos::Top)),
-        ))?;
+        draw_title(area, &panel.title, &axes, pen)?;
     }
+    let mut chart = chart_with_grid(area, axes, pen)?;
+    draw_references(&mut chart, panel, pen)?;
+    for s in &panel.series {
+        plot_series(&mut chart, s, (panel.x_scale, panel.y_scale), pen)?;
+    }
+    // Reference lines last: they stay visible where a curve converges onto them.
+    draw_ref_lines(&mut chart, &panel.ref_lines, panel.y_scale, pen)
+}
+
+/// The title, centred over the plot, not the cell (the y labels take the cell's left part).
+fn draw_title<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+    axes: &PanelAxes,
+    pen: Pen,
+) -> Drawn<DB> {
+    let centre = (axes.y_area as i32 + area.dim_in_pixel().0 as i32 - axes.right as i32) / 2;
+    area.draw(&Text::new(
+        title.to_string(),
+        (centre, (0.15 * TITLE_PT * pen.pt).round() as i32),
+        TextStyle::from(pen.font(TITLE_PT)).pos(Pos::new(HPos::Center, VPos::Top)),
+    ))
+}
+
+/// The plot area inside the margins [`panel_axes`] fitted, with its axes, tick labels,
+/// descriptions and grid drawn.
+fn chart_with_grid<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, Shift>,
+    axes: PanelAxes,
+    pen: Pen,
+) -> Result<PanelChart<'a, DB>, DrawingAreaErrorKind<DB::ErrorType>> {
     let mut chart = ChartBuilder::on(area)
         .margin_top(axes.top)
-        .margin_left(px(1.0))
+        .margin_left(pen.px(1.0))
         .margin_right(axes.right)
-        .margin_bottom(px(3.0))
+        .margin_bottom(pen.px(3.0))
         .x_label_area_size(axes.x_area)
         .y_label_area_size(axes.y_area)
         .build_cartesian_2d(axes.x, axes.y)?;
     let x_fmt = |v: &f64| label_of(&axes.x_labels, *v);
     let y_fmt = |v: &f64| label_of(&axes.y_labels, *v);
-    let line = |points: f64| (points * pt).max(1.0).round() as u32;
     chart
         .configure_mesh()
         .x_desc(&axes.x_desc)
         .y_desc(&axes.y_desc)
         .x_label_formatter(&x_fmt)
         .y_label_formatter(&y_fmt)
-        .label_style(font(TEXT_PT))
-        .axis_desc_style(font(TEXT_PT))
-        .set_all_tick_mark_size(px(2.0))
-        .axis_style(BLACK.stroke_width(line(0.6)))
-        .bold_line_style(RGBColor(225, 225, 225).stroke_width(line(0.4)))
+        .label_style(pen.font(TEXT_PT))
+        .axis_desc_style(pen.font(TEXT_PT))
+        .set_all_tick_mark_size(pen.px(2.0))
+        .axis_style(BLACK.stroke_width(pen.line(0.6)))
+        .bold_line_style(RGBColor(225, 225, 225).stroke_width(pen.line(0.4)))
         .draw()?;
+    Ok(chart)
+}
 
+/// What the series are drawn over: the shaded band, the outlined boxes and the diagonal.
+fn draw_references<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    panel: &Panel,
+    pen: Pen,
+) -> Drawn<DB> {
+    let (xs, ys) = (panel.x_scale, panel.y_scale);
+    // The axes' ends, as panel_axes fitted them.
+    let (x, y) = (chart.x_range(), chart.y_range());
     if let Some(b) = &panel.y_band {
         let (lo, hi) = (to_axis(b.low, ys), to_axis(b.high, ys));
         if lo.is_finite() && hi.is_finite() {
             chart.draw_series(std::iter::once(Rectangle::new(
-                [(x0, lo), (x1, hi)],
+                [(x.start, lo), (x.end, hi)],
                 BAND.mix(BAND_ALPHA).filled(),
             )))?;
         }
@@ -1041,115 +1102,168 @@ fn draw_panel<DB: DrawingBackend>(
         if [xa, xb, ya, yb].iter().all(|v| v.is_finite()) {
             chart.draw_series(std::iter::once(Rectangle::new(
                 [(xa, ya), (xb, yb)],
-                BOX.stroke_width(line(0.8)),
+                BOX.stroke_width(pen.line(0.8)),
             )))?;
         }
     }
     if panel.diagonal.is_some() {
-        let (lo, hi) = (x0.max(y0), x1.min(y1));
+        let (lo, hi) = (x.start.max(y.start), x.end.min(y.end));
         if lo < hi {
             chart.draw_series(LineSeries::new(
                 [(lo, lo), (hi, hi)],
-                DIAGONAL.stroke_width(line(0.6)),
+                DIAGONAL.stroke_width(pen.line(0.6)),
             ))?;
         }
     }
+    Ok(())
+}
 
-    for s in &panel.series {
-        let color = PALETTE[s.color % PALETTE.len()];
-        let pts: Vec<Point> = s
-            .points
-            .iter()
-            .filter(|p| drawable(p.x, xs) && drawable(p.y, ys))
-            .map(|p| Point {
-                x: to_axis(p.x, xs),
-                y: to_axis(p.y, ys),
-                spread: p
-                    .spread
-                    .filter(|(l, h)| drawable(*l, ys) && drawable(*h, ys))
-                    .map(|(l, h)| (to_axis(l, ys), to_axis(h, ys))),
-            })
-            .collect();
-        if pts.is_empty() {
-            continue;
-        }
-        // A line through one point draws nothing: show it as a marker instead.
-        let style = match s.style {
-            Style::Line if pts.len() < 2 => Style::Markers,
-            other => other,
-        };
-        let marker = px(1.8);
-        let error_bar = color.stroke_width(line(0.6));
-        match style {
-            Style::Line => {
-                if pts.iter().all(|p| p.spread.is_some()) {
-                    let band: Vec<(f64, f64)> = pts
-                        .iter()
-                        .filter_map(|p| p.spread.map(|(_, h)| (p.x, h)))
-                        .chain(
-                            pts.iter()
-                                .rev()
-                                .filter_map(|p| p.spread.map(|(l, _)| (p.x, l))),
-                        )
-                        .collect();
-                    chart.draw_series(std::iter::once(Polygon::new(
-                        band,
-                        color.mix(0.18).filled(),
-                    )))?;
-                }
-                chart.draw_series(LineSeries::new(
-                    pts.iter().map(|p| (p.x, p.y)),
-                    color.stroke_width(line(1.1)),
-                ))?;
-            }
-            Style::Markers => {
-                chart.draw_series(pts.iter().filter_map(|p| {
-                    p.spread
-                        .map(|(l, h)| PathElement::new(vec![(p.x, l), (p.x, h)], error_bar))
-                }))?;
-                chart.draw_series(
-                    pts.iter()
-                        .map(|p| Circle::new((p.x, p.y), marker, color.filled())),
-                )?;
-            }
-            Style::OpenMarkers => {
-                chart.draw_series(pts.iter().filter_map(|p| {
-                    p.spread
-                        .map(|(l, h)| PathElement::new(vec![(p.x, l), (p.x, h)], error_bar))
-                }))?;
-                chart
-                    .draw_series(pts.iter().map(|p| {
-                        Circle::new((p.x, p.y), px(3.2), color.stroke_width(line(0.8)))
-                    }))?;
-            }
-            Style::Front => {
-                let mut sorted = pts.clone();
-                sorted.sort_by(|a, b| a.x.total_cmp(&b.x));
-                let mut stairs = Vec::with_capacity(2 * sorted.len());
-                for (k, p) in sorted.iter().enumerate() {
-                    if k > 0 {
-                        stairs.push((p.x, sorted[k - 1].y));
-                    }
-                    stairs.push((p.x, p.y));
-                }
-                chart.draw_series(LineSeries::new(stairs, color.stroke_width(line(1.0))))?;
-                chart.draw_series(
-                    sorted
-                        .iter()
-                        .map(|p| Circle::new((p.x, p.y), marker, color.filled())),
-                )?;
-            }
-        }
+/// The series' points that can be drawn on these scales, in axis units; a spread that
+/// cannot is dropped, its point kept.
+fn axis_points(s: &Series, (xs, ys): (Scale, Scale)) -> Vec<Point> {
+    s.points
+        .iter()
+        .filter(|p| drawable(p.x, xs) && drawable(p.y, ys))
+        .map(|p| Point {
+            x: to_axis(p.x, xs),
+            y: to_axis(p.y, ys),
+            spread: p
+                .spread
+                .filter(|(l, h)| drawable(*l, ys) && drawable(*h, ys))
+                .map(|(l, h)| (to_axis(l, ys), to_axis(h, ys))),
+        })
+        .collect()
+}
+
+/// One series in its style and palette colour.
+fn plot_series<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    s: &Series,
+    scales: (Scale, Scale),
+    pen: Pen,
+) -> Drawn<DB> {
+    let pts = axis_points(s, scales);
+    if pts.is_empty() {
+        return Ok(());
     }
-    // Reference lines last: they stay visible where a curve converges onto them.
-    for r in &panel.ref_lines {
+    let color = PALETTE[s.color % PALETTE.len()];
+    // A line through one point draws nothing: show it as a marker instead.
+    let style = match s.style {
+        Style::Line if pts.len() < 2 => Style::Markers,
+        other => other,
+    };
+    match style {
+        Style::Line => draw_curve(chart, &pts, color, pen),
+        Style::Markers => {
+            draw_error_bars(chart, &pts, color, pen)?;
+            draw_dots(chart, &pts, color, pen)
+        }
+        Style::OpenMarkers => {
+            draw_error_bars(chart, &pts, color, pen)?;
+            chart.draw_series(pts.iter().map(|p| {
+                Circle::new((p.x, p.y), pen.px(3.2), color.stroke_width(pen.line(0.8)))
+            }))?;
+            Ok(())
+        }
+        Style::Front => draw_front(chart, &pts, color, pen),
+    }
+}
+
+/// A line through the points, over the band of their spreads when every point has one.
+fn draw_curve<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    pts: &[Point],
+    color: RGBColor,
+    pen: Pen,
+) -> Drawn<DB> {
+    if pts.iter().all(|p| p.spread.is_some()) {
+        // Along the tops, then back along the bottoms.
+        let band: Vec<(f64, f64)> = pts
+            .iter()
+            .filter_map(|p| p.spread.map(|(_, h)| (p.x, h)))
+            .chain(
+                pts.iter()
+                    .rev()
+                    .filter_map(|p| p.spread.map(|(l, _)| (p.x, l))),
+            )
+            .collect();
+        chart.draw_series(std::iter::once(Polygon::new(
+            band,
+            color.mix(0.18).filled(),
+        )))?;
+    }
+    chart.draw_series(LineSeries::new(
+        pts.iter().map(|p| (p.x, p.y)),
+        color.stroke_width(pen.line(1.1)),
+    ))?;
+    Ok(())
+}
+
+/// Vertical bars over the points' spreads, drawn under their markers.
+fn draw_error_bars<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    pts: &[Point],
+    color: RGBColor,
+    pen: Pen,
+) -> Drawn<DB> {
+    let style = color.stroke_width(pen.line(0.6));
+    chart.draw_series(pts.iter().filter_map(|p| {
+        p.spread
+            .map(|(l, h)| PathElement::new(vec![(p.x, l), (p.x, h)], style))
+    }))?;
+    Ok(())
+}
+
+/// Filled markers at the points.
+fn draw_dots<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    pts: &[Point],
+    color: RGBColor,
+    pen: Pen,
+) -> Drawn<DB> {
+    chart.draw_series(
+        pts.iter()
+            .map(|p| Circle::new((p.x, p.y), pen.px(1.8), color.filled())),
+    )?;
+    Ok(())
+}
+
+/// A Pareto front as a staircase in x order (both objectives minimised), with its points.
+fn draw_front<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    pts: &[Point],
+    color: RGBColor,
+    pen: Pen,
+) -> Drawn<DB> {
+    let mut sorted = pts.to_vec();
+    sorted.sort_by(|a, b| a.x.total_cmp(&b.x));
+    let mut stairs = Vec::with_capacity(2 * sorted.len());
+    for (k, p) in sorted.iter().enumerate() {
+        if k > 0 {
+            stairs.push((p.x, sorted[k - 1].y));
+        }
+        stairs.push((p.x, p.y));
+    }
+    chart.draw_series(LineSeries::new(stairs, color.stroke_width(pen.line(1.0))))?;
+    draw_dots(chart, &sorted, color, pen)
+}
+
+/// The dashed horizontal reference lines across the whole x axis.
+fn draw_ref_lines<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    lines: &[RefLine],
+    ys: Scale,
+    pen: Pen,
+) -> Drawn<DB> {
+    let x = chart.x_range();
+    for r in lines {
         let y = to_axis(r.y, ys);
         if y.is_finite() {
             chart.draw_series(DashedLineSeries::new(
-                [(x0, y), (x1, y)],
-                px(3.0),
-                px(2.0),
-                REFERENCE.stroke_width(line(0.8)),
+                [(x.start, y), (x.end, y)],
+                pen.px(3.0),
+                pen.px(2.0),
+                REFERENCE.stroke_width(pen.line(0.8)),
             ))?;
         }
     }

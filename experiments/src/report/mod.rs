@@ -130,9 +130,60 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
     }
     opts.render.validate()?;
     let out = opts.out.clone().unwrap_or_else(|| source.join("report"));
-    let mut notes = Vec::new();
-    let (entries, records, title) = if RunData::is_run_dir(source) {
-        let run = RunData::load(source)?;
+    let sources = if RunData::is_run_dir(source) {
+        Sources::run(source)?
+    } else {
+        Sources::sweep(source)?
+    };
+    std::fs::create_dir_all(&out).map_err(io(&out))?;
+
+    let mut report = Report {
+        out,
+        render: &opts.render,
+        blocks: html::summary_blocks(&SweepSummary::from_records(&sources.records)),
+        files: Vec::new(),
+        notes: sources.notes,
+    };
+    if let [only] = sources.entries.as_slice() {
+        report.blocks.extend(run_details(only));
+    }
+    let cells = cells(&sources.entries);
+    for (k, &(problem, objective)) in cells.iter().enumerate() {
+        let cell = Cell {
+            problem,
+            objective,
+            entries: sources
+                .entries
+                .iter()
+                .filter(|e| e.problem == problem && e.objective == objective)
+                .collect(),
+        };
+        report.cell_figures(&cell)?;
+        if let Some(la) = &opts.local_accuracy {
+            report.local_accuracy(&cell, la)?;
+        }
+        report.blocks.extend(equation_blocks(&cell, source));
+        // After a problem's last cell: its Pareto fronts, over every objective that has them.
+        if cells[k + 1..].iter().all(|&(p, _)| p != problem) {
+            report.pareto_fronts(problem, &sources.entries)?;
+        }
+    }
+    report.finish(source, &sources.title)
+}
+
+/// What a report is made from: the runs its figures draw, the trials its tables list, its
+/// title, and notes on what was left out.
+struct Sources {
+    entries: Vec<Entry>,
+    records: Vec<TrialRecord>,
+    title: String,
+    notes: Vec<String>,
+}
+
+impl Sources {
+    /// A run directory: its problem, objective and agent come from the run itself.
+    fn run(dir: &Path) -> Result<Self, ReportError> {
+        let run = RunData::load(dir)?;
         let problem = run.problem().unwrap_or("unknown").to_string();
         let agent = run.agent().unwrap_or_else(|| "unknown".into());
         let objective = run
@@ -144,7 +195,7 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
                 .as_ref()
                 .map(|c| lcrl_training::config::objective_name(c.objective).to_string()))
             .unwrap_or_else(|| "unknown".into());
-        let record = TrialRecord::load(&problem, &objective, &agent, 0, source)?;
+        let record = TrialRecord::load(&problem, &objective, &agent, 0, dir)?;
         let title = format!(
             "lcrl run: {} on {problem}, {objective} objective",
             agent_label(&agent)
@@ -156,13 +207,22 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
             index: 0,
             run,
         };
-        (vec![entry], vec![record], title)
-    } else {
-        let records = gather(source)?;
+        Ok(Self {
+            entries: vec![entry],
+            records: vec![record],
+            title,
+            notes: Vec::new(),
+        })
+    }
+
+    /// A sweep: every trial goes into the tables, those with a summary into the figures.
+    fn sweep(dir: &Path) -> Result<Self, ReportError> {
+        let records = gather(dir)?;
         if records.is_empty() {
-            return Err(ReportError::NotARunOrSweep(source.to_path_buf()));
+            return Err(ReportError::NotARunOrSweep(dir.to_path_buf()));
         }
         let mut entries = Vec::new();
+        let mut notes = Vec::new();
         for r in records.iter().filter(|r| r.summary.is_some()) {
             // One unreadable trial should not cost the whole sweep its report.
             match RunData::load(&r.dir) {
@@ -176,246 +236,329 @@ pub fn write_report(source: &Path, opts: &ReportOptions) -> Result<ReportOutput,
                 Err(e) => notes.push(format!("{} left out of the figures: {e}", r.dir.display())),
             }
         }
-        (entries, records, "lcrl sweep report".to_string())
-    };
-    std::fs::create_dir_all(&out).map_err(io(&out))?;
-
-    let summary = SweepSummary::from_records(&records);
-    let mut blocks = html::summary_blocks(&summary);
-    let mut files = Vec::new();
-    if let [only] = entries.as_slice() {
-        blocks.extend(run_details(only));
+        Ok(Self {
+            entries,
+            records,
+            title: "lcrl sweep report".to_string(),
+            notes,
+        })
     }
+}
 
-    // Cells (problem, objective) in the records' order, which is the tables' order.
-    let mut cells: Vec<(String, String)> = Vec::new();
-    for e in &entries {
-        let key = (e.problem.clone(), e.objective.clone());
+/// The (problem, objective) cells in the entries' order, which is the tables' order.
+fn cells(entries: &[Entry]) -> Vec<(&str, &str)> {
+    let mut cells = Vec::new();
+    for e in entries {
+        let key = (e.problem.as_str(), e.objective.as_str());
         if !cells.contains(&key) {
             cells.push(key);
         }
     }
-    let mut problems_done: Vec<String> = Vec::new();
-    for (k, (problem, objective)) in cells.iter().enumerate() {
-        let in_cell: Vec<&Entry> = entries
-            .iter()
-            .filter(|e| &e.problem == problem && &e.objective == objective)
-            .collect();
-        let mut agents: Vec<AgentRuns<'_>> = Vec::new();
-        for e in &in_cell {
-            match agents.iter_mut().find(|a| a.agent == e.agent) {
-                Some(a) => a.runs.push(&e.run),
-                None => agents.push(AgentRuns {
-                    agent: e.agent.clone(),
-                    runs: vec![&e.run],
-                }),
-            }
+    cells
+}
+
+/// One (problem, objective) cell of the report and its runs.
+struct Cell<'a> {
+    problem: &'a str,
+    objective: &'a str,
+    entries: Vec<&'a Entry>,
+}
+
+impl Cell<'_> {
+    /// The file stem of the cell's figure or table `name`.
+    fn stem(&self, name: &str) -> String {
+        stem(&[name, self.problem, self.objective])
+    }
+}
+
+/// Values grouped by agent, the agents in the order they first come.
+fn by_agent<T>(items: impl IntoIterator<Item = (String, T)>) -> Vec<(String, Vec<T>)> {
+    let mut groups: Vec<(String, Vec<T>)> = Vec::new();
+    for (agent, item) in items {
+        match groups.iter_mut().find(|(a, _)| *a == agent) {
+            Some((_, v)) => v.push(item),
+            None => groups.push((agent, vec![item])),
         }
-        blocks.push(Block::Heading(format!("{problem}, {objective} objective")));
-        let mut figure =
-            |fig: Option<Figure>, name: &str, caption: String| -> Result<(), ReportError> {
-                if let Some(fig) = fig {
-                    let s = stem(&[name, problem, objective]);
-                    files.extend(fig.write(&out, &s, &opts.render)?);
-                    blocks.push(Block::Figure {
-                        stem: s,
-                        caption: format!("{}. {caption}", fig.title),
-                    });
-                }
-                Ok(())
-            };
-        figure(
+    }
+    groups
+}
+
+/// The runs of these entries by agent, as the figures take them.
+fn agent_runs<'a>(entries: impl IntoIterator<Item = &'a Entry>) -> Vec<AgentRuns<'a>> {
+    by_agent(entries.into_iter().map(|e| (e.agent.clone(), &e.run)))
+        .into_iter()
+        .map(|(agent, runs)| AgentRuns { agent, runs })
+        .collect()
+}
+
+/// The report while it is written: the page's blocks in order, the files written so far
+/// and the notes for the page's end.
+struct Report<'a> {
+    out: PathBuf,
+    render: &'a RenderOptions,
+    blocks: Vec<Block>,
+    files: Vec<PathBuf>,
+    notes: Vec<String>,
+}
+
+impl Report<'_> {
+    /// Writes the figure, if there is one, and shows it on the page; its caption starts
+    /// with its title, which the figure itself does not draw.
+    fn figure(
+        &mut self,
+        fig: Option<Figure>,
+        stem: String,
+        caption: &str,
+    ) -> Result<(), ReportError> {
+        if let Some(fig) = fig {
+            self.files.extend(fig.write(&self.out, &stem, self.render)?);
+            self.blocks.push(Block::Figure {
+                stem,
+                caption: format!("{}. {caption}", fig.title),
+            });
+        }
+        Ok(())
+    }
+
+    /// The cell's heading and the figures drawn from its runs' logs.
+    fn cell_figures(&mut self, cell: &Cell<'_>) -> Result<(), ReportError> {
+        let (problem, objective) = (cell.problem, cell.objective);
+        let agents = agent_runs(cell.entries.iter().copied());
+        self.blocks
+            .push(Block::Heading(format!("{problem}, {objective} objective")));
+        self.figure(
             figures::training_curves(problem, objective, &agents),
-            "curves",
+            cell.stem("curves"),
             "The deterministic policy's evaluations over training (mean ± std over trials; \
              dashed: the reference optimum's heat and trip, or the optimiser's NH; shaded: the \
-             energy band)"
-                .into(),
+             energy band)",
         )?;
-        figure(
+        self.figure(
             figures::surrogate_error(problem, objective, &agents),
-            "surrogate-error",
+            cell.stem("surrogate-error"),
             "Relative error |Ô − E| / |E| of the surrogate on the evaluation configurations \
-             over training"
-                .into(),
+             over training",
         )?;
-        figure(
+        self.figure(
             figures::coefficients(problem, objective, &agents),
-            "coefficients",
+            cell.stem("coefficients"),
             "Sparse-LC-TD3's learned energy coefficients against the simulator's exact ones \
              (top: learned against exact, spurious terms at exact = 0; bottom: by term, a0, a1, \
-             … then spurious terms)"
-                .into(),
-        )?;
+             … then spurious terms)",
+        )
+    }
 
-        if let Some(la) = &opts.local_accuracy {
-            let mut studies: Vec<(String, Vec<LocalAccuracy>)> = Vec::new();
-            let mut rows: Vec<Vec<String>> = Vec::new();
-            let mut skipped: Option<String> = None;
-            for e in &in_cell {
-                let (Some(cfg), Some(ckpt)) = (&e.run.config, &e.run.checkpoint) else {
-                    skipped.get_or_insert_with(|| "no config.toml or checkpoint".into());
-                    continue;
-                };
-                match local_accuracy::local_accuracy(cfg, ckpt, la) {
-                    Ok(study) => {
-                        for record in study.records() {
-                            let mut row = vec![e.agent.clone(), e.index.to_string()];
-                            row.extend(record);
-                            rows.push(row);
-                        }
-                        match studies.iter_mut().find(|(a, _)| a == &e.agent) {
-                            Some((_, v)) => v.push(study),
-                            None => studies.push((e.agent.clone(), vec![study])),
-                        }
-                    }
-                    Err(err) => {
-                        skipped.get_or_insert_with(|| err.to_string());
-                    }
-                }
-            }
-            let csv_path = out.join(format!(
-                "{}.csv",
-                stem(&["local-accuracy", problem, objective])
+    /// The local-accuracy figure and its table, from the runs' checkpoints or, where there
+    /// are none, from an earlier report's table.
+    fn local_accuracy(
+        &mut self,
+        cell: &Cell<'_>,
+        la: &LocalAccuracyOptions,
+    ) -> Result<(), ReportError> {
+        let (problem, objective) = (cell.problem, cell.objective);
+        let csv_path = self
+            .out
+            .join(format!("{}.csv", cell.stem("local-accuracy")));
+        let mut studies = Studies::compute(&cell.entries, la);
+        // No run has its checkpoint here (results/ keeps none), but an earlier report's
+        // table does: redraw from that instead of dropping the figure.
+        if studies.by_agent.is_empty() && csv_path.is_file() {
+            studies.read_csv(&csv_path)?;
+        }
+        if let Some(why) = studies.skipped.as_ref().filter(|_| !studies.redrawn) {
+            self.notes.push(format!(
+                "{problem}, {objective}: local accuracy skipped for some runs: {why}"
             ));
-            // No run has its checkpoint here (results/ keeps none), but an earlier report's
-            // table does: redraw from that instead of dropping the figure.
-            let mut redrawn = false;
-            if studies.is_empty() && csv_path.is_file() {
-                for (agent, _, study) in LocalAccuracy::read_report_csv(&csv_path)? {
-                    match studies.iter_mut().find(|(a, _)| a == &agent) {
-                        Some((_, v)) => v.push(study),
-                        None => studies.push((agent, vec![study])),
-                    }
-                }
-                redrawn = !studies.is_empty();
-            }
-            if let Some(why) = skipped.filter(|_| !redrawn) {
-                notes.push(format!(
-                    "{problem}, {objective}: local accuracy skipped for some runs: {why}"
-                ));
-            }
-            if redrawn {
-                notes.push(format!(
-                    "{problem}, {objective}: local accuracy redrawn from {} (the runs have no \
-                     checkpoint here)",
-                    csv_path.display()
-                ));
-            }
-            if !studies.is_empty() {
-                let refs: Vec<(String, Vec<&LocalAccuracy>)> = studies
-                    .iter()
-                    .map(|(a, v)| (a.clone(), v.iter().collect()))
-                    .collect();
-                figure(
-                    figures::local_accuracy(problem, objective, &refs),
-                    "local-accuracy",
-                    format!(
-                        "Relative errors of the critic, |Q1 − R| / max(|R|, 1), and of the \
-                         surrogate, |Ô − E| / |E|, for random actions at distance δ from the \
-                         final configuration ({})",
-                        if redrawn {
-                            let n = studies
-                                .first()
-                                .and_then(|(_, v)| v.first())
-                                .and_then(|s| s.points.first())
-                                .map_or(0, |p| p.samples);
-                            format!("{n} sampled actions per δ and trial; redrawn from the table")
-                        } else {
-                            format!("{} start states × {} actions per δ", la.states, la.samples)
-                        }
-                    ),
-                )?;
-                let path = csv_path;
-                if !redrawn {
-                    let header: Vec<&str> = ["agent", "trial"]
-                        .into_iter()
-                        .chain(LocalAccuracy::CSV_HEADER.split(','))
-                        .collect();
-                    let csv = lcrl_training::metrics::csv_text(&header, rows);
-                    std::fs::write(&path, csv).map_err(io(&path))?;
-                }
-                blocks.push(Block::Link {
-                    href: path
-                        .file_name()
-                        .map(|n| n.to_string_lossy().into_owned())
-                        .unwrap_or_default(),
-                    text: "local-accuracy data (CSV)".into(),
-                });
-                files.push(path);
-            }
         }
-        for e in in_cell.iter().filter(|e| e.agent == "sparse-lc-td3") {
-            if let Some(text) = &e.run.equation_text {
-                // Relative to the source: the page names no path of this machine, so it
-                // reads the same moved or published.
-                let file = e.run.dir.join("equation.txt");
-                let shown = file
-                    .strip_prefix(source)
-                    .unwrap_or(Path::new("equation.txt"));
-                blocks.push(Block::Paragraph(format!(
-                    "Sparse-LC-TD3 equation, trial {} ({}):",
-                    e.index,
-                    shown.display()
-                )));
-                blocks.push(Block::Pre(text.clone()));
-                break;
-            }
+        if studies.redrawn {
+            self.notes.push(format!(
+                "{problem}, {objective}: local accuracy redrawn from {} (the runs have no \
+                 checkpoint here)",
+                csv_path.display()
+            ));
         }
+        if studies.by_agent.is_empty() {
+            return Ok(());
+        }
+        let refs: Vec<(String, Vec<&LocalAccuracy>)> = studies
+            .by_agent
+            .iter()
+            .map(|(a, v)| (a.clone(), v.iter().collect()))
+            .collect();
+        self.figure(
+            figures::local_accuracy(problem, objective, &refs),
+            cell.stem("local-accuracy"),
+            &format!(
+                "Relative errors of the critic, |Q1 − R| / max(|R|, 1), and of the surrogate, \
+                 |Ô − E| / |E|, for random actions at distance δ from the final configuration \
+                 ({})",
+                studies.sampling(la)
+            ),
+        )?;
+        if !studies.redrawn {
+            studies.write_csv(&csv_path)?;
+        }
+        self.blocks.push(Block::Link {
+            href: csv_path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            text: "local-accuracy data (CSV)".into(),
+        });
+        self.files.push(csv_path);
+        Ok(())
+    }
 
-        // After a problem's last cell: its Pareto fronts, over every objective that has them.
-        let last_of_problem = cells[k + 1..].iter().all(|(p, _)| p != problem);
-        if last_of_problem && !problems_done.contains(problem) {
-            problems_done.push(problem.clone());
-            let mut with_fronts: Vec<AgentRuns<'_>> = Vec::new();
-            for e in entries
+    /// The problem's Pareto fronts, from every run of it that wrote `front.csv`.
+    fn pareto_fronts(&mut self, problem: &str, entries: &[Entry]) -> Result<(), ReportError> {
+        let with_fronts = agent_runs(
+            entries
                 .iter()
-                .filter(|e| &e.problem == problem && e.run.front.is_some())
-            {
-                match with_fronts.iter_mut().find(|a| a.agent == e.agent) {
-                    Some(a) => a.runs.push(&e.run),
-                    None => with_fronts.push(AgentRuns {
-                        agent: e.agent.clone(),
-                        runs: vec![&e.run],
-                    }),
+                .filter(|e| e.problem == problem && e.run.front.is_some()),
+        );
+        let Some(fig) = figures::pareto_fronts(problem, &with_fronts) else {
+            return Ok(());
+        };
+        self.blocks
+            .push(Block::Heading(format!("{problem}: Pareto fronts")));
+        self.figure(
+            Some(fig),
+            stem(&["pareto", problem]),
+            "In-band configurations of the conditional policies over the preferences, their \
+             Pareto fronts (median-NH trial per agent), the reference optimiser's front and the \
+             box NH is measured in",
+        )
+    }
+
+    /// The notes, then `index.html`.
+    fn finish(mut self, source: &Path, title: &str) -> Result<ReportOutput, ReportError> {
+        if !self.notes.is_empty() {
+            self.blocks.push(Block::Heading("Notes".into()));
+            for n in &self.notes {
+                self.blocks.push(Block::Paragraph(n.clone()));
+            }
+        }
+        let index = self.out.join("index.html");
+        // The source by its name alone, not its absolute path (see `equation_blocks`).
+        let source_name = source
+            .canonicalize()
+            .ok()
+            .and_then(|p| p.file_name().map(std::path::PathBuf::from))
+            .unwrap_or_else(|| source.to_path_buf());
+        std::fs::write(&index, html::page(title, &source_name, &self.blocks))
+            .map_err(io(&index))?;
+        Ok(ReportOutput {
+            dir: self.out,
+            index,
+            files: self.files,
+            notes: self.notes,
+        })
+    }
+}
+
+/// The local-accuracy studies of a cell's runs.
+struct Studies {
+    /// By agent, in the runs' order.
+    by_agent: Vec<(String, Vec<LocalAccuracy>)>,
+    /// The report's table: agent, trial, then the study's columns.
+    rows: Vec<Vec<String>>,
+    /// Why some run has no study (the first reason met).
+    skipped: Option<String>,
+    /// Whether the studies were read back from an earlier report's table.
+    redrawn: bool,
+}
+
+impl Studies {
+    /// Runs the study for every run that kept its configuration and checkpoint.
+    fn compute(entries: &[&Entry], la: &LocalAccuracyOptions) -> Self {
+        let mut done = Vec::new();
+        let mut rows = Vec::new();
+        let mut skipped = None;
+        for e in entries {
+            let (Some(cfg), Some(ckpt)) = (&e.run.config, &e.run.checkpoint) else {
+                skipped.get_or_insert_with(|| "no config.toml or checkpoint".into());
+                continue;
+            };
+            match local_accuracy::local_accuracy(cfg, ckpt, la) {
+                Ok(study) => {
+                    for record in study.records() {
+                        let mut row = vec![e.agent.clone(), e.index.to_string()];
+                        row.extend(record);
+                        rows.push(row);
+                    }
+                    done.push((e.agent.clone(), study));
+                }
+                Err(err) => {
+                    skipped.get_or_insert_with(|| err.to_string());
                 }
             }
-            if let Some(fig) = figures::pareto_fronts(problem, &with_fronts) {
-                let s = stem(&["pareto", problem]);
-                files.extend(fig.write(&out, &s, &opts.render)?);
-                blocks.push(Block::Heading(format!("{problem}: Pareto fronts")));
-                blocks.push(Block::Figure {
-                    stem: s,
-                    caption: format!(
-                        "{}. In-band configurations of the conditional policies over the \
-                         preferences, their Pareto fronts (median-NH trial per agent), the \
-                         reference optimiser's front and the box NH is measured in",
-                        fig.title
-                    ),
-                });
-            }
+        }
+        Self {
+            by_agent: by_agent(done),
+            rows,
+            skipped,
+            redrawn: false,
         }
     }
-    if !notes.is_empty() {
-        blocks.push(Block::Heading("Notes".into()));
-        for n in &notes {
-            blocks.push(Block::Paragraph(n.clone()));
+
+    /// Takes the studies from an earlier report's table instead.
+    fn read_csv(&mut self, path: &Path) -> Result<(), ReportError> {
+        let read = LocalAccuracy::read_report_csv(path)?;
+        self.by_agent = by_agent(read.into_iter().map(|(agent, _, study)| (agent, study)));
+        self.redrawn = !self.by_agent.is_empty();
+        Ok(())
+    }
+
+    /// How many actions the studies sampled, for the figure's caption.
+    fn sampling(&self, la: &LocalAccuracyOptions) -> String {
+        if self.redrawn {
+            let n = self
+                .by_agent
+                .first()
+                .and_then(|(_, v)| v.first())
+                .and_then(|s| s.points.first())
+                .map_or(0, |p| p.samples);
+            format!("{n} sampled actions per δ and trial; redrawn from the table")
+        } else {
+            format!("{} start states × {} actions per δ", la.states, la.samples)
         }
     }
-    let index = out.join("index.html");
-    // The source by its name alone, not its absolute path (see above).
-    let source_name = source
-        .canonicalize()
-        .ok()
-        .and_then(|p| p.file_name().map(std::path::PathBuf::from))
-        .unwrap_or_else(|| source.to_path_buf());
-    std::fs::write(&index, html::page(&title, &source_name, &blocks)).map_err(io(&index))?;
-    Ok(ReportOutput {
-        dir: out,
-        index,
-        files,
-        notes,
-    })
+
+    /// The table, in the columns [`LocalAccuracy::read_report_csv`] reads back.
+    fn write_csv(&self, path: &Path) -> Result<(), ReportError> {
+        let header: Vec<&str> = ["agent", "trial"]
+            .into_iter()
+            .chain(LocalAccuracy::CSV_HEADER.split(','))
+            .collect();
+        let csv = lcrl_training::metrics::csv_text(&header, &self.rows);
+        std::fs::write(path, csv).map_err(io(path))
+    }
+}
+
+/// Sparse-LC-TD3's learned equation, from the cell's first trial that wrote one.
+fn equation_blocks(cell: &Cell<'_>, source: &Path) -> Vec<Block> {
+    let Some((e, text)) = cell
+        .entries
+        .iter()
+        .filter(|e| e.agent == "sparse-lc-td3")
+        .find_map(|e| Some((e, e.run.equation_text.as_ref()?)))
+    else {
+        return Vec::new();
+    };
+    // Relative to the source: the page names no path of this machine, so it reads the
+    // same moved or published.
+    let file = e.run.dir.join("equation.txt");
+    let shown = file
+        .strip_prefix(source)
+        .unwrap_or(Path::new("equation.txt"));
+    vec![
+        Block::Paragraph(format!(
+            "Sparse-LC-TD3 equation, trial {} ({}):",
+            e.index,
+            shown.display()
+        )),
+        Block::Pre(text.clone()),
+    ]
 }
 
 /// A single run's numbers beyond the summary table.
