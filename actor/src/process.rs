@@ -19,6 +19,8 @@ use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use lcrl_nn::Layout;
+use lcrl_proto::iceoryx2::prelude::{Node, ipc::Service as Ipc};
+use lcrl_proto::iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use lcrl_proto::register;
 use lcrl_proto::runtime::{self, PolicyHeader, RuntimeServiceNames, StepLimit, per_actor_seed};
 use lcrl_proto::wake::{AsyncListener, terminated};
@@ -515,155 +517,232 @@ fn step_loop(
     progress: &StepStatus,
     termination: Termination,
 ) -> Result<u64, RemoteError> {
-    let run = &o.run;
-    let policy = first.policy()?;
-    let layout = policy.layout().clone();
-    // This thread's own node for the registration and the transition ports.
-    let names = RuntimeServiceNames::new(run);
-    let node = runtime::run_node(run)?;
-    // Registered before anything else: the learner refuses a sender without a token, and
-    // its answer holds the run's seeds and exploration schedule.
-    let registration = match register::register(
-        &node,
-        &names,
-        run.as_str(),
-        o.actor_id,
-        o.incarnation,
-        o.timeout,
-        || !termination.requested() && mailbox.stopped().is_none() && !mailbox.has_final(),
-    ) {
-        Ok(registration) => registration,
-        // Stopped, or training ended before the learner answered (it serves registrations
-        // only while it trains).
-        Err(_) if termination.requested() || mailbox.stopped().is_some() || mailbox.has_final() => {
-            return Ok(0);
-        }
-        Err(e) => return Err(e.into()),
+    let Some(mut t) = Stepper::join(o, first, mailbox, progress, termination)? else {
+        return Ok(0);
     };
-    let settings = registration.settings;
-    let alpha_dim = if settings.preferences > 1 {
-        settings.preferences as usize
-    } else {
-        0
-    };
-    let (actor_base, env_base) = match o.seed {
-        Some(s) => (s, s),
-        None => (settings.actor_seed, settings.env_seed),
-    };
-    let mut env = RemoteEnv::connect(
-        run,
-        &o.problem,
-        o.actor_id,
-        o.timeout,
-        per_actor_seed(env_base, o.actor_id),
-    )?;
-    // On a protected machine a move the interlock stops on the way still yields the
-    // transition of the setting it reached.
-    env.keep_stopped_ramps();
-    progress.set_env(EnvState::Connected);
-    {
-        use lcrl_physics::Env;
-        let spec = env.spec();
-        if spec.obs_dim + alpha_dim != layout.input_dim() || spec.action_dim != layout.output_dim()
-        {
-            return Err(RemoteError::Mismatch(format!(
-                "env-server {} has obs_dim {} (+{alpha_dim} preference weights) and action_dim {}, \
-                 the learner's policy ({layout}) takes {} inputs and gives {} outputs",
-                spec.problem,
-                spec.obs_dim,
-                spec.action_dim,
-                layout.input_dim(),
-                layout.output_dim()
-            )));
-        }
-    }
-    let exploration = Exploration {
-        warmup: settings.warmup,
-        sigma: settings.sigma,
-        decay: settings.decay,
-        decay_every: settings.decay_every,
-        decades: settings.decades,
-    };
-    let mut actor = Actor::new(policy, exploration, per_actor_seed(actor_base, o.actor_id))
-        .with_preferences(settings.preferences as usize);
-    // Under an energy interlock, each target is first projected onto the band the agent's
-    // own model predicts (once the learner has sent one).
-    let (obs_dim, action_dim) = (env.info().obs_dim, env.info().action_dim);
-    let interlocked = env.info().protection.energy_interlock_margin.is_some();
-    let mut safety_models = match o.safety_filter && interlocked {
-        true => Some(SafetyModels::subscribe(&node, &names)?),
-        false => None,
-    };
-    if interlocked {
-        actor.set_local_warmup(Some(local_warmup_radius(env.info())));
-    }
-    actor.set_ramp_transitions(o.ramp_transitions);
-    let transitions = runtime::transition_service(&node, &names)?;
-    let publisher = runtime::transition_publisher(&transitions)?;
-    let notifier = runtime::notifier(&node, &names.transitions_ready)?;
-    let token = registration.token;
-    let mut adder = PublishAdder::new(publisher, notifier, o.actor_id, o.incarnation, token);
-    let mut current = first.header;
-    info!(
-        "actor {} (incarnation {:#018x}) joined run {run} at policy version {} (lockstep: {})",
-        o.actor_id, o.incarnation, current.version, o.lockstep
-    );
-
-    // The steps the learner still wants from this actor (its grant of the run's budget).
-    let mut allowance = Allowance::new(&current, o.actor_id, o.incarnation, actor.steps());
-    // Requests the env-server refused in a row.
-    let mut refusals = 0u32;
-    // MachineFault answers in a row, and when the first of them came.
-    let mut faults: Option<(u32, Instant)> = None;
     loop {
         if termination.requested() || mailbox.stopped().is_some() {
-            return Ok(actor.steps());
+            return Ok(t.actor.steps());
         }
         // The newest policy before each step, also after a step that failed (a machine
         // fault waited out): its grant may have been withdrawn meanwhile.
         if !o.lockstep
             && let Some(update) = mailbox.take()
+            && !t.follow(&update)?
         {
-            if !swap_in(&mut actor, &layout, &mut current, &update, progress)? {
-                return Ok(actor.steps());
-            }
-            allowance = Allowance::new(&update.header, o.actor_id, o.incarnation, actor.steps());
+            return Ok(t.actor.steps());
         }
-        // At its share of the step budget the actor waits for the learner: for the end of
-        // training, or a header that wants more (the learner's other transitions fell short).
-        if allowance.reached(actor.steps(), adder.sent) {
-            debug!(
-                "actor {}: at its share of the run's step budget ({:?}, {} sent); waiting for \
-                 the learner",
-                o.actor_id, allowance.limit, adder.sent
-            );
-            match mailbox.wait_for(None, |_| true) {
-                Wake::Policy(update) => {
-                    if !swap_in(&mut actor, &layout, &mut current, &update, progress)? {
-                        return Ok(actor.steps());
-                    }
-                    allowance =
-                        Allowance::new(&update.header, o.actor_id, o.incarnation, actor.steps());
-                }
-                Wake::Stop(_) => return Ok(actor.steps()),
-                Wake::TimedOut => {}
+        let flow = if t.allowance.reached(t.actor.steps(), t.adder.sent) {
+            t.wait_for_more_steps()?
+        } else {
+            match t.step()? {
+                Flow::Next => t.deliver()?,
+                other => other,
             }
-            continue;
+        };
+        if flow == Flow::Stop {
+            return Ok(t.actor.steps());
         }
-        take_safety_model(
-            &mut actor,
-            safety_models.as_mut(),
-            (obs_dim, action_dim),
+    }
+}
+
+/// What a phase of the step loop leads to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Flow {
+    /// The step went through: deliver its transition.
+    Next,
+    /// Back to the loop's top (the next step, or a wait for the learner).
+    Again,
+    /// Training ended or a stop was requested.
+    Stop,
+}
+
+/// The step thread's state once it has joined the run: its actor, machine, transition
+/// port and place in the step budget.
+struct Stepper<'a> {
+    o: &'a ActorOptions,
+    mailbox: &'a Mailbox,
+    progress: &'a StepStatus,
+    termination: Termination,
+    layout: Layout,
+    actor: Actor,
+    env: RemoteEnv,
+    adder: PublishAdder,
+    current: PolicyHeader,
+    /// The steps the learner still wants from this actor (its grant of the run's budget).
+    allowance: Allowance,
+    /// Requests the env-server refused in a row.
+    refusals: u32,
+    /// MachineFault answers in a row, and when the first of them came.
+    faults: Option<(u32, Instant)>,
+    safety_models: Option<SafetyModels>,
+    warmup: u64,
+    dims: (usize, usize),
+    // Fields drop in order: the ports before the node that made them.
+    _transitions: PubSubFactory<Ipc, runtime::TransitionMsg, ()>,
+    _node: Node<Ipc>,
+}
+
+impl<'a> Stepper<'a> {
+    /// Registers with the learner, connects to the env-server and builds the actor;
+    /// `None` when training ended or a stop came first.
+    fn join(
+        o: &'a ActorOptions,
+        first: &PolicyUpdate,
+        mailbox: &'a Mailbox,
+        progress: &'a StepStatus,
+        termination: Termination,
+    ) -> Result<Option<Self>, RemoteError> {
+        let run = &o.run;
+        let policy = first.policy()?;
+        let layout = policy.layout().clone();
+        // This thread's own node for the registration and the transition ports.
+        let names = RuntimeServiceNames::new(run);
+        let node = runtime::run_node(run)?;
+        let done = || termination.requested() || mailbox.stopped().is_some() || mailbox.has_final();
+        // Registered before anything else: the learner refuses a sender without a token,
+        // and its answer holds the run's seeds and exploration schedule.
+        let registration = match register::register(
+            &node,
+            &names,
+            run.as_str(),
             o.actor_id,
+            o.incarnation,
+            o.timeout,
+            || !done(),
+        ) {
+            Ok(registration) => registration,
+            // Stopped, or training ended before the learner answered (it serves
+            // registrations only while it trains).
+            Err(_) if done() => return Ok(None),
+            Err(e) => return Err(e.into()),
+        };
+        let settings = registration.settings;
+        let (actor_base, env_base) = match o.seed {
+            Some(s) => (s, s),
+            None => (settings.actor_seed, settings.env_seed),
+        };
+        let mut env = RemoteEnv::connect(
+            run,
+            &o.problem,
+            o.actor_id,
+            o.timeout,
+            per_actor_seed(env_base, o.actor_id),
         )?;
-        progress.filtered.store(actor.filtered(), Ordering::Relaxed);
+        // On a protected machine a move the interlock stops on the way still yields the
+        // transition of the setting it reached.
+        env.keep_stopped_ramps();
+        progress.set_env(EnvState::Connected);
+        check_policy_fits(&env, &layout, settings.preferences)?;
+        let exploration = Exploration {
+            warmup: settings.warmup,
+            sigma: settings.sigma,
+            decay: settings.decay,
+            decay_every: settings.decay_every,
+            decades: settings.decades,
+        };
+        let mut actor = Actor::new(policy, exploration, per_actor_seed(actor_base, o.actor_id))
+            .with_preferences(settings.preferences as usize);
+        // Under an energy interlock, each target is first projected onto the band the
+        // agent's own model predicts (once the learner has sent one).
+        let dims = (env.info().obs_dim, env.info().action_dim);
+        let interlocked = env.info().protection.energy_interlock_margin.is_some();
+        let safety_models = match o.safety_filter && interlocked {
+            true => Some(SafetyModels::subscribe(&node, &names)?),
+            false => None,
+        };
+        if interlocked {
+            actor.set_local_warmup(Some(local_warmup_radius(env.info())));
+        }
+        actor.set_ramp_transitions(o.ramp_transitions);
+        let transitions = runtime::transition_service(&node, &names)?;
+        let publisher = runtime::transition_publisher(&transitions)?;
+        let notifier = runtime::notifier(&node, &names.transitions_ready)?;
+        let token = registration.token;
+        let adder = PublishAdder::new(publisher, notifier, o.actor_id, o.incarnation, token);
+        let current = first.header;
+        info!(
+            "actor {} (incarnation {:#018x}) joined run {run} at policy version {} (lockstep: {})",
+            o.actor_id, o.incarnation, current.version, o.lockstep
+        );
+        let allowance = Allowance::new(&current, o.actor_id, o.incarnation, actor.steps());
+        Ok(Some(Self {
+            o,
+            mailbox,
+            progress,
+            termination,
+            layout,
+            actor,
+            env,
+            adder,
+            current,
+            allowance,
+            refusals: 0,
+            faults: None,
+            safety_models,
+            warmup: exploration.warmup,
+            dims,
+            _transitions: transitions,
+            _node: node,
+        }))
+    }
+
+    /// Swap in `update`'s weights and take its grant; false for the learner's final policy.
+    fn follow(&mut self, update: &PolicyUpdate) -> Result<bool, RemoteError> {
+        if !swap_in(
+            &mut self.actor,
+            &self.layout,
+            &mut self.current,
+            update,
+            self.progress,
+        )? {
+            return Ok(false);
+        }
+        let o = self.o;
+        self.allowance = Allowance::new(
+            &update.header,
+            o.actor_id,
+            o.incarnation,
+            self.actor.steps(),
+        );
+        Ok(true)
+    }
+
+    /// At its share of the step budget the actor waits for the learner: for the end of
+    /// training, or a header that wants more (the learner's other transitions fell short).
+    fn wait_for_more_steps(&mut self) -> Result<Flow, RemoteError> {
+        debug!(
+            "actor {}: at its share of the run's step budget ({:?}, {} sent); waiting for \
+             the learner",
+            self.o.actor_id, self.allowance.limit, self.adder.sent
+        );
+        match self.mailbox.wait_for(None, |_| true) {
+            Wake::Policy(update) if !self.follow(&update)? => Ok(Flow::Stop),
+            Wake::Policy(_) | Wake::TimedOut => Ok(Flow::Again),
+            Wake::Stop(_) => Ok(Flow::Stop),
+        }
+    }
+
+    /// One step of the actor on the machine, with the interlock trips it caused counted; a
+    /// failed one is handled by [`Stepper::after_failure`].
+    fn step(&mut self) -> Result<Flow, RemoteError> {
+        let progress = self.progress;
+        take_safety_model(
+            &mut self.actor,
+            self.safety_models.as_mut(),
+            self.dims,
+            self.o.actor_id,
+        )?;
+        progress
+            .filtered
+            .store(self.actor.filtered(), Ordering::Relaxed);
         // The warm-up's random actions are the first `warmup` steps' (`Actor::step`).
-        let after_warmup = actor.steps() >= exploration.warmup;
-        let trips_before = env.interlock_trips();
+        let after_warmup = self.actor.steps() >= self.warmup;
+        let trips_before = self.env.interlock_trips();
         progress.begin(&progress.round_trip);
-        let stepped = actor.step(&mut env, &mut adder);
+        let stepped = self.actor.step(&mut self.env, &mut self.adder);
         progress.end(&progress.round_trip);
-        let tripped = env.interlock_trips() - trips_before;
+        let tripped = self.env.interlock_trips() - trips_before;
         progress.trips.fetch_add(tripped, Ordering::Relaxed);
         if after_warmup {
             progress
@@ -671,166 +750,222 @@ fn step_loop(
                 .fetch_add(tripped, Ordering::Relaxed);
         }
         if let Err(e) = stepped {
-            // A failed round trip (of the reset or the step) carries the connection's own
-            // error; anything else ends the actor.
-            let cause = match e {
-                ActorError::Adder(e) => return Err(e),
-                ActorError::Env(e) => match into_client_error(e) {
-                    Ok(cause) => cause,
-                    Err(e) => return Err(RemoteError::Mismatch(format!("environment: {e}"))),
-                },
-                ActorError::Policy(e) => return Err(RemoteError::Mismatch(e.to_string())),
-                ActorError::Safety(e) => return Err(RemoteError::Mismatch(e.to_string())),
-            };
-            match cause {
-                cause if server_lost(&cause) => {
-                    match wait_for_env_server(
-                        o,
-                        &mut env,
-                        cause,
-                        (&mut actor, &layout, &mut current),
-                        adder.sent,
-                        mailbox,
-                        progress,
-                        termination,
-                    )? {
-                        Resume::Resumed => continue,
-                        Resume::Ended => return Ok(actor.steps()),
-                    }
-                }
-                // The machine cannot be driven now (a stuck cavity, a lost IOC behind the
-                // env-server): wait for it as for a lost env-server, rather than spend the
-                // refusal budget meant for bad requests.
-                cause @ ClientError::Refused {
-                    status: Status::MachineFault,
-                    ..
-                } => {
-                    let (count, since) = faults.get_or_insert((0, Instant::now()));
-                    *count += 1;
-                    if let Some(wait) = o.env_wait
-                        && since.elapsed() > wait
-                    {
-                        return Err(RemoteError::MachineFaults {
-                            actor_id: o.actor_id,
-                            count: *count,
-                            seconds: since.elapsed().as_secs_f64(),
-                            last: Box::new(cause),
-                        });
-                    }
-                    if count.is_power_of_two() {
-                        warn!(
-                            "actor {}: {cause} ({count} in a row, for {:.1} s); waiting for the \
-                             machine, then resetting",
-                            o.actor_id,
-                            since.elapsed().as_secs_f64()
-                        );
-                    }
-                    progress.set_env(EnvState::Waiting);
-                    let pause = crate::remote::fault_pause(*count);
-                    match mailbox.wait_for(Some(pause), |_| false) {
-                        // Only a stop or the final policy wakes it: training is over.
-                        Wake::Stop(_) | Wake::Policy(_) => return Ok(actor.steps()),
-                        Wake::TimedOut => continue,
-                    }
-                }
-                // The move asked for left the band: the server undid it and the machine is
-                // fine. Not a fault to wait out, nor a bad request: exploration (a warm-up's
-                // random action) meets the interlock; the next episode starts at once, and
-                // the move leaves no transition.
-                cause @ ClientError::Refused {
-                    status: Status::InterlockTripped,
-                    ..
-                } => {
-                    let trips = progress.trips.load(Ordering::Relaxed);
-                    if trips.is_power_of_two() {
-                        info!(
-                            "actor {}: {cause} ({trips} interlock trips so far); starting the \
-                             next episode where the machine stands",
-                            o.actor_id
-                        );
-                    }
-                    continue;
-                }
-                cause @ ClientError::Refused { status, .. } if refusal_passes(status) => {
-                    refusals += 1;
-                    if refusals >= o.max_refusals {
-                        return Err(RemoteError::Refusals {
-                            actor_id: o.actor_id,
-                            count: refusals,
-                            last: Box::new(cause),
-                        });
-                    }
-                    // The failed step took the episode with it: the next one resets.
-                    warn!(
-                        "actor {}: {cause} ({refusals} in a row, giving up at {}); nothing \
-                         was applied; resetting and carrying on",
-                        o.actor_id, o.max_refusals
-                    );
-                    continue;
-                }
-                cause => return Err(cause.into()),
-            }
+            return self.after_failure(e);
         }
-        refusals = 0;
-        if let Some((count, since)) = faults.take() {
+        self.refusals = 0;
+        if let Some((count, since)) = self.faults.take() {
             info!(
                 "actor {}: the machine answers again after {count} faults in {:.1} s",
-                o.actor_id,
+                self.o.actor_id,
                 since.elapsed().as_secs_f64()
             );
             progress.set_env(EnvState::Connected);
         }
-        progress.steps.store(actor.steps(), Ordering::Relaxed);
-        // No learner took the transition (none yet, restarting, or finished), or a signal
-        // interrupted its send (SIGSTOP/SIGCONT, say): retry it until one does, until the
-        // end of training or until SIGINT/SIGTERM.
-        if adder.has_pending() {
-            progress.begin(&progress.pending);
-        }
-        while adder.has_pending() {
-            let before = progress
-                .interrupted
-                .swap(adder.interrupted, Ordering::Relaxed);
-            if before == 0 && adder.interrupted > 0 {
-                info!(
-                    "actor {}: a signal interrupted sending transition {}; retrying it (the \
-                     status line counts further ones)",
-                    o.actor_id,
-                    adder.sent + 1
+        progress.steps.store(self.actor.steps(), Ordering::Relaxed);
+        Ok(Flow::Next)
+    }
+
+    /// After a failed step: wait for a lost env-server or a machine fault, start the next
+    /// episode after an interlock trip or a passing refusal, or end the actor.
+    fn after_failure(&mut self, e: ActorError<RemoteError>) -> Result<Flow, RemoteError> {
+        let o = self.o;
+        // A failed round trip (of the reset or the step) carries the connection's own
+        // error; anything else ends the actor.
+        let cause = match e {
+            ActorError::Adder(e) => return Err(e),
+            ActorError::Env(e) => match into_client_error(e) {
+                Ok(cause) => cause,
+                Err(e) => return Err(RemoteError::Mismatch(format!("environment: {e}"))),
+            },
+            ActorError::Policy(e) => return Err(RemoteError::Mismatch(e.to_string())),
+            ActorError::Safety(e) => return Err(RemoteError::Mismatch(e.to_string())),
+        };
+        match cause {
+            cause if server_lost(&cause) => {
+                let resume = wait_for_env_server(
+                    o,
+                    &mut self.env,
+                    cause,
+                    (&mut self.actor, &self.layout, &mut self.current),
+                    self.adder.sent,
+                    self.mailbox,
+                    self.progress,
+                    self.termination,
+                )?;
+                Ok(match resume {
+                    Resume::Resumed => Flow::Again,
+                    Resume::Ended => Flow::Stop,
+                })
+            }
+            // The machine cannot be driven now (a stuck cavity, a lost IOC behind the
+            // env-server): wait for it as for a lost env-server, rather than spend the
+            // refusal budget meant for bad requests.
+            cause @ ClientError::Refused {
+                status: Status::MachineFault,
+                ..
+            } => self.wait_out_fault(cause),
+            // The move asked for left the band: the server undid it and the machine is
+            // fine. Not a fault to wait out, nor a bad request: exploration (a warm-up's
+            // random action) meets the interlock; the next episode starts at once, and the
+            // move leaves no transition.
+            cause @ ClientError::Refused {
+                status: Status::InterlockTripped,
+                ..
+            } => {
+                let trips = self.progress.trips.load(Ordering::Relaxed);
+                if trips.is_power_of_two() {
+                    info!(
+                        "actor {}: {cause} ({trips} interlock trips so far); starting the \
+                         next episode where the machine stands",
+                        o.actor_id
+                    );
+                }
+                Ok(Flow::Again)
+            }
+            cause @ ClientError::Refused { status, .. } if refusal_passes(status) => {
+                self.refusals += 1;
+                if self.refusals >= o.max_refusals {
+                    return Err(RemoteError::Refusals {
+                        actor_id: o.actor_id,
+                        count: self.refusals,
+                        last: Box::new(cause),
+                    });
+                }
+                // The failed step took the episode with it: the next one resets.
+                warn!(
+                    "actor {}: {cause} ({} in a row, giving up at {}); nothing was applied; \
+                     resetting and carrying on",
+                    o.actor_id, self.refusals, o.max_refusals
                 );
+                Ok(Flow::Again)
             }
-            if termination.requested() {
-                return Ok(actor.steps());
-            }
-            match mailbox.wait_for(Some(RETRY_PENDING), |_| false) {
-                // Only a final policy is accepted here.
-                Wake::Stop(_) | Wake::Policy(_) => return Ok(actor.steps()),
-                Wake::TimedOut => {}
-            }
-            adder.retry_pending()?;
+            cause => Err(cause.into()),
         }
-        progress.end(&progress.pending);
-        progress.sent.store(adder.sent, Ordering::Relaxed);
-        let sent = adder.sent;
-        let update = if o.lockstep {
+    }
+
+    /// A MachineFault answer: pause (longer the more in a row) and try again, until
+    /// `--env-wait-s` has passed since the first.
+    fn wait_out_fault(&mut self, cause: ClientError) -> Result<Flow, RemoteError> {
+        let o = self.o;
+        let (count, since) = self.faults.get_or_insert((0, Instant::now()));
+        *count += 1;
+        if let Some(wait) = o.env_wait
+            && since.elapsed() > wait
+        {
+            return Err(RemoteError::MachineFaults {
+                actor_id: o.actor_id,
+                count: *count,
+                seconds: since.elapsed().as_secs_f64(),
+                last: Box::new(cause),
+            });
+        }
+        if count.is_power_of_two() {
+            warn!(
+                "actor {}: {cause} ({count} in a row, for {:.1} s); waiting for the machine, \
+                 then resetting",
+                o.actor_id,
+                since.elapsed().as_secs_f64()
+            );
+        }
+        self.progress.set_env(EnvState::Waiting);
+        let pause = crate::remote::fault_pause(*count);
+        match self.mailbox.wait_for(Some(pause), |_| false) {
+            // Only a stop or the final policy wakes it: training is over.
+            Wake::Stop(_) | Wake::Policy(_) => Ok(Flow::Stop),
+            Wake::TimedOut => Ok(Flow::Again),
+        }
+    }
+
+    /// The step's transition delivered, then the policy to act with next: in lockstep the
+    /// one accounting for it, else the newest there is.
+    fn deliver(&mut self) -> Result<Flow, RemoteError> {
+        if self.send_pending()? == Flow::Stop {
+            return Ok(Flow::Stop);
+        }
+        let progress = self.progress;
+        progress.sent.store(self.adder.sent, Ordering::Relaxed);
+        let sent = self.adder.sent;
+        let update = if self.o.lockstep {
             progress.begin(&progress.lockstep_wait);
-            let wake = mailbox.wait_for(None, |u| u.header.transitions >= sent);
+            let wake = self
+                .mailbox
+                .wait_for(None, |u| u.header.transitions >= sent);
             progress.end(&progress.lockstep_wait);
             match wake {
                 Wake::Policy(u) => Some(u),
-                Wake::Stop(_) => return Ok(actor.steps()),
+                Wake::Stop(_) => return Ok(Flow::Stop),
                 Wake::TimedOut => None,
             }
         } else {
-            mailbox.take()
+            self.mailbox.take()
         };
-        if let Some(update) = update {
-            if !swap_in(&mut actor, &layout, &mut current, &update, progress)? {
-                return Ok(actor.steps());
-            }
-            allowance = Allowance::new(&update.header, o.actor_id, o.incarnation, actor.steps());
+        match update {
+            Some(update) if !self.follow(&update)? => Ok(Flow::Stop),
+            _ => Ok(Flow::Again),
         }
     }
+
+    /// No learner took the transition (none yet, restarting, or finished), or a signal
+    /// interrupted its send (SIGSTOP/SIGCONT, say): retry it until one does, until the end
+    /// of training or until SIGINT/SIGTERM.
+    fn send_pending(&mut self) -> Result<Flow, RemoteError> {
+        let progress = self.progress;
+        if self.adder.has_pending() {
+            progress.begin(&progress.pending);
+        }
+        while self.adder.has_pending() {
+            let before = progress
+                .interrupted
+                .swap(self.adder.interrupted, Ordering::Relaxed);
+            if before == 0 && self.adder.interrupted > 0 {
+                info!(
+                    "actor {}: a signal interrupted sending transition {}; retrying it (the \
+                     status line counts further ones)",
+                    self.o.actor_id,
+                    self.adder.sent + 1
+                );
+            }
+            if self.termination.requested() {
+                return Ok(Flow::Stop);
+            }
+            match self.mailbox.wait_for(Some(RETRY_PENDING), |_| false) {
+                // Only a final policy is accepted here.
+                Wake::Stop(_) | Wake::Policy(_) => return Ok(Flow::Stop),
+                Wake::TimedOut => {}
+            }
+            self.adder.retry_pending()?;
+        }
+        progress.end(&progress.pending);
+        Ok(Flow::Next)
+    }
+}
+
+/// Refuses an env-server whose observations (with the `preferences` weights of a Pareto
+/// policy) or actions do not fit the learner's policy.
+fn check_policy_fits(
+    env: &RemoteEnv,
+    layout: &Layout,
+    preferences: u32,
+) -> Result<(), RemoteError> {
+    use lcrl_physics::Env;
+    let alpha_dim = if preferences > 1 {
+        preferences as usize
+    } else {
+        0
+    };
+    let spec = env.spec();
+    if spec.obs_dim + alpha_dim != layout.input_dim() || spec.action_dim != layout.output_dim() {
+        return Err(RemoteError::Mismatch(format!(
+            "env-server {} has obs_dim {} (+{alpha_dim} preference weights) and action_dim {}, \
+             the learner's policy ({layout}) takes {} inputs and gives {} outputs",
+            spec.problem,
+            spec.obs_dim,
+            spec.action_dim,
+            layout.input_dim(),
+            layout.output_dim()
+        )));
+    }
+    Ok(())
 }
 
 /// This actor's place in the run's step budget: the latest header's limit, and the actor's
