@@ -56,7 +56,7 @@ use lcrl_nn::{Activation, Layout, Mlp};
 use lcrl_physics::registry::{EnvOptions, build_env};
 use lcrl_proto::runtime::TransitionView;
 use lcrl_training::config::TrainConfig;
-use lcrl_training::train::agent_shape;
+use lcrl_training::config::agent_shape;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -26,10 +26,9 @@ use lcrl_training::checkpoint::CheckpointError;
 use lcrl_training::config::{ConfigError, DEFAULT_AGENT, DEFAULT_PROBLEM, TrainConfig};
 use lcrl_training::distributed::DistributedError;
 use lcrl_training::metrics::Evaluation;
+use lcrl_training::run::{LogProgress, Progress, Summary, TrainError};
 use lcrl_training::run_lock::RunLockError;
-use lcrl_training::train::{
-    LogProgress, Progress, SerialOptions, Summary, TrainError, train_serial_interruptible,
-};
+use lcrl_training::train::{SerialOptions, train_serial_interruptible};
 
 mod distributed_cli;
 mod experiments_cli;
@@ -345,7 +344,7 @@ pub(crate) fn resume_config(args: &TrainArgs, dir: &Path) -> anyhow::Result<Opti
         .into());
     }
     drop(state);
-    lcrl_training::train::preflight(&cfg).map_err(|e| bad(&e))?;
+    lcrl_training::run::preflight(&cfg).map_err(|e| bad(&e))?;
     Ok(Some(cfg))
 }
 
@@ -386,13 +385,13 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         .map_err(|e| BadInput(e.to_string()))?;
     // A new run, a new identity: also where the config file is another run's config.toml.
     cfg.run_id = Some(lcrl_training::config::new_run_id());
-    lcrl_training::train::preflight(&cfg).map_err(|e| BadInput(e.to_string()))?;
+    lcrl_training::run::preflight(&cfg).map_err(|e| BadInput(e.to_string()))?;
     Ok(cfg)
 }
 
 /// Refuses, as bad input, an `--out` that already holds a run.
 pub(crate) fn check_new_out(out: &Path) -> anyhow::Result<()> {
-    lcrl_training::train::RunDir::check_new(out).map_err(|e| BadInput(e.to_string()).into())
+    lcrl_training::run::RunDir::check_new(out).map_err(|e| BadInput(e.to_string()).into())
 }
 
 /// A progress bar on a terminal.

@@ -8,7 +8,8 @@
 
 use lcrl_agents::config::AgentKind;
 use lcrl_training::config::TrainConfig;
-use lcrl_training::train::{LogProgress, Summary, train_serial};
+use lcrl_training::run::{LogProgress, Summary};
+use lcrl_training::train::train_serial;
 
 /// Trains `agent` on `problem` (heat) with the defaults, for `steps` steps, seed 1.
 fn heat_run(problem: &str, agent: AgentKind, steps: u64) -> Summary {

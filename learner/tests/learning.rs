@@ -4,7 +4,8 @@
 
 use lcrl_agents::config::AgentKind;
 use lcrl_training::config::TrainConfig;
-use lcrl_training::train::{LogProgress, Summary, train_serial};
+use lcrl_training::run::{LogProgress, Summary};
+use lcrl_training::train::train_serial;
 
 fn run(cfg: &TrainConfig) -> (Summary, tempfile::TempDir) {
     let dir = tempfile::tempdir().expect("temp dir");

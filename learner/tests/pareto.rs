@@ -7,7 +7,8 @@ use lcrl_experiments::report::{ReportOptions, write_report};
 use lcrl_physics::Problem;
 use lcrl_training::config::{TrainConfig, parse_objective};
 use lcrl_training::hypervolume::{normalised_hypervolume, pareto_front};
-use lcrl_training::train::{LogProgress, train_serial};
+use lcrl_training::run::LogProgress;
+use lcrl_training::train::train_serial;
 
 /// Rows of a CSV file as maps from column name to value.
 fn read_csv(path: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {

@@ -13,7 +13,8 @@ use lcrl_physics::pendulum::MAX_SPEED;
 use lcrl_physics::{Env, Objective, PendulumEnv};
 use lcrl_training::config::TrainConfig;
 use lcrl_training::pendulum::exact_kinetic_energy;
-use lcrl_training::train::{LogProgress, train_serial};
+use lcrl_training::run::LogProgress;
+use lcrl_training::train::train_serial;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -8,9 +8,8 @@ use lcrl_agents::config::{AgentKind, LibraryFit};
 use lcrl_training::checkpoint::{self, CheckpointError};
 use lcrl_training::config::TrainConfig;
 use lcrl_training::metrics::Evaluation;
-use lcrl_training::train::{
-    Progress, SerialOptions, Summary, TrainError, train_serial, train_serial_with,
-};
+use lcrl_training::run::{Progress, Summary, TrainError};
+use lcrl_training::train::{SerialOptions, train_serial, train_serial_with};
 
 /// Small and fast: 8d (or Pendulum), batch 64, hidden [64, 64].
 fn config(problem: &str, agent: AgentKind, steps: u64) -> TrainConfig {

@@ -19,7 +19,8 @@ use lcrl_agents::config::AgentKind;
 use lcrl_tests::{SMALL_CONFIG, bin, tensorboard_python};
 use lcrl_training::config::TrainConfig;
 use lcrl_training::metrics::Evaluation;
-use lcrl_training::train::{Progress, SerialOptions, train_serial_with};
+use lcrl_training::run::Progress;
+use lcrl_training::train::{SerialOptions, train_serial_with};
 
 const STEPS: u64 = 1500;
 /// SMALL_CONFIG's warm-up: updates start at this step, one per step.

@@ -901,9 +901,9 @@ mod non_finite_tests {
     #[test]
     fn a_diverged_agent_gives_no_checkpoint_bytes_and_names_the_tensor() {
         let cfg = TrainConfig::defaults("8d", AgentKind::SparseLcTd3);
-        let spec = crate::train::setup(&cfg).unwrap().spec;
+        let spec = crate::run::setup(&cfg).unwrap().spec;
         let mut learner =
-            Learner::new(&cfg, &spec, &crate::train::agent_shape(&spec, &cfg)).unwrap();
+            Learner::new(&cfg, &spec, &crate::config::agent_shape(&spec, &cfg)).unwrap();
         let counters = Counters {
             step: 700,
             episodes: 0,
@@ -938,8 +938,8 @@ mod non_finite_tests {
     #[test]
     fn a_state_with_nan_weights_written_elsewhere_is_not_resumed() {
         let cfg = TrainConfig::defaults("8d", AgentKind::SparseLcTd3);
-        let spec = crate::train::setup(&cfg).unwrap().spec;
-        let shape = crate::train::agent_shape(&spec, &cfg);
+        let spec = crate::run::setup(&cfg).unwrap().spec;
+        let shape = crate::config::agent_shape(&spec, &cfg);
         let mut learner = Learner::new(&cfg, &spec, &shape).unwrap();
         let counters = Counters {
             step: 700,

@@ -751,6 +751,17 @@ fn invalid(message: String) -> Result<(), ConfigError> {
     Err(ConfigError::Invalid(message))
 }
 
+/// The agent's shape and constraint for an environment.
+pub fn agent_shape(spec: &lcrl_physics::EnvSpec, cfg: &TrainConfig) -> lcrl_agents::AgentShape {
+    lcrl_agents::AgentShape {
+        state_dim: spec.obs_dim,
+        action_dim: spec.action_dim,
+        reward_dim: spec.objective_names.len(),
+        observable_dim: spec.observable_names.len(),
+        constraint: spec.constraint.tightened(cfg.constraint.margin),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -4,8 +4,8 @@
 //! The run directory gives the configuration (`config.toml`: problem, objective, table,
 //! evaluation settings) and the policy (`checkpoint.safetensors`, read through its policy
 //! card; a checkpoint written before cards existed is read with the configuration's layout).
-//! The scoring is the training loop's own ([`crate::train::score`],
-//! [`crate::train::score_pareto`]), so with the run's evaluation seed and count it gives the
+//! The scoring is the training loop's own ([`crate::scoring::score`],
+//! [`crate::scoring::score_pareto`]), so with the run's evaluation seed and count it gives the
 //! numbers of the run's final evaluation. Writes `evaluation.csv` (one row per
 //! configuration, preference or episode) and `evaluation.json` (the means, the reference
 //! optimum and the gap, in `summary.json`'s terms).
@@ -25,9 +25,8 @@ use crate::config::{TrainConfig, objective_name};
 use crate::distributed::{DistributedError, DistributedOptions, EvaluateOn};
 use crate::metrics::Evaluation;
 use crate::pareto::{ParetoEvaluation, optimum_front};
-use crate::train::{
-    EvalRow, Gaps, OptimumSummary, PolicyIo, TrainError, pareto_problem, score, score_pareto,
-};
+use crate::run::{Gaps, OptimumSummary, PolicyIo, TrainError, pareto_problem};
+use crate::scoring::{EvalRow, score, score_pareto};
 use lcrl_agents::preference_dim;
 
 /// The actor id under which `learner evaluate` steps an env-server: a machine of its own,

@@ -196,8 +196,8 @@ mod tests {
         let mut cfg = TrainConfig::defaults("32d", lcrl_agents::config::AgentKind::SparseLcTd3);
         cfg.objective = objective;
         cfg.reward.trip = trip;
-        let spec = crate::train::setup(&cfg).unwrap().spec;
-        Learner::new(&cfg, &spec, &crate::train::agent_shape(&spec, &cfg)).unwrap()
+        let spec = crate::run::setup(&cfg).unwrap().spec;
+        Learner::new(&cfg, &spec, &crate::config::agent_shape(&spec, &cfg)).unwrap()
     }
 
     /// The reward of the one transition stored, with trip rate `trip` and env reward `r`.

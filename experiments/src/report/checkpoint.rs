@@ -17,7 +17,7 @@ mod tests {
     use lcrl_nn::{Activation, PolicyFile};
     use lcrl_physics::BandConstraint;
     use lcrl_training::config::TrainConfig;
-    use lcrl_training::train::{PolicyIo, checkpoint_bytes};
+    use lcrl_training::run::{PolicyIo, checkpoint_bytes};
     use std::path::Path;
 
     fn shape() -> AgentShape {

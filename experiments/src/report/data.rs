@@ -15,7 +15,7 @@ use lcrl_agents::equation::{DEFAULT_TAU, compare_with_exact};
 use lcrl_agents::library::PolynomialLibrary;
 use lcrl_training::config::TrainConfig;
 use lcrl_training::hypervolume::normalised_hypervolume;
-use lcrl_training::train::Summary;
+use lcrl_training::run::Summary;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
     move |error| ReportError::Io {

@@ -32,7 +32,7 @@ use super::checkpoint::Checkpoint;
 use lcrl_agents::config::AgentKind;
 use lcrl_agents::library::PolynomialLibrary;
 use lcrl_training::config::TrainConfig;
-use lcrl_training::train::agent_shape;
+use lcrl_training::config::agent_shape;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct LocalAccuracyOptions {

@@ -14,7 +14,7 @@ use lcrl_physics::PROBLEMS;
 use super::ReportError;
 use super::data::{Metrics, front_nh, read_points_csv, read_summary};
 use lcrl_training::metrics::finite;
-use lcrl_training::train::{OptimumSummary, Summary};
+use lcrl_training::run::{OptimumSummary, Summary};
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
     move |error| ReportError::Io {

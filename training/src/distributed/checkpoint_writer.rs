@@ -10,7 +10,7 @@ use crate::checkpoint::{self, CheckpointView, Counters, DistributedPart};
 use crate::config::TrainConfig;
 use crate::learner::Learner;
 use crate::metrics::Evaluation;
-use crate::train::{PolicyIo, checkpoint_bytes};
+use crate::run::{PolicyIo, checkpoint_bytes};
 use crate::transport::TransportStats;
 
 use super::status::LearnerStatus;

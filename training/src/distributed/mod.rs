@@ -52,7 +52,7 @@ use lcrl_proto::{ClientError, EnvClient, ModelSpec, RunId, Termination};
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::TrainConfig;
 use crate::pareto::ParetoError;
-use crate::train::{LogProgress, Summary, TrainError};
+use crate::run::{LogProgress, Summary, TrainError};
 use crate::transport::TransportStats;
 
 mod checkpoint_writer;

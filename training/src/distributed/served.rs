@@ -8,7 +8,7 @@ use lcrl_physics::{Env, EnvError, EnvSpec, Step};
 use lcrl_proto::{ClientError, Status, Termination};
 
 use crate::config::TrainConfig;
-use crate::train::TrainError;
+use crate::run::TrainError;
 
 use super::{
     DistributedError, DistributedOptions, EVALUATION_ACTOR_ID, EVALUATION_RESTARTS,

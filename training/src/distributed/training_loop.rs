@@ -16,15 +16,15 @@ use lcrl_proto::runtime::{self, PolicyHeader, RunSettings, TransitionMsg};
 use crate::admission::{self, Refusal};
 use crate::budget::{Candidate, StepBudget};
 use crate::checkpoint::{self, Resumed};
-use crate::config::{TrainConfig, seeds};
+use crate::config::{TrainConfig, agent_shape, seeds};
 use crate::diagnostics::{EpisodeReturns, LoopState};
 use crate::intake::Intake;
 use crate::learner::Learner;
 use crate::metrics::Evaluation;
-use crate::train::{
-    PolicyIo, Progress, RunDir, RunEnd, Scorer, Setup, Summary, TrainError, agent_shape,
-    finish_run, setup,
+use crate::run::{
+    PolicyIo, Progress, RunDir, RunEnd, Setup, Summary, TrainError, finish_run, setup,
 };
+use crate::scoring::Scorer;
 use crate::transport::{Arrival, TransportStats};
 
 use super::checkpoint_writer::Snapshot;
@@ -176,7 +176,7 @@ impl<'a> LearnerLoop<'a> {
         } = setup(cfg)?;
         handshake(options, cfg, &spec, Some(termination))?;
         let shape = agent_shape(&spec, cfg);
-        let pareto = crate::train::pareto_problem(cfg, &cebaf)?;
+        let pareto = crate::run::pareto_problem(cfg, &cebaf)?;
         let mut learner = Learner::new(cfg, &spec, &shape)?;
 
         let resumed = match options.resume {
@@ -200,7 +200,7 @@ impl<'a> LearnerLoop<'a> {
         let (stats, last_eval) = restored_transport(resumed, out, &learner);
         let ports = Ports::open(claim, learner.agent().policy().params().len())?;
 
-        let exploration = crate::train::exploration(cfg);
+        let exploration = crate::run::exploration(cfg);
         let settings = RunSettings {
             actor_seed: seeds::stream(cfg.seed, seeds::ACTOR),
             env_seed: seeds::stream(cfg.seed, seeds::ENV),
