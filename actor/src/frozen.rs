@@ -17,8 +17,8 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use lcrl_nn::{PolicyFile, PolicyFileError};
-use lcrl_physics::{Env, EnvError};
+use lcrl_nn::{Layout, PolicyFile, PolicyFileError};
+use lcrl_physics::{Env, EnvError, Step};
 use lcrl_proto::{ClientError, RunId, SpecInfo, Status, Termination};
 use tracing::{info, warn};
 
@@ -410,6 +410,15 @@ impl Summary {
         text.push_str(&format!("; log {}", self.log.display()));
         text
     }
+
+    /// Count a step the env-server applied.
+    fn applied(&mut self, s: &Step, in_band: bool) {
+        self.steps += 1;
+        self.in_band += u64::from(in_band);
+        for (sum, v) in self.observable_sums.iter_mut().zip(&s.observables) {
+            *sum += v;
+        }
+    }
 }
 
 /// Sleep up to `pause`, waking early for a stop request.
@@ -449,6 +458,8 @@ pub fn run(options: &FrozenOptions, termination: Termination) -> Result<Summary,
     result
 }
 
+/// The policy on the connected `env`: refused before the first request unless it fits the
+/// server; the summary is printed at the end.
 fn drive(
     o: &FrozenOptions,
     dep: &Deployable,
@@ -457,178 +468,335 @@ fn drive(
 ) -> Result<Summary, FrozenError> {
     let spec = env.info().clone();
     dep.check_server(&spec)?;
-    let log_path = o.log.clone().unwrap_or_else(|| default_log(&o.policy));
-    let mut log = StepLog::create(&log_path, dep, &spec)?;
-    info!(
-        "frozen policy {} ({}, {}, step {}) on run {} ({}), {} episode(s); log {}",
-        dep.path.display(),
-        dep.file.metadata.get("agent").map_or("?", String::as_str),
-        dep.objective,
-        dep.file.metadata.get("step").map_or("?", String::as_str),
-        o.run,
-        spec.problem,
-        o.episodes,
-        log_path.display()
-    );
-    let mut summary = Summary {
-        observable_sums: vec![0.0; spec.observable_names.len()],
-        log: log_path,
-        ..Summary::default()
-    };
-    let band = spec.constraint;
-    let layout = dep.file.policy.layout().clone();
-    let mut action = vec![0.0f32; layout.output_dim()];
-    let (mut physical, mut request) = (Vec::new(), Vec::new());
-    let mut input = Vec::with_capacity(layout.input_dim());
-    // Refusals in a row, and MachineFaults among them.
-    let (mut refusals, mut faults) = (0u32, 0u32);
-    let mut episode = 0u64;
-    'episodes: while episode < o.episodes {
-        if termination.requested() {
-            summary.interrupted = true;
-            break;
-        }
-        let mut obs = match env.reset(None) {
-            Ok(obs) => obs,
-            Err(e) => match failure(o, env, e, termination)? {
-                Failure::Refused(cause) => {
+    let mut deployment = Deployment::start(o, dep, spec)?;
+    deployment.run_episodes(env, termination)?;
+    deployment.finish()
+}
+
+/// A frozen-policy run in progress: what it was asked, its log, and what it counted.
+struct Deployment<'a> {
+    options: &'a FrozenOptions,
+    dep: &'a Deployable,
+    spec: SpecInfo,
+    log: StepLog,
+    summary: Summary,
+    actions: Actions,
+    streak: RefusalStreak,
+}
+
+/// How an episode ended, for the loop over episodes.
+enum Ending {
+    /// It ran to its end, or a refused step ended it: it counts, and its rows are flushed.
+    Over,
+    /// Its reset was refused: it counts; its row is flushed later.
+    ResetRefused,
+    /// The env-server was lost and is back: the episode is void and is run again.
+    Rejoined,
+    /// A stop was requested.
+    Stopped,
+}
+
+impl<'a> Deployment<'a> {
+    /// Open the log and say what runs where.
+    fn start(
+        options: &'a FrozenOptions,
+        dep: &'a Deployable,
+        spec: SpecInfo,
+    ) -> Result<Self, FrozenError> {
+        let log_path = options
+            .log
+            .clone()
+            .unwrap_or_else(|| default_log(&options.policy));
+        let log = StepLog::create(&log_path, dep, &spec)?;
+        info!(
+            "frozen policy {} ({}, {}, step {}) on run {} ({}), {} episode(s); log {}",
+            dep.path.display(),
+            dep.file.metadata.get("agent").map_or("?", String::as_str),
+            dep.objective,
+            dep.file.metadata.get("step").map_or("?", String::as_str),
+            options.run,
+            spec.problem,
+            options.episodes,
+            log_path.display()
+        );
+        let summary = Summary {
+            observable_sums: vec![0.0; spec.observable_names.len()],
+            log: log_path,
+            ..Summary::default()
+        };
+        Ok(Self {
+            options,
+            dep,
+            log,
+            summary,
+            actions: Actions::new(dep.file.policy.layout()),
+            streak: RefusalStreak::default(),
+            spec,
+        })
+    }
+
+    /// Episodes until `--episodes` of them count or a stop is requested.
+    fn run_episodes(
+        &mut self,
+        env: &mut RemoteEnv,
+        termination: Termination,
+    ) -> Result<(), FrozenError> {
+        let mut episode = 0u64;
+        while episode < self.options.episodes {
+            if termination.requested() {
+                self.summary.interrupted = true;
+                break;
+            }
+            match self.episode(env, episode + 1, termination)? {
+                Ending::Over => {
                     episode += 1;
-                    let reason = cause.to_string();
-                    let (no_obs, none) =
-                        (vec![f64::NAN; spec.obs_dim], vec![f64::NAN; action.len()]);
-                    log.row(
-                        episode,
-                        0,
-                        "reset_refused",
-                        &no_obs,
-                        &none,
-                        None,
-                        &spec,
-                        &reason,
-                    )?;
-                    refused(o, &mut summary, &mut refusals, &mut faults, cause)?;
-                    pause_after(&mut faults, termination);
-                    continue;
+                    self.log.flush()?;
                 }
-                Failure::Rejoined => continue,
-                Failure::Stopped => {
-                    summary.interrupted = true;
+                Ending::ResetRefused => episode += 1,
+                Ending::Rejoined => {}
+                Ending::Stopped => {
+                    self.summary.interrupted = true;
                     break;
                 }
-            },
+            }
+        }
+        Ok(())
+    }
+
+    /// Episode `number`: a reset, then the policy's steps.
+    fn episode(
+        &mut self,
+        env: &mut RemoteEnv,
+        number: u64,
+        termination: Termination,
+    ) -> Result<Ending, FrozenError> {
+        let obs = match env.reset(None) {
+            Ok(obs) => obs,
+            Err(e) => {
+                return match failure(self.options, env, e, termination)? {
+                    Failure::Refused(cause) => {
+                        self.reset_refused(number, cause, termination)?;
+                        Ok(Ending::ResetRefused)
+                    }
+                    Failure::Rejoined => Ok(Ending::Rejoined),
+                    Failure::Stopped => Ok(Ending::Stopped),
+                };
+            }
         };
         if obs.is_empty() {
             return Err(FrozenError::Refused(
                 "the env-server's observation does not fit its spec".into(),
             ));
         }
-        episode += 1;
+        self.steps(env, number, obs, termination)
+    }
+
+    /// The policy's steps from the reset's observation `obs` until the episode ends, a
+    /// refusal ends it, the server is lost or a stop is requested.
+    fn steps(
+        &mut self,
+        env: &mut RemoteEnv,
+        episode: u64,
+        mut obs: Vec<f64>,
+        termination: Termination,
+    ) -> Result<Ending, FrozenError> {
         let mut step = 0u64;
         let mut episode_return = 0.0;
         loop {
             if termination.requested() {
                 // The episode in progress is abandoned between two steps.
-                summary.interrupted = true;
-                break 'episodes;
+                return Ok(Ending::Stopped);
             }
-            input.clear();
-            input.extend(obs.iter().map(|&x| x as f32));
-            input.extend_from_slice(&dep.alpha);
-            dep.file
-                .act(&input, &mut action, &mut physical)
-                .map_err(|e| FrozenError::Refused(format!("the policy: {e}")))?;
-            to_env_units(&action, &spec.action_low, &spec.action_high, &mut request);
+            self.actions.decide(self.dep, &obs, &self.spec)?;
             step += 1;
-            let result = env.step(&request);
+            let result = env.step(&self.actions.request);
             // On a protected machine the step was a ramp: its settings on the way, each
             // applied and measured by the server, logged before the step's own row.
             log_ramp(
-                &mut log,
-                dep,
+                &mut self.log,
+                self.dep,
                 env,
                 (episode, step),
                 &obs,
-                &spec,
-                &mut summary,
+                &self.spec,
+                &mut self.summary,
             )?;
-            let outcome = match result {
-                Ok(s) => Ok(s),
-                Err(e) => Err(failure(o, env, e, termination)?),
+            let s = match result {
+                Ok(s) => s,
+                Err(e) => {
+                    return match failure(self.options, env, e, termination)? {
+                        Failure::Refused(cause) => {
+                            self.step_refused((episode, step), &obs, cause, termination)?;
+                            Ok(Ending::Over)
+                        }
+                        Failure::Rejoined => Ok(Ending::Rejoined),
+                        Failure::Stopped => Ok(Ending::Stopped),
+                    };
+                }
             };
-            match outcome {
-                Ok(s) => {
-                    refusals = 0;
-                    faults = 0;
-                    let in_band = band.holds(&s.observables);
-                    let done = s.terminated || s.truncated;
-                    log.row(
-                        episode,
-                        step,
-                        "applied",
-                        &obs,
-                        &physical,
-                        Some((&s.observables, &s.reward, in_band, done)),
-                        &spec,
-                        "",
-                    )?;
-                    summary.steps += 1;
-                    summary.in_band += u64::from(in_band);
-                    for (sum, v) in summary.observable_sums.iter_mut().zip(&s.observables) {
-                        *sum += v;
-                    }
-                    episode_return += s.reward.first().copied().unwrap_or(0.0);
-                    if done {
-                        summary.episodes += 1;
-                        summary.return_sum += episode_return;
-                        let observed: Vec<String> = spec
-                            .observable_names
-                            .iter()
-                            .zip(&s.observables)
-                            .map(|(n, v)| format!("{n} {v:.4}{}", unit(n)))
-                            .collect();
-                        println!(
-                            "episode {episode}: {step} step(s), return {episode_return:.4}; \
-                             last step: {}{}",
-                            observed.join(", "),
-                            if in_band {
-                                " (in band)"
-                            } else {
-                                " (out of band)"
-                            }
-                        );
-                        break;
-                    }
-                    obs = s.next_obs;
-                }
-                Err(Failure::Refused(cause)) => {
-                    let reason = cause.to_string();
-                    log.row(
-                        episode, step, "refused", &obs, &physical, None, &spec, &reason,
-                    )?;
-                    println!(
-                        "episode {episode}, step {step}: REFUSED by the env-server, nothing \
-                         applied: {reason}"
-                    );
-                    refused(o, &mut summary, &mut refusals, &mut faults, cause)?;
-                    pause_after(&mut faults, termination);
-                    break;
-                }
-                // The episode in progress is void; it is run again from a reset.
-                Err(Failure::Rejoined) => {
-                    episode -= 1;
-                    continue 'episodes;
-                }
-                Err(Failure::Stopped) => {
-                    summary.interrupted = true;
-                    break 'episodes;
-                }
+            self.streak.applied();
+            let in_band = self.spec.constraint.holds(&s.observables);
+            let done = s.terminated || s.truncated;
+            self.log.row(
+                episode,
+                step,
+                "applied",
+                &obs,
+                &self.actions.physical,
+                Some((&s.observables, &s.reward, in_band, done)),
+                &self.spec,
+                "",
+            )?;
+            self.summary.applied(&s, in_band);
+            episode_return += s.reward.first().copied().unwrap_or(0.0);
+            if done {
+                self.completed((episode, step), episode_return, &s, in_band);
+                return Ok(Ending::Over);
             }
+            obs = s.next_obs;
         }
-        log.flush()?;
     }
-    log.flush()?;
-    println!("{}", summary.line(&spec));
-    Ok(summary)
+
+    /// An episode run to its end: counted and shown with its last step's observables.
+    fn completed(
+        &mut self,
+        (episode, step): (u64, u64),
+        episode_return: f64,
+        s: &Step,
+        in_band: bool,
+    ) {
+        self.summary.episodes += 1;
+        self.summary.return_sum += episode_return;
+        let observed: Vec<String> = self
+            .spec
+            .observable_names
+            .iter()
+            .zip(&s.observables)
+            .map(|(n, v)| format!("{n} {v:.4}{}", unit(n)))
+            .collect();
+        println!(
+            "episode {episode}: {step} step(s), return {episode_return:.4}; \
+             last step: {}{}",
+            observed.join(", "),
+            if in_band {
+                " (in band)"
+            } else {
+                " (out of band)"
+            }
+        );
+    }
+
+    /// A refused reset: its row has no observation and no setting.
+    fn reset_refused(
+        &mut self,
+        episode: u64,
+        cause: ClientError,
+        termination: Termination,
+    ) -> Result<(), FrozenError> {
+        let reason = cause.to_string();
+        let (no_obs, none) = (
+            vec![f64::NAN; self.spec.obs_dim],
+            vec![f64::NAN; self.actions.action.len()],
+        );
+        self.log.row(
+            episode,
+            0,
+            "reset_refused",
+            &no_obs,
+            &none,
+            None,
+            &self.spec,
+            &reason,
+        )?;
+        self.refused(cause, termination)
+    }
+
+    /// A refused step: logged with what the policy asked for, and shown.
+    fn step_refused(
+        &mut self,
+        (episode, step): (u64, u64),
+        obs: &[f64],
+        cause: ClientError,
+        termination: Termination,
+    ) -> Result<(), FrozenError> {
+        let reason = cause.to_string();
+        self.log.row(
+            episode,
+            step,
+            "refused",
+            obs,
+            &self.actions.physical,
+            None,
+            &self.spec,
+            &reason,
+        )?;
+        println!(
+            "episode {episode}, step {step}: REFUSED by the env-server, nothing \
+             applied: {reason}"
+        );
+        self.refused(cause, termination)
+    }
+
+    /// A refusal of either kind: counted, and the back-off after a fault.
+    fn refused(&mut self, cause: ClientError, termination: Termination) -> Result<(), FrozenError> {
+        self.streak
+            .refused(self.options, &mut self.summary, cause)?;
+        self.streak.pause_after(termination);
+        Ok(())
+    }
+
+    /// Flush the log and print the summary.
+    fn finish(mut self) -> Result<Summary, FrozenError> {
+        self.log.flush()?;
+        println!("{}", self.summary.line(&self.spec));
+        Ok(self.summary)
+    }
+}
+
+/// The policy's answer to one observation in each unit it is needed in; the buffers are
+/// reused from step to step.
+struct Actions {
+    /// The observation, then the preference weights.
+    input: Vec<f32>,
+    /// The policy's output, in [-1, 1].
+    action: Vec<f32>,
+    /// The output in the card's units: what the log shows.
+    physical: Vec<f64>,
+    /// The output in the env-server's units: what is sent.
+    request: Vec<f64>,
+}
+
+impl Actions {
+    fn new(layout: &Layout) -> Self {
+        Self {
+            input: Vec::with_capacity(layout.input_dim()),
+            action: vec![0.0f32; layout.output_dim()],
+            physical: Vec::new(),
+            request: Vec::new(),
+        }
+    }
+
+    /// What the policy asks for at `obs`.
+    fn decide(
+        &mut self,
+        dep: &Deployable,
+        obs: &[f64],
+        spec: &SpecInfo,
+    ) -> Result<(), FrozenError> {
+        self.input.clear();
+        self.input.extend(obs.iter().map(|&x| x as f32));
+        self.input.extend_from_slice(&dep.alpha);
+        dep.file
+            .act(&self.input, &mut self.action, &mut self.physical)
+            .map_err(|e| FrozenError::Refused(format!("the policy: {e}")))?;
+        to_env_units(
+            &self.action,
+            &spec.action_low,
+            &spec.action_high,
+            &mut self.request,
+        );
+        Ok(())
+    }
 }
 
 /// One `ramp` row per intermediate step of the last step's ramp; its input columns hold
@@ -673,48 +841,63 @@ fn log_ramp(
     Ok(())
 }
 
-/// Account for a refusal: counted, shown, and the end of the run after
-/// `--max-consecutive-refusals` in a row.
-fn refused(
-    o: &FrozenOptions,
-    summary: &mut Summary,
-    refusals: &mut u32,
-    faults: &mut u32,
-    cause: ClientError,
-) -> Result<(), FrozenError> {
-    summary.refused += 1;
-    *refusals += 1;
-    if matches!(
-        cause,
-        ClientError::Refused {
-            status: Status::MachineFault,
-            ..
-        }
-    ) {
-        *faults += 1;
-    } else {
-        *faults = 0;
-    }
-    warn!(
-        "{cause} ({refusals} in a row, giving up at {}); not sent again",
-        o.max_refusals
-    );
-    if *refusals >= o.max_refusals {
-        return Err(RemoteError::Refusals {
-            actor_id: o.actor_id,
-            count: *refusals,
-            last: Box::new(cause),
-        }
-        .into());
-    }
-    Ok(())
+/// Refusals in a row, and MachineFaults among them: when the run gives up, and how long it
+/// backs off before the next episode.
+#[derive(Debug, Default)]
+struct RefusalStreak {
+    refusals: u32,
+    faults: u32,
 }
 
-/// After a MachineFault the machine may need time (a trip recovering): back off before
-/// the next episode, longer with each one in a row.
-fn pause_after(faults: &mut u32, termination: Termination) {
-    if *faults > 0 {
-        pause(crate::remote::fault_pause(*faults), termination);
+impl RefusalStreak {
+    /// An applied step ends the streak.
+    fn applied(&mut self) {
+        self.refusals = 0;
+        self.faults = 0;
+    }
+
+    /// Account for a refusal: counted, shown, and the end of the run after
+    /// `--max-consecutive-refusals` in a row.
+    fn refused(
+        &mut self,
+        o: &FrozenOptions,
+        summary: &mut Summary,
+        cause: ClientError,
+    ) -> Result<(), FrozenError> {
+        summary.refused += 1;
+        self.refusals += 1;
+        if matches!(
+            cause,
+            ClientError::Refused {
+                status: Status::MachineFault,
+                ..
+            }
+        ) {
+            self.faults += 1;
+        } else {
+            self.faults = 0;
+        }
+        warn!(
+            "{cause} ({} in a row, giving up at {}); not sent again",
+            self.refusals, o.max_refusals
+        );
+        if self.refusals >= o.max_refusals {
+            return Err(RemoteError::Refusals {
+                actor_id: o.actor_id,
+                count: self.refusals,
+                last: Box::new(cause),
+            }
+            .into());
+        }
+        Ok(())
+    }
+
+    /// After a MachineFault the machine may need time (a trip recovering): back off before
+    /// the next episode, longer with each one in a row.
+    fn pause_after(&self, termination: Termination) {
+        if self.faults > 0 {
+            pause(crate::remote::fault_pause(self.faults), termination);
+        }
     }
 }
 

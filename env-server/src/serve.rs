@@ -169,6 +169,42 @@ struct Machine {
     obs: Option<Vec<f64>>,
 }
 
+impl Machine {
+    /// Give the machine to the client at `origin` unless another client owns it and
+    /// `node_alive` says that one still lives: then the refusal's reason.
+    fn claim(
+        &mut self,
+        actor: u64,
+        origin: Origin,
+        node_alive: &mut dyn FnMut(u128) -> bool,
+    ) -> Result<(), String> {
+        match self.owner {
+            None => self.owner = Some(origin),
+            Some(owner) if owner.client == origin.client => {}
+            Some(owner) => {
+                // Node 0 is "not given": such an owner cannot be told alive, so it keeps
+                // nothing.
+                if owner.node != 0 && node_alive(owner.node) {
+                    return Err(format!(
+                        "actor id {actor} belongs to another client, which is still alive; \
+                         nothing applied (give every actor its own id)"
+                    ));
+                }
+                // The owner is gone (a restarted actor takes its id back): a new session,
+                // which must reset first.
+                info!(
+                    actor,
+                    "the actor's previous client is gone; its machine passes to the new one"
+                );
+                self.owner = Some(origin);
+                self.episode = None;
+                self.last_sequence = 0;
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Who sent a request: the iceoryx2 client port (set by iceoryx2, so a client cannot claim
 /// another's) and the node id the client declares in `EnvRequest::client_node`, which
 /// tells whether it is still alive.
@@ -459,33 +495,9 @@ impl EnvService {
         node_alive: &mut dyn FnMut(u128) -> bool,
     ) -> EnvResponse {
         let envelope = request.envelope;
-        if envelope.protocol_version != PROTOCOL_VERSION {
-            return self.refuse(
-                &envelope,
-                Status::VersionMismatch,
-                format_args!(
-                    "speaks lcrl protocol v{PROTOCOL_VERSION}, the request v{}",
-                    envelope.protocol_version
-                ),
-            );
-        }
-        let Some(kind) = RequestKind::from_code(envelope.kind) else {
-            return self.refuse(
-                &envelope,
-                Status::UnknownRequest,
-                format_args!("unknown request kind {}", envelope.kind),
-            );
-        };
-        let Some(values) = request.values() else {
-            return self.refuse(
-                &envelope,
-                Status::WrongDimension,
-                format_args!(
-                    "request claims {} values, a request holds at most {}",
-                    request.len,
-                    request.values.len()
-                ),
-            );
+        let (kind, values) = match self.read_request(request) {
+            Ok(read) => read,
+            Err(response) => return *response,
         };
         if let Err(response) = self.ensure_machine(&envelope, now) {
             return *response;
@@ -511,34 +523,9 @@ impl EnvService {
             )
         };
 
-        match machine.owner {
-            None => machine.owner = Some(origin),
-            Some(owner) if owner.client == origin.client => {}
-            Some(owner) => {
-                // Node 0 is "not given": such an owner cannot be told alive, so it keeps
-                // nothing.
-                if owner.node != 0 && node_alive(owner.node) {
-                    return refuse(
-                        Status::ActorInUse,
-                        format!(
-                            "actor id {} belongs to another client, which is still alive; \
-                             nothing applied (give every actor its own id)",
-                            envelope.actor_id
-                        ),
-                    );
-                }
-                // The owner is gone (a restarted actor takes its id back): a new session,
-                // which must reset first.
-                info!(
-                    actor = envelope.actor_id,
-                    "the actor's previous client is gone; its machine passes to the new one"
-                );
-                machine.owner = Some(origin);
-                machine.episode = None;
-                machine.last_sequence = 0;
-            }
+        if let Err(reason) = machine.claim(envelope.actor_id, origin, node_alive) {
+            return refuse(Status::ActorInUse, reason);
         }
-
         if kind == RequestKind::Step && envelope.sequence <= machine.last_sequence {
             return refuse(
                 Status::OutOfOrder,
@@ -566,6 +553,44 @@ impl EnvService {
             RequestKind::Step => moving.step(machine, values),
             RequestKind::Read => moving.read(machine),
         }
+    }
+
+    /// The request's kind and values, or the refusal of one this server cannot read: of
+    /// another protocol version, of an unknown kind, or claiming more values than it holds.
+    fn read_request<'r>(
+        &self,
+        request: &'r EnvRequest,
+    ) -> Result<(RequestKind, &'r [f64]), Box<EnvResponse>> {
+        let envelope = request.envelope;
+        if envelope.protocol_version != PROTOCOL_VERSION {
+            return Err(Box::new(self.refuse(
+                &envelope,
+                Status::VersionMismatch,
+                format_args!(
+                    "speaks lcrl protocol v{PROTOCOL_VERSION}, the request v{}",
+                    envelope.protocol_version
+                ),
+            )));
+        }
+        let Some(kind) = RequestKind::from_code(envelope.kind) else {
+            return Err(Box::new(self.refuse(
+                &envelope,
+                Status::UnknownRequest,
+                format_args!("unknown request kind {}", envelope.kind),
+            )));
+        };
+        let Some(values) = request.values() else {
+            return Err(Box::new(self.refuse(
+                &envelope,
+                Status::WrongDimension,
+                format_args!(
+                    "request claims {} values, a request holds at most {}",
+                    request.len,
+                    request.values.len()
+                ),
+            )));
+        };
+        Ok((kind, values))
     }
 
     /// Make sure the actor has a machine, evicting the longest-idle one when full.
@@ -976,7 +1001,6 @@ fn serve_on(
     shutdown: Option<&AtomicBool>,
 ) -> Result<&'static str, ServeError> {
     let spec_msg: EnvSpecMsg = service.spec().encode()?;
-    let problem = service.spec().problem.clone();
     let node = run.create_node(NodeBuilder::new()).map_err(|e| match e {
         ProtoError::Node { reason, .. } => ServeError::Ipc {
             during: "creating the node".into(),
@@ -984,133 +1008,117 @@ fn serve_on(
         },
         other => other.into(),
     })?;
-
-    // open_or_create: actors that outlived a killed server still hold these services open;
-    // the new server joins them, and the dead server's ports were cleaned with its node.
-    let step = node
-        .service_builder(&service_name(&names.step)?)
-        .request_response::<EnvRequest, EnvResponse>()
-        .max_servers(1)
-        .max_clients(MAX_CLIENTS)
-        .max_nodes(MAX_CLIENTS + 2)
-        .max_active_requests_per_client(4)
-        .max_response_buffer_size(4)
-        .open_or_create()
-        .map_err(|e| ipc(format!("creating {}", names.step), e))?;
-    let server = step.server_builder().create().map_err(|e| match e {
-        ServerCreateError::ExceedsMaxSupportedServers => ServeError::AlreadyServed {
-            problem: problem.clone(),
-            run: run.to_string(),
-        },
-        e => ipc("creating the step server", e),
-    })?;
-    let publish = |name: &str| {
-        node.service_builder(&service_name(name)?)
-            .publish_subscribe::<EnvSpecMsg>()
-            .history_size(1)
-            .subscriber_max_buffer_size(2)
-            .max_publishers(1)
-            .max_subscribers(MAX_CLIENTS)
-            .max_nodes(MAX_CLIENTS + 2)
-            .open_or_create()
-            .map_err(|e| ipc(format!("creating {name}"), e))
-    };
-    let spec_publisher = publish(&names.spec)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc("creating the spec publisher", e))?;
-    let status_publisher = node
-        .service_builder(&service_name(&names.status)?)
-        .publish_subscribe::<EnvStatusMsg>()
-        .history_size(1)
-        .subscriber_max_buffer_size(2)
-        .max_publishers(1)
-        .max_subscribers(MAX_CLIENTS)
-        .max_nodes(MAX_CLIENTS + 2)
-        .open_or_create()
-        .map_err(|e| ipc(format!("creating {}", names.status), e))?
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc("creating the status publisher", e))?;
-    let event = |name: &str| {
-        node.service_builder(&service_name(name)?)
-            .event()
-            .max_listeners(MAX_CLIENTS)
-            .max_notifiers(MAX_CLIENTS)
-            .max_nodes(MAX_CLIENTS + 2)
-            .open_or_create()
-            .map_err(|e| ipc(format!("creating {name}"), e))
-    };
-    let request_ready = event(&names.request_ready)?
-        .listener_builder()
-        .create()
-        .map_err(|e| ipc("creating the request listener", e))?;
-    let response_ready = event(&names.response_ready)?
-        .notifier_builder()
-        .create()
-        .map_err(|e| ipc("creating the response notifier", e))?;
-
-    spec_publisher
+    let ports = Ports::open(&node, run, names, &service.spec().problem)?;
+    ports
+        .spec_publisher
         .send_copy(spec_msg)
         .map_err(|e| ipc("publishing the spec", e))?;
-    let spec = service.spec().clone();
-    info!(
-        run = %run,
-        problem = %spec.problem,
-        objective = %spec.objective,
-        obs_dim = spec.obs_dim,
-        action_dim = spec.action_dim,
-        max_step_change = ?spec.protection.max_step_change,
-        watchdog = ?spec.protection.watchdog,
-        service = %names.step,
-        "env-server serving"
-    );
+    log_serving(run, names, service.spec());
 
     let waitset = WaitSetBuilder::new()
         .create::<ipc::Service>()
         .map_err(|e| ipc("creating the wait set", e))?;
     let _guard = waitset
-        .attach_notification(&request_ready)
+        .attach_notification(&ports.request_ready)
         .map_err(|e| ipc("attaching the request listener", e))?;
-    let tick = service
-        .config
-        .watchdog
-        .map_or(TICK, |w| TICK.min(w / 4).max(Duration::from_millis(1)));
-    let mut last_status: Option<(StatusInfo, Instant)> = None;
-    let mut last_summary = (Instant::now(), service.counters.clone());
-
-    let reason = loop {
-        let woke = waitset.wait_and_process_once_with_timeout(
-            |_| {
-                // Drain, or the wait set reports the same notification again at once.
-                let _ = request_ready.try_wait(|_| {});
-                CallbackProgression::Continue
-            },
-            tick,
-        );
-        match woke {
-            // Any signal cuts the wait short (SIGCONT after the server was stopped, for
-            // one); only the termination flag below ends the loop, since SIGINT and SIGTERM
-            // are taken over by it.
-            Ok(_) => {}
-            Err(e) => {
-                error!("wait set: {e:?}");
-                std::thread::sleep(tick);
-            }
-        }
+    let tick = tick(service.config.watchdog);
+    let mut reports = Reports::new(service);
+    loop {
+        wait_for_requests(&waitset, &ports.request_ready, tick);
         if shutdown.is_some_and(|s| s.load(Ordering::Relaxed)) {
-            break "termination requested";
+            return Ok("termination requested");
         }
+        ports.answer_requests(service);
+        let now = Instant::now();
+        service.watchdog(now);
+        ports.update_connections();
+        reports.publish(&ports.status_publisher, service, now);
+    }
+}
 
+/// The step service's factory: what tells whether a client's node is still alive.
+type StepService = lcrl_proto::iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    EnvRequest,
+    (),
+    EnvResponse,
+    (),
+>;
+type StepServer =
+    lcrl_proto::iceoryx2::port::server::Server<ipc::Service, EnvRequest, (), EnvResponse, ()>;
+type Publisher<T> = lcrl_proto::iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>;
+type Listener = lcrl_proto::iceoryx2::port::listener::Listener<ipc::Service>;
+type Notifier = lcrl_proto::iceoryx2::port::notifier::Notifier<ipc::Service>;
+
+/// The env-server's iceoryx2 ports. The fields are in reverse order of creation: a struct
+/// drops its fields in declaration order, so the last port opened is the first closed.
+struct Ports {
+    response_ready: Notifier,
+    request_ready: Listener,
+    status_publisher: Publisher<EnvStatusMsg>,
+    spec_publisher: Publisher<EnvSpecMsg>,
+    server: StepServer,
+    step: StepService,
+}
+
+impl Ports {
+    /// Open (or create) the run's services of `problem` and this server's ports on them.
+    /// open_or_create: actors that outlived a killed server still hold these services open;
+    /// the new server joins them, and the dead server's ports were cleaned with its node.
+    fn open(
+        node: &Node<ipc::Service>,
+        run: &RunId,
+        names: &EnvServiceNames,
+        problem: &str,
+    ) -> Result<Self, ServeError> {
+        let step = node
+            .service_builder(&service_name(&names.step)?)
+            .request_response::<EnvRequest, EnvResponse>()
+            .max_servers(1)
+            .max_clients(MAX_CLIENTS)
+            .max_nodes(MAX_CLIENTS + 2)
+            .max_active_requests_per_client(4)
+            .max_response_buffer_size(4)
+            .open_or_create()
+            .map_err(|e| ipc(format!("creating {}", names.step), e))?;
+        let server = step.server_builder().create().map_err(|e| match e {
+            ServerCreateError::ExceedsMaxSupportedServers => ServeError::AlreadyServed {
+                problem: problem.to_string(),
+                run: run.to_string(),
+            },
+            e => ipc("creating the step server", e),
+        })?;
+        let spec_publisher = latest_publisher(node, &names.spec, "spec")?;
+        let status_publisher = latest_publisher(node, &names.status, "status")?;
+        let request_ready = event(node, &names.request_ready)?
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc("creating the request listener", e))?;
+        let response_ready = event(node, &names.response_ready)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc("creating the response notifier", e))?;
+        Ok(Self {
+            response_ready,
+            request_ready,
+            status_publisher,
+            spec_publisher,
+            server,
+            step,
+        })
+    }
+
+    /// Answer every request waiting, then wake the clients that wait on `response-ready`.
+    fn answer_requests(&self, service: &mut EnvService) {
         let mut answered = false;
         loop {
-            match server.receive() {
+            match self.server.receive() {
                 Ok(Some(active)) => {
                     let request = active.payload();
                     let origin = Origin::of(active.origin().value(), request);
                     let response =
                         service.handle_from(request, origin, Instant::now(), &mut |node| {
-                            lcrl_proto::client::node_alive(&step, node)
+                            lcrl_proto::client::node_alive(&self.step, node)
                         });
                     if let Err(e) = active.send_copy(response) {
                         // The client went away after asking: nothing to tell it.
@@ -1129,17 +1137,123 @@ fn serve_on(
             }
         }
         if answered {
-            let _ = response_ready.notify();
+            let _ = self.response_ready.notify();
         }
+    }
 
-        let now = Instant::now();
-        service.watchdog(now);
-        // Late joiners get the spec from history only when the publisher updates its
-        // connections (or sends), so do it every tick.
-        let _ = spec_publisher.update_connections();
-        let _ = status_publisher.update_connections();
+    /// Late joiners get the spec from history only when the publisher updates its
+    /// connections (or sends), so this runs every tick.
+    fn update_connections(&self) {
+        let _ = self.spec_publisher.update_connections();
+        let _ = self.status_publisher.update_connections();
+    }
+}
+
+/// A publisher of service `name` whose subscribers get its latest sample on joining
+/// (history 1); `what` names it in errors.
+fn latest_publisher<T>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    what: &str,
+) -> Result<Publisher<T>, ServeError>
+where
+    T: std::fmt::Debug + ZeroCopySend + IceoryxSend,
+{
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .history_size(1)
+        .subscriber_max_buffer_size(2)
+        .max_publishers(1)
+        .max_subscribers(MAX_CLIENTS)
+        .max_nodes(MAX_CLIENTS + 2)
+        .open_or_create()
+        .map_err(|e| ipc(format!("creating {name}"), e))?
+        .publisher_builder()
+        .create()
+        .map_err(|e| ipc(format!("creating the {what} publisher"), e))
+}
+
+/// The event service `name`, on which clients and the server wake each other.
+fn event(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<lcrl_proto::iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, ServeError>
+{
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_listeners(MAX_CLIENTS)
+        .max_notifiers(MAX_CLIENTS)
+        .max_nodes(MAX_CLIENTS + 2)
+        .open_or_create()
+        .map_err(|e| ipc(format!("creating {name}"), e))
+}
+
+fn log_serving(run: &RunId, names: &EnvServiceNames, spec: &SpecInfo) {
+    info!(
+        run = %run,
+        problem = %spec.problem,
+        objective = %spec.objective,
+        obs_dim = spec.obs_dim,
+        action_dim = spec.action_dim,
+        max_step_change = ?spec.protection.max_step_change,
+        watchdog = ?spec.protection.watchdog,
+        service = %names.step,
+        "env-server serving"
+    );
+}
+
+/// The server loop's longest sleep: [`TICK`], and under a watchdog a quarter of its silence
+/// (at least 1 ms) when that is shorter, so a silent actor's machine is restored on time.
+fn tick(watchdog: Option<Duration>) -> Duration {
+    watchdog.map_or(TICK, |w| TICK.min(w / 4).max(Duration::from_millis(1)))
+}
+
+/// Sleep until a client notifies `request-ready`, a signal arrives, or `tick` has passed.
+fn wait_for_requests(waitset: &WaitSet<ipc::Service>, request_ready: &Listener, tick: Duration) {
+    let woke = waitset.wait_and_process_once_with_timeout(
+        |_| {
+            // Drain, or the wait set reports the same notification again at once.
+            let _ = request_ready.try_wait(|_| {});
+            CallbackProgression::Continue
+        },
+        tick,
+    );
+    match woke {
+        // Any signal cuts the wait short (SIGCONT after the server was stopped, for
+        // one); only the termination flag ends the server loop, since SIGINT and SIGTERM
+        // are taken over by it.
+        Ok(_) => {}
+        Err(e) => {
+            error!("wait set: {e:?}");
+            std::thread::sleep(tick);
+        }
+    }
+}
+
+/// A summary of the counters is logged at most this often, and only when they changed.
+const SUMMARY_PERIOD: Duration = Duration::from_secs(10);
+
+/// What the server tells about its counters: the status service and the log's summary.
+struct Reports {
+    /// The status last published, and when.
+    published: Option<(StatusInfo, Instant)>,
+    /// When the summary was last logged, and the counters it logged.
+    summarised: (Instant, StatusInfo),
+}
+
+impl Reports {
+    fn new(service: &EnvService) -> Self {
+        Self {
+            published: None,
+            summarised: (Instant::now(), service.counters.clone()),
+        }
+    }
+
+    /// Publish the status when it changed or [`STATUS_PERIOD`] has passed (uptime moves);
+    /// log the summary when due.
+    fn publish(&mut self, publisher: &Publisher<EnvStatusMsg>, service: &EnvService, now: Instant) {
         let status = service.status(now);
-        let due = match &last_status {
+        let due = match &self.published {
             None => true,
             Some((prev, at)) => {
                 let changed = prev.responses != status.responses
@@ -1148,19 +1262,18 @@ fn serve_on(
             }
         };
         if due {
-            match status_publisher.send_copy(status.encode()) {
-                Ok(_) => last_status = Some((status.clone(), now)),
+            match publisher.send_copy(status.encode()) {
+                Ok(_) => self.published = Some((status.clone(), now)),
                 Err(e) => warn!("publishing the status: {e:?}"),
             }
         }
-        if now.saturating_duration_since(last_summary.0) >= Duration::from_secs(10)
-            && last_summary.1 != service.counters
+        if now.saturating_duration_since(self.summarised.0) >= SUMMARY_PERIOD
+            && self.summarised.1 != service.counters
         {
             log_summary(&status);
-            last_summary = (now, service.counters.clone());
+            self.summarised = (now, service.counters.clone());
         }
-    };
-    Ok(reason)
+    }
 }
 
 fn log_summary(status: &StatusInfo) {
