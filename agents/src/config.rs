@@ -108,7 +108,7 @@ impl Td3Config {
 
 impl Default for Td3Config {
     fn default() -> Self {
-        // The paper authors' public toolkit defaults (algorithms.md, "Defaults").
+        // The paper authors' public toolkit defaults (docs/tuning.md, column "toolkit (8d)").
         Self {
             hidden: vec![256, 256],
             batch_size: 256,

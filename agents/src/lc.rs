@@ -1,4 +1,4 @@
-//! The update LC-TD3 and Sparse-LC-TD3 share. The paper's Algorithms 1 and S2 differ only in
+//! The update LC-TD3 and Sparse-LC-TD3 share. The paper's Algorithms 1 and 2 differ only in
 //! the surrogate `Ô` and how it is fitted; the rest of an update is the same, and is here:
 //!
 //! ```text
@@ -58,7 +58,7 @@ impl LcUpdate {
         batch: &Batch,
         fit: impl FnOnce(&mut S, &[f32]) -> Result<f32, AgentError> + Send,
     ) -> Result<UpdateStats, AgentError> {
-        Td3Core::on_threads(core.pool(), || self.steps(core, surrogate, batch, fit))
+        core.pool().run(|| self.steps(core, surrogate, batch, fit))
     }
 
     fn steps<S: Surrogate>(

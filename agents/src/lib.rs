@@ -21,6 +21,7 @@ pub mod equation;
 pub mod lc;
 pub mod lc_td3;
 pub mod library;
+pub mod parallel;
 pub mod replay;
 pub mod safety;
 pub mod sparse_lc_td3;
@@ -41,9 +42,8 @@ use lcrl_nn::Mlp;
 use lcrl_physics::BandConstraint;
 
 use crate::config::{AgentKind, ConstraintConfig, Td3Config};
-use crate::equation::{EquationReport, ExactModel};
 use crate::replay::{Batch, ReplayBuffer};
-use surrogate::Surrogate;
+use surrogate::{LibrarySurrogate, Surrogate};
 
 /// Sizes and the constraint an agent is built for (from the env spec).
 #[derive(Debug, Clone)]
@@ -105,6 +105,8 @@ pub enum AgentError {
     Library(#[from] crate::library::LibraryError),
     #[error(transparent)]
     Stlsq(#[from] crate::stlsq::StlsqError),
+    #[error(transparent)]
+    Length(#[from] lcrl_nn::LengthMismatch),
     #[error("{0}")]
     Config(String),
 }
@@ -144,19 +146,9 @@ pub trait Agent: Send {
     ) -> Result<Vec<f32>, AgentError> {
         self.core_mut().critic_value(states, actions, rows)
     }
-    /// Sparse agents: the learned equation against exact coefficients, if these are known.
-    fn equation(&self, exact: Option<&ExactModel>) -> Option<EquationReport> {
-        let _ = exact;
-        None
-    }
-    /// Sparse agents: the learned equation alone (`lhs = ...`, terms with `|w| > tau`), for
-    /// problems without a known exact model (Pendulum).
-    fn learned_equation(&self, lhs: &str, tau: f64) -> Option<String> {
-        let _ = (lhs, tau);
-        None
-    }
-    /// Sparse agents: the library's term names, in the order of `library.weights`.
-    fn library_terms(&self) -> Option<Vec<String>> {
+    /// Sparse-LC-TD3: its surrogate `L(s, a) w`, whose terms and weights read as the learned
+    /// equation. `None` for the agents without a library.
+    fn library_surrogate(&self) -> Option<&LibrarySurrogate> {
         None
     }
     /// LC agents, once their surrogate has been fitted: the surrogate and the training band,
@@ -208,25 +200,6 @@ pub fn build(
         AgentKind::LcTd3 => Box::new(LcTd3::new(td3, constraint, shape, seed)?),
         AgentKind::SparseLcTd3 => Box::new(SparseLcTd3::new(td3, constraint, shape, seed)?),
     })
-}
-
-/// Runs `a` and `b`: at once with rayon's `join` when `parallel` and this thread is a worker
-/// of an update pool of two ([`Td3Core::on_threads`]), else `a` then `b` here. Returns both
-/// results and whether they went through the pool's `join` (where the pool's other thread
-/// takes `b` if it is free, which the scheduler decides). Each closure keeps its own
-/// buffers, so the results are the same bits either way; only the time differs.
-pub(crate) fn join<A: Send, B: Send>(
-    parallel: bool,
-    a: impl FnOnce() -> A + Send,
-    b: impl FnOnce() -> B + Send,
-) -> (A, B, bool) {
-    if parallel && lcrl_nn::on_pool_of_two_or_more() {
-        let (ra, rb) = rayon::join(a, b);
-        (ra, rb, true)
-    } else {
-        let ra = a();
-        (ra, b(), false)
-    }
 }
 
 /// The constrained observable must be one of the observables.

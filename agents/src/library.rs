@@ -1,4 +1,4 @@
-//! The candidate-term library `L(s, a)` of Sparse-LC-TD3 (Algorithm S2): polynomials of the
+//! The candidate-term library `L(s, a)` of Sparse-LC-TD3 (Algorithm 2): polynomials of the
 //! state and action components, so that the surrogate's prediction is `o' = L(s, a) w`.
 //!
 //! Term 0 is always the constant 1 (the intercept). Then come the degree-1 terms, then the
@@ -9,6 +9,7 @@
 //! Batches are `f32` and row-major (`batch × state_dim`, `batch × action_dim`), as the
 //! learner's networks use them.
 
+use lcrl_nn::{LengthMismatch, check_len};
 use serde::{Deserialize, Serialize};
 
 /// Highest polynomial degree a library may have.
@@ -193,12 +194,8 @@ pub enum LibraryError {
     },
     #[error("the library has no term {name}")]
     MissingTerm { name: String },
-    #[error("{what}: expected {expected} values, got {got}")]
-    Shape {
-        what: &'static str,
-        expected: usize,
-        got: usize,
-    },
+    #[error(transparent)]
+    Shape(#[from] LengthMismatch),
 }
 
 /// Where a library variable is read from.
@@ -465,9 +462,10 @@ impl PolynomialLibrary {
         batch: usize,
     ) -> Result<(), LibraryError> {
         if self.uses_state() {
-            check_len("state batch", state.len(), batch * self.state_dim)?;
+            check_len("state batch", batch * self.state_dim, state.len())?;
         }
-        check_len("action batch", action.len(), batch * self.action_dim)
+        check_len("action batch", batch * self.action_dim, action.len())?;
+        Ok(())
     }
 
     fn row<'a>(&self, state: &'a [f32], action: &'a [f32], b: usize) -> (&'a [f32], &'a [f32]) {
@@ -498,7 +496,7 @@ impl PolynomialLibrary {
     ) -> Result<(), LibraryError> {
         self.check_inputs(state, action, batch)?;
         let len = self.len();
-        check_len("library features", out.len(), batch * len)?;
+        check_len("library features", batch * len, out.len())?;
         rows_in_halves(out, len, batch * len, |b, out_row| {
             let (s, a) = self.row(state, action, b);
             for (t, x) in out_row.iter_mut().enumerate() {
@@ -518,8 +516,8 @@ impl PolynomialLibrary {
         out_pred: &mut [f32],
     ) -> Result<(), LibraryError> {
         self.check_inputs(state, action, batch)?;
-        check_len("library weights", w.len(), self.len())?;
-        check_len("predictions", out_pred.len(), batch)?;
+        check_len("library weights", self.len(), w.len())?;
+        check_len("predictions", batch, out_pred.len())?;
         rows_in_halves(out_pred, 1, batch * w.len(), |b, p| {
             let (s, a) = self.row(state, action, b);
             p[0] = w
@@ -542,8 +540,8 @@ impl PolynomialLibrary {
         out: &mut [f32],
     ) -> Result<(), LibraryError> {
         self.check_inputs(state, action, batch)?;
-        check_len("library weights", w.len(), self.len())?;
-        check_len("action gradient", out.len(), batch * self.action_dim)?;
+        check_len("library weights", self.len(), w.len())?;
+        check_len("action gradient", batch * self.action_dim, out.len())?;
         out.fill(0.0);
         rows_in_halves(out, self.action_dim, batch * w.len(), |b, g| {
             let (s, a) = self.row(state, action, b);
@@ -681,19 +679,7 @@ fn next_multiset(idx: &mut [usize], n: usize) -> bool {
     false
 }
 
-fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), LibraryError> {
-    if got == expected {
-        Ok(())
-    } else {
-        Err(LibraryError::Shape {
-            what,
-            expected,
-            got,
-        })
-    }
-}
-
-/// Gradient-descent fit of the weights `w`, as in Algorithm S2: the batch MSE
+/// Gradient-descent fit of the weights `w`, as in Algorithm 2: the batch MSE
 /// `(1/B) Σ (L(s, a) w − o)²` and its gradient `(2/B) Lᵀ (L w − o)`. The agent applies its
 /// optimiser (Adam) to the gradient; this only owns the scratch buffers.
 #[derive(Debug, Clone, Default)]
@@ -763,10 +749,10 @@ fn mse_gradient_into(
     grad: &mut [f32],
     residual: &mut [f32],
 ) -> Result<f32, LibraryError> {
-    check_len("library features", features.len(), rows * terms)?;
-    check_len("surrogate targets", targets.len(), rows)?;
-    check_len("library weights", w.len(), terms)?;
-    check_len("weight gradient", grad.len(), terms)?;
+    check_len("library features", rows * terms, features.len())?;
+    check_len("surrogate targets", rows, targets.len())?;
+    check_len("library weights", terms, w.len())?;
+    check_len("weight gradient", terms, grad.len())?;
     if rows == 0 {
         grad.fill(0.0);
         return Ok(0.0);

@@ -1,4 +1,4 @@
-//! Sparse-LC-TD3 (the paper's Algorithm S2): LC-TD3 with the surrogate network replaced by
+//! Sparse-LC-TD3 (the paper's Algorithm 2): LC-TD3 with the surrogate network replaced by
 //! a library of candidate terms, `Ô = L(s, a) w`, whose weights can be read as an equation.
 //!
 //! `w` is fitted every update by one gradient step on the batch MSE (the paper's; Adam at
@@ -8,9 +8,6 @@
 
 use crate::AgentState;
 use crate::config::{AgentKind, ConstraintConfig, LibraryFit, Td3Config};
-use crate::equation::{
-    DEFAULT_TAU, EquationReport, ExactModel, compare_with_model, format_equation_for,
-};
 use crate::lc::LcUpdate;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::safety::{ObservableModel, SafetyModel};
@@ -144,23 +141,8 @@ impl Agent for SparseLcTd3 {
         )
     }
 
-    fn library_terms(&self) -> Option<Vec<String>> {
-        Some(self.surrogate.library().term_names())
-    }
-
-    fn equation(&self, exact: Option<&ExactModel>) -> Option<EquationReport> {
-        let names = self.surrogate.library().term_names();
-        compare_with_model(&names, self.surrogate.weights(), exact?, DEFAULT_TAU).ok()
-    }
-
-    fn learned_equation(&self, lhs: &str, tau: f64) -> Option<String> {
-        let names = self.surrogate.library().term_names();
-        Some(format_equation_for(
-            lhs,
-            &names,
-            self.surrogate.weights(),
-            tau,
-        ))
+    fn library_surrogate(&self) -> Option<&LibrarySurrogate> {
+        Some(&self.surrogate)
     }
 
     fn safety_model(&self) -> Option<SafetyModel> {

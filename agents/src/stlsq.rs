@@ -1,7 +1,7 @@
 //! Sequentially thresholded least squares (STLSQ, the optimiser of SINDy, Brunton et al.
 //! 2016) for the library weights `w` of Sparse-LC-TD3.
 //!
-//! Differs from the paper **(ours)**: Algorithm S2 fits `w` by one gradient step on each
+//! Differs from the paper **(ours)**: Algorithm 2 fits `w` by one gradient step on each
 //! batch's MSE and never zeroes a coefficient; the small ones are only hidden by the printing
 //! threshold τ. STLSQ instead solves least squares on the whole replay buffer, zeroes every
 //! coefficient below λ (in coefficient units, as pysindy does) and re-solves on the terms
@@ -16,6 +16,7 @@
 //! actions). Matrices are owned, column-major `DMatrix` values, so every product nalgebra
 //! computes here runs on contiguous storage.
 
+use lcrl_nn::{LengthMismatch, check_len};
 use nalgebra::{DMatrix, DVector, linalg::Cholesky};
 use serde::{Deserialize, Serialize};
 
@@ -57,12 +58,8 @@ impl Default for StlsqConfig {
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum StlsqError {
-    #[error("{what}: expected {expected} values, got {got}")]
-    Shape {
-        what: &'static str,
-        expected: usize,
-        got: usize,
-    },
+    #[error(transparent)]
+    Shape(#[from] LengthMismatch),
     #[error("STLSQ needs at least one library term")]
     NoTerms,
     #[error("STLSQ has no rows to fit")]
@@ -170,7 +167,7 @@ impl NormalEquations {
     /// Normal equations of `terms` terms from [`NormalEquations::to_flat`]'s array.
     pub fn from_flat(terms: usize, flat: &[f64]) -> Result<Self, StlsqError> {
         let mut n = Self::new(terms)?;
-        check_len("normal equations", flat.len(), 2 + terms * (terms + 1))?;
+        check_len("normal equations", 2 + terms * (terms + 1), flat.len())?;
         let rows = flat[0];
         if !(rows >= 0.0 && rows.fract() == 0.0 && rows < 2f64.powi(53)) {
             return Err(StlsqError::NonFinite { row: 0 });
@@ -199,8 +196,8 @@ impl NormalEquations {
         sign: f64,
     ) -> Result<(), StlsqError> {
         let terms = self.terms;
-        check_len("STLSQ features", features.len(), rows * terms)?;
-        check_len("STLSQ targets", targets.len(), rows)?;
+        check_len("STLSQ features", rows * terms, features.len())?;
+        check_len("STLSQ targets", rows, targets.len())?;
         // Refuse bad data before touching the sums, so a failed call changes nothing.
         for r in 0..rows {
             let finite = targets[r].is_finite()
@@ -348,18 +345,6 @@ pub fn stlsq(
     let mut normal = NormalEquations::new(terms)?;
     normal.add_rows(features, targets, rows)?;
     Ok(normal.stlsq(cfg)?.weights)
-}
-
-fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), StlsqError> {
-    if got == expected {
-        Ok(())
-    } else {
-        Err(StlsqError::Shape {
-            what,
-            expected,
-            got,
-        })
-    }
 }
 
 fn check_config(what: &'static str, value: f64) -> Result<(), StlsqError> {
@@ -642,7 +627,7 @@ mod tests {
         assert_eq!(ne.rows(), 0);
         assert!(matches!(
             ne.add_rows(&[1.0, 2.0, 3.0], &[0.0], 1),
-            Err(StlsqError::Shape { .. })
+            Err(StlsqError::Shape(_))
         ));
         ne.add_rows(&[1.0, 2.0], &[0.0], 1).unwrap();
         for cfg in [

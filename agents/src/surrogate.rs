@@ -3,14 +3,17 @@
 //!
 //! - [`NeuralSurrogate`]: LC-TD3's network `O_ξ(s, a)` (Algorithm 1), one Adam step on the
 //!   batch MSE per update;
-//! - [`LibrarySurrogate`]: Sparse-LC-TD3's `L(s, a) w` (Algorithm S2), `w` fitted by one Adam
+//! - [`LibrarySurrogate`]: Sparse-LC-TD3's `L(s, a) w` (Algorithm 2), `w` fitted by one Adam
 //!   step on the batch MSE (the paper's gradient descent) or by STLSQ on the replay buffer.
 //!
 //! Both give the actor's constraint term what it needs through [`Surrogate`]: the prediction
 //! on `(s, π(s))` and the product of an upstream gradient with `∂Ô/∂a`.
 
-use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace};
+use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace, check_len, mse_step};
 
+use crate::equation::{
+    DEFAULT_TAU, EquationError, EquationReport, ExactModel, compare_with_model, format_equation_for,
+};
 use crate::library::{LibraryConfig, PolynomialLibrary, WeightFit};
 use crate::replay::ReplayBuffer;
 use crate::stlsq::{NormalEquations, StlsqConfig};
@@ -63,16 +66,6 @@ pub fn observable_column(
     Ok(())
 }
 
-fn check_len(what: &str, expected: usize, got: usize) -> Result<(), AgentError> {
-    if expected == got {
-        Ok(())
-    } else {
-        Err(AgentError::Config(format!(
-            "{what}: expected {expected} values, got {got}"
-        )))
-    }
-}
-
 /// The fixed affine map between the observable and the network's output,
 /// `o = mean + std · z` **(ours)**. The energy is ~20 MeV on 8D and ~1050 MeV on the north
 /// linac with a spread of a few MeV: regressed raw, the output layer would spend thousands
@@ -121,6 +114,8 @@ pub struct NeuralSurrogate {
     scale: Option<TargetScale>,
     /// Ô of the last prediction, in observable units.
     prediction: Vec<f32>,
+    /// The fit's targets `(o − mean)/std`.
+    z_target: Vec<f32>,
     /// dL/dz scratch.
     d_z: Vec<f32>,
 }
@@ -149,6 +144,7 @@ impl NeuralSurrogate {
             net,
             scale: None,
             prediction: Vec::with_capacity(max_batch),
+            z_target: Vec::with_capacity(max_batch),
             d_z: Vec::with_capacity(max_batch),
         })
     }
@@ -200,19 +196,17 @@ impl NeuralSurrogate {
             self.state_dim,
             self.action_dim,
         )?;
-        let z = self.net.forward_in_place(&mut self.ws)?;
-        self.d_z.clear();
-        let mut sse = 0.0f64;
-        for (&z_b, &o_b) in z.iter().zip(observed) {
-            let r = z_b - (o_b - scale.mean) / scale.std;
-            sse += f64::from(r) * f64::from(r);
-            self.d_z.push(2.0 * r / rows as f32);
-        }
-        self.net.zero_grad();
-        self.net.backward(&mut self.ws, &self.d_z)?;
-        let (params, grads) = self.net.params_and_grads_mut();
-        self.adam.step(params, grads)?;
-        Ok((sse / rows as f64) as f32 * scale.std * scale.std)
+        self.z_target.clear();
+        self.z_target
+            .extend(observed.iter().map(|&o| (o - scale.mean) / scale.std));
+        let mse = mse_step(
+            &mut self.net,
+            &mut self.adam,
+            &mut self.ws,
+            &self.z_target,
+            &mut self.d_z,
+        )?;
+        Ok(mse * scale.std * scale.std)
     }
 }
 
@@ -379,6 +373,23 @@ impl LibrarySurrogate {
     /// The weight vector `w`, one per library term.
     pub fn weights(&self) -> &[f32] {
         &self.w
+    }
+
+    /// The library's term names, in the order of `w`.
+    pub fn term_names(&self) -> Vec<String> {
+        self.library.term_names()
+    }
+
+    /// The learned equation against the exact model's coefficients (terms with
+    /// `|w| > DEFAULT_TAU`).
+    pub fn equation(&self, exact: &ExactModel) -> Result<EquationReport, EquationError> {
+        compare_with_model(&self.term_names(), &self.w, exact, DEFAULT_TAU)
+    }
+
+    /// The learned equation alone, `lhs = …` with the terms of `|w| > tau`, for problems
+    /// without a known exact model (Pendulum).
+    pub fn learned_equation(&self, lhs: &str, tau: f64) -> String {
+        format_equation_for(lhs, &self.term_names(), &self.w, tau)
     }
 
     /// The paper's fit: one Adam step on `mean_b (L(s_b, a_b) w − o_b)²`; returns the MSE

@@ -1,6 +1,6 @@
-//! TD3 (Fujimoto et al. 2018; the paper's Algorithm 3) and the machinery all three agents
-//! share: [`Td3Core`] holds the actor π, the twin critics Q1, Q2, their targets and
-//! optimisers, and has one method per line of the pseudocode:
+//! TD3 (Fujimoto et al. 2018; the paper's Algorithm S1, in its Supplementary Information)
+//! and the machinery all three agents share: [`Td3Core`] holds the actor π, the twin critics
+//! Q1, Q2, their targets and optimisers, and has one method per line of the pseudocode:
 //!
 //! ```text
 //! a' ← clip(π'(s') + clip(N(0, σ), −c, c), −1, 1)
@@ -14,12 +14,10 @@
 //!
 //! Actions are in the normalised units `[−1, 1]` of the actor's tanh output.
 //!
-//! With `td3.threads = 2` an update runs on a pool of two threads ([`Td3Core::on_threads`]):
-//! the steps of Q1 and Q2 (with the LC agents' surrogate fit beside Q2's), the two target
+//! With `td3.threads = 2` an update runs on a pool of two threads ([`crate::parallel`]): the
+//! steps of Q1 and Q2 (with the LC agents' surrogate fit beside Q2's), the two target
 //! critics, and the critic's and constraint's parts of the actor gradient are the halves of
-//! `agents::join`, and `lcrl_nn` splits the other large products, Adam steps and Polyak
-//! averages by rows or halves; each part keeps its own buffers, so the results are the same
-//! bits as with one thread.
+//! its sections, with the same bits as with one thread.
 //!
 //! **Conditional multi-objective agents** (`reward_dim = k > 1`): every transition carries the
 //! preference weights α of its episode (one per objective, on the simplex). α is appended to
@@ -28,19 +26,18 @@
 //! component. The actor maximises `mean α · Q1(s, π(s | α), α)` (plus the constraint term).
 //! With `k = 1` there is no α and every network and number is as in single-objective TD3.
 
-use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace, polyak};
+use lcrl_nn::{Activation, Adam, Layout, Mlp, Workspace, check_len, mse_step, polyak};
 use lcrl_physics::BandConstraint;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::AgentState;
 use crate::config::{AgentKind, Td3Config};
+use crate::parallel::{Sections, UpdatePool};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::surrogate::{Surrogate, stage_pairs};
-use crate::{Agent, AgentError, AgentShape, UpdateStats, join, named_tensors};
+use crate::{Agent, AgentError, AgentShape, UpdateStats, named_tensors};
 
 /// Preference weights per transition for `reward_dim` reward components: none for one
 /// component, one weight per component otherwise.
@@ -48,101 +45,129 @@ pub fn preference_dim(reward_dim: usize) -> usize {
     if reward_dim > 1 { reward_dim } else { 0 }
 }
 
-fn check_rows(what: &str, got: usize, expected: usize) -> Result<(), AgentError> {
-    if got == expected {
+/// Widths of the networks' inputs: the state, the action and the preference weights α
+/// (none for single-objective agents).
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    state: usize,
+    action: usize,
+    alpha: usize,
+}
+
+/// Rows of a critic's input `[s_b, a_b, α_b]` (`[s_b, a_b]` without α).
+#[derive(Clone, Copy)]
+struct CriticInput<'a> {
+    states: &'a [f32],
+    actions: &'a [f32],
+    alpha: &'a [f32],
+    rows: usize,
+    dims: Dims,
+}
+
+impl CriticInput<'_> {
+    /// Writes the rows into `ws`'s input.
+    fn stage(&self, ws: &mut Workspace) -> Result<(), AgentError> {
+        let Dims {
+            state: sd,
+            action: ad,
+            alpha: kd,
+        } = self.dims;
+        let rows = self.rows;
+        if kd == 0 {
+            return stage_pairs(ws, self.states, self.actions, rows, sd, ad);
+        }
+        check_len("state rows", rows * sd, self.states.len())?;
+        check_len("action rows", rows * ad, self.actions.len())?;
+        check_len("preference rows", rows * kd, self.alpha.len())?;
+        let input = ws.input_mut(rows)?;
+        for (((row, s), a), w) in input
+            .chunks_exact_mut(sd + ad + kd)
+            .zip(self.states.chunks_exact(sd))
+            .zip(self.actions.chunks_exact(ad))
+            .zip(self.alpha.chunks_exact(kd))
+        {
+            row[..sd].copy_from_slice(s);
+            row[sd..sd + ad].copy_from_slice(a);
+            row[sd + ad..].copy_from_slice(w);
+        }
         Ok(())
-    } else {
-        Err(AgentError::Config(format!(
-            "{what}: expected {expected} values, got {got}"
-        )))
     }
 }
 
-/// Writes the critic's input rows `[s_b, a_b, α_b]` (`[s_b, a_b]` when `alpha_dim = 0`).
-#[allow(clippy::too_many_arguments)]
-fn stage_critic_input(
-    ws: &mut Workspace,
-    states: &[f32],
-    actions: &[f32],
+/// The actor's input rows: `s` itself, or `[s_b, α_b]` written into `buf` for the
+/// conditional agents.
+fn policy_input<'a>(
+    states: &'a [f32],
     alpha: &[f32],
     rows: usize,
-    state_dim: usize,
-    action_dim: usize,
-    alpha_dim: usize,
-) -> Result<(), AgentError> {
-    if alpha_dim == 0 {
-        return stage_pairs(ws, states, actions, rows, state_dim, action_dim);
+    dims: Dims,
+    buf: &'a mut Vec<f32>,
+) -> Result<&'a [f32], AgentError> {
+    if dims.alpha == 0 {
+        return Ok(states);
     }
-    check_rows("state rows", states.len(), rows * state_dim)?;
-    check_rows("action rows", actions.len(), rows * action_dim)?;
-    check_rows("preference rows", alpha.len(), rows * alpha_dim)?;
-    let input = ws.input_mut(rows)?;
-    let (sd, ad) = (state_dim, action_dim);
-    for (((row, s), a), w) in input
-        .chunks_exact_mut(sd + ad + alpha_dim)
-        .zip(states.chunks_exact(sd))
-        .zip(actions.chunks_exact(ad))
-        .zip(alpha.chunks_exact(alpha_dim))
-    {
-        row[..sd].copy_from_slice(s);
-        row[sd..sd + ad].copy_from_slice(a);
-        row[sd + ad..].copy_from_slice(w);
-    }
-    Ok(())
-}
-
-/// The actor's input rows `[s_b, α_b]` into `out`.
-fn conditioned_states(
-    states: &[f32],
-    alpha: &[f32],
-    rows: usize,
-    state_dim: usize,
-    alpha_dim: usize,
-    out: &mut Vec<f32>,
-) -> Result<(), AgentError> {
-    check_rows("state rows", states.len(), rows * state_dim)?;
-    check_rows("preference rows", alpha.len(), rows * alpha_dim)?;
-    out.clear();
+    check_len("state rows", rows * dims.state, states.len())?;
+    check_len("preference rows", rows * dims.alpha, alpha.len())?;
+    buf.clear();
     for (s, w) in states
-        .chunks_exact(state_dim)
-        .zip(alpha.chunks_exact(alpha_dim))
+        .chunks_exact(dims.state)
+        .zip(alpha.chunks_exact(dims.alpha))
     {
-        out.extend_from_slice(s);
-        out.extend_from_slice(w);
+        buf.extend_from_slice(s);
+        buf.extend_from_slice(w);
     }
-    Ok(())
+    Ok(buf.as_slice())
 }
 
-/// One critic's Adam step on `mean (Q(s, a) − y)²` with its own network, optimiser,
-/// workspace and gradient buffer `d_q`; returns its loss and `Σ Q(s, a)` before the step.
-#[allow(clippy::too_many_arguments)]
-fn critic_step(
-    critic: &mut Mlp,
-    adam: &mut Adam,
-    ws: &mut Workspace,
-    d_q: &mut Vec<f32>,
-    batch: &Batch,
-    y: &[f32],
-    (sd, ad, kd): (usize, usize, usize),
-) -> Result<(f32, f64), AgentError> {
-    let b = batch.size;
-    let n = y.len() as f32;
-    stage_critic_input(ws, &batch.obs, &batch.action, &batch.alpha, b, sd, ad, kd)?;
-    let q = critic.forward_in_place(ws)?;
-    d_q.clear();
-    let mut sse = 0.0f64;
-    for (&q, &y) in q.iter().zip(y) {
-        let r = q - y;
-        sse += f64::from(r) * f64::from(r);
-        d_q.push(2.0 * r / n);
+/// One of the twin critics `Q_i` with its target `Q'_i` and everything its step writes
+/// (optimiser, workspace, gradient buffer), so that the two critics' work can run at once.
+struct Critic {
+    net: Mlp,
+    target: Mlp,
+    adam: Adam,
+    ws: Workspace,
+    /// dL/dQ.
+    d_q: Vec<f32>,
+}
+
+impl Critic {
+    /// `θ' ← θ`.
+    fn new(net: Mlp, lr: f32, batch_size: usize, reward_dim: usize) -> Self {
+        Self {
+            target: net.clone(),
+            adam: Adam::new(net.params().len(), f64::from(lr)),
+            ws: net.workspace(batch_size),
+            d_q: Vec::with_capacity(batch_size * reward_dim),
+            net,
+        }
     }
-    let q_sum = q.iter().map(|&q| f64::from(q)).sum();
-    let loss = (sse / f64::from(n)) as f32;
-    critic.zero_grad();
-    critic.backward(ws, d_q)?;
-    let (params, grads) = critic.params_and_grads_mut();
-    adam.step(params, grads)?;
-    Ok((loss, q_sum))
+
+    /// `Q_i(s, a)`.
+    fn value(&mut self, pairs: CriticInput<'_>) -> Result<&[f32], AgentError> {
+        pairs.stage(&mut self.ws)?;
+        Ok(self.net.forward_in_place(&mut self.ws)?)
+    }
+
+    /// `Q'_i(s', a')`.
+    fn target_value(&mut self, pairs: CriticInput<'_>) -> Result<&[f32], AgentError> {
+        pairs.stage(&mut self.ws)?;
+        Ok(self.target.forward_in_place(&mut self.ws)?)
+    }
+
+    /// One Adam step on `mean (Q_i(s, a) − y)²`; returns the loss and `Σ Q_i(s, a)`, both
+    /// before the step.
+    fn step(&mut self, pairs: CriticInput<'_>, y: &[f32]) -> Result<(f32, f64), AgentError> {
+        pairs.stage(&mut self.ws)?;
+        let loss = mse_step(
+            &mut self.net,
+            &mut self.adam,
+            &mut self.ws,
+            y,
+            &mut self.d_q,
+        )?;
+        let q_sum = self.ws.output().iter().map(|&q| f64::from(q)).sum();
+        Ok((loss, q_sum))
+    }
 }
 
 /// Seeds of the networks and the target-noise stream, derived from the run's seed:
@@ -170,65 +195,144 @@ pub struct CriticStats {
     pub q_mean: f32,
 }
 
-/// Sets its flag when dropped.
-struct SetOnDrop<'a>(&'a AtomicBool);
+/// The buffers of the actor objective's gradient: dL/dÔ and dL/da.
+struct ActorGradient {
+    d_o: Vec<f32>,
+    d_actions: Vec<f32>,
+}
 
-impl Drop for SetOnDrop<'_> {
-    fn drop(&mut self) {
-        self.0.store(true, Ordering::Release);
+impl ActorGradient {
+    /// `J(a) = mean_b [α_b · Q1(s_b, a_b, α_b) + β C(Ô(s_b, a_b))]` at `pairs`' actions and
+    /// the gradient of the loss `−J` with respect to them ([`Td3Core::actor_objective_gradient`]).
+    fn of_objective<'g>(
+        &'g mut self,
+        q1: &mut Critic,
+        sections: &mut Sections,
+        pairs: CriticInput<'_>,
+        constraint: Option<ConstraintTerm<'_>>,
+    ) -> Result<(f32, &'g [f32]), AgentError> {
+        let CriticInput {
+            states,
+            actions,
+            alpha,
+            rows,
+            dims,
+        } = pairs;
+        check_len("preference rows", rows * dims.alpha, alpha.len())?;
+        let (d_o, d_actions) = (&mut self.d_o, &mut self.d_actions);
+        let critic_part = || -> Result<f64, AgentError> {
+            pairs.stage(&mut q1.ws)?;
+            let q = q1.net.forward_in_place(&mut q1.ws)?;
+            let objective;
+            q1.d_q.clear();
+            if dims.alpha == 0 {
+                // mean Q1(s, a) and d(−mean Q1)/da through Q1's action columns.
+                objective = q.iter().map(|&q| f64::from(q)).sum::<f64>() / rows as f64;
+                q1.d_q.resize(rows, -1.0 / rows as f32);
+            } else {
+                // mean α · Q1(s, a, α): component j of row b has weight α_bj, so its
+                // upstream gradient in the loss −J is −α_bj / B.
+                objective = q
+                    .iter()
+                    .zip(alpha)
+                    .map(|(&q, &w)| f64::from(w) * f64::from(q))
+                    .sum::<f64>()
+                    / rows as f64;
+                q1.d_q.extend(alpha.iter().map(|&w| -w / rows as f32));
+            }
+            let action_columns = dims.state..dims.state + dims.action;
+            let d_a = q1.net.input_grad(&mut q1.ws, &q1.d_q, action_columns)?;
+            d_actions.clear();
+            d_actions.extend_from_slice(d_a);
+            Ok(objective)
+        };
+        // β C(Ô(s, a)): d(−β C/B)/da = −(β/B) C'(Ô) ∂Ô/∂a.
+        let parallel = constraint.is_some();
+        let constraint_part = move || -> Result<Option<(f64, &[f32])>, AgentError> {
+            let Some(term) = constraint else {
+                return Ok(None);
+            };
+            let surrogate = term.surrogate;
+            let o_hat = surrogate.predict(states, actions, rows)?;
+            let beta = f64::from(term.beta);
+            let mut penalty = 0.0f64;
+            d_o.clear();
+            for &o in o_hat {
+                let o = f64::from(o);
+                penalty += term.constraint.value(o);
+                d_o.push((-beta * term.constraint.derivative(o) / rows as f64) as f32);
+            }
+            let vjp = surrogate.action_vjp(states, actions, rows, d_o)?;
+            Ok(Some((beta * penalty / rows as f64, vjp)))
+        };
+        // The two parts read the same actions and nothing of each other's; the constraint's
+        // gradient is added afterwards, as with one thread.
+        let (critic, constraint) = sections.join_if(parallel, critic_part, constraint_part);
+        let mut objective = critic?;
+        if let Some((term, vjp)) = constraint? {
+            check_len(
+                "constraint action gradient",
+                self.d_actions.len(),
+                vjp.len(),
+            )?;
+            objective += term;
+            for (acc, &g) in self.d_actions.iter_mut().zip(vjp) {
+                *acc += g;
+            }
+        }
+        Ok((objective as f32, &self.d_actions))
     }
+}
+
+/// The six networks under their checkpoint names, in checkpoint order, borrowed with `&` or
+/// `&mut`: `networks!(self, &)`.
+macro_rules! networks {
+    ($core:expr, $($borrow:tt)+) => {
+        [
+            ("actor", $($borrow)+ $core.actor),
+            ("actor_target", $($borrow)+ $core.actor_target),
+            ("critic1", $($borrow)+ $core.critic1.net),
+            ("critic2", $($borrow)+ $core.critic2.net),
+            ("critic1_target", $($borrow)+ $core.critic1.target),
+            ("critic2_target", $($borrow)+ $core.critic2.target),
+        ]
+    };
 }
 
 /// TD3's networks, optimisers and buffers, preallocated for one batch size.
 pub struct Td3Core {
-    state_dim: usize,
-    action_dim: usize,
+    dims: Dims,
     reward_dim: usize,
-    /// Length of α: `reward_dim` for the conditional multi-objective agents, else 0.
-    alpha_dim: usize,
     batch_size: usize,
     cfg: Td3Config,
 
     actor: Mlp,
     actor_target: Mlp,
-    critic1: Mlp,
-    critic2: Mlp,
-    critic1_target: Mlp,
-    critic2_target: Mlp,
     actor_adam: Adam,
-    critic1_adam: Adam,
-    critic2_adam: Adam,
-
     actor_ws: Workspace,
-    critic1_ws: Workspace,
-    critic2_ws: Workspace,
-    /// `td3.threads = 2`: the pool of two threads an update runs on ([`Td3Core::on_threads`]):
-    /// the independent halves of an update (the two critics' steps, the critic's and the
-    /// surrogate's parts of the actor gradient) at once, and the large matrix products of the
-    /// rest split by rows. Each half's arithmetic and buffers are its own, so the bits do not
-    /// depend on it. `None` with one thread.
-    pool: Option<Arc<rayon::ThreadPool>>,
-    /// Sections whose halves went through the pool's `join` (tests check that path ran).
-    parallel_sections: u64,
+    critic1: Critic,
+    critic2: Critic,
+
+    /// `td3.threads`: the pool an update runs on ([`Td3Core::pool`]), and the sections whose
+    /// halves ran on it.
+    pool: UpdatePool,
+    sections: Sections,
 
     /// Base of the target-policy noise: update k draws from stream k of this generator,
     /// from its start (see [`Td3Core::critic_targets`]).
     noise_rng: ChaCha8Rng,
-    /// False forces the target networks to run even on all-terminal batches (tests,
-    /// benchmarks).
+    /// Tests: false forces the target networks to run even on all-terminal batches.
+    #[cfg(test)]
     skip_terminal_targets: bool,
     /// Batches whose critic target ran the target networks.
     target_passes: u64,
     updates: u64,
 
-    /// a' = π'(s') + noise, then π(s) for the actor step; and dL/da.
+    /// a' = π'(s') + noise.
     actions: Vec<f32>,
-    d_actions: Vec<f32>,
-    /// min_i Q'_i(s', a'), dL/dQ (Q1, and Q2's of its own for its thread), dL/dÔ.
+    /// min_i Q'_i(s', a').
     q_min: Vec<f32>,
-    d_q: Vec<f32>,
-    d_q2: Vec<f32>,
-    d_o: Vec<f32>,
+    gradient: ActorGradient,
     /// Conditional agents: the actor's input rows `[s, α]` (or `[s', α]`).
     actor_input: Vec<f32>,
 }
@@ -246,27 +350,7 @@ impl Td3Core {
                 "td3.batch_size and td3.policy_delay must be at least 1".into(),
             ));
         }
-        if !(1..=2).contains(&cfg.threads) {
-            return Err(AgentError::Config(format!(
-                "td3.threads must be 1 or 2, got {}",
-                cfg.threads
-            )));
-        }
-        let pool = if cfg.threads > 1 {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(cfg.threads)
-                .thread_name(|i| format!("learner-update-{i}"))
-                .build()
-                .map_err(|e| {
-                    AgentError::Config(format!(
-                        "td3.threads = {}: could not start the update's threads: {e}",
-                        cfg.threads
-                    ))
-                })?;
-            Some(Arc::new(pool))
-        } else {
-            None
-        };
+        let pool = UpdatePool::new(cfg.threads)?;
         let b = cfg.batch_size;
         let kd = preference_dim(rd);
         let mut actor = Mlp::new(
@@ -287,37 +371,34 @@ impl Td3Core {
             net.pin_inputs(pinned_state.clone())?;
         }
         Ok(Self {
-            state_dim: sd,
-            action_dim: ad,
+            dims: Dims {
+                state: sd,
+                action: ad,
+                alpha: kd,
+            },
             reward_dim: rd,
-            alpha_dim: kd,
             batch_size: b,
             cfg: cfg.clone(),
             actor_adam: Adam::new(actor.params().len(), f64::from(cfg.actor_lr)),
-            critic1_adam: Adam::new(critic1.params().len(), f64::from(cfg.critic_lr)),
-            critic2_adam: Adam::new(critic2.params().len(), f64::from(cfg.critic_lr)),
             actor_ws: actor.workspace(b),
-            critic1_ws: critic1.workspace(b),
-            critic2_ws: critic2.workspace(b),
-            pool,
-            parallel_sections: 0,
-            // θ' ← θ, φ' ← φ.
+            // φ' ← φ (and θ'_i ← θ_i in `Critic::new`).
             actor_target: actor.clone(),
-            critic1_target: critic1.clone(),
-            critic2_target: critic2.clone(),
             actor,
-            critic1,
-            critic2,
+            critic1: Critic::new(critic1, cfg.critic_lr, b, rd),
+            critic2: Critic::new(critic2, cfg.critic_lr, b, rd),
+            pool,
+            sections: Sections::default(),
             noise_rng: ChaCha8Rng::seed_from_u64(derive_seed(seed, 4)),
+            #[cfg(test)]
             skip_terminal_targets: true,
             target_passes: 0,
             updates: 0,
             actions: Vec::with_capacity(b * ad),
-            d_actions: Vec::with_capacity(b * ad),
             q_min: Vec::with_capacity(b * rd),
-            d_q: Vec::with_capacity(b * rd),
-            d_q2: Vec::with_capacity(b * rd),
-            d_o: Vec::with_capacity(b),
+            gradient: ActorGradient {
+                d_o: Vec::with_capacity(b),
+                d_actions: Vec::with_capacity(b * ad),
+            },
             actor_input: Vec::with_capacity(b * (sd + kd)),
         })
     }
@@ -327,12 +408,12 @@ impl Td3Core {
     }
 
     pub fn critic1(&self) -> &Mlp {
-        &self.critic1
+        &self.critic1.net
     }
 
     /// Length of the preference vector α (0 for single-objective agents).
     pub fn alpha_dim(&self) -> usize {
-        self.alpha_dim
+        self.dims.alpha
     }
 
     pub fn updates(&self) -> u64 {
@@ -341,55 +422,18 @@ impl Td3Core {
 
     /// Threads an update runs on (`td3.threads`: 1 or 2).
     pub fn threads(&self) -> usize {
-        self.pool
-            .as_ref()
-            .map_or(1, |pool| pool.current_num_threads())
+        self.pool.threads()
     }
 
-    /// Runs `f` (an agent's whole update) on the update pool when `td3.threads = 2`, else
-    /// here. On the pool, `agents::join` runs its halves at once and the networks' large
-    /// products split by rows (`lcrl_nn`); one thread takes exactly the code path of before.
-    pub fn on_threads<R: Send>(
-        pool: Option<Arc<rayon::ThreadPool>>,
-        f: impl FnOnce() -> R + Send,
-    ) -> R {
-        let Some(pool) = pool else {
-            return f();
-        };
-        pool.install(|| {
-            // The other thread stays on call for the whole update: it takes every half the
-            // update offers (`rayon::yield_now` steals) instead of falling asleep between
-            // products and waking tens of microseconds late for the next. It is the first job
-            // this thread pushes, so it is the first the other takes (rayon's thieves take
-            // the oldest); this thread only pops jobs it pushed after it.
-            let done = AtomicBool::new(false);
-            let (r, ()) = rayon::join(
-                || {
-                    // Set on the way out, a panic included: join waits for the other half.
-                    let _done = SetOnDrop(&done);
-                    f()
-                },
-                || {
-                    while !done.load(Ordering::Acquire) {
-                        if let Some(rayon::Yield::Idle) = rayon::yield_now() {
-                            std::hint::spin_loop();
-                        }
-                    }
-                },
-            );
-            r
-        })
-    }
-
-    /// The update pool, for [`Td3Core::on_threads`] (shared: the agent's update borrows the
-    /// core mutably while it runs).
-    pub fn pool(&self) -> Option<Arc<rayon::ThreadPool>> {
+    /// The pool an agent runs its whole update on ([`UpdatePool::run`]); a shared handle,
+    /// since the update borrows the core mutably while it runs.
+    pub fn pool(&self) -> UpdatePool {
         self.pool.clone()
     }
 
     /// Sections of updates so far whose halves went through the update pool's `join`.
     pub fn parallel_sections(&self) -> u64 {
-        self.parallel_sections
+        self.sections.joined()
     }
 
     /// Most rows one batch may have (the workspaces' size).
@@ -399,14 +443,24 @@ impl Td3Core {
 
     /// Learning rates in use (actor, critics).
     pub fn learning_rates(&self) -> (f64, f64) {
-        (self.actor_adam.lr(), self.critic1_adam.lr())
+        (self.actor_adam.lr(), self.critic1.adam.lr())
     }
 
-    /// `false` runs the target networks on every batch, terminal or not (for the
-    /// equivalence test and benchmarks); the default `true` skips them when `d = 1` for the
-    /// whole batch.
+    /// Tests: `false` runs the target networks on every batch, terminal or not; the default
+    /// `true` skips them when `d = 1` for the whole batch.
+    #[cfg(test)]
     pub fn set_skip_terminal_targets(&mut self, skip: bool) {
         self.skip_terminal_targets = skip;
+    }
+
+    #[cfg(test)]
+    fn skips_terminal_targets(&self) -> bool {
+        self.skip_terminal_targets
+    }
+
+    #[cfg(not(test))]
+    fn skips_terminal_targets(&self) -> bool {
+        true
     }
 
     /// Batches on which the target networks ran.
@@ -416,21 +470,17 @@ impl Td3Core {
 
     fn check_batch(&self, batch: &Batch) -> Result<(), AgentError> {
         let b = batch.size;
-        let shapes = [
-            ("batch.obs", batch.obs.len(), b * self.state_dim),
-            ("batch.action", batch.action.len(), b * self.action_dim),
-            ("batch.reward", batch.reward.len(), b * self.reward_dim),
-            ("batch.next_obs", batch.next_obs.len(), b * self.state_dim),
-            ("batch.done", batch.done.len(), b),
-            ("batch.alpha", batch.alpha.len(), b * self.alpha_dim),
-        ];
-        for (what, got, expected) in shapes {
-            if got != expected {
-                return Err(AgentError::Config(format!(
-                    "{what}: expected {expected} values, got {got}"
-                )));
-            }
-        }
+        let Dims {
+            state: sd,
+            action: ad,
+            alpha: kd,
+        } = self.dims;
+        check_len("batch.obs", b * sd, batch.obs.len())?;
+        check_len("batch.action", b * ad, batch.action.len())?;
+        check_len("batch.reward", b * self.reward_dim, batch.reward.len())?;
+        check_len("batch.next_obs", b * sd, batch.next_obs.len())?;
+        check_len("batch.done", b, batch.done.len())?;
+        check_len("batch.alpha", b * kd, batch.alpha.len())?;
         if b == 0 || b > self.batch_size {
             return Err(AgentError::Config(format!(
                 "batch of {b} rows outside 1..={}",
@@ -438,6 +488,17 @@ impl Td3Core {
             )));
         }
         Ok(())
+    }
+
+    /// The batch's `(s, a)` rows (with α) as a critic's input.
+    fn batch_pairs<'a>(&self, batch: &'a Batch) -> CriticInput<'a> {
+        CriticInput {
+            states: &batch.obs,
+            actions: &batch.action,
+            alpha: &batch.alpha,
+            rows: batch.size,
+            dims: self.dims,
+        }
     }
 
     /// lr ← lr₀ · decay^⌊k / every⌋ before update k (0-based): the rates change after every
@@ -450,8 +511,8 @@ impl Td3Core {
         self.actor_adam
             .set_lr(f64::from(self.cfg.actor_lr) * factor);
         let critic_lr = f64::from(self.cfg.critic_lr) * factor;
-        self.critic1_adam.set_lr(critic_lr);
-        self.critic2_adam.set_lr(critic_lr);
+        self.critic1.adam.set_lr(critic_lr);
+        self.critic2.adam.set_lr(critic_lr);
     }
 
     /// `y = r + γ (1 − d) min_i Q'_i(s', a')`, `a' = clip(π'(s') + clip(N(0, σ), −c, c), −1, 1)`,
@@ -470,15 +531,9 @@ impl Td3Core {
     ) -> Result<(), AgentError> {
         self.check_batch(batch)?;
         let (b, rd) = (batch.size, self.reward_dim);
-        if rewards.len() != b * rd {
-            return Err(AgentError::Config(format!(
-                "rewards: expected {} values, got {}",
-                b * rd,
-                rewards.len()
-            )));
-        }
+        check_len("rewards", b * rd, rewards.len())?;
         y.clear();
-        if self.skip_terminal_targets && batch.all_terminal() {
+        if self.skips_terminal_targets() && batch.all_terminal() {
             y.extend_from_slice(rewards);
             return Ok(());
         }
@@ -488,20 +543,13 @@ impl Td3Core {
         let mut rng = self.noise_rng.clone();
         rng.set_stream(self.updates);
         let (sigma, c) = (self.cfg.target_noise, self.cfg.target_noise_clip);
-        let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
-        let next_input = if kd == 0 {
-            &batch.next_obs
-        } else {
-            conditioned_states(
-                &batch.next_obs,
-                &batch.alpha,
-                b,
-                sd,
-                kd,
-                &mut self.actor_input,
-            )?;
-            &self.actor_input
-        };
+        let next_input = policy_input(
+            &batch.next_obs,
+            &batch.alpha,
+            b,
+            self.dims,
+            &mut self.actor_input,
+        )?;
         let next = self
             .actor_target
             .forward(&mut self.actor_ws, next_input, b)?;
@@ -512,26 +560,17 @@ impl Td3Core {
         }));
 
         // min_i Q'_i(s', a')
-        for ws in [&mut self.critic1_ws, &mut self.critic2_ws] {
-            stage_critic_input(
-                ws,
-                &batch.next_obs,
-                &self.actions,
-                &batch.alpha,
-                b,
-                sd,
-                ad,
-                kd,
-            )?;
-        }
-        let (target1, target2) = (&self.critic1_target, &self.critic2_target);
-        let (ws1, ws2) = (&mut self.critic1_ws, &mut self.critic2_ws);
-        let (q1, q2, two) = join(
-            true,
-            || target1.forward_in_place(ws1),
-            || target2.forward_in_place(ws2),
+        let next_pairs = CriticInput {
+            states: &batch.next_obs,
+            actions: &self.actions,
+            alpha: &batch.alpha,
+            rows: b,
+            dims: self.dims,
+        };
+        let (q1, q2) = self.sections.join(
+            || self.critic1.target_value(next_pairs),
+            || self.critic2.target_value(next_pairs),
         );
-        self.parallel_sections += u64::from(two);
         let (q1, q2) = (q1?, q2?);
         self.q_min.clear();
         self.q_min.extend_from_slice(q1);
@@ -564,58 +603,30 @@ impl Td3Core {
             .map(|(stats, ())| stats)
     }
 
-    /// [`Td3Core::update_critics`], with `side` (work that reads neither critic, such as the
-    /// LC agents' surrogate fit) run after Q2's step, on Q2's thread when `td3.threads = 2`.
-    /// With one thread the order is Q1, Q2, `side`; the two critics' steps are independent
-    /// given the batch and `y` (each its own network, optimiser, workspace and gradient
-    /// buffer), so either way every number is the same.
+    /// [`Td3Core::update_critics`], with `beside` (work that reads neither critic: the LC
+    /// agents' surrogate fit) after Q2's step, in Q2's half of the section. The two critics'
+    /// steps are independent given the batch and `y`, so the order does not change a bit.
     pub fn update_critics_beside<R: Send>(
         &mut self,
         batch: &Batch,
         y: &[f32],
-        side: impl FnOnce() -> R + Send,
+        beside: impl FnOnce() -> R + Send,
     ) -> Result<(CriticStats, R), AgentError> {
         self.check_batch(batch)?;
-        let b = batch.size;
-        if y.len() != b * self.reward_dim {
-            return Err(AgentError::Config(format!(
-                "critic targets: expected {} values, got {}",
-                b * self.reward_dim,
-                y.len()
-            )));
-        }
-        let dims = (self.state_dim, self.action_dim, self.alpha_dim);
-        let Self {
-            critic1,
-            critic2,
-            critic1_adam,
-            critic2_adam,
-            critic1_ws,
-            critic2_ws,
-            d_q,
-            d_q2,
-            parallel_sections,
-            ..
-        } = self;
-        let (first, (second, side), two) = join(
-            true,
-            || critic_step(critic1, critic1_adam, critic1_ws, d_q, batch, y, dims),
-            || {
-                let step = critic_step(critic2, critic2_adam, critic2_ws, d_q2, batch, y, dims);
-                (step, side())
-            },
+        let rows = batch.size * self.reward_dim;
+        check_len("critic targets", rows, y.len())?;
+        let pairs = self.batch_pairs(batch);
+        let (first, (second, beside)) = self.sections.join(
+            || self.critic1.step(pairs, y),
+            || (self.critic2.step(pairs, y), beside()),
         );
-        *parallel_sections += u64::from(two);
         let ((loss1, q_sum), (loss2, _)) = (first?, second?);
-        let n = (b * self.reward_dim) as f32;
-        Ok((
-            CriticStats {
-                critic1_loss: loss1,
-                critic2_loss: loss2,
-                q_mean: (q_sum / f64::from(n)) as f32,
-            },
-            side,
-        ))
+        let stats = CriticStats {
+            critic1_loss: loss1,
+            critic2_loss: loss2,
+            q_mean: (q_sum / f64::from(rows as f32)) as f32,
+        };
+        Ok((stats, beside))
     }
 
     /// The actor's objective `J(a) = mean_b [α_b · Q1(s_b, a_b, α_b) + β C(Ô(s_b, a_b))]` at
@@ -633,75 +644,15 @@ impl Td3Core {
         rows: usize,
         constraint: Option<ConstraintTerm<'_>>,
     ) -> Result<(f32, &[f32]), AgentError> {
-        let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
-        check_rows("preference rows", alpha.len(), rows * kd)?;
-        // Q1's part and the constraint's part read the same actions and nothing of each
-        // other's: with two threads they run at once, and the constraint's gradient is added
-        // afterwards, as one thread adds it.
-        let parallel = constraint.is_some();
-        let Self {
-            critic1,
-            critic1_ws,
-            d_q,
-            d_o,
-            d_actions,
-            parallel_sections,
-            ..
-        } = self;
-        let critic_part = || -> Result<f64, AgentError> {
-            stage_critic_input(critic1_ws, states, actions, alpha, rows, sd, ad, kd)?;
-            let q = critic1.forward_in_place(critic1_ws)?;
-            let objective;
-            d_q.clear();
-            if kd == 0 {
-                // mean Q1(s, a) and d(−mean Q1)/da through Q1's action columns.
-                objective = q.iter().map(|&q| f64::from(q)).sum::<f64>() / rows as f64;
-                d_q.resize(rows, -1.0 / rows as f32);
-            } else {
-                // mean α · Q1(s, a, α): component j of row b has weight α_bj, so its
-                // upstream gradient in the loss −J is −α_bj / B.
-                objective = q
-                    .iter()
-                    .zip(alpha)
-                    .map(|(&q, &w)| f64::from(w) * f64::from(q))
-                    .sum::<f64>()
-                    / rows as f64;
-                d_q.extend(alpha.iter().map(|&w| -w / rows as f32));
-            }
-            let d_a = critic1.input_grad(critic1_ws, d_q, sd..sd + ad)?;
-            d_actions.clear();
-            d_actions.extend_from_slice(d_a);
-            Ok(objective)
+        let pairs = CriticInput {
+            states,
+            actions,
+            alpha,
+            rows,
+            dims: self.dims,
         };
-        // β C(Ô(s, a)): d(−β C/B)/da = −(β/B) C'(Ô) ∂Ô/∂a.
-        let constraint_part = move || -> Result<Option<(f64, &[f32])>, AgentError> {
-            let Some(term) = constraint else {
-                return Ok(None);
-            };
-            let surrogate = term.surrogate;
-            let o_hat = surrogate.predict(states, actions, rows)?;
-            let beta = f64::from(term.beta);
-            let mut penalty = 0.0f64;
-            d_o.clear();
-            for &o in o_hat {
-                let o = f64::from(o);
-                penalty += term.constraint.value(o);
-                d_o.push((-beta * term.constraint.derivative(o) / rows as f64) as f32);
-            }
-            let vjp = surrogate.action_vjp(states, actions, rows, d_o)?;
-            Ok(Some((beta * penalty / rows as f64, vjp)))
-        };
-        let (critic, constraint, two) = join(parallel, critic_part, constraint_part);
-        *parallel_sections += u64::from(two);
-        let mut objective = critic?;
-        if let Some((term, vjp)) = constraint? {
-            check_rows("constraint action gradient", vjp.len(), d_actions.len())?;
-            objective += term;
-            for (acc, &g) in d_actions.iter_mut().zip(vjp) {
-                *acc += g;
-            }
-        }
-        Ok((objective as f32, d_actions))
+        self.gradient
+            .of_objective(&mut self.critic1, &mut self.sections, pairs, constraint)
     }
 
     /// One Adam step of the actor on `−J(π(s))` ([`Td3Core::actor_objective_gradient`]);
@@ -713,34 +664,31 @@ impl Td3Core {
     ) -> Result<f32, AgentError> {
         self.check_batch(batch)?;
         let b = batch.size;
-        // π(s | α), kept in the actor's workspace for the backward pass.
-        let input = if self.alpha_dim == 0 {
-            &batch.obs
-        } else {
-            conditioned_states(
-                &batch.obs,
-                &batch.alpha,
-                b,
-                self.state_dim,
-                self.alpha_dim,
-                &mut self.actor_input,
-            )?;
-            &self.actor_input
+        // a = π(s | α), kept in the actor's workspace for the backward pass.
+        let input = policy_input(
+            &batch.obs,
+            &batch.alpha,
+            b,
+            self.dims,
+            &mut self.actor_input,
+        )?;
+        let actions = self.actor.forward(&mut self.actor_ws, input, b)?;
+        let pairs = CriticInput {
+            states: &batch.obs,
+            actions,
+            alpha: &batch.alpha,
+            rows: b,
+            dims: self.dims,
         };
-        let pi = self.actor.forward(&mut self.actor_ws, input, b)?;
-        let mut actions = std::mem::take(&mut self.actions);
-        actions.clear();
-        actions.extend_from_slice(pi);
-        let objective = self
-            .actor_objective_gradient(&batch.obs, &actions, &batch.alpha, b, constraint)
-            .map(|(j, _)| j);
-        self.actions = actions;
-        let objective = objective?;
+        let (objective, d_actions) =
+            self.gradient
+                .of_objective(&mut self.critic1, &mut self.sections, pairs, constraint)?;
+        // φ ← φ + λ ∇J: one Adam step on −J. Ours: + ρ · mean_b Σ_i z_bi² on the tanh
+        // pre-activations (0 turns it off).
         self.actor.zero_grad();
-        // Ours: + ρ · mean_b Σ_i z_bi² on the tanh pre-activations (0 turns it off).
         self.actor.backward_with_preactivation_penalty(
             &mut self.actor_ws,
-            &self.d_actions,
+            d_actions,
             self.cfg.preactivation_penalty / b as f32,
         )?;
         let (params, grads) = self.actor.params_and_grads_mut();
@@ -752,8 +700,9 @@ impl Td3Core {
     pub fn update_targets(&mut self) -> Result<(), AgentError> {
         let tau = self.cfg.tau;
         polyak(self.actor_target.params_mut(), self.actor.params(), tau)?;
-        polyak(self.critic1_target.params_mut(), self.critic1.params(), tau)?;
-        polyak(self.critic2_target.params_mut(), self.critic2.params(), tau)?;
+        for critic in [&mut self.critic1, &mut self.critic2] {
+            polyak(critic.target.params_mut(), critic.net.params(), tau)?;
+        }
         Ok(())
     }
 
@@ -779,7 +728,11 @@ impl Td3Core {
         actions: &[f32],
         rows: usize,
     ) -> Result<Vec<f32>, AgentError> {
-        let (sd, ad, kd) = (self.state_dim, self.action_dim, self.alpha_dim);
+        let Dims {
+            state: sd,
+            action: ad,
+            alpha: kd,
+        } = self.dims;
         let width = sd + kd;
         if states.len() != rows * width || actions.len() != rows * ad {
             return Err(AgentError::Config(format!(
@@ -802,37 +755,25 @@ impl Td3Core {
                 s.extend_from_slice(&row[..sd]);
                 w.extend_from_slice(&row[sd..]);
             }
-            stage_critic_input(
-                &mut self.critic1_ws,
-                &s,
-                &actions[start * ad..(start + n) * ad],
-                &w,
-                n,
-                sd,
-                ad,
-                kd,
-            )?;
-            out.extend_from_slice(self.critic1.forward_in_place(&mut self.critic1_ws)?);
+            let pairs = CriticInput {
+                states: &s,
+                actions: &actions[start * ad..(start + n) * ad],
+                alpha: &w,
+                rows: n,
+                dims: self.dims,
+            };
+            out.extend_from_slice(self.critic1.value(pairs)?);
             start += n;
         }
         Ok(out)
     }
 
-    /// Every network's tensors: `actor.`, `actor_target.`, `critic1.`, `critic2.`,
-    /// `critic1_target.`, `critic2_target.`.
+    /// Every network's tensors under its name: `actor.`, `actor_target.`, `critic1.`, ….
     pub fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
-        let mut out = Vec::new();
-        for (prefix, net) in [
-            ("actor", &self.actor),
-            ("actor_target", &self.actor_target),
-            ("critic1", &self.critic1),
-            ("critic2", &self.critic2),
-            ("critic1_target", &self.critic1_target),
-            ("critic2_target", &self.critic2_target),
-        ] {
-            out.extend(named_tensors(prefix, net));
-        }
-        out
+        networks!(self, &)
+            .into_iter()
+            .flat_map(|(prefix, net)| named_tensors(prefix, net))
+            .collect()
     }
 }
 
@@ -840,48 +781,40 @@ impl Td3Core {
     /// Networks, targets, optimisers, the target-noise generator and the counters into a
     /// checkpoint ([`Agent::save_state`]).
     pub fn save_state(&self, state: &mut AgentState) {
-        for (name, net) in [
-            ("actor", &self.actor),
-            ("actor_target", &self.actor_target),
-            ("critic1", &self.critic1),
-            ("critic2", &self.critic2),
-            ("critic1_target", &self.critic1_target),
-            ("critic2_target", &self.critic2_target),
-        ] {
+        for (name, net) in networks!(self, &) {
             state.put_tensor(name, net.params());
         }
         state.put_adam("actor", &self.actor_adam);
-        state.put_adam("critic1", &self.critic1_adam);
-        state.put_adam("critic2", &self.critic2_adam);
+        state.put_adam("critic1", &self.critic1.adam);
+        state.put_adam("critic2", &self.critic2.adam);
         state.put_rng("target_noise", &self.noise_rng);
         state.put_counter("updates", self.updates);
         state.put_counter("target_passes", self.target_passes);
+        // 1 but in the tests that force the target networks; kept so that checkpoints keep
+        // their layout.
         state.put_counter(
             "skip_terminal_targets",
-            u64::from(self.skip_terminal_targets),
+            u64::from(self.skips_terminal_targets()),
         );
     }
 
     /// Restores [`Td3Core::save_state`]'s entries (same layouts).
     pub fn load_state(&mut self, state: &AgentState) -> Result<(), AgentError> {
-        for (name, net) in [
-            ("actor", &mut self.actor),
-            ("actor_target", &mut self.actor_target),
-            ("critic1", &mut self.critic1),
-            ("critic2", &mut self.critic2),
-            ("critic1_target", &mut self.critic1_target),
-            ("critic2_target", &mut self.critic2_target),
-        ] {
+        for (name, net) in networks!(self, &mut) {
             let params = state.tensor(name, net.params().len())?;
             net.load_params(params)?;
         }
         state.restore_adam("actor", &mut self.actor_adam)?;
-        state.restore_adam("critic1", &mut self.critic1_adam)?;
-        state.restore_adam("critic2", &mut self.critic2_adam)?;
+        state.restore_adam("critic1", &mut self.critic1.adam)?;
+        state.restore_adam("critic2", &mut self.critic2.adam)?;
         self.noise_rng = state.rng("target_noise")?;
         self.updates = state.counter("updates")?;
         self.target_passes = state.counter("target_passes")?;
-        self.skip_terminal_targets = state.counter("skip_terminal_targets")? != 0;
+        // Outside the tests every batch skips the target networks where it may, which gives
+        // the same bits as running them (`critic_targets`).
+        let _skip = state.counter("skip_terminal_targets")? != 0;
+        #[cfg(test)]
+        self.set_skip_terminal_targets(_skip);
         Ok(())
     }
 }
@@ -960,7 +893,7 @@ impl Td3 {
         })
     }
 
-    /// One update of the paper's TD3 (its Algorithm 1, with κ C(o) in the reward).
+    /// One update of TD3 (the paper's Algorithm S1), with κ C(o) in the reward.
     fn update_steps(&mut self, batch: &Batch) -> Result<UpdateStats, AgentError> {
         self.core.decay_learning_rates();
         // r ← r + κ C(o)
@@ -1000,7 +933,7 @@ impl Agent for Td3 {
     }
 
     fn update(&mut self, batch: &Batch, _replay: &ReplayBuffer) -> Result<UpdateStats, AgentError> {
-        Td3Core::on_threads(self.core.pool(), || self.update_steps(batch))
+        self.core.pool().run(|| self.update_steps(batch))
     }
 
     fn tensors(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {

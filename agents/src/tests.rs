@@ -210,13 +210,16 @@ fn lc_td3_learns_the_band() {
 #[test]
 fn sparse_lc_td3_learns_the_band_and_the_equation() {
     let agent = assert_learns_the_band(AgentKind::SparseLcTd3);
-    let report = agent
-        .equation(Some(&ExactModel::linear(INTERCEPT, &COEFS)))
-        .expect("sparse agents report their equation");
+    let library = agent
+        .library_surrogate()
+        .expect("sparse agents have a library");
+    let report = library
+        .equation(&ExactModel::linear(INTERCEPT, &COEFS))
+        .expect("an equation report");
     assert!(report.max_coef_rel_error < 0.05, "{report}");
     assert!(report.intercept_rel_error < 0.05, "{report}");
     assert!(report.spurious.is_empty(), "{report}");
-    let text = agent.learned_equation("E", 0.05).expect("an equation");
+    let text = library.learned_equation("E", 0.05);
     assert!(text.starts_with("E = 0.3"), "{text}");
 }
 
@@ -257,7 +260,8 @@ fn stlsq_fit_is_least_squares_on_the_whole_buffer() {
     }
     // Noise-free linear data: exactly the three true terms survive, at their values.
     let report = agent
-        .equation(Some(&ExactModel::linear(INTERCEPT, &COEFS)))
+        .surrogate()
+        .equation(&ExactModel::linear(INTERCEPT, &COEFS))
         .unwrap();
     assert_eq!(w.iter().filter(|x| **x != 0.0).count(), 3, "{report}");
     assert!(report.max_rel_error < 1e-3, "{report}");

@@ -429,7 +429,7 @@ fn main() {
         .collect();
 
     // What an update and a parallel section pay on top of their work: enter a pool of two
-    // (`Td3Core::on_threads`) and join two empty halves on it.
+    // (`UpdatePool::run`) and join two empty halves on it.
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(2)
         .build()

@@ -1,8 +1,8 @@
 //! Adam (PyTorch's update) and Polyak averaging, both on flat parameter slices, so they
 //! serve a network's `params()` and any other weight vector (a sparse library's `w`).
 
-use crate::NnError;
 use crate::gemm::on_pool_of_two_or_more;
+use crate::{NnError, check_len};
 
 /// Adam's hyperparameters; the defaults are PyTorch's except `lr`, which is TD3's 3e-4.
 /// Held in f64 like PyTorch's Python floats: coefficients such as `1 − β2` are formed in
@@ -170,17 +170,6 @@ pub fn polyak(target: &mut [f32], source: &[f32], tau: f32) -> Result<(), NnErro
 /// the caller runs on a pool of two (a network of the update's 256-256 layers has 70,000 or
 /// more; each half is tens of microseconds of work).
 const SPLIT_MIN_LEN: usize = 1 << 14;
-
-fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), NnError> {
-    if expected != got {
-        return Err(NnError::Length {
-            what,
-            expected,
-            got,
-        });
-    }
-    Ok(())
-}
 
 #[cfg(test)]
 mod tests {

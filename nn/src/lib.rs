@@ -66,12 +66,14 @@
 //! ```
 
 mod adam;
+mod fit;
 mod gemm;
 mod layout;
 mod mlp;
 pub mod policy_file;
 
 pub use adam::{Adam, AdamConfig, polyak};
+pub use fit::{LengthMismatch, check_len, mse_step};
 pub use gemm::{on_pool_of_two_or_more, split_products};
 pub use layout::{Activation, DEFAULT_HIDDEN, LayerShape, Layout, TensorInfo, fnv1a64};
 pub use mlp::{Init, Mlp, Workspace};

@@ -9,7 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::gemm::{View, dot, gemm, gemm_rows};
-use crate::{Activation, Layout, NnError, TensorInfo};
+use crate::{Activation, Layout, NnError, TensorInfo, check_len};
 
 /// How the weights are drawn (biases start at zero unless stated).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -467,17 +467,6 @@ fn layer_params<'p>(layout: &Layout, params: &'p [f32], l: usize) -> (&'p [f32],
     let w0 = layout.layer_offset(l);
     let b0 = w0 + s.outputs * s.inputs;
     (&params[w0..b0], &params[b0..b0 + s.outputs])
-}
-
-fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), NnError> {
-    if expected != got {
-        return Err(NnError::Length {
-            what,
-            expected,
-            got,
-        });
-    }
-    Ok(())
 }
 
 /// The shared backward pass; `grads: None` computes only the input gradient.

@@ -1,5 +1,6 @@
-//! Evaluation of the conditional multi-objective policies `π(s | α)` (algorithms.md,
-//! "Multi-objective (conditional) agents"): the deterministic policy at evenly spaced
+//! Evaluation of the conditional multi-objective policies `π(s | α)` (the paper's section
+//! "Multi-objective CEBAF optimization" and, in its Supplementary Information, "Quantifying
+//! Pareto front coverage for multi-objective RL"): the deterministic policy at evenly spaced
 //! preferences `α = (u, 1 − u)`, `u = 0, 1/(n−1), …, 1`, each from its own start state of a
 //! fixed seeded set; the configurations inside the true energy band; their Pareto front in
 //! (heat, trip), both minimised; and its normalised hypervolume NH with the problem's

@@ -8,6 +8,7 @@ use std::time::Instant;
 use lcrl_actor::Exploration;
 use lcrl_agents::equation::ExactModel;
 use lcrl_agents::replay::ReplayError;
+use lcrl_agents::surrogate::LibrarySurrogate;
 use lcrl_agents::{Agent, preference_dim};
 use lcrl_physics::optimum::{ReferenceOptimum, reference_optimum};
 use lcrl_physics::pendulum;
@@ -370,7 +371,7 @@ pub fn checkpoint_bytes(
         ("step".to_string(), step.to_string()),
         ("updates".to_string(), agent.updates().to_string()),
     ]);
-    if let Some(terms) = agent.library_terms() {
+    if let Some(terms) = agent.library_surrogate().map(LibrarySurrogate::term_names) {
         let json =
             serde_json::to_string(&terms).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
         meta.push(("library.terms".to_string(), json));
@@ -542,10 +543,13 @@ pub(crate) fn finish_run(end: RunEnd<'_>) -> Result<Summary, TrainError> {
         }
         None => None,
     };
-    let equation = agent.equation(exact.as_ref());
+    let library = agent.library_surrogate();
+    let equation = library
+        .zip(exact.as_ref())
+        .and_then(|(library, exact)| library.equation(exact).ok());
     match (
         &equation,
-        agent.learned_equation("KE'", lcrl_agents::equation::DEFAULT_TAU),
+        library.map(|l| l.learned_equation("KE'", lcrl_agents::equation::DEFAULT_TAU)),
     ) {
         (Some(report), _) => run.write("equation.txt", report.to_string().as_bytes())?,
         // No exact model to compare with: the learned equation alone.
