@@ -135,15 +135,7 @@ fn serial(
         }
         let outcome = actor
             .step(env.as_mut(), &mut learner)
-            .map_err(|e| match e {
-                lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
-                lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
-                lcrl_actor::ActorError::Adder(e) => TrainError::Replay(e),
-                // Serial mode sets no safety filter.
-                lcrl_actor::ActorError::Safety(e) => {
-                    TrainError::Agent(lcrl_agents::AgentError::Config(e.to_string()))
-                }
-            })?;
+            .map_err(actor_error)?;
         // The rewards as the replay buffer holds them (f32), as distributed mode sums them.
         episode_return += outcome
             .reward
@@ -220,4 +212,17 @@ fn serial(
         wall_before,
         machine: None,
     })
+}
+
+/// The serial actor's error as the run's.
+fn actor_error(e: lcrl_actor::ActorError<lcrl_agents::replay::ReplayError>) -> TrainError {
+    match e {
+        lcrl_actor::ActorError::Env(e) => TrainError::Env(e),
+        lcrl_actor::ActorError::Policy(e) => TrainError::Nn(e),
+        lcrl_actor::ActorError::Adder(e) => TrainError::Replay(e),
+        // Serial mode sets no safety filter.
+        lcrl_actor::ActorError::Safety(e) => {
+            TrainError::Agent(lcrl_agents::AgentError::Config(e.to_string()))
+        }
+    }
 }
