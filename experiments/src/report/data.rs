@@ -1,4 +1,4 @@
-//! Reading what a run directory holds (`training/src/train.rs` writes it): `config.toml`,
+//! Reading what a run directory holds (`training/src/run.rs` writes it): `config.toml`,
 //! `metrics.csv`, `summary.json`, `equation.txt`, `checkpoint.safetensors`, and, for Pareto
 //! runs, `front.csv` and `optimum_front.csv`. Every file but the run's own is optional, so a
 //! report can be made of a run that is still going or was cut short.
