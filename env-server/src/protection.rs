@@ -1,7 +1,7 @@
 //! Machine protection: the checks every action passes before it reaches the simulator or a
 //! real machine, and the watchdog's memory of the last safe settings.
 //!
-//! The rules (architecture.md, "Machine protection"):
+//! The rules (docs/protected-machine.md says what a client sees of them):
 //! - a non-finite action component is refused;
 //! - a component outside `[action_low, action_high]` by more than the tolerance is refused;
 //!   within the tolerance it is clamped onto the bound, so every cavity stays inside its
